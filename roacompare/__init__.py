@@ -1,0 +1,32 @@
+"""roacompare: compare region-of-attraction estimators and synthesize gains with any of them.
+
+The framework (this package) knows no concrete estimator; estimators arrive through the
+``roacompare.estimators`` entry-point group (:mod:`roacompare.registry`).
+
+Vocabulary, used the same way everywhere: *system* (a :class:`ControlSystem`), *x* (states,
+rows of shape ``(N, n)``), *u* (inputs ``(N, m)``), *K* (a feedback gain ``(m, n)``, input
+``u = clip(-K x, -u_max, u_max)``), *domain* (the state box S), *grid* (a
+:class:`StateGrid` over the domain), *level* (the certified value c of a Lyapunov function
+V, the estimate being ``{V < c}``), *estimate* (a :class:`RoaEstimate`).
+"""
+
+from .systems import ControlSystem, Param, benchmark, benchmarks
+from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_step
+from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
+from .grid import StateGrid
+from .estimator import EstimationError, RoaEstimate, RoaEstimator, Status
+from .certify import Certificate, certify
+from .registry import (PluginWarning, available_estimators, estimator_class, get_estimator,
+                       register_estimator)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "ControlSystem", "Param", "benchmark", "benchmarks",
+    "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step",
+    "cost_matrix", "lqr_cost", "lqr_costs", "lqr_gain",
+    "StateGrid",
+    "EstimationError", "RoaEstimate", "RoaEstimator", "Status",
+    "Certificate", "certify",
+    "PluginWarning", "available_estimators", "estimator_class", "get_estimator", "register_estimator",
+]

@@ -1,0 +1,177 @@
+"""The discrete closed loop Phi_K: one RK4 step of xdot = f(x, sat(-K x)), input held.
+
+Also the validation of gains and states shared by the whole package, so every entry
+point rejects a malformed gain with the same message.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .systems import ControlSystem
+
+__all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step"]
+
+
+def as_gain(system: ControlSystem, K) -> np.ndarray:
+    """Validate one gain for ``system`` and return it as a float array ``(m, n)``.
+
+    A gain of shape ``(n,)`` is accepted for single-input systems.
+
+    Raises
+    ------
+    ValueError
+        Wrong shape, or NaN / inf entries.
+    """
+    m, n = system.n_inputs, system.n_states
+    try:
+        arr = np.array(K, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"gain for {system.name!r} is not numeric: {K!r}") from exc
+    if arr.shape == (n,) and m == 1:
+        arr = arr.reshape(1, n)
+    if arr.shape != (m, n):
+        raise ValueError(
+            f"gain for {system.name!r} must have shape ({m}, {n}), got {np.shape(K)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"gain for {system.name!r} has non-finite entries: {arr.tolist()}")
+    return arr
+
+
+def as_gains(system: ControlSystem, Ks) -> np.ndarray:
+    """Validate a batch of gains; returns ``(G, m, n)``. Accepts ``(G, n)`` when m = 1."""
+    m, n = system.n_inputs, system.n_states
+    try:
+        arr = np.array(Ks, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"gains for {system.name!r} are not numeric") from exc
+    if arr.ndim == 2 and m == 1 and arr.shape[1] == n:
+        arr = arr[:, None, :]
+    if arr.ndim != 3 or arr.shape[1:] != (m, n):
+        raise ValueError(
+            f"gains for {system.name!r} must have shape (G, {m}, {n}), got {np.shape(Ks)}")
+    bad = ~np.all(np.isfinite(arr), axis=(1, 2))
+    if bad.any():
+        raise ValueError(
+            f"gains for {system.name!r} have non-finite entries at indices {np.flatnonzero(bad).tolist()}")
+    return arr
+
+
+def as_states(system: ControlSystem, x) -> np.ndarray:
+    """Validate states; returns float ``(N, n)`` (a single ``(n,)`` state becomes ``(1, n)``)."""
+    arr = np.array(x, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != system.n_states:
+        raise ValueError(
+            f"states for {system.name!r} must have shape (N, {system.n_states}), got {np.shape(x)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"states for {system.name!r} contain NaN or inf")
+    return arr
+
+
+def _control(system: ControlSystem, K: np.ndarray, x: np.ndarray) -> np.ndarray:
+    if K.ndim == 2:
+        u = x @ (-K.T)
+    else:  # K (..., m, n) broadcast against x (..., n)
+        u = -np.einsum("...ij,...j->...i", K, x)
+    return np.clip(u, -system.u_max, system.u_max)
+
+
+def rk4_step(system: ControlSystem, x: np.ndarray, K: np.ndarray, dt: float | None = None) -> np.ndarray:
+    """One RK4 step of length ``dt`` (default ``system.tau``) with the input held.
+
+    Parameters
+    ----------
+    x : array (..., n)
+    K : array (m, n), or (..., m, n) broadcasting against x's leading dimensions
+        (one gain per row: how a batch of gains is stepped in one call).
+
+    Returns
+    -------
+    x_next : array (..., n)
+    """
+    h = system.tau if dt is None else dt
+    u = _control(system, K, x)
+    f = system.f
+    k1 = f(x, u)
+    k2 = f(x + (0.5 * h) * k1, u)
+    k3 = f(x + (0.5 * h) * k2, u)
+    k4 = f(x + h * k3, u)
+    return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+
+
+class ClosedLoop:
+    """The discrete closed loop ``x[r+1] = Phi_K(x[r])`` of ``system`` under gain ``K``.
+
+    Parameters
+    ----------
+    system : ControlSystem
+    K : array_like (m, n)
+        Feedback gain; ``u = clip(-K x, -u_max, u_max)``.
+    substeps : int, optional
+        Integrate each step of length tau with this many RK4 sub-steps (input still held
+        over tau). 1 is the model; larger values serve the soundness audit.
+    """
+
+    def __init__(self, system: ControlSystem, K, *, substeps: int = 1):
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        self.system = system
+        self.K = as_gain(system, K)
+        self.K.setflags(write=False)
+        self.substeps = int(substeps)
+
+    # The map itself -------------------------------------------------------------
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """``Phi_K(x)`` for states ``x`` of shape ``(N, n)`` (or any ``(..., n)``)."""
+        if self.substeps == 1:
+            return rk4_step(self.system, x, self.K)
+        # Input held over tau: computed once, from the state at the start of the step.
+        u = _control(self.system, self.K, x)
+        h = self.system.tau / self.substeps
+        f = self.system.f
+        for _ in range(self.substeps):
+            k1 = f(x, u)
+            k2 = f(x + (0.5 * h) * k1, u)
+            k3 = f(x + (0.5 * h) * k2, u)
+            k4 = f(x + h * k3, u)
+            x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        return x
+
+    __call__ = step
+
+    def control(self, x: np.ndarray) -> np.ndarray:
+        """Saturated input ``clip(-K x)`` of shape ``(..., m)``."""
+        return _control(self.system, self.K, x)
+
+    def simulate(self, x0, steps: int) -> np.ndarray:
+        """Trajectories from ``x0`` (N, n) or (n,): returns ``(steps + 1, N, n)``."""
+        if int(steps) != steps or steps < 0:
+            raise ValueError(f"steps must be a non-negative integer, got {steps!r}")
+        x = as_states(self.system, x0)
+        out = np.empty((int(steps) + 1,) + x.shape)
+        out[0] = x
+        for r in range(int(steps)):
+            x = self.step(x)
+            out[r + 1] = x
+        return out
+
+    # Linear analysis ------------------------------------------------------------
+    @property
+    def A_cl(self) -> np.ndarray:
+        """``A_tau - B_tau K``: the discrete closed loop of the linearization."""
+        Ad, Bd = self.system.discretization
+        return Ad - Bd @ self.K
+
+    @property
+    def spectral_radius(self) -> float:
+        return float(np.max(np.abs(np.linalg.eigvals(self.A_cl))))
+
+    @property
+    def is_stable(self) -> bool:
+        """Schur stability of ``A_cl`` (the origin is locally exponentially stable)."""
+        return self.spectral_radius < 1.0
+
+    def __repr__(self) -> str:
+        return f"ClosedLoop({self.system.name!r}, K={self.K.tolist()})"

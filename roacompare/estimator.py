@@ -1,0 +1,344 @@
+"""The estimator contract (:class:`RoaEstimator`) and its result (:class:`RoaEstimate`).
+
+This module knows no concrete estimator. A concrete estimator subclasses
+:class:`RoaEstimator`, declares its capabilities as class constants, takes its
+hyperparameters as keyword-only ``__init__`` arguments stored unchanged under the same
+names, and implements :meth:`RoaEstimator._estimate` (and optionally
+:meth:`RoaEstimator._estimate_batch`). Validation, the unstable-gain shortcut, timing and
+the mapping of solver failures to a ``failed`` estimate live here, once.
+"""
+
+from __future__ import annotations
+
+import abc
+import inspect
+import json
+import time
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any, Callable, ClassVar, Mapping, Sequence
+
+import numpy as np
+
+from .closedloop import ClosedLoop, as_gain, as_gains, as_states
+from .grid import StateGrid
+from .systems import ControlSystem
+
+__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError"]
+
+
+class Status:
+    """The shared status words of an estimate."""
+
+    OK = "ok"
+    #: The gain does not make the linearized closed loop Schur stable: empty ROA.
+    UNSTABLE = "unstable"
+    #: The estimator could not produce an estimate (solver failure, numerical trouble).
+    FAILED = "failed"
+    #: A solver returned an inaccurate solution; the estimate was still certified.
+    INACCURATE = "inaccurate"
+    ALL = (OK, UNSTABLE, FAILED, INACCURATE)
+
+
+class EstimationError(RuntimeError):
+    """Raised inside an estimator for an expected failure (solver failure, infeasible
+    program); :meth:`RoaEstimator.estimate` turns it into a ``failed`` estimate."""
+
+
+def _freeze(a: np.ndarray) -> np.ndarray:
+    a = np.asarray(a)
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class RoaEstimate:
+    """One ROA estimate of one closed loop on one grid.
+
+    Attributes
+    ----------
+    estimator : str
+        Registry name of the estimator.
+    params : mapping
+        The estimator's hyperparameters (complete, from its signature).
+    system : str
+        Benchmark name.
+    K : array (m, n)
+        The gain.
+    status : str
+        One of :class:`Status`.
+    inside : bool array (N^n,)
+        Membership of each grid point.
+    certified : bool
+        True when the set is a certified (Lyapunov sublevel) set.
+    level : float or None
+        Certified level c of the Lyapunov function, where there is one.
+    lyapunov : callable or None
+        ``V(x)`` for states ``(N, n)``, returns ``(N,)``.
+    message : str
+        Human-readable detail (solver message on failure).
+    wall_time : float
+        Seconds spent in the estimator (for a batch: the batch time divided evenly).
+    diagnostics : mapping
+        Estimator-specific scalars (solver levels, iterations, ...).
+    grid_shape : tuple of int
+        Shape of the grid the mask refers to.
+    """
+
+    estimator: str
+    params: Mapping[str, Any]
+    system: str
+    K: np.ndarray
+    status: str
+    inside: np.ndarray
+    certified: bool
+    level: float | None = None
+    lyapunov: Callable[[np.ndarray], np.ndarray] | None = None
+    message: str = ""
+    wall_time: float = 0.0
+    diagnostics: Mapping[str, Any] = field(default_factory=dict)
+    grid_shape: tuple[int, ...] = ()
+    membership: Callable[[np.ndarray], np.ndarray] | None = field(default=None, repr=False)
+
+    def __post_init__(self):
+        if self.status not in Status.ALL:
+            raise ValueError(f"unknown status {self.status!r}; use one of {Status.ALL}")
+        object.__setattr__(self, "inside", _freeze(np.asarray(self.inside, dtype=bool)))
+        object.__setattr__(self, "K", _freeze(np.array(self.K, dtype=float)))
+        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+        object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
+
+    @property
+    def ok(self) -> bool:
+        return self.status in (Status.OK, Status.INACCURATE)
+
+    @property
+    def count(self) -> int:
+        """Number of grid points inside the estimate."""
+        return int(np.count_nonzero(self.inside))
+
+    @property
+    def n_points(self) -> int:
+        return int(self.inside.size)
+
+    @property
+    def fraction(self) -> float:
+        """``count / n_points``."""
+        return self.count / self.n_points if self.n_points else 0.0
+
+    def contains(self, x) -> np.ndarray:
+        """Membership of arbitrary states ``x`` (N, n) or (n,): bool ``(N,)``."""
+        x = np.array(x, dtype=float)
+        x2 = x[None, :] if x.ndim == 1 else x
+        if not self.ok:
+            return np.zeros(len(x2), dtype=bool)
+        if self.membership is None:
+            raise TypeError(f"estimate of {self.estimator!r} has no membership function")
+        return np.asarray(self.membership(x2), dtype=bool)
+
+    def to_record(self) -> dict[str, Any]:
+        """Flat dict for one CSV row: scalars only; gain and params as JSON strings."""
+        rec: dict[str, Any] = {
+            "estimator": self.estimator,
+            "system": self.system,
+            "K": json.dumps(np.round(self.K, 12).tolist()),
+            "status": self.status,
+            "certified": bool(self.certified),
+            "count": self.count,
+            "fraction": self.fraction,
+            "n_points": self.n_points,
+            "grid_shape": "x".join(map(str, self.grid_shape)),
+            "level": float("nan") if self.level is None else float(self.level),
+            "message": self.message,
+            "params": json.dumps(dict(self.params), sort_keys=True, default=str),
+            "wall_time": float(self.wall_time),
+        }
+        for k, v in self.diagnostics.items():
+            if isinstance(v, (bool, int, float, str, np.integer, np.floating, np.bool_)):
+                rec[f"diag_{k}"] = v.item() if isinstance(v, np.generic) else v
+        return rec
+
+
+class RoaEstimator(abc.ABC):
+    """Abstract ROA estimator.
+
+    Capabilities (class constants, never probed):
+
+    ``name``
+        registry name.
+    ``certified``
+        the returned sets are certified Lyapunov sublevel sets.
+    ``requires_polynomial``
+        needs ``system.polynomial`` (or builds its own polynomial model).
+    ``required_modules``
+        top-level modules that must be importable.
+    ``supports_batch``
+        ``_estimate_batch`` is vectorized over gains.
+    ``supports_device``
+        accepts a ``device`` hyperparameter (cpu / cuda).
+    ``stochastic``
+        the result depends on a ``seed`` hyperparameter.
+    """
+
+    name: ClassVar[str] = ""
+    certified: ClassVar[bool] = False
+    requires_polynomial: ClassVar[bool] = False
+    required_modules: ClassVar[tuple[str, ...]] = ()
+    supports_batch: ClassVar[bool] = False
+    supports_device: ClassVar[bool] = False
+    stochastic: ClassVar[bool] = False
+
+    # -- parameters (sklearn-style: derived from the signature) -----------------
+    @classmethod
+    def param_names(cls) -> list[str]:
+        sig = inspect.signature(cls.__init__)
+        names = []
+        for p in list(sig.parameters.values())[1:]:
+            if p.kind is not inspect.Parameter.KEYWORD_ONLY:
+                raise TypeError(f"{cls.__name__}.__init__ parameter {p.name!r} must be keyword-only")
+            names.append(p.name)
+        return names
+
+    def get_params(self) -> dict[str, Any]:
+        """The hyperparameters, read back from the attributes of the same names."""
+        return {k: getattr(self, k) for k in self.param_names()}
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    # -- public API -------------------------------------------------------------
+    def estimate(self, system: ControlSystem, K, grid: StateGrid | None = None) -> RoaEstimate:
+        """Estimate the ROA of ``ClosedLoop(system, K)`` on ``grid``.
+
+        Parameters
+        ----------
+        system : ControlSystem
+        K : array_like (m, n)
+        grid : StateGrid, optional
+            Default ``StateGrid(system)``.
+
+        Returns
+        -------
+        RoaEstimate
+            ``status`` is ``unstable`` (empty set) for a gain that is not Schur stable and
+            ``failed`` (empty set, message) when the estimator's solver fails.
+
+        Raises
+        ------
+        ValueError
+            A malformed gain (shape, NaN/inf) or a grid of another system.
+        """
+        return self.estimate_batch(system, as_gain(system, K)[None], grid)[0]
+
+    def estimate_batch(self, system: ControlSystem, Ks, grid: StateGrid | None = None) -> list[RoaEstimate]:
+        """Estimates for a batch of gains ``(G, m, n)``: a list of G :class:`RoaEstimate`.
+
+        Unstable gains are answered without calling the estimator; the rest go to
+        ``_estimate_batch`` in one call.
+        """
+        Ks = as_gains(system, Ks)
+        grid = self._check_grid(system, grid)
+        self._check_system(system)
+        loops = [ClosedLoop(system, K) for K in Ks]
+        results: list[RoaEstimate | None] = [None] * len(Ks)
+        todo = []
+        for i, cl in enumerate(loops):
+            if not cl.is_stable:
+                results[i] = self._empty(system, cl.K, grid, Status.UNSTABLE,
+                                         f"A - B K not Schur stable (spectral radius "
+                                         f"{cl.spectral_radius:.6g})", 0.0)
+            else:
+                todo.append(i)
+        if todo:
+            t0 = time.perf_counter()
+            try:
+                out = self._estimate_batch(system, [loops[i] for i in todo], grid)
+            except (EstimationError, np.linalg.LinAlgError, FloatingPointError) as exc:
+                if len(todo) == 1:
+                    dt = time.perf_counter() - t0
+                    results[todo[0]] = self._empty(system, loops[todo[0]].K, grid, Status.FAILED,
+                                                   f"{type(exc).__name__}: {exc}", dt)
+                    out = None
+                else:  # isolate the failing gains: estimate one by one
+                    out = [self.estimate(system, loops[i].K, grid) for i in todo]
+            if out is not None:
+                dt = (time.perf_counter() - t0) / len(todo)
+                if len(out) != len(todo):
+                    raise RuntimeError(f"{type(self).__name__}._estimate_batch returned {len(out)} "
+                                       f"estimates for {len(todo)} gains")
+                for i, est in zip(todo, out):
+                    if est.wall_time == 0.0:
+                        est = _replace(est, wall_time=dt)
+                    results[i] = est
+        return results  # type: ignore[return-value]
+
+    # -- to implement -----------------------------------------------------------
+    @abc.abstractmethod
+    def _estimate(self, system: ControlSystem, loop: ClosedLoop, grid: StateGrid) -> RoaEstimate:
+        """Estimate for one stable closed loop. Raise :class:`EstimationError` on failure."""
+
+    def _estimate_batch(self, system: ControlSystem, loops: Sequence[ClosedLoop],
+                        grid: StateGrid) -> list[RoaEstimate]:
+        """Estimates for stable closed loops; the default loops over :meth:`_estimate`."""
+        out = []
+        for loop in loops:
+            t0 = time.perf_counter()
+            try:
+                est = self._estimate(system, loop, grid)
+            except (EstimationError, np.linalg.LinAlgError, FloatingPointError) as exc:
+                est = self._empty(system, loop.K, grid, Status.FAILED, f"{type(exc).__name__}: {exc}", 0.0)
+            if est.wall_time == 0.0:
+                est = _replace(est, wall_time=time.perf_counter() - t0)
+            out.append(est)
+        return out
+
+    # -- helpers for subclasses -------------------------------------------------
+    def make_estimate(self, system: ControlSystem, K, grid: StateGrid, *, inside, status=Status.OK,
+                      level=None, lyapunov=None, membership=None, message="", diagnostics=None,
+                      wall_time=0.0) -> RoaEstimate:
+        """Build a :class:`RoaEstimate` carrying this estimator's name and parameters.
+
+        For a Lyapunov estimate (``lyapunov`` and ``level`` given) the default membership
+        of arbitrary states is ``V(x) < level`` inside the domain box.
+        """
+        if membership is None and lyapunov is not None and level is not None:
+            membership = _sublevel_membership(system, lyapunov, float(level))
+        return RoaEstimate(
+            estimator=self.name, params=self.get_params(), system=system.name, K=K,
+            status=status, inside=inside, certified=self.certified and status in (Status.OK, Status.INACCURATE),
+            level=None if level is None else float(level), lyapunov=lyapunov, message=message,
+            wall_time=wall_time, diagnostics=diagnostics or {}, grid_shape=grid.shape,
+            membership=membership)
+
+    def _empty(self, system, K, grid, status, message, wall_time) -> RoaEstimate:
+        return self.make_estimate(system, K, grid, inside=np.zeros(grid.n_points, bool), status=status,
+                                  message=message, wall_time=wall_time)
+
+    def _check_grid(self, system: ControlSystem, grid: StateGrid | None) -> StateGrid:
+        if grid is None:
+            return StateGrid(system)
+        if not isinstance(grid, StateGrid):
+            raise TypeError(f"grid must be a StateGrid, got {type(grid).__name__}")
+        if grid.system_name != system.name or grid.ndim != system.n_states \
+                or not (np.array_equal(grid.lo, system.domain[0]) and np.array_equal(grid.hi, system.domain[1])):
+            raise ValueError(f"grid {grid!r} does not cover the domain of {system.name!r}")
+        return grid
+
+    def _check_system(self, system: ControlSystem) -> None:
+        if self.requires_polynomial and not system.polynomial:
+            raise ValueError(f"estimator {self.name!r} needs polynomial dynamics; {system.name!r} is not polynomial")
+
+
+def _sublevel_membership(system, V, level):
+    def membership(x):
+        x = as_states(system, x)
+        return system.in_domain(x) & (V(x) < level)
+
+    return membership
+
+
+def _replace(est: RoaEstimate, **changes) -> RoaEstimate:
+    import dataclasses
+
+    return dataclasses.replace(est, **changes)

@@ -1,0 +1,103 @@
+"""Regular state grids over a system's domain box; ROA sizes are counts of grid points."""
+
+from __future__ import annotations
+
+import numbers
+from functools import cached_property
+
+import numpy as np
+
+from .systems import ControlSystem
+
+__all__ = ["StateGrid"]
+
+
+class StateGrid:
+    """N points per axis over the domain box, both ends included.
+
+    Parameters
+    ----------
+    system : ControlSystem
+    points_per_dim : int or sequence of int, optional
+        Points per axis (at least 2); default ``system.default_points_per_dim``.
+
+    Attributes
+    ----------
+    axes : tuple of arrays
+        The coordinates along each axis.
+    shape : tuple of int
+        Points per axis.
+    spacing : array (n,)
+        ``(hi - lo) / (N - 1)`` per axis.
+    points : array (N^n, n)
+        All grid points, C order over ``shape`` (last axis fastest).
+    boundary : bool array (N^n,)
+        Points on a face of the box.
+    """
+
+    def __init__(self, system: ControlSystem, points_per_dim=None):
+        n = system.n_states
+        if points_per_dim is None:
+            points_per_dim = system.default_points_per_dim
+        if isinstance(points_per_dim, numbers.Integral) and not isinstance(points_per_dim, bool):
+            shape = (int(points_per_dim),) * n
+        else:
+            try:
+                shape = tuple(points_per_dim)
+            except TypeError:
+                raise ValueError(f"points_per_dim must be an integer or {n} integers, "
+                                 f"got {points_per_dim!r}") from None
+            if len(shape) != n or not all(isinstance(s, numbers.Integral) and not isinstance(s, bool)
+                                          for s in shape):
+                raise ValueError(f"points_per_dim must be an integer or {n} integers, "
+                                 f"got {points_per_dim!r}")
+            shape = tuple(int(s) for s in shape)
+        if min(shape) < 2:
+            raise ValueError(f"a grid needs at least 2 points per axis, got {shape}")
+        lo, hi = system.domain
+        self.system_name = system.name
+        self.lo, self.hi = lo, hi
+        self.shape = shape
+        self.axes = tuple(np.linspace(lo[i], hi[i], shape[i]) for i in range(n))
+        self.spacing = (hi - lo) / (np.array(shape) - 1)
+
+    @property
+    def n_points(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @cached_property
+    def points(self) -> np.ndarray:
+        mesh = np.meshgrid(*self.axes, indexing="ij")
+        pts = np.stack([m.ravel() for m in mesh], axis=-1)
+        pts.setflags(write=False)
+        return pts
+
+    @cached_property
+    def boundary(self) -> np.ndarray:
+        idx = np.indices(self.shape).reshape(self.ndim, -1)
+        last = np.array(self.shape)[:, None] - 1
+        mask = np.any((idx == 0) | (idx == last), axis=0)
+        mask.setflags(write=False)
+        return mask
+
+    @property
+    def cell_radius(self) -> float:
+        """Largest distance from any state in the box to its nearest grid point."""
+        return float(0.5 * np.linalg.norm(self.spacing))
+
+    @cached_property
+    def origin_index(self) -> int | None:
+        """Index of the grid point at the origin, or None if the origin is not on the grid."""
+        hits = np.flatnonzero(np.all(np.abs(self.points) < 1e-12 * (1 + np.abs(self.hi)), axis=1))
+        return int(hits[0]) if hits.size else None
+
+    def reshape(self, values: np.ndarray) -> np.ndarray:
+        """``(..., N^n)`` values as ``(..., *shape)``."""
+        return np.reshape(values, values.shape[:-1] + self.shape)
+
+    def __repr__(self) -> str:
+        return f"StateGrid({self.system_name!r}, shape={self.shape})"
