@@ -41,8 +41,7 @@ class QuadraticEstimator(RoaEstimator):
         if self.certifier == "lipschitz":
             Xn = rk4_step(system, X[None], Ks[:, None])
             Vn = np.sum((Xn @ Ps) * Xn, axis=-1)
-            cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X[None] @ Ps),
-                           next_states=Xn)
+            cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X[None] @ Ps))
         else:
             # Only points below the boundary minimum can be certified (containment), so
             # only they are stepped; the rest count as failing at their own V, which is

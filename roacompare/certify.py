@@ -13,18 +13,20 @@ Modes (``mode=``):
 ``"grid"`` (default)
     margin 0: the paper's grid check. Sound on the grid points, not in between.
 ``"lipschitz"``
-    Berkenkamp et al. (NeurIPS 2017): margin ``L_dV * r`` with r the largest distance
-    from a state to its nearest grid point and ``L_dV = L_V (1 + L_Phi)``, the
-    Lipschitz constants of V and Phi_K over the candidate set; every grid point with
-    ``V < c + L_V r`` is checked and the boundary condition tightened by ``L_V r``, so
-    the decrease holds between grid points too. dV vanishes at the origin faster than
-    any margin, so the grid points within ``origin_cells`` cells of the origin are
-    checked with margin 0 instead and the sublevel set inside that neighbourhood is
-    taken as certified by the linearization (the caller only certifies Schur-stable
-    gains). The Lipschitz constants are the maxima of |grad V| and |D Phi| over the
-    grid points of the candidate set and their neighbours (analytic gradients where
-    the estimator supplies them, finite differences on the grid otherwise): an
-    estimate of the true bound, not an interval-arithmetic one.
+    Sound between grid points (Berkenkamp et al., NeurIPS 2017): the margin at x_i is
+    ``L_dV,i * r`` with r the largest distance from a state to its nearest grid point and
+    ``L_dV,i`` a local Lipschitz constant of dV over x_i's grid cell; every grid point
+    with ``V(x_i) - L_V,i r < c`` is checked, and the boundary condition is tightened the
+    same way, so a state between grid points is covered by its nearest one. Local
+    constants (not the global ``L_V (1 + L_Phi)``) matter: with tau = 0.01, dV is O(tau)
+    and a global bound swallows it. dV vanishes at the origin faster than any margin, so
+    near the origin the margin is replaced by the linearization: below the level where
+    dV stays within half of its quadratic part 0.5 x^T H x (H the Hessian of dV at the
+    origin, negative definite), the decrease is carried by the linearized dynamics.
+    The local constants are the maxima of
+    |grad V| (analytic where the estimator supplies it) and |grad dV| (finite
+    differences) over the 3^n neighbourhood of each grid point: an estimate of the
+    true bound, not an interval-arithmetic one.
 ``"clipped"``
     The reference implementation's semantics (safe_learning): margin 0 and no
     containment condition; the set is the grid points below the first failing level,
@@ -62,9 +64,10 @@ class Certificate:
         ``"decrease"`` (a point failed the decrease condition), ``"boundary"`` (the
         sublevel set reached the domain boundary) or ``"none"``.
     margin : array (...,)
-        The decrease margin used (0 in grid and clipped modes).
-    lipschitz_v, lipschitz_phi : array (...,)
-        Lipschitz constants used (NaN outside the lipschitz mode).
+        The largest decrease margin applied inside the set (0 in grid and clipped modes).
+    lipschitz_v, lipschitz_dv : array (...,)
+        Largest local Lipschitz constants of V and dV used inside the set (NaN outside
+        the lipschitz mode).
     """
 
     level: np.ndarray
@@ -72,15 +75,15 @@ class Certificate:
     limited_by: np.ndarray
     margin: np.ndarray
     lipschitz_v: np.ndarray
-    lipschitz_phi: np.ndarray
+    lipschitz_dv: np.ndarray
 
 
 def _masked_min(values, mask):
     return np.where(mask, values, np.inf).min(axis=-1)
 
 
-def certify(values, next_values, grid: StateGrid, *, mode: str = "grid", gradients=None,
-            next_states=None, origin_cells: int = 1) -> Certificate:
+def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
+            gradients=None) -> Certificate:
     """Certified level of V on ``grid``, vectorized over leading (gain) dimensions.
 
     Parameters
@@ -93,11 +96,6 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid", gradien
     mode : {"grid", "lipschitz", "clipped"}
     gradients : array (..., N, n), optional
         ``grad V(x_i)`` (lipschitz mode; finite differences of ``values`` if omitted).
-    next_states : array (..., N, n)
-        ``Phi_K(x_i)``; required in lipschitz mode.
-    origin_cells : int
-        Lipschitz mode: radius (in cells, Chebyshev) of the neighbourhood of the origin
-        checked without margin.
 
     Returns
     -------
@@ -117,7 +115,7 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid", gradien
     lead = V.shape[:-1]
 
     if mode == "lipschitz":
-        return _certify_lipschitz(V, dV, positive, grid, gradients, next_states, origin_cells)
+        return _certify_lipschitz(V, dV, positive, grid, gradients)
 
     fails = positive & ~(dV < 0)
     c_dec = _masked_min(V, fails)
@@ -133,7 +131,7 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid", gradien
         limited = np.where(none, "none", limited)
     nan = np.full(lead, np.nan)
     return Certificate(level=level, inside=V < level[..., None], limited_by=limited,
-                       margin=np.zeros(lead), lipschitz_v=nan, lipschitz_phi=nan)
+                       margin=np.zeros(lead), lipschitz_v=nan, lipschitz_dv=nan)
 
 
 def _grid_gradient(grid: StateGrid, arr: np.ndarray, nlead: int) -> np.ndarray:
@@ -146,52 +144,81 @@ def _grid_gradient(grid: StateGrid, arr: np.ndarray, nlead: int) -> np.ndarray:
     return np.stack(g, axis=-1)
 
 
-def _dilate(grid: StateGrid, mask: np.ndarray) -> np.ndarray:
-    lead = mask.shape[:-1]
-    m = grid.reshape(mask)
+def _local_max(grid: StateGrid, a: np.ndarray) -> np.ndarray:
+    """Max of ``a`` (lead..., N) over each point's 3^n grid neighbourhood."""
+    lead = a.shape[:-1]
     size = (1,) * len(lead) + (3,) * grid.ndim
-    return scipy.ndimage.maximum_filter(m, size=size, mode="nearest").reshape(mask.shape)
+    a = np.where(np.isfinite(a), a, np.inf)
+    return scipy.ndimage.maximum_filter(grid.reshape(a), size=size, mode="nearest").reshape(a.shape)
 
 
-def _certify_lipschitz(V, dV, positive, grid, gradients, next_states, origin_cells):
-    if next_states is None:
-        raise ValueError("lipschitz mode needs next_states (Phi_K at the grid points)")
+def _origin_hessian(grid: StateGrid, a: np.ndarray) -> np.ndarray:
+    """Central-difference Hessian at the origin grid point of ``a`` (lead..., N):
+    returns (lead..., n, n)."""
+    o = np.unravel_index(grid.origin_index, grid.shape)
+    A = grid.reshape(a)
+    n, h = grid.ndim, grid.spacing
+    nl = a.ndim - 1
+
+    def at(offset):
+        idx = tuple(oi + di for oi, di in zip(o, offset))
+        return A[(Ellipsis,) + idx] if nl else A[idx]
+
+    H = np.empty(a.shape[:-1] + (n, n))
+    e = np.eye(n, dtype=int)
+    for i in range(n):
+        H[..., i, i] = (at(e[i]) - 2 * at(0 * e[i]) + at(-e[i])) / h[i] ** 2
+        for j in range(i):
+            H[..., i, j] = H[..., j, i] = (at(e[i] + e[j]) - at(e[i] - e[j]) - at(e[j] - e[i])
+                                           + at(-e[i] - e[j])) / (4 * h[i] * h[j])
+    return H
+
+
+def _linear_region(V, dV, positive, grid):
+    """Level c_lin below which dV is within half of its quadratic (linearized) part
+    0.5 x^T H x, with H the Hessian of dV at the origin, negative definite: there the
+    linearization carries the decrease, between grid points too."""
+    lead = V.shape[:-1]
+    if grid.origin_index is None or min(grid.shape) < 3:
+        return np.zeros(lead)
+    o = np.unravel_index(grid.origin_index, grid.shape)
+    if any(oi == 0 or oi == s - 1 for oi, s in zip(o, grid.shape)):
+        return np.zeros(lead)
+    H = _origin_hessian(grid, dV)
+    neg_def = np.linalg.eigvalsh(H)[..., -1] < 0
+    X = grid.points
+    q = 0.5 * np.einsum("ni,...ij,nj->...n", X, H, X)
+    bad = positive & ~(dV <= 0.5 * q)
+    return np.where(neg_def, _masked_min(V, bad), 0.0)
+
+
+def _certify_lipschitz(V, dV, positive, grid, gradients):
     lead = V.shape[:-1]
     nl = len(lead)
     n = grid.ndim
     r = grid.cell_radius
-    # Candidate set: what the plain grid check certifies, plus one cell around it.
-    base = certify(V, V + dV, grid, mode="grid")
-    region = _dilate(grid, base.inside | (V <= base.level[..., None]))
     if gradients is None:
         gradients = _grid_gradient(grid, grid.reshape(V), nl).reshape(lead + (grid.n_points, n))
-    gnorm = np.linalg.norm(np.asarray(gradients, float), axis=-1)
-    L_V = np.where(region, gnorm, 0.0).max(axis=-1)
-    X = np.asarray(next_states, float).reshape(lead + grid.shape + (n,))
-    jac = np.stack([_grid_gradient(grid, X[..., i], nl) for i in range(n)], axis=-2)
-    jac = jac.reshape(lead + (grid.n_points, n, n))
-    jnorm = np.linalg.norm(jac, ord=2, axis=(-2, -1))
-    L_phi = np.where(region, jnorm, 0.0).max(axis=-1)
-    margin = L_V * (1.0 + L_phi) * r
-
-    # Grid points near the origin: checked without margin (linearization region).
-    idx = np.indices(grid.shape).reshape(n, -1).T
-    origin = grid.origin_index
-    if origin is None:
-        near = np.zeros(grid.n_points, bool)
-    else:
-        near = np.max(np.abs(idx - idx[origin]), axis=1) <= origin_cells
-    margin_i = np.where(near, 0.0, margin[..., None])
-    fails = positive & ~(dV < -margin_i)
-    slack = L_V * r
-    c_dec = _masked_min(V, fails) - slack
-    c_box = V[..., grid.boundary].min(axis=-1) - slack
+    L_V = _local_max(grid, np.linalg.norm(np.asarray(gradients, float), axis=-1))
+    with np.errstate(invalid="ignore"):
+        g_dV = _grid_gradient(grid, grid.reshape(dV), nl).reshape(lead + (grid.n_points, n))
+    L_dV = _local_max(grid, np.linalg.norm(g_dV, axis=-1))
+    c_lin = _linear_region(V, dV, positive, grid)
+    near = V < c_lin[..., None]
+    margin = np.where(near, 0.0, L_dV * r)
+    fails = positive & ~(dV < -margin)
+    # A state x with V(x) < c lies within r of a grid point x_i with V(x_i) < c + L_V,i r:
+    # every such grid point must pass, and the box boundary must stay above c likewise.
+    low = V - L_V * r
+    c_dec = _masked_min(low, fails)
+    c_box = _masked_min(low, grid.boundary)
     level = np.minimum(c_dec, c_box)
     limited = np.where(c_dec < c_box, "decrease", "boundary")
-    # The neighbourhood of the origin is certified by the linearization even when the
-    # margin fails right outside it.
-    c_near = _masked_min(V, ~near) - slack
-    c_near = np.minimum(c_near, np.minimum(_masked_min(V, fails & near), c_box))
-    level = np.maximum(np.maximum(level, c_near), 0.0)
-    return Certificate(level=level, inside=V < level[..., None], limited_by=limited,
-                       margin=margin, lipschitz_v=L_V, lipschitz_phi=L_phi)
+    # The linear region is certified by the linearization even when the margin fails
+    # right outside it.
+    level = np.maximum(np.maximum(level, np.minimum(c_lin, c_box)), 0.0)
+    inside = V < level[..., None]
+    worst = np.where(inside, margin, 0.0).max(axis=-1)
+    return Certificate(level=level, inside=inside, limited_by=limited, margin=worst,
+                       lipschitz_v=np.where(inside, L_V, 0.0).max(axis=-1),
+                       lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1))

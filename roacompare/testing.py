@@ -1,0 +1,305 @@
+"""Conformance suite for ROA estimators (the built-ins and any plug-in).
+
+Use it from a plug-in's tests::
+
+    from roacompare.testing import parametrize_with_checks
+
+    @parametrize_with_checks([MyEstimator(), MyEstimator(option=2)])
+    def test_conformance(estimator, check):
+        check(estimator)
+
+or call :func:`check_estimator` for one run of every applicable check. Checks are chosen
+by the estimator's declared capabilities (``certified``, ``stochastic``), and run on
+reference systems with known answers:
+
+``cubic``
+    x' = -x + x^3 + u on [-1.5, 1.5]; with K = 0 the ROA is exactly (-1, 1) (x = +-1
+    are equilibria, and RK4 preserves them).
+``van_der_pol``
+    the reversed-time oscillator; with K = 0 the ROA is the inside of the limit cycle.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Callable, Iterable
+
+import numpy as np
+
+from .closedloop import ClosedLoop
+from .estimator import RoaEstimate, RoaEstimator, Status
+from .grid import StateGrid
+from .lqr import lqr_gain
+from .registry import missing_modules
+from .systems import ControlSystem, benchmark
+
+__all__ = ["check_estimator", "parametrize_with_checks", "checks_for", "cubic_system",
+           "assert_sound", "sample_inside"]
+
+
+def _cubic_rhs(x, u, p):
+    return -x + x ** 3 + u
+
+
+def cubic_system() -> ControlSystem:
+    """x' = -x + x^3 + u on [-1.5, 1.5], |u| <= 1: with K = 0 the ROA is (-1, 1)."""
+    return ControlSystem(
+        name="cubic", rhs=_cubic_rhs, params={}, param_docs={},
+        domain=([-1.5], [1.5]), u_max=[1.0], Q=[[1.0]], R=[[1.0]], gain_range=([[-1.0]], [[1.0]]),
+        state_names=("x",), input_names=("u",), default_points_per_dim=61, horizon=2000,
+        converge_radius=0.01, polynomial=True,
+        description="Scalar reference system with the closed-form ROA (-1, 1) at K = 0.")
+
+
+def _vdp():
+    return benchmark("van_der_pol")
+
+
+def _vdp_grid(system):
+    return StateGrid(system, 41)
+
+
+def sample_inside(estimate: RoaEstimate, system: ControlSystem, n: int = 200, seed: int = 0,
+                  tries: int = 50) -> np.ndarray:
+    """Up to ``n`` states drawn uniformly from the domain box and kept when inside the
+    estimate (rejection sampling on ``estimate.contains``): not grid points."""
+    rng = np.random.default_rng(seed)
+    lo, hi = system.domain
+    kept = []
+    total = 0
+    for _ in range(tries):
+        x = lo + (hi - lo) * rng.random((20 * n, system.n_states))
+        x = x[estimate.contains(x)]
+        kept.append(x)
+        total += len(x)
+        if total >= n:
+            break
+    return np.concatenate(kept)[:n]
+
+
+def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: int = 3000,
+                 tol: float = 0.02, seed: int = 0, substeps: int = 1) -> None:
+    """Simulate states sampled inside ``estimate`` for ``steps`` steps: every trajectory
+    must stay in the domain and end within ``tol`` (domain-scaled) of the origin.
+
+    Raises
+    ------
+    AssertionError
+        Naming the first offending initial state.
+    """
+    x0 = sample_inside(estimate, system, n=n, seed=seed)
+    if len(x0) == 0:
+        return
+    traj = ClosedLoop(system, estimate.K, substeps=substeps).simulate(x0, steps)
+    stayed = np.all(system.in_domain(traj), axis=0)
+    final = np.linalg.norm(traj[-1] / system.scale, axis=1)
+    bad = ~(stayed & (final < tol))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise AssertionError(
+            f"{estimate.estimator} on {system.name}: {int(bad.sum())} of {len(x0)} states inside "
+            f"the estimate fail, e.g. x0 = {x0[i].tolist()} (left domain: {not stayed[i]}, "
+            f"final scaled norm {final[i]:.3g})")
+
+
+def _fresh(estimator: RoaEstimator) -> RoaEstimator:
+    return type(estimator)(**estimator.get_params())
+
+
+# ----------------------------------------------------------------------------- checks
+def check_capabilities(estimator: RoaEstimator) -> None:
+    """Capabilities are declared as class constants of the right types."""
+    cls = type(estimator)
+    assert isinstance(cls.name, str) and cls.name, "estimator class must declare a non-empty `name`"
+    for attr in ("certified", "requires_polynomial", "supports_batch", "supports_device", "stochastic"):
+        assert isinstance(getattr(cls, attr), bool), f"capability {attr} must be a bool class constant"
+    assert isinstance(cls.required_modules, tuple)
+    assert not missing_modules(cls), f"required modules missing: {missing_modules(cls)}"
+    if cls.stochastic:
+        assert "seed" in cls.param_names(), "a stochastic estimator must take a `seed`"
+    if cls.supports_device:
+        assert "device" in cls.param_names(), "supports_device needs a `device` hyperparameter"
+
+
+def check_params(estimator: RoaEstimator) -> None:
+    """get_params reads back every keyword-only hyperparameter; unknown ones are rejected."""
+    params = estimator.get_params()
+    assert list(params) == type(estimator).param_names()
+    clone = _fresh(estimator)
+    assert clone.get_params() == params, "constructor must store hyperparameters unchanged"
+    try:
+        type(estimator)(**params, not_a_parameter=1)
+    except TypeError:
+        pass
+    else:
+        raise AssertionError("an unknown hyperparameter must raise TypeError")
+
+
+def check_origin_inside(estimator: RoaEstimator) -> None:
+    """At K_LQR the origin is inside the estimate (grid point and contains())."""
+    for system, grid in ((cubic_system(), None), (_vdp(), None)):
+        grid = StateGrid(system, 41 if system.n_states > 1 else 61)
+        est = estimator.estimate(system, lqr_gain(system), grid)
+        assert est.status == Status.OK, f"{system.name}: status {est.status} ({est.message})"
+        o = grid.origin_index
+        assert est.inside[o], f"{system.name}: origin not inside"
+        assert est.contains(np.zeros(system.n_states))[0], f"{system.name}: contains(0) is False"
+
+
+def check_known_roa(estimator: RoaEstimator) -> None:
+    """On the cubic system at K = 0 (ROA (-1, 1)): a certified estimate lies in (-1, 1) and
+    is not trivial; an uncertified one matches (-1, 1) up to the grid spacing."""
+    system = cubic_system()
+    grid = StateGrid(system, 61)
+    est = estimator.estimate(system, np.zeros((1, 1)), grid)
+    assert est.status == Status.OK, est.message
+    x = grid.points[:, 0]
+    h = grid.spacing[0]
+    inside = est.inside
+    assert not inside[np.abs(x) >= 1.0].any(), \
+        f"states with |x| >= 1 marked inside: {x[inside & (np.abs(x) >= 1)].tolist()}"
+    if estimator.certified:
+        assert inside[np.abs(x) <= 0.5 + 1e-9].all(), \
+            "a certified estimate must cover at least |x| <= 0.5 of the ROA (-1, 1)"
+    else:
+        assert inside[np.abs(x) < 1.0 - 2 * h].all(), "uncertified estimate misses states of (-1, 1)"
+    off = np.array([[-1.2], [-0.999], [0.999], [1.05], [0.3]])
+    got = est.contains(off)
+    assert not got[0] and not got[3], "contains() accepts states outside the ROA"
+
+
+def check_certified_sound(estimator: RoaEstimator) -> None:
+    """States sampled inside a certified estimate (not grid points) converge in simulation."""
+    system = _vdp()
+    est = estimator.estimate(system, np.zeros((1, 2)), _vdp_grid(system))
+    assert est.status == Status.OK and est.certified, f"status {est.status}: {est.message}"
+    assert est.count > 1, "certified set on van_der_pol at K = 0 is trivial"
+    assert_sound(est, system, n=150, steps=3000)
+
+
+def check_subset_of_sampling(estimator: RoaEstimator) -> None:
+    """A certified estimate contains no grid point whose simulated trajectory fails."""
+    from .registry import get_estimator
+
+    system = _vdp()
+    grid = _vdp_grid(system)
+    K = lqr_gain(system)
+    est = estimator.estimate(system, K, grid)
+    ref = get_estimator("sampling").estimate(system, K, grid)
+    extra = est.inside & ~ref.inside
+    assert not extra.any(), f"{int(extra.sum())} certified grid points fail in simulation, " \
+                            f"e.g. {grid.points[np.flatnonzero(extra)[0]].tolist()}"
+
+
+def check_deterministic(estimator: RoaEstimator) -> None:
+    """Two instances with the same hyperparameters (same seed) give the same estimate."""
+    system = _vdp()
+    grid = _vdp_grid(system)
+    K = lqr_gain(system)
+    a = _fresh(estimator).estimate(system, K, grid)
+    b = _fresh(estimator).estimate(system, K, grid)
+    assert np.array_equal(a.inside, b.inside), "same hyperparameters, different sets"
+    assert (a.level is None and b.level is None) or a.level == b.level
+
+
+def check_record(estimator: RoaEstimator) -> None:
+    """to_record() is flat (scalars only), complete, and JSON-decodable where it is JSON."""
+    system = _vdp()
+    est = estimator.estimate(system, lqr_gain(system), _vdp_grid(system))
+    rec = est.to_record()
+    for key in ("estimator", "system", "K", "status", "certified", "count", "fraction",
+                "n_points", "level", "params", "wall_time", "message"):
+        assert key in rec, f"record lacks {key!r}"
+    for k, v in rec.items():
+        assert isinstance(v, (str, bool, int, float)), f"record field {k!r} is not a scalar: {type(v)}"
+    assert rec["estimator"] == estimator.name
+    assert json.loads(rec["params"]) == json.loads(json.dumps(estimator.get_params(), default=str))
+    assert np.allclose(json.loads(rec["K"]), est.K)
+    assert rec["count"] == est.count and math.isclose(rec["fraction"], est.count / est.n_points)
+    assert est.wall_time > 0.0, "wall_time must be measured"
+
+
+def check_bad_gains(estimator: RoaEstimator) -> None:
+    """Malformed gains raise ValueError naming the problem; nothing is estimated."""
+    system = _vdp()
+    grid = _vdp_grid(system)
+    for bad, word in (([1.0, 2.0, 3.0], "shape"), ([[np.nan, 1.0]], "non-finite"),
+                      ([[np.inf, 0.0]], "non-finite"), ("abc", "")):
+        try:
+            estimator.estimate(system, bad, grid)
+        except ValueError as exc:
+            assert word in str(exc), f"error for {bad!r} does not say {word!r}: {exc}"
+        else:
+            raise AssertionError(f"gain {bad!r} was accepted")
+
+
+def check_unstable_gain(estimator: RoaEstimator) -> None:
+    """A non-stabilizing gain gives status 'unstable' and an empty set, no exception."""
+    system = cubic_system()
+    grid = StateGrid(system, 61)
+    est = estimator.estimate(system, [[-5.0]], grid)  # u = 5 x: x' = 4 x near 0
+    assert est.status == Status.UNSTABLE and est.count == 0 and not est.certified
+    assert not est.contains(np.zeros(1))[0]
+
+
+def check_batch_matches_single(estimator: RoaEstimator) -> None:
+    """estimate_batch gives the same sets as one estimate per gain, unstable ones included."""
+    system = _vdp()
+    grid = _vdp_grid(system)
+    Ks = np.array([lqr_gain(system), [[0.0, 0.0]], [[-3.0, -3.0]], [[0.5, 1.0]]])
+    batch = _fresh(estimator).estimate_batch(system, Ks, grid)
+    assert len(batch) == len(Ks)
+    for K, b in zip(Ks, batch):
+        s = _fresh(estimator).estimate(system, K, grid)
+        assert b.status == s.status, f"K={K.tolist()}: batch {b.status} vs single {s.status}"
+        assert np.array_equal(b.inside, s.inside), f"K={K.tolist()}: batch and single sets differ"
+        assert np.array_equal(b.K, K)
+
+
+def check_contains_matches_grid(estimator: RoaEstimator) -> None:
+    """contains() on the grid points reproduces the inside mask."""
+    system = _vdp()
+    grid = _vdp_grid(system)
+    est = estimator.estimate(system, lqr_gain(system), grid)
+    agree = est.contains(grid.points) == est.inside
+    assert agree.mean() >= 0.999, f"contains() disagrees with inside on {int((~agree).sum())} grid points"
+
+
+_ALL: list[tuple[Callable[[RoaEstimator], None], Callable[[type], bool]]] = [
+    (check_capabilities, lambda c: True),
+    (check_params, lambda c: True),
+    (check_origin_inside, lambda c: True),
+    (check_known_roa, lambda c: True),
+    (check_certified_sound, lambda c: c.certified),
+    (check_subset_of_sampling, lambda c: c.certified),
+    (check_deterministic, lambda c: True),
+    (check_record, lambda c: True),
+    (check_bad_gains, lambda c: True),
+    (check_unstable_gain, lambda c: True),
+    (check_batch_matches_single, lambda c: True),
+    (check_contains_matches_grid, lambda c: True),
+]
+
+
+def checks_for(estimator: RoaEstimator) -> list[Callable[[RoaEstimator], None]]:
+    """The checks that apply to ``estimator``, by its declared capabilities."""
+    return [chk for chk, applies in _ALL if applies(type(estimator))]
+
+
+def check_estimator(estimator: RoaEstimator) -> None:
+    """Run every applicable check; raises AssertionError at the first failure."""
+    for chk in checks_for(estimator):
+        chk(estimator)
+
+
+def parametrize_with_checks(estimators: Iterable[RoaEstimator]):
+    """pytest decorator: one test case per (estimator, check), ids ``name-check``."""
+    import pytest
+
+    cases, ids = [], []
+    for est in estimators:
+        for chk in checks_for(est):
+            cases.append((est, chk))
+            ids.append(f"{est.name}-{chk.__name__}")
+    return pytest.mark.parametrize("estimator, check", cases, ids=ids)

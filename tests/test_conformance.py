@@ -1,0 +1,20 @@
+"""The conformance suite over every registered estimator (sklearn's test_common idea)."""
+
+import roacompare
+from roacompare.testing import parametrize_with_checks
+
+#: Hyperparameters that keep an estimator's conformance run CI-sized; every other
+#: registered estimator runs with its defaults.
+FAST_PARAMS: dict[str, dict] = {}
+
+ESTIMATORS = [roacompare.get_estimator(name, **FAST_PARAMS.get(name, {}))
+              for name in roacompare.available_estimators(installed_only=True)]
+
+
+def test_builtins_registered():
+    assert {"sampling", "quadratic"} <= set(roacompare.available_estimators())
+
+
+@parametrize_with_checks(ESTIMATORS)
+def test_conformance(estimator, check):
+    check(estimator)
