@@ -91,7 +91,8 @@ def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, 
     x0 = sample_inside(estimate, system, n=n, seed=seed)
     if len(x0) == 0:
         return
-    traj = ClosedLoop(system, estimate.K, substeps=substeps).simulate(x0, steps)
+    with np.errstate(all="ignore"):  # diverging trajectories are the point of the check
+        traj = ClosedLoop(system, estimate.K, substeps=substeps).simulate(x0, steps)
     stayed = np.all(system.in_domain(traj), axis=0)
     final = np.linalg.norm(traj[-1] / system.scale, axis=1)
     bad = ~(stayed & (final < tol))

@@ -1,0 +1,71 @@
+import numpy as np
+import pytest
+
+import roacompare as rc
+from roacompare.testing import assert_sound, cubic_system
+
+
+def _cubic(n=61):
+    s = cubic_system()
+    g = rc.StateGrid(s, n)
+    x = g.points[:, 0]
+    return s, g, x
+
+
+def test_grid_mode_level_is_first_failing_value():
+    s, g, x = _cubic()
+    V = x ** 2
+    xn = rc.rk4_step(s, g.points, np.zeros((1, 1)))[:, 0]
+    cert = rc.certify(V, xn ** 2, g)
+    # decrease fails first at |x| = 1 (equilibrium: dV = 0)
+    assert cert.level == pytest.approx(1.0)
+    assert np.array_equal(cert.inside, np.abs(x) < 1 - 1e-12)
+    assert cert.limited_by == "decrease"
+
+
+def test_containment_and_clipped_semantics():
+    s, g, x = _cubic()
+    V = x ** 2
+    Vn = 0.5 * V  # decreasing everywhere
+    cert = rc.certify(V, Vn, g)
+    assert cert.level == pytest.approx(1.5 ** 2) and cert.limited_by == "boundary"
+    assert not cert.inside[g.boundary].any()
+    clipped = rc.certify(V, Vn, g, mode="clipped")
+    assert clipped.inside.all() and clipped.limited_by == "none"
+
+
+def test_nan_next_values_count_as_failures():
+    s, g, x = _cubic()
+    V = x ** 2
+    Vn = 0.5 * V
+    Vn[np.argmin(np.abs(x - 0.5))] = np.nan
+    assert rc.certify(V, Vn, g).level == pytest.approx(0.25)
+    with pytest.raises(ValueError, match="NaN"):
+        rc.certify(np.full_like(V, np.nan), Vn, g)
+
+
+def test_batch_matches_single_and_shape_errors():
+    s, g, x = _cubic()
+    Vs = np.stack([x ** 2, 2 * x ** 2 + x ** 4])
+    Vn = np.stack([0.9 * Vs[0], Vs[1] - 0.1 * (np.abs(x) < 0.7) + 0.1 * (np.abs(x) >= 0.7)])
+    batch = rc.certify(Vs, Vn, g)
+    for i in range(2):
+        single = rc.certify(Vs[i], Vn[i], g)
+        assert batch.level[i] == single.level and np.array_equal(batch.inside[i], single.inside)
+    with pytest.raises(ValueError, match="grid size"):
+        rc.certify(Vs[:, :10], Vn[:, :10], g)
+    with pytest.raises(ValueError, match="mode"):
+        rc.certify(Vs, Vn, g, mode="exact")
+
+
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "van_der_pol"])
+def test_lipschitz_mode_is_inside_grid_mode_and_sound_between_points(name):
+    s = rc.benchmark(name)
+    K = rc.lqr_gain(s)
+    g = rc.StateGrid(s, 101)
+    grid_est = rc.get_estimator("quadratic").estimate(s, K, g)
+    lip = rc.get_estimator("quadratic", certifier="lipschitz").estimate(s, K, g)
+    assert 0 < lip.level <= grid_est.level
+    assert not (lip.inside & ~grid_est.inside).any()
+    assert lip.count > 0.5 * grid_est.count  # local constants keep it useful
+    assert_sound(lip, s, n=200, steps=3000, substeps=10)

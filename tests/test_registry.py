@@ -1,0 +1,114 @@
+import warnings
+from importlib.metadata import EntryPoint
+
+import numpy as np
+import pytest
+
+import roacompare as rc
+from roacompare import registry
+
+
+class _Toy(rc.RoaEstimator):
+    name = "toy_registry"
+
+    def __init__(self, *, width: float = 1.0):
+        self.width = width
+
+    def _estimate(self, system, loop, grid):
+        inside = np.linalg.norm(grid.points / system.scale, axis=1) < 0.1 * self.width
+        return self.make_estimate(system, loop.K, grid, inside=inside)
+
+
+class _Clash(_Toy):
+    name = "quadratic"
+
+
+def test_unknown_name_lists_available():
+    with pytest.raises(ValueError, match="unknown estimator 'nope'; available: .*quadratic.*sampling"):
+        rc.get_estimator("nope")
+
+
+def test_instance_passthrough_and_param_errors():
+    q = rc.get_estimator("quadratic")
+    assert rc.get_estimator(q) is q
+    with pytest.raises(TypeError, match="instance"):
+        rc.get_estimator(q, certifier="grid")
+    with pytest.raises(TypeError, match="no hyperparameter"):
+        rc.get_estimator("quadratic", bogus=1)
+    with pytest.raises(TypeError, match="name or a RoaEstimator"):
+        rc.get_estimator(3)
+
+
+def test_register_and_clash(monkeypatch):
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    rc.register_estimator(_Toy)
+    assert "toy_registry" in rc.available_estimators()
+    est = rc.get_estimator("toy_registry", width=2.0)
+    assert est.get_params() == {"width": 2.0}
+    rc.register_estimator(_Toy)  # same class again: fine
+
+    class Other(_Toy):
+        name = "toy_registry"
+
+    with pytest.raises(ValueError, match="clashes"):
+        rc.register_estimator(Other)
+
+
+def test_malformed_classes_refused():
+    class NoSub:
+        name = "x"
+
+    with pytest.raises(TypeError, match="not a RoaEstimator"):
+        rc.register_estimator(NoSub)
+
+    class Positional(_Toy):
+        name = "positional"
+
+        def __init__(self, width=1.0):
+            self.width = width
+
+    with pytest.raises(TypeError, match="keyword-only"):
+        rc.register_estimator(Positional)
+
+    class Stochastic(_Toy):
+        name = "stoch"
+        stochastic = True
+
+    with pytest.raises(TypeError, match="seed"):
+        rc.register_estimator(Stochastic)
+
+
+def test_broken_entry_points_are_refused_with_warning(monkeypatch):
+    eps = [EntryPoint("quadratic", "estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+           EntryPoint("ghost", "no_such_module_xyz:Est", registry.ENTRY_POINT_GROUP),
+           EntryPoint("misnamed", "estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+           EntryPoint("quadratic", f"{__name__}:_Clash", registry.ENTRY_POINT_GROUP)]
+    monkeypatch.setattr(registry, "entry_points", lambda group: eps)
+    monkeypatch.setattr(registry, "_REGISTRY", {})
+    monkeypatch.setattr(registry, "_ORIGIN", {})
+    monkeypatch.setattr(registry, "_REJECTED", {})
+    monkeypatch.setattr(registry, "_LOADED", False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        names = rc.available_estimators()
+    assert names == ["quadratic"]
+    messages = " ".join(str(w.message) for w in caught)
+    assert "ghost" in messages and "misnamed" in messages and "clashes" in messages
+    assert set(registry.rejected_plugins()) == {"ghost", "misnamed", "quadratic"}
+    assert rc.estimator_class("quadratic").__module__ == "estimators.quadratic"
+    with pytest.raises(ValueError, match="refused at registration: ModuleNotFoundError"):
+        rc.get_estimator("ghost")
+
+
+def test_missing_required_module(monkeypatch):
+    class NeedsGhost(_Toy):
+        name = "needs_ghost"
+        required_modules = ("no_such_module_xyz",)
+
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    rc.register_estimator(NeedsGhost)
+    assert "needs_ghost" not in rc.available_estimators(installed_only=True)
+    with pytest.raises(ImportError, match="no_such_module_xyz"):
+        rc.get_estimator("needs_ghost")

@@ -1,0 +1,74 @@
+"""The conformance suite must catch broken estimators (a suite that cannot fail is no suite)."""
+
+import numpy as np
+import pytest
+
+import roacompare as rc
+from roacompare import testing
+
+
+class _Base(rc.RoaEstimator):
+    name = "broken"
+    certified = True
+
+    def __init__(self, *, scale: float = 1.0):
+        self.scale = scale
+
+
+class Everything(_Base):
+    """Claims the whole box is certified."""
+
+    def _estimate(self, system, loop, grid):
+        V = lambda x: np.sum(np.asarray(x) ** 2, axis=-1)
+        return self.make_estimate(system, loop.K, grid, inside=np.ones(grid.n_points, bool),
+                                  level=1e9, lyapunov=V)
+
+
+class Random(_Base):
+    """Not deterministic."""
+
+    certified = False
+
+    def _estimate(self, system, loop, grid):
+        inside = np.random.random(grid.n_points) < 0.5
+        inside[grid.origin_index] = True
+        return self.make_estimate(system, loop.K, grid, inside=inside, membership=lambda x: np.ones(len(x), bool))
+
+
+class RenamesParams(_Base):
+    def __init__(self, *, scale: float = 1.0):
+        self.scale = scale * 2  # does not store unchanged
+
+    def _estimate(self, system, loop, grid):
+        return self.make_estimate(system, loop.K, grid, inside=np.zeros(grid.n_points, bool))
+
+
+@pytest.mark.parametrize("estimator, check", [
+    (Everything(), testing.check_known_roa),
+    (Everything(), testing.check_certified_sound),
+    (Everything(), testing.check_subset_of_sampling),
+    (Random(), testing.check_deterministic),
+    (Random(), testing.check_contains_matches_grid),
+    (RenamesParams(), testing.check_params),
+    (RenamesParams(), testing.check_origin_inside),
+])
+def test_checks_catch_broken_estimators(estimator, check):
+    with pytest.raises(AssertionError):
+        check(estimator)
+
+
+def test_checks_chosen_by_capabilities():
+    names = {c.__name__ for c in testing.checks_for(rc.get_estimator("sampling"))}
+    assert "check_certified_sound" not in names and "check_deterministic" in names
+    names = {c.__name__ for c in testing.checks_for(rc.get_estimator("quadratic"))}
+    assert "check_certified_sound" in names
+
+
+def test_parametrize_ids():
+    mark = testing.parametrize_with_checks([rc.get_estimator("quadratic")])
+    ids = mark.kwargs["ids"]
+    assert "quadratic-check_known_roa" in ids and len(ids) == len(set(ids))
+
+
+def test_check_estimator_passes_builtin():
+    testing.check_estimator(rc.get_estimator("quadratic"))
