@@ -1,0 +1,160 @@
+"""``python -m roacompare.bench``: speed benchmarks, written to CSV (never timed tests).
+
+Each case runs a few repeats and reports min/median/max wall time; comparisons are run
+side by side, interleaved, in the same process, and reported as ratios of medians
+(this machine is shared and noisy). Results: ``<out>/bench.csv`` (one row per case),
+appended to when ``--append`` is given, else rewritten.
+
+Cases:
+
+``quadratic``      one quadratic estimate on pendulum_a at 251 points per axis (target 20 ms)
+``quadratic_batch`` a batch of 30 gains (target 0.3 s)
+``sampling``       the sampling estimator against a straightforward numpy RK4 loop over the
+                   whole grid for the same horizon (target: at least 4x faster)
+
+Other modules may add cases with :func:`register_case`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import ClosedLoop, StateGrid, benchmark, get_estimator, lqr_gain
+
+__all__ = ["register_case", "time_it", "main"]
+
+_CASES: dict[str, Callable[[int], list[dict]]] = {}
+
+FIELDS = ["case", "variant", "system", "points_per_dim", "repeats", "median_s", "min_s", "max_s",
+          "target", "ratio", "meets_target", "note"]
+
+
+def register_case(name: str):
+    """Decorator: ``fn(repeats) -> list of row dicts`` (keys from :data:`FIELDS`)."""
+
+    def deco(fn):
+        _CASES[name] = fn
+        return fn
+
+    return deco
+
+
+def time_it(fn: Callable[[], object], repeats: int) -> list[float]:
+    """Wall times of ``repeats`` calls of ``fn`` (after one untimed warm-up call)."""
+    fn()
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _row(case, variant, system, ppd, times, target="", ratio="", meets="", note=""):
+    return dict(case=case, variant=variant, system=system, points_per_dim=ppd, repeats=len(times),
+                median_s=statistics.median(times), min_s=min(times), max_s=max(times),
+                target=target, ratio=ratio, meets_target=meets, note=note)
+
+
+@register_case("quadratic")
+def _quadratic(repeats):
+    s = benchmark("pendulum_a")
+    g = StateGrid(s, 251)
+    K = lqr_gain(s)
+    est = get_estimator("quadratic")
+    g.points, g.boundary  # build the grid outside the timing
+    t = time_it(lambda: est.estimate(s, K, g), repeats)
+    med = statistics.median(t)
+    return [_row("quadratic", "single gain", s.name, 251, t, "<= 0.020 s", "", med <= 0.020)]
+
+
+@register_case("quadratic_batch")
+def _quadratic_batch(repeats):
+    s = benchmark("pendulum_a")
+    g = StateGrid(s, 251)
+    rng = np.random.default_rng(0)
+    K0 = lqr_gain(s)
+    Ks = K0 * (1 + 0.3 * rng.uniform(-1, 1, (30,) + K0.shape))  # stabilizing, near K_LQR
+    est = get_estimator("quadratic")
+    t = time_it(lambda: est.estimate_batch(s, Ks, g), repeats)
+    med = statistics.median(t)
+    return [_row("quadratic_batch", "30 gains", s.name, 251, t, "<= 0.3 s", "", med <= 0.3)]
+
+
+def _plain_rk4(system, K, points, horizon):
+    cl = ClosedLoop(system, K)
+    x = points.copy()
+    ok = system.in_domain(x)
+    for _ in range(horizon):
+        x = cl.step(x)
+        ok &= system.in_domain(x)
+    return ok & (np.linalg.norm(x / system.scale, axis=1) <= system.converge_radius)
+
+
+@register_case("sampling")
+def _sampling(repeats):
+    s = benchmark("pendulum_a")
+    g = StateGrid(s, 251)
+    K = lqr_gain(s)
+    est = get_estimator("sampling")
+    t_s, t_p = [], []
+    est.estimate(s, K, g)
+    for _ in range(repeats):  # interleaved, so load changes hit both alike
+        t0 = time.perf_counter()
+        est.estimate(s, K, g)
+        t_s.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        _plain_rk4(s, K, g.points, s.horizon)
+        t_p.append(time.perf_counter() - t0)
+    ratio = statistics.median(t_p) / statistics.median(t_s)
+    return [_row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.horizon}"),
+            _row("sampling", "sampling estimator", s.name, 251, t_s, ">= 4x faster than plain", ratio,
+                 ratio >= 4.0, f"horizon {s.horizon}")]
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m roacompare.bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--case", action="append", help=f"case(s) to run; default all of {sorted(_CASES)}")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--out", default="results")
+    parser.add_argument("--append", action="store_true")
+    args = parser.parse_args(argv)
+    cases = args.case or list(_CASES)
+    unknown = [c for c in cases if c not in _CASES]
+    if unknown:
+        parser.error(f"unknown case(s) {unknown}; available: {sorted(_CASES)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "bench.csv"
+    rows = []
+    for c in cases:
+        for row in _CASES[c](args.repeats):
+            row["note"] = (row.get("note") or "") + f" [{platform.processor() or platform.machine()}, " \
+                                                     f"{os.cpu_count()} cpus]"
+            rows.append(row)
+            print(f"{row['case']:18s} {row['variant']:24s} median {row['median_s']:.4f}s "
+                  f"(min {row['min_s']:.4f}, max {row['max_s']:.4f})"
+                  + (f" ratio {row['ratio']:.2f}" if row["ratio"] != "" else "")
+                  + (f" target {row['target']}: {'met' if row['meets_target'] else 'MISSED'}"
+                     if row["target"] else ""))
+    mode = "a" if args.append and path.exists() else "w"
+    with path.open(mode, newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        if mode == "w":
+            w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
