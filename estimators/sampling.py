@@ -35,6 +35,7 @@ class SamplingEstimator(RoaEstimator):
 
     name = "sampling"
     certified = False
+    supports_batch = True
 
     def __init__(self, *, horizon: int | None = None, radius: float | None = None,
                  terminal_fraction: float = 0.5, check_every: int = 10):
@@ -76,22 +77,32 @@ class SamplingEstimator(RoaEstimator):
         return out
 
     def _estimate(self, system, loop, grid):
-        sets = self._attractors(system, loop, grid)
+        return self._estimate_batch(system, [loop], grid)[0]
+
+    def _estimate_batch(self, system, loops, grid):
+        # All gains' trajectories advance in one stacked array (one gain per row), so the
+        # per-step overhead of numpy is shared: what makes a PSO iteration on a small
+        # grid cheap.
         horizon = system.horizon if self.horizon is None else int(self.horizon)
         radius = system.converge_radius if self.radius is None else float(self.radius)
-        inside, steps, undecided = _simulate(system, loop.K, grid.points, sets, horizon, radius,
-                                             self.check_every)
+        Ks = np.stack([lp.K for lp in loops])
+        sets = [self._attractors(system, lp, grid) for lp in loops]
+        inside, steps, undecided = _simulate(system, Ks, grid.points, sets, horizon, radius, self.check_every)
+        out = []
+        for g, loop in enumerate(loops):
+            def membership(x, _K=loop.K, _sets=sets[g]):
+                x = as_states(system, x)
+                return _simulate(system, _K[None], x, [_sets], horizon, radius, self.check_every)[0][0]
 
-        def membership(x, _K=loop.K):
-            x = as_states(system, x)
-            return _simulate(system, _K, x, sets, horizon, radius, self.check_every)[0]
-
-        return self.make_estimate(system, loop.K, grid, inside=inside, membership=membership,
-                                  diagnostics={"horizon": horizon, "radius": radius,
-                                               "terminal_level": sets[0][2] if sets and sets[0][3] else 0.0,
-                                               "spurious_attractors": sum(not s[3] for s in sets),
-                                               "steps_simulated": steps,
-                                               "undecided_fraction": undecided / grid.n_points})
+            sg = sets[g]
+            out.append(self.make_estimate(
+                system, loop.K, grid, inside=inside[g], membership=membership,
+                diagnostics={"horizon": horizon, "radius": radius,
+                             "terminal_level": sg[0][2] if sg and sg[0][3] else 0.0,
+                             "spurious_attractors": sum(not t[3] for t in sg),
+                             "steps_simulated": int(steps[g]),
+                             "undecided_fraction": undecided[g] / grid.n_points}))
+        return out
 
 
 def _jacobian(fun, x, scale):
@@ -140,44 +151,56 @@ def _stable_equilibria(system, K, per_axis=9, iters=40):
     return stable
 
 
-def _simulate(system, K, X0, sets, horizon, radius, check_every):
-    """Returns (inside mask over X0, total point-steps simulated, number of states still
-    inside the domain at the horizon but in no attracting set).
+def _simulate(system, Ks, X0, sets, horizon, radius, check_every):
+    """Simulate every state of ``X0`` (N, n) under every gain of ``Ks`` (G, m, n).
 
-    ``sets`` are attracting invariant sets (center, P, level, to_origin): entering one
-    decides the state (inside when it is the origin's).
+    ``sets[g]`` are gain g's attracting invariant sets (center, P, level, to_origin):
+    entering one decides the state (inside when it is the origin's).
+
+    Returns (inside (G, N), point-steps simulated (G,), states still in the domain at
+    the horizon but in no attracting set (G,)).
     """
     lo, hi = system.domain
     inv_scale = 1.0 / system.scale
     r2 = radius * radius
-    n0 = len(X0)
-    inside = np.zeros(n0, dtype=bool)
-    idx = np.arange(n0)
-    x = np.array(X0, dtype=float)
+    G, N = len(Ks), len(X0)
+    inside = np.zeros((G, N), dtype=bool)
+    gi = np.repeat(np.arange(G), N)          # rows stay sorted by gain under compaction
+    si = np.tile(np.arange(N), G)
+    x = np.tile(np.asarray(X0, dtype=float), (G, 1))
+    K_rows = Ks[0] if G == 1 else Ks[gi]
     ok = np.all((x >= lo) & (x <= hi), axis=1)
-    work = 0
-    undecided = 0
+    work = np.zeros(G, dtype=np.int64)
+    undecided = np.zeros(G, dtype=np.int64)
     with np.errstate(all="ignore"):
         for r in range(1, horizon + 1):
-            x = rk4_step(system, x, K)
-            work += len(x)
+            x = rk4_step(system, x, K_rows)
             ok &= np.all((x >= lo) & (x <= hi), axis=1)
             if r % check_every == 0 or r == horizon:
+                bounds = np.searchsorted(gi, np.arange(G + 1))
+                work += (r - (r - 1) // check_every * check_every) * np.diff(bounds)
                 done = ~ok
-                for center, P, level, to_origin in sets:
-                    d = x - center
-                    hit = ok & (np.sum((d @ P) * d, axis=1) < level)
-                    if to_origin:
-                        inside[idx[hit]] = True
-                    done |= hit
+                for g in range(G):
+                    a, b = bounds[g], bounds[g + 1]
+                    if a == b:
+                        continue
+                    for center, P, level, to_origin in sets[g]:
+                        d = x[a:b] - center
+                        hit = ok[a:b] & (np.sum((d @ P) * d, axis=1) < level)
+                        if to_origin:
+                            inside[g, si[a:b][hit]] = True
+                        done[a:b] |= hit
                 if r == horizon:
                     open_ = ok & ~done
-                    undecided = int(np.count_nonzero(open_))
-                    inside[idx[open_ & (np.sum((x * inv_scale) ** 2, axis=1) <= r2)]] = True
+                    undecided += np.bincount(gi[open_], minlength=G)
+                    conv = open_ & (np.sum((x * inv_scale) ** 2, axis=1) <= r2)
+                    inside[gi[conv], si[conv]] = True
                     break
                 if done.any():
                     keep = ~done
-                    x, idx, ok = x[keep], idx[keep], ok[keep]
+                    x, gi, si, ok = x[keep], gi[keep], si[keep], ok[keep]
+                    if G > 1:
+                        K_rows = K_rows[keep]
                 if len(x) == 0:
                     break
     return inside, work, undecided

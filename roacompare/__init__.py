@@ -30,3 +30,8 @@ __all__ = [
     "Certificate", "certify",
     "PluginWarning", "available_estimators", "estimator_class", "get_estimator", "register_estimator",
 ]
+
+from .pso import PsoResult, pso  # noqa: E402
+from .synthesis import OBJECTIVES, SynthesisResult, synthesize  # noqa: E402
+
+__all__ += ["PsoResult", "pso", "OBJECTIVES", "SynthesisResult", "synthesize"]

@@ -1,0 +1,202 @@
+"""Particle-swarm minimization over a box with a batch objective.
+
+The default is the deterministic variant of Trelea (2003) as Chakraborty & Saha state it:
+the random factors of the standard update are fixed at 1/2, so
+
+    v <- w v + eta (rho_k - x),   rho_k = (p_k + g) / 2,   x <- x + v,
+
+with (w, eta) drawn per run, with equal probability, from (0.7, 1.6) and (0.33, 2.35).
+Positions are kept in the box (a coordinate that would leave it is put on the face and
+its velocity set to zero). The classic stochastic update with Clerc's constriction
+constants is the other variant. This module knows nothing of control.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+__all__ = ["pso", "PsoResult", "TRELEA_PARAMETER_SETS"]
+
+#: The paper's two (w, eta) parameter sets, drawn with equal probability per run.
+TRELEA_PARAMETER_SETS = ((0.7, 1.6), (0.33, 2.35))
+#: Clerc & Kennedy's constriction constants for the classic stochastic variant.
+CLASSIC_PARAMETERS = (0.7298, 1.49618, 1.49618)
+
+
+@dataclass(frozen=True, eq=False)
+class PsoResult:
+    """Result of :func:`pso`.
+
+    Attributes
+    ----------
+    x : array (d,)
+        Best position found (gbest).
+    fitness : float
+        Objective at ``x``.
+    iterations : int
+        Swarm updates performed (the initial evaluation is iteration 0).
+    evaluations : int
+        Objective evaluations (particles x (iterations + 1)).
+    stop_reason : str
+        ``"max_iter"``, ``"patience"`` (gbest not improved for ``patience`` iterations).
+    history : array (iterations + 1,)
+        gbest fitness after each iteration.
+    parameters : tuple
+        (w, eta) for trelea, (w, c1, c2) for classic.
+    variant : str
+    seed : int
+    wall_time : float
+        Seconds, objective included.
+    objective_time : float
+        Seconds spent inside the objective.
+    visited : array (evaluations, d) or None
+        Every evaluated position, when ``record=True``.
+    visited_fitness : array (evaluations,) or None
+    """
+
+    x: np.ndarray
+    fitness: float
+    iterations: int
+    evaluations: int
+    stop_reason: str
+    history: np.ndarray
+    parameters: tuple
+    variant: str
+    seed: int
+    wall_time: float
+    objective_time: float
+    visited: np.ndarray | None = field(default=None, repr=False)
+    visited_fitness: np.ndarray | None = field(default=None, repr=False)
+
+
+def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int = 20,
+        max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
+        parameters: tuple | None = None, seed: int = 0, init=None, record: bool = False,
+        callback: Callable[[int, np.ndarray, float], None] | None = None) -> PsoResult:
+    """Minimize a batch objective over the box ``[lo, hi]``.
+
+    Parameters
+    ----------
+    objective : callable
+        ``objective(X) -> F`` for positions ``X`` of shape ``(particles, d)``; ``F`` of
+        shape ``(particles,)``; ``+inf`` marks infeasible positions; NaN counts as +inf.
+    lo, hi : array_like (d,)
+        The search box (``lo <= hi``; equal bounds fix a coordinate).
+    particles : int
+        Swarm size, at least 1.
+    max_iter : int
+        Maximum number of swarm updates.
+    patience : int
+        Stop after this many updates without improvement of gbest.
+    variant : {"trelea", "classic"}
+    parameters : tuple, optional
+        (w, eta) for trelea (default: drawn from :data:`TRELEA_PARAMETER_SETS` by the
+        seed), (w, c1, c2) for classic.
+    seed : int
+        Seeds initial positions, velocities, the parameter draw and classic's factors.
+    init : array_like (k, d), optional
+        Positions that replace the first k random initial positions (k <= particles),
+        e.g. a known good point so that the result is never worse than it.
+    record : bool
+        Keep every evaluated position and fitness (for Pareto fronts).
+    callback : callable, optional
+        ``callback(iteration, gbest_x, gbest_fitness)`` after each iteration.
+
+    Returns
+    -------
+    PsoResult
+    """
+    lo = np.asarray(lo, dtype=float).ravel()
+    hi = np.asarray(hi, dtype=float).ravel()
+    if lo.shape != hi.shape or not np.all(np.isfinite(lo) & np.isfinite(hi)) or np.any(lo > hi):
+        raise ValueError(f"search box must be finite with lo <= hi, got lo={lo.tolist()}, hi={hi.tolist()}")
+    for name, value, least in (("particles", particles, 1), ("max_iter", max_iter, 0), ("patience", patience, 1)):
+        if isinstance(value, bool) or int(value) != value or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+    if variant not in ("trelea", "classic"):
+        raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
+    rng = np.random.default_rng(seed)
+    if variant == "trelea":
+        if parameters is None:
+            parameters = TRELEA_PARAMETER_SETS[int(rng.integers(len(TRELEA_PARAMETER_SETS)))]
+        if len(parameters) != 2:
+            raise ValueError(f"trelea parameters are (w, eta), got {parameters!r}")
+    else:
+        parameters = CLASSIC_PARAMETERS if parameters is None else parameters
+        if len(parameters) != 3:
+            raise ValueError(f"classic parameters are (w, c1, c2), got {parameters!r}")
+    parameters = tuple(float(p) for p in parameters)
+
+    t_start = time.perf_counter()
+    t_obj = 0.0
+    visited, visited_f = [], []
+
+    def evaluate(X):
+        nonlocal t_obj
+        t0 = time.perf_counter()
+        F = np.asarray(objective(X), dtype=float).reshape(-1)
+        t_obj += time.perf_counter() - t0
+        if F.shape != (len(X),):
+            raise ValueError(f"objective returned shape {F.shape} for {len(X)} positions")
+        F = np.where(np.isnan(F), np.inf, F)
+        if record:
+            visited.append(X.copy())
+            visited_f.append(F.copy())
+        return F
+
+    d = lo.size
+    width = hi - lo
+    x = lo + width * rng.random((particles, d))
+    v = width * (rng.random((particles, d)) - 0.5)
+    if init is not None:
+        init = np.atleast_2d(np.asarray(init, dtype=float))
+        if init.shape[1] != d or len(init) > particles:
+            raise ValueError(f"init must have shape (k <= {particles}, {d}), got {init.shape}")
+        x[: len(init)] = np.clip(init, lo, hi)
+    f = evaluate(x)
+    p, fp = x.copy(), f.copy()
+    gi = int(np.argmin(fp))
+    g, fg = p[gi].copy(), float(fp[gi])
+    history = [fg]
+    stale = 0
+    it = 0
+    stop = "max_iter"
+    while it < max_iter:
+        it += 1
+        if variant == "trelea":
+            w, eta = parameters
+            v = w * v + eta * (0.5 * (p + g) - x)
+        else:
+            w, c1, c2 = parameters
+            r1, r2 = rng.random((2, particles, d))
+            v = w * v + c1 * r1 * (p - x) + c2 * r2 * (g - x)
+        x = x + v
+        out = (x < lo) | (x > hi)
+        if out.any():
+            x = np.clip(x, lo, hi)
+            v = np.where(out, 0.0, v)
+        f = evaluate(x)
+        better = f < fp
+        p[better], fp[better] = x[better], f[better]
+        gi = int(np.argmin(fp))
+        if fp[gi] < fg:
+            g, fg = p[gi].copy(), float(fp[gi])
+            stale = 0
+        else:
+            stale += 1
+        history.append(fg)
+        if callback is not None:
+            callback(it, g.copy(), fg)
+        if stale >= patience:
+            stop = "patience"
+            break
+    return PsoResult(
+        x=g, fitness=fg, iterations=it, evaluations=particles * (it + 1), stop_reason=stop,
+        history=np.array(history), parameters=parameters, variant=variant, seed=int(seed),
+        wall_time=time.perf_counter() - t_start, objective_time=t_obj,
+        visited=np.concatenate(visited) if record else None,
+        visited_fitness=np.concatenate(visited_f) if record else None)

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+
+from roacompare.pso import TRELEA_PARAMETER_SETS, pso
+
+
+def sphere(X):
+    return np.sum((X - 0.3) ** 2, axis=1)
+
+
+def rosenbrock(X):
+    return np.sum(100.0 * (X[:, 1:] - X[:, :-1] ** 2) ** 2 + (1 - X[:, :-1]) ** 2, axis=1)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+@pytest.mark.parametrize("variant", ["trelea", "classic"])
+def test_sphere(d, variant):
+    res = pso(sphere, -5 * np.ones(d), 5 * np.ones(d), particles=20, max_iter=2000, patience=100,
+              variant=variant, seed=1)
+    assert np.allclose(res.x, 0.3, atol=1e-5) and res.fitness < 1e-9
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_rosenbrock(d):
+    best = min((pso(rosenbrock, -2 * np.ones(d), 2 * np.ones(d), particles=30, max_iter=5000, patience=300,
+                    seed=s) for s in range(3)), key=lambda r: r.fitness)
+    assert np.allclose(best.x, 1.0, atol=2e-2), best.x
+    assert best.fitness < 1e-3
+
+
+def test_box_is_respected():
+    # minimum outside the box: the answer is the nearest corner, no visit leaves the box
+    lo, hi = np.array([1.0, -1.0]), np.array([2.0, 0.5])
+    res = pso(lambda X: np.sum((X - np.array([-3.0, 3.0])) ** 2, axis=1), lo, hi, particles=10,
+              max_iter=300, seed=0, record=True)
+    assert np.all(res.visited >= lo) and np.all(res.visited <= hi)
+    assert np.allclose(res.x, [1.0, 0.5], atol=1e-6)
+
+
+def test_determinism_and_parameter_draw():
+    a = pso(rosenbrock, -2 * np.ones(2), 2 * np.ones(2), particles=8, max_iter=50, seed=7, record=True)
+    b = pso(rosenbrock, -2 * np.ones(2), 2 * np.ones(2), particles=8, max_iter=50, seed=7, record=True)
+    assert np.array_equal(a.visited, b.visited) and np.array_equal(a.history, b.history)
+    c = pso(rosenbrock, -2 * np.ones(2), 2 * np.ones(2), particles=8, max_iter=50, seed=8, record=True)
+    assert not np.array_equal(a.visited, c.visited)
+    drawn = {pso(sphere, -np.ones(2), np.ones(2), particles=2, max_iter=1, seed=s).parameters for s in range(20)}
+    assert drawn == set(TRELEA_PARAMETER_SETS)
+
+
+def test_stopping_and_counts():
+    res = pso(lambda X: np.zeros(len(X)), -np.ones(2), np.ones(2), particles=5, max_iter=1000, patience=7, seed=0)
+    assert res.stop_reason == "patience" and res.iterations == 7 and res.evaluations == 5 * 8
+    assert len(res.history) == 8
+    res = pso(sphere, -np.ones(2), np.ones(2), particles=5, max_iter=3, patience=100, seed=0)
+    assert res.stop_reason == "max_iter" and res.iterations == 3
+
+
+def test_infeasible_and_nan_fitness():
+    def f(X):
+        out = sphere(X)
+        out[X[:, 0] < 0] = np.inf
+        out[X[:, 1] < -0.9] = np.nan
+        return out
+
+    res = pso(f, -np.ones(2), np.ones(2), particles=10, max_iter=200, seed=3)
+    assert res.x[0] >= 0 and np.isfinite(res.fitness)
+
+
+def test_init_positions_guarantee():
+    res = pso(rosenbrock, -2 * np.ones(2), 2 * np.ones(2), particles=4, max_iter=0, seed=0, init=[[1.0, 1.0]])
+    assert res.fitness == 0.0 and np.allclose(res.x, 1.0)
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"particles": 0}, "particles"), ({"max_iter": -1}, "max_iter"), ({"patience": 0}, "patience"),
+    ({"variant": "swarmy"}, "variant"), ({"parameters": (0.5,)}, "parameters"),
+    ({"init": [[0.0, 0.0, 0.0]]}, "init")])
+def test_bad_arguments(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        pso(sphere, -np.ones(2), np.ones(2), **kwargs)
+
+
+def test_bad_box_and_objective_shape():
+    with pytest.raises(ValueError, match="box"):
+        pso(sphere, [1.0, 0.0], [0.0, 1.0])
+    with pytest.raises(ValueError, match="shape"):
+        pso(lambda X: np.zeros(1), -np.ones(2), np.ones(2), particles=3)

@@ -1,0 +1,92 @@
+import numpy as np
+import pytest
+
+import roacompare as rc
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    s = rc.benchmark("pendulum_a")
+    return s, rc.StateGrid(s, 61)
+
+
+def test_k_lqr_needs_no_search(pendulum):
+    s, g = pendulum
+    r = rc.synthesize(s, "quadratic", objective="K_LQR", grid=g)
+    assert np.allclose(r.K, rc.lqr_gain(s)) and r.iterations == 0 and r.pct_cost == 0 and r.pct_roa == 0
+
+
+@pytest.mark.parametrize("estimator", ["quadratic", "sampling"])
+def test_kmax_and_ko_against_lqr(pendulum, estimator):
+    s, g = pendulum
+    kw = dict(grid=g, particles=10, seed=3, max_iter=25, patience=8)
+    kmax = rc.synthesize(s, estimator, objective="K_max", **kw)
+    ko = rc.synthesize(s, estimator, objective="K_O", **kw)
+    assert kmax.count >= kmax.count_lqr and kmax.pct_roa >= 0
+    assert ko.J <= kmax.J * (1 + 1e-9)
+    assert ko.fitness <= 0.0  # never worse than K_LQR's fitness (1 - 1)
+    lo, hi = s.gain_range
+    assert np.all(kmax.K >= lo) and np.all(kmax.K <= hi)
+    # the reported numbers are those of the gain
+    assert kmax.J == pytest.approx(rc.lqr_cost(s, kmax.K))
+    assert kmax.count == rc.get_estimator(estimator).estimate(s, kmax.K, g).count
+    assert ko.estimates <= ko.evaluations + 1  # cache: no gain estimated twice
+
+
+def test_same_seed_same_result(pendulum):
+    s, g = pendulum
+    a = rc.synthesize(s, "quadratic", grid=g, particles=6, seed=11, max_iter=10)
+    b = rc.synthesize(s, "quadratic", grid=g, particles=6, seed=11, max_iter=10)
+    ra, rb = a.to_record(), b.to_record()
+    for k in ra:
+        if not k.endswith("_time_s"):
+            assert ra[k] == rb[k], k
+
+
+class _Flaky(rc.RoaEstimator):
+    """Fails (raises, or returns failed) for gains with K[0, 1] > 3."""
+
+    name = "flaky"
+    certified = False
+
+    def __init__(self, *, mode: str = "raise"):
+        self.mode = mode
+
+    def _estimate(self, system, loop, grid):
+        if loop.K[0, 1] > 3.0:
+            if self.mode == "raise":
+                raise RuntimeError("boom")
+            raise rc.EstimationError("solver said no")
+        inside = np.linalg.norm(grid.points, axis=1) < 0.1 * loop.K[0, 0]
+        return self.make_estimate(system, loop.K, grid, inside=inside)
+
+
+@pytest.mark.parametrize("mode", ["raise", "failed"])
+def test_failing_estimator_is_recorded_and_search_goes_on(pendulum, mode):
+    s, g = pendulum
+    r = rc.synthesize(s, _Flaky(mode=mode), objective="K_max", grid=g, particles=8, seed=0, max_iter=10,
+                      include_lqr=False, gain_range=([[1.0, 0.5]], [[10.0, 5.0]]))
+    assert r.failures > 0 and r.K[0, 1] <= 3.0 and np.isfinite(r.fitness)
+    assert r.messages and ("boom" in r.messages[0] or "solver said no" in r.messages[0])
+
+
+def test_unstable_gains_have_infinite_fitness(pendulum):
+    s, g = pendulum
+    fit = rc.synthesis.RoaFitness(s, rc.get_estimator("quadratic"), g, (1.0, 1.0))
+    F = fit(np.array([[0.0, 0.0], rc.lqr_gain(s).ravel()]))
+    assert F[0] == np.inf and F[1] == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("kwargs, word", [({"objective": "K_best"}, "objective"), ({"weights": (0, 0)}, "weights"),
+                                          ({"weights": (-1, 1)}, "weights"), ({"weights": "ab"}, "weights"),
+                                          ({"gain_range": ([0.0], [1.0])}, "gain_range")])
+def test_bad_synthesis_arguments(pendulum, kwargs, word):
+    s, g = pendulum
+    with pytest.raises(ValueError, match=word):
+        rc.synthesize(s, "quadratic", grid=g, **kwargs)
+
+
+def test_unknown_estimator_name(pendulum):
+    s, g = pendulum
+    with pytest.raises(ValueError, match="unknown estimator"):
+        rc.synthesize(s, "neuralish", grid=g)
