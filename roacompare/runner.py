@@ -168,11 +168,11 @@ def _validate(table: dict, kind: str, where: str, context: str) -> None:
     schema = KINDS[kind]
     for key, value in table.items():
         if key not in schema:
-            raise SpecError(f"{where}: unknown key {context}{key!r} for kind {kind!r}; "
+            raise SpecError(f"{where}: unknown key {context + key!r} for kind {kind!r}; "
                             f"known keys: {', '.join(sorted(schema))}")
         problem = schema[key](value)
         if problem:
-            raise SpecError(f"{where}: key {context}{key!r}: expected {problem}, got {value!r}")
+            raise SpecError(f"{where}: key {context + key!r}: expected {problem}, got {value!r}")
 
 
 def load_spec(name_or_path: str, profile: str = "quick") -> dict:

@@ -108,13 +108,17 @@ def _table2(df):
 
 
 def _fig2(df):
+    # Every run counts: a sweep value where no stabilizing gain was found in the gain
+    # range (a heavy pendulum at the fixed torque limit) has ROA 0, not a missing point.
     rows = []
     for v, d in df.groupby("sweep_value"):
-        rows.append(dict(parameter=d["sweep_parameter"].iloc[0], value=float(v), n_runs=len(d),
-                         count=d["count"].mean(), count_std=d["count"].std(ddof=0), fraction=d["fraction"].mean(),
-                         count_lqr=d["count_lqr"].iloc[0], pct_roa=d["pct_roa"].mean(),
-                         pct_cost=d["pct_cost"].mean(), K_first_run=d.sort_values("run")["K"].iloc[0],
-                         n_points=int(d["n_points"].iloc[0])))
+        ok = _ok(d)
+        count = np.where(d["status"].isin(["ok", "inaccurate"]), d["count"], 0)
+        rows.append(dict(parameter=d["sweep_parameter"].iloc[0], value=float(v), n_runs=len(d), n_stabilized=len(ok),
+                         count=count.mean(), count_std=count.std(), fraction=count.mean() / d["n_points"].iloc[0],
+                         count_lqr=d["count_lqr"].iloc[0], pct_roa=ok["pct_roa"].mean() if len(ok) else np.nan,
+                         pct_cost=ok["pct_cost"].mean() if len(ok) else np.nan,
+                         K_first_run=d.sort_values("run")["K"].iloc[0], n_points=int(d["n_points"].iloc[0])))
     return pd.DataFrame(rows)
 
 
@@ -175,7 +179,7 @@ def write_tables(out: Path, specs: dict[str, dict]) -> list[Path]:
             elif name == "table2":
                 save(_table2(ok), f"table2_{est}.csv")
             elif name == "fig2":
-                save(_fig2(ok), f"fig2_mass_{est}.csv")
+                save(_fig2(d[d["status"] != "failed"]), f"fig2_mass_{est}.csv")
             elif name == "fig3":
                 save(_fig3(d), f"fig3_grid_{est}.csv")
             elif spec["kind"] == "synthesis":

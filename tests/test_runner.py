@@ -1,0 +1,234 @@
+"""Specs, the runner's resume and executors, and the tables CLI end to end (smoke profile)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from roacompare import runner
+from roacompare.runner import SpecError, expand, load_spec
+from roacompare.tables import main
+
+
+def _strip_timing(df):
+    return df[[c for c in df.columns if not c.endswith("_s")]]
+
+
+def _write(tmp_path, text, name="spec.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return str(p)
+
+
+GOOD = """
+name = "mini"
+kind = "synthesis"
+benchmarks = ["pendulum_a"]
+objectives = ["K_O"]
+particles = [4]
+weights = [1.0, 1.0]
+runs = 2
+max_iter = 2
+patience = 2
+points_per_dim = 15
+"""
+
+
+@pytest.mark.parametrize("name", runner.available_experiments())
+@pytest.mark.parametrize("profile", runner.PROFILES)
+def test_shipped_specs_load(name, profile):
+    spec = load_spec(name, profile)
+    assert spec["name"] == name and len(spec["spec_hash"]) == 16
+
+
+def test_spec_errors_name_file_and_key(tmp_path):
+    with pytest.raises(SpecError, match="unknown experiment 'table9'"):
+        load_spec("table9")
+    with pytest.raises(SpecError, match="unknown profile"):
+        load_spec("table1", "slow")
+    cases = [
+        (GOOD.replace("runs = 2", "runs = 'two'"), "key 'runs': expected an integer >= 1"),
+        (GOOD.replace("particles = [4]", "particles = []"), "key 'particles': expected a non-empty list"),
+        (GOOD + "colour = 3\n", "unknown key 'colour'"),
+        (GOOD.replace('["pendulum_a"]', '["pendulum_z"]'), "unknown benchmark"),
+        (GOOD.replace("max_iter = 2\n", ""), "missing key"),
+        (GOOD + "[profiles.quick]\nrunz = 1\n", "unknown key 'profiles.quick.runz'"),
+        (GOOD + "[profiles.fast]\n", "unknown profile"),
+        (GOOD.replace('kind = "synthesis"', 'kind = "magic"'), "key 'kind'"),
+        ("name = [", "not valid TOML"),
+    ]
+    for text, word in cases:
+        path = _write(tmp_path, text)
+        with pytest.raises(SpecError, match=word) as info:
+            load_spec(path)
+        assert "spec.toml" in str(info.value)
+
+
+def test_expand_and_seeds_are_deterministic():
+    spec = load_spec("table2", "smoke")
+    a, b = expand(spec, ["quadratic"], seed=0), expand(spec, ["quadratic"], seed=0)
+    assert a == b and len({c["cell_id"] for c in a}) == len(a)
+    c = expand(spec, ["quadratic"], seed=1)
+    assert [x["seed"] for x in a] != [x["seed"] for x in c]
+
+
+def test_same_command_twice_gives_identical_rows(tmp_path):
+    args = ["--experiment", "table1", "--profile", "smoke", "--quiet"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b")]) == 0
+    ra = pd.read_csv(tmp_path / "a" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    rb = pd.read_csv(tmp_path / "b" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    pd.testing.assert_frame_equal(_strip_timing(ra), _strip_timing(rb))
+    ta = pd.read_csv(tmp_path / "a" / "table1_quadratic.csv")
+    tb = pd.read_csv(tmp_path / "b" / "table1_quadratic.csv")
+    pd.testing.assert_frame_equal(_strip_timing(ta), _strip_timing(tb))
+
+
+def test_every_output_file(tmp_path):
+    out = tmp_path / "all"
+    assert main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0
+    for name in ["runs.csv", "report.csv", "table1_quadratic.csv", "table1_sampling.csv", "table2_quadratic.csv",
+                 "fig1_trajectories.csv", "fig2_mass_quadratic.csv", "fig3_grid_quadratic.csv",
+                 "fig3_grid_sampling.csv"]:
+        df = pd.read_csv(out / name)  # plain CSV, no options
+        assert len(df) > 0, name
+    t2 = pd.read_csv(out / "table2_quadratic.csv")
+    assert {"benchmark", "gain_range", "particles", "pct_cost_K_O", "pct_cost_K_max", "pct_roa_K_O",
+            "pct_roa_K_max", "time_min_s", "time_median_s", "time_max_s", "n_runs"} <= set(t2.columns)
+    report = pd.read_csv(out / "report.csv")
+    keys = set(report["key"])
+    assert {"numpy", "cvxpy", "clarabel", "python", "cpu", "git_commit", "table2", "start", "end"} <= keys
+    fig1 = pd.read_csv(out / "fig1_trajectories.csv")
+    assert set(fig1["controller"]) == {"K_LQR", "K_O", "K_max"}
+    assert set(fig1["initial"]) == {"pi/6", "5pi/12", "pi/2"}
+    # rerun: everything read back, nothing recomputed
+    before = (out / "runs.csv").read_bytes()
+    assert main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0
+    assert (out / "runs.csv").read_bytes() == before
+
+
+def test_changed_spec_or_seed_is_refused(tmp_path, capsys):
+    spec = _write(tmp_path, GOOD)
+    out = str(tmp_path / "o")
+    assert main(["--experiment", spec, "--quiet", "--out", out, "--estimator", "quadratic"]) == 0
+    _write(tmp_path, GOOD.replace("points_per_dim = 15", "points_per_dim = 17"))
+    assert main(["--experiment", spec, "--quiet", "--out", out, "--estimator", "quadratic"]) == 2
+    assert "different spec" in capsys.readouterr().err
+    assert main(["--experiment", spec, "--quiet", "--out", out, "--estimator", "quadratic", "--seed", "5"]) == 2
+    assert "another seed" in capsys.readouterr().err
+    assert main(["--experiment", spec, "--quiet", "--out", out, "--estimator", "quadratic", "--fresh"]) == 0
+
+
+def test_bad_cli_input(tmp_path, capsys):
+    out = str(tmp_path / "x")
+    assert main(["--experiment", "nope", "--out", out]) == 2
+    assert "unknown experiment" in capsys.readouterr().err
+    assert main(["--experiment", "table1", "--estimator", "nope", "--out", out]) == 2
+    assert "unknown estimator" in capsys.readouterr().err
+    assert main(["--experiment", "table1", "--profile", "fast", "--out", out]) == 2
+    assert "unknown profile" in capsys.readouterr().err
+
+
+def test_torn_last_line_is_dropped(tmp_path):
+    out = tmp_path / "t"
+    spec = _write(tmp_path, GOOD)
+    args = ["--experiment", spec, "--quiet", "--out", str(out), "--estimator", "quadratic"]
+    assert main(args) == 0
+    full = pd.read_csv(out / "runs.csv")
+    data = (out / "runs.csv").read_bytes()
+    lines = data.split(b"\n")
+    (out / "runs.csv").write_bytes(b"\n".join(lines[:-2]) + b"\n" + lines[-2][:30])  # a half row
+    assert main(args) == 0
+    again = pd.read_csv(out / "runs.csv")
+    assert len(again) == len(full)
+    pd.testing.assert_frame_equal(_strip_timing(full.sort_values("cell_id").reset_index(drop=True)),
+                                  _strip_timing(again.sort_values("cell_id").reset_index(drop=True)))
+
+
+def _cli(out, *extra):
+    return [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "smoke",
+            "--quiet", "--out", str(out), *extra]
+
+
+def _wait_rows(path, n, proc, timeout=120):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if path.exists() and path.read_text().count("\n") >= n + 1:
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
+    ref = tmp_path / "ref"
+    subprocess.run(_cli(ref, "--estimator", "quadratic"), check=True, capture_output=True)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(_cli(out, "--estimator", "quadratic"), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert _wait_rows(out / "runs.csv", 1, proc), "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    kept = pd.read_csv(out / "runs.csv")
+    assert 1 <= len(kept)
+    done = subprocess.run(_cli(out, "--estimator", "quadratic"), check=True, capture_output=True, text=True)
+    total = len(pd.read_csv(ref / "runs.csv"))
+    assert f"{total - len(kept)} cells computed, {len(kept)} read back" in done.stdout
+    a = pd.read_csv(ref / "table2_quadratic.csv")
+    b = pd.read_csv(out / "table2_quadratic.csv")
+    pd.testing.assert_frame_equal(_strip_timing(a), _strip_timing(b))
+    resumed = pd.read_csv(out / "runs.csv")
+    pd.testing.assert_frame_equal(resumed.iloc[: len(kept)], kept)  # finished rows untouched
+
+
+def test_ctrl_c_keeps_finished_rows(tmp_path):
+    out = tmp_path / "int"
+    proc = subprocess.Popen(_cli(out, "--estimator", "quadratic", "--estimator", "sampling"),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert _wait_rows(out / "runs.csv", 1, proc), "the run finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 0:
+        pytest.skip("finished before the interrupt arrived")
+    assert proc.returncode == 130 and "finished rows kept" in err
+    rows = pd.read_csv(out / "runs.csv")
+    assert len(rows) >= 1 and rows["status"].notna().all()
+
+
+def test_process_pool_gives_same_rows(tmp_path):
+    args = ["--experiment", "table1", "--profile", "smoke", "--quiet", "--estimator", "quadratic"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b"), "--jobs", "2"]) == 0
+    ra = pd.read_csv(tmp_path / "a" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    rb = pd.read_csv(tmp_path / "b" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    pd.testing.assert_frame_equal(_strip_timing(ra), _strip_timing(rb))
+
+
+def test_dask_gives_same_rows(tmp_path):
+    pytest.importorskip("distributed", reason="the dask extra is not installed")
+    args = ["--experiment", "table1", "--profile", "smoke", "--quiet", "--estimator", "quadratic"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b"), "--executor", "dask", "--jobs", "2"]) == 0
+    ra = pd.read_csv(tmp_path / "a" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    rb = pd.read_csv(tmp_path / "b" / "runs.csv").sort_values("cell_id").reset_index(drop=True)
+    pd.testing.assert_frame_equal(_strip_timing(ra), _strip_timing(rb))
+
+
+def test_dask_scheduler_that_does_not_answer(tmp_path, capsys):
+    pytest.importorskip("distributed", reason="the dask extra is not installed")
+    args = ["--experiment", "table1", "--profile", "smoke", "--quiet", "--estimator", "quadratic",
+            "--out", str(tmp_path / "d"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9"]
+    assert main(args) == 2
+    assert "does not answer" in capsys.readouterr().err
+
+
+def test_estimator_failure_rows_recorded(tmp_path, monkeypatch):
+    cell = expand(load_spec(_write(tmp_path, GOOD)), ["quadratic"], 0)[0]
+    cell["estimator_params"] = {"certifier": "exact"}  # the estimator refuses it
+    row = runner.run_cell(cell)
+    assert row["status"] == "failed" and "certifier" in row["message"]
