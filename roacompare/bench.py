@@ -11,6 +11,8 @@ Cases:
 ``quadratic_batch`` a batch of 30 gains (target 0.3 s)
 ``sampling``       the sampling estimator against a straightforward numpy RK4 loop over the
                    whole grid for the same horizon (target: at least 4x faster)
+``synthesis``      one K_O synthesis on pendulum_a, 30 particles, quadratic estimator, the
+                   paper's stopping rule (target < 60 s); evaluations/s and time split
 
 Other modules may add cases with :func:`register_case`.
 """
@@ -121,6 +123,28 @@ def _sampling(repeats):
                  ratio >= 4.0, f"horizon {s.horizon}")]
 
 
+@register_case("synthesis")
+def _synthesis(repeats):
+    from .synthesis import synthesize
+
+    s = benchmark("pendulum_a")
+    g = StateGrid(s, 251)
+    rows = []
+    times, split = [], []
+    for seed in range(repeats):  # one synthesis per seed: the PSO parameter set varies too
+        r = synthesize(s, "quadratic", objective="K_O", particles=30, seed=seed, grid=g, max_iter=15000,
+                       patience=100)
+        times.append(r.wall_time)
+        split.append((r.evaluations / r.wall_time, r.estimate_time / r.wall_time, r.cost_time / r.wall_time,
+                      r.iterations))
+    med = statistics.median(times)
+    ev, est, cost, it = (statistics.median(x) for x in zip(*split))
+    rows.append(_row("synthesis", "K_O quadratic 30 particles", s.name, 251, times, "< 60 s", "", med < 60.0,
+                     f"paper stopping rule; median {ev:.0f} evaluations/s, {it:.0f} iterations; time in "
+                     f"estimator {100 * est:.0f} %, LQR costs {100 * cost:.0f} %, PSO {100 * (1 - est - cost):.0f} %"))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roacompare.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--case", action="append", help=f"case(s) to run; default all of {sorted(_CASES)}")
@@ -145,7 +169,8 @@ def main(argv=None) -> int:
                   f"(min {row['min_s']:.4f}, max {row['max_s']:.4f})"
                   + (f" ratio {row['ratio']:.2f}" if row["ratio"] != "" else "")
                   + (f" target {row['target']}: {'met' if row['meets_target'] else 'MISSED'}"
-                     if row["target"] else ""))
+                     if row["target"] else "")
+                  + (f"\n    {row['note']}" if row.get("note") else ""))
     mode = "a" if args.append and path.exists() else "w"
     with path.open(mode, newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=FIELDS)

@@ -52,6 +52,9 @@ class SynthesisResult:
         Seconds for the whole synthesis.
     estimate_time : float
         Seconds inside the estimator.
+    cost_time : float
+        Seconds computing LQR costs (Lyapunov equations); the rest of ``wall_time`` is
+        the PSO itself.
     failures : int
         Gains whose estimate failed (counted as +inf fitness).
     estimate : RoaEstimate
@@ -80,6 +83,7 @@ class SynthesisResult:
     seed: int
     wall_time: float
     estimate_time: float
+    cost_time: float
     failures: int
     estimate: RoaEstimate = field(repr=False)
     visited: dict | None = field(default=None, repr=False)
@@ -118,6 +122,7 @@ class RoaFitness:
         self.weights = weights
         self.cache: dict[bytes, RoaEstimate] = {}
         self.estimate_time = 0.0
+        self.cost_time = 0.0
         self.calls = 0
         self.failures = 0
         self.messages: list[str] = []
@@ -168,7 +173,9 @@ class RoaFitness:
     def __call__(self, X: np.ndarray) -> np.ndarray:
         m, n = self.system.n_inputs, self.system.n_states
         Ks = X.reshape(-1, m, n)
+        t0 = time.perf_counter()
         J = lqr_costs(self.system, Ks)
+        self.cost_time += time.perf_counter() - t0
         w1, w2 = self.weights
         F = np.full(len(Ks), np.inf)
         stable = np.isfinite(J)
@@ -270,5 +277,6 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         iterations=0 if res is None else res.iterations, evaluations=0 if res is None else res.evaluations,
         estimates=fit.calls, stop_reason="riccati" if res is None else res.stop_reason,
         pso_parameters=() if res is None else res.parameters, seed=int(seed),
-        wall_time=time.perf_counter() - t0, estimate_time=fit.estimate_time, failures=fit.failures,
+        wall_time=time.perf_counter() - t0, estimate_time=fit.estimate_time, cost_time=fit.cost_time,
+        failures=fit.failures,
         estimate=final, visited=visited, messages=tuple(fit.messages))
