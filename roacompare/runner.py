@@ -31,7 +31,8 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-__all__ = ["SpecError", "RunnerError", "load_spec", "available_experiments", "expand", "run_cell",
+__all__ = ["SpecError", "RunnerError", "load_spec", "available_experiments", "expand", "expand_evaluations",
+           "run_cell",
            "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
 
 PROFILES = ("smoke", "quick", "paper")
@@ -44,6 +45,8 @@ ROW_FIELDS = [
     "particles", "run", "seed", "points_per_dim", "n_points", "status", "K", "fitness", "J",
     "count", "fraction", "J_lqr", "count_lqr", "pct_cost", "pct_roa", "iterations", "evaluations",
     "estimates", "stop_reason", "pso_parameters", "failures", "level", "certified", "message",
+    "gain_id", "gain_source", "count_sampling", "tightness", "coverage", "outside", "audit_n",
+    "audit_failed", "audit_left_domain", "audit_worst", "front",
     "wall_time_s", "estimate_time_s",
 ]
 
@@ -134,11 +137,27 @@ KINDS: dict[str, dict[str, Callable]] = {
         "labels": _STRS, "steps": _POS_INT, "every": _POS_INT,
     },
 }
+_COMPARISON = {
+    k: v for k, v in KINDS["synthesis"].items() if k != "sweep"
+}
+_COMPARISON.update({
+    "sample_gains": _NONNEG_INT,
+    "pareto_weights": _list_of(lambda x: isinstance(x, list) and len(x) == 2 and all(_is_num(y) and y >= 0 for y in x)
+                               and any(y > 0 for y in x), "pairs [w1, w2] of non-negative numbers, not both 0",
+                               nonempty=False),
+    "pareto_estimators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
+    "certifier_modes": _list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes", nonempty=False),
+    "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
+})
+KINDS["comparison"] = _COMPARISON
+
 REQUIRED = {
     "synthesis": ["name", "kind", "benchmarks", "objectives", "particles", "runs", "max_iter", "patience",
                   "points_per_dim", "weights"],
     "grid_sweep": ["name", "kind", "benchmarks", "points"],
     "trajectories": ["name", "kind", "gains_from", "benchmarks", "initial_states", "labels", "steps"],
+    "comparison": ["name", "kind", "benchmarks", "objectives", "particles", "max_iter", "patience", "points_per_dim",
+                   "weights", "sample_gains"],
 }
 _PER_ESTIMATOR = {"points_per_dim", "max_iter", "patience", "runs", "particles", "points"}
 
@@ -259,6 +278,9 @@ def expand(spec: dict, estimators: list[str], seed: int) -> list[dict]:
         s = {**spec, **ov}
         params = spec.get("estimator_params", {}).get(est, {})
         for b in s["benchmarks"]:
+            if kind == "comparison":
+                cells += _comparison_syntheses(spec, s, b, est, params, seed)
+                continue
             if kind == "grid_sweep":
                 for n in _for_benchmark(s["points"], b):
                     cid = f"{spec['name']}/{b}/{est}/N{n}"
@@ -285,12 +307,123 @@ def expand(spec: dict, estimators: list[str], seed: int) -> list[dict]:
     return cells
 
 
-def run_cell(cell: dict) -> dict:
+def _comparison_syntheses(spec, s, b, est, params, seed):
+    """Stage 1 of a comparison: each estimator's K_O and K_max (cross-evaluation) and, for
+    the Pareto front, a sweep of weights; the visited front is recorded."""
+    jobs = [(obj, spec["weights"] if obj == "K_O" else [0.0, 1.0]) for obj in s["objectives"]]
+    if est in spec.get("pareto_estimators", [est]):
+        jobs += [(f"w={w[0]:g},{w[1]:g}", list(w)) for w in spec.get("pareto_weights", [])]
+    out = []
+    for obj, w in jobs:
+        cid = f"{spec['name']}/{b}/{est}/{obj}/p{s['particles'][0]}"
+        out.append(dict(cell_id=cid, experiment=spec["name"], kind="synthesis", benchmark=b, estimator=est,
+                        estimator_params=params, objective=obj if obj in ("K_O", "K_max") else None, weights=w,
+                        particles=s["particles"][0], run=0, points_per_dim=_for_benchmark(s["points_per_dim"], b),
+                        max_iter=s["max_iter"], patience=s["patience"], variant=s.get("variant", "trelea"),
+                        sweep_parameter=None, sweep_value=None, record_front=True, seed=_seed(seed, cid),
+                        profile=spec["profile"], spec_hash=spec["spec_hash"]))
+    return out
+
+
+def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict]) -> list[dict]:
+    """Stage 2 of a comparison: one cell per (benchmark, gain) that scores the gain with
+    every estimator (and certifier mode) against ``sampling``. Gains: K_LQR, a seeded
+    sample of stabilizing gains from the gain range, and the stage-1 K_O and K_max."""
+    from .closedloop import ClosedLoop
+    from .lqr import lqr_gain
+    from .systems import benchmark
+
+    evaluators = []
+    modes = spec.get("certifier_modes", ["grid"])
+    from .registry import estimator_class
+
+    for est in estimators:
+        params = spec.get("estimator_params", {}).get(est, {})
+        cls = estimator_class(est)
+        if cls.certified and "certifier" in cls.param_names() and "certifier" not in params:
+            evaluators += [(est, {**params, "certifier": m}) for m in modes]
+        else:
+            evaluators.append((est, params))
+    if "sampling" not in estimators:
+        evaluators.append(("sampling", {}))
+    synth = {}
+    for r in rows:
+        if r.get("experiment") == spec["name"] and r.get("kind") == "synthesis" and r.get("objective") in ("K_O", "K_max") \
+                and r.get("status") in ("ok", "inaccurate") and r.get("spec_hash") == spec["spec_hash"]:
+            synth[(r["benchmark"], r["estimator"], r["objective"])] = json.loads(r["K"])
+    cells = []
+    for b in spec["benchmarks"]:
+        system = benchmark(b)
+        gains = [("K_LQR", "K_LQR", lqr_gain(system).tolist())]
+        rng = np.random.default_rng(_seed(seed, f"{spec['name']}/{b}/sample"))
+        lo, hi = system.gain_range
+        tries = 0
+        k = 0
+        while k < spec["sample_gains"] and tries < 200 * max(1, spec["sample_gains"]):
+            tries += 1
+            K = lo + (hi - lo) * rng.random(lo.shape)
+            if ClosedLoop(system, K).is_stable:
+                gains.append((f"sample{k}", "sample", K.tolist()))
+                k += 1
+        for (bb, est, obj), K in sorted(synth.items()):
+            if bb == b:
+                gains.append((f"{obj}[{est}]", f"{obj}[{est}]", K))
+        n = _for_benchmark(spec["points_per_dim"], b)
+        for gid, source, K in gains:
+            cid = f"{spec['name']}/{b}/eval/{gid}"
+            cells.append(dict(cell_id=cid, experiment=spec["name"], kind="evaluation", benchmark=b, gain_id=gid,
+                              gain_source=source, K=K, evaluators=evaluators, points_per_dim=n,
+                              audit_samples=spec.get("audit_samples", 100), audit_steps=spec.get("audit_steps", 1000),
+                              audit_substeps=spec.get("audit_substeps", 10), seed=_seed(seed, cid),
+                              profile=spec["profile"], spec_hash=spec["spec_hash"], estimator="", estimator_params={}))
+    return cells
+
+
+def _evaluate(cell: dict) -> list[dict]:
+    from . import StateGrid, benchmark, get_estimator, lqr_cost
+    from .compare import audit, tightness
+
+    system = benchmark(cell["benchmark"])
+    grid = StateGrid(system, cell["points_per_dim"])
+    K = np.array(cell["K"], float)
+    ref = get_estimator("sampling").estimate(system, K, grid)
+    rows = []
+    for name, params in cell["evaluators"]:
+        t0 = time.perf_counter()
+        row = {k: "" for k in ROW_FIELDS}
+        row.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind="evaluation",
+                   profile=cell["profile"], spec_hash=cell["spec_hash"], code_version=code_version(),
+                   benchmark=cell["benchmark"], estimator=name, estimator_params=json.dumps(params, sort_keys=True),
+                   seed=cell["seed"], points_per_dim=cell["points_per_dim"], n_points=grid.n_points,
+                   gain_id=cell["gain_id"], gain_source=cell["gain_source"],
+                   K=json.dumps(np.round(K, 12).tolist()), J=lqr_cost(system, K), count_sampling=ref.count)
+        try:
+            e = ref if (name == "sampling" and not params) else get_estimator(name, **params).estimate(system, K, grid)
+            t = tightness(e, ref)
+            row.update(status=e.status, count=e.count, fraction=e.fraction, certified=e.certified,
+                       level="" if e.level is None else e.level, message=e.message, tightness=t["ratio"],
+                       coverage=t["coverage"], outside=t["outside"], estimate_time_s=e.wall_time)
+            if e.certified and cell["audit_samples"] > 0:
+                a = audit(e, system, n=cell["audit_samples"], steps=cell["audit_steps"],
+                          substeps=cell["audit_substeps"], seed=cell["seed"])
+                row.update(audit_n=a["n_sampled"], audit_failed=a["n_failed"], audit_left_domain=a["n_left_domain"],
+                           audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
+        except Exception as exc:
+            row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
+        row["wall_time_s"] = time.perf_counter() - t0
+        rows.append(row)
+    return rows
+
+
+def run_cell(cell: dict):
     """Compute one cell; returns its runs.csv row (timing columns end in ``_s``).
 
     An estimator failure is a row with status ``failed`` and the message; only a bug
-    in the framework escapes as an exception.
+    in the framework escapes as an exception. An evaluation cell returns a list of rows
+    (one per estimator).
     """
+    if cell["kind"] == "evaluation":
+        return _evaluate(cell)
     from . import StateGrid, benchmark, get_estimator, lqr_gain
     from .synthesis import synthesize
 
@@ -320,12 +453,19 @@ def run_cell(cell: dict) -> dict:
         else:
             res = synthesize(system, est, cell["weights"], objective=cell["objective"], particles=cell["particles"],
                              seed=cell["seed"], grid=grid, max_iter=cell["max_iter"], patience=cell["patience"],
-                             variant=cell["variant"])
+                             variant=cell["variant"], record=cell.get("record_front", False))
             rec = res.to_record()
+            if res.visited is not None:
+                from .compare import pareto_front
+
+                v = res.visited
+                idx = pareto_front(v["J"], v["count"])[:64]
+                rec["front"] = json.dumps([[float(v["J"][i]), int(v["count"][i])] + np.round(v["K"][i], 8).ravel().tolist()
+                                           for i in idx])
             rec["level"] = "" if res.estimate.level is None else res.estimate.level
             rec["certified"] = res.estimate.certified
             row.update({k: v for k, v in rec.items() if k in row and k not in ("seed",)})
-            row.update(particles=cell["particles"], run=cell["run"])
+            row.update(particles=cell["particles"], run=cell["run"], objective=rec["objective"])
     except Exception as exc:  # recorded, the run goes on
         row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
         if cell["kind"] != "grid_sweep":
@@ -378,20 +518,21 @@ class RunsFile:
             if header is None:
                 path.unlink()
         if not path.exists():
-            self._write_line(ROW_FIELDS)
+            self.append([dict(zip(ROW_FIELDS, ROW_FIELDS))])
 
-    def _write_line(self, values) -> None:
+
+    def append(self, rows: list[dict]) -> None:
+        """Append a cell's rows in one write, so a crash keeps all of them or none."""
         buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerow(values)
+        w = csv.writer(buf, lineterminator="\n")
+        for row in rows:
+            w.writerow([_fmt(row.get(k, "")) for k in ROW_FIELDS])
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             os.write(fd, buf.getvalue().encode())
             os.fsync(fd)
         finally:
             os.close(fd)
-
-    def append(self, row: dict) -> None:
-        self._write_line([_fmt(row.get(k, "")) for k in ROW_FIELDS])
 
     def rows(self) -> list[dict]:
         with self.path.open(newline="") as fh:
@@ -508,6 +649,9 @@ class Runner:
     def done(self) -> dict[str, dict]:
         return {r["cell_id"]: r for r in self.runs.rows()}
 
+    def done_rows(self) -> list[dict]:
+        return self.runs.rows()
+
     def run(self, cells: list[dict], *, executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
             progress: bool = True) -> tuple[int, int]:
         """Run the cells not on disk yet. Returns (computed, skipped)."""
@@ -520,10 +664,11 @@ class Runner:
             return 0, skipped
         bar = _Progress(len(todo), enabled=progress)
         n = 0
-        for row in EXECUTORS[executor](todo, jobs, scheduler):
-            self.runs.append(row)
+        for result in EXECUTORS[executor](todo, jobs, scheduler):
+            rows = result if isinstance(result, list) else [result]
+            self.runs.append(rows)
             n += 1
-            bar.update(row)
+            bar.update(rows[0])
         bar.close()
         return n, skipped
 

@@ -29,7 +29,7 @@ import pandas as pd
 from . import ClosedLoop, benchmark, lqr_gain
 from .registry import available_estimators, estimator_class, missing_modules
 from .runner import (PROFILES, Runner, RunnerError, SpecError, available_experiments, code_version, expand,
-                     load_spec)
+                     expand_evaluations, load_spec)
 
 __all__ = ["main", "write_tables"]
 
@@ -153,6 +153,78 @@ def _fig1(spec, table1_rows):
     return pd.DataFrame(out)
 
 
+def _label(df):
+    """Estimator label with its certifier mode when it has one: quadratic[lipschitz]."""
+    def one(r):
+        p = json.loads(r["estimator_params"]) if isinstance(r["estimator_params"], str) and r["estimator_params"] else {}
+        return f"{r['estimator']}[{p['certifier']}]" if "certifier" in p else r["estimator"]
+
+    return df.apply(one, axis=1) if len(df) else pd.Series([], dtype=str)
+
+
+def _comparison(rows):
+    from .compare import ranking_agreement
+
+    ev = rows[rows["kind"] == "evaluation"].copy()
+    syn = rows[rows["kind"] == "synthesis"].copy()
+    out = {}
+    if len(ev):
+        ev["label"] = _label(ev)
+        cols = ["benchmark", "label", "estimator", "gain_id", "gain_source", "status", "certified", "count",
+                "count_sampling", "tightness", "coverage", "outside", "fraction", "J", "n_points", "estimate_time_s"]
+        out["comparison_tightness.csv"] = ev[cols].rename(columns={"label": "estimator_mode"}).reset_index(drop=True)
+        rank = []
+        for (b, lab), d in ev.groupby(["benchmark", "label"], sort=False):
+            ok = d[d["status"].isin(["ok", "inaccurate", "unstable"])]
+            r = ranking_agreement(ok["count"].to_numpy(float), ok["count_sampling"].to_numpy(float))
+            cert = ok[ok["certified"] == True]  # noqa: E712
+            rank.append(dict(benchmark=b, estimator_mode=lab, **r,
+                             tightness_median=ok["tightness"].median(), tightness_max=ok["tightness"].max(),
+                             coverage_median=ok["coverage"].median(),
+                             max_outside=ok["outside"].max() if len(ok) else np.nan,
+                             n_certified=len(cert), estimate_time_median_s=ok["estimate_time_s"].median()))
+        out["comparison_ranking.csv"] = pd.DataFrame(rank)
+        cross = []
+        synth = ev[ev["gain_source"].str.contains(r"\[", regex=True)]
+        for _, r in synth.iterrows():
+            obj, by = r["gain_source"].split("[", 1)
+            by = by.rstrip("]")
+            base_rows = ev[(ev["benchmark"] == r["benchmark"]) & (ev["gain_id"] == "K_LQR") & (ev["label"] == r["label"])]
+            c0 = base_rows["count"].iloc[0] if len(base_rows) else np.nan
+            s = syn[(syn["benchmark"] == r["benchmark"]) & (syn["estimator"] == by) & (syn["objective"] == obj)]
+            cross.append(dict(benchmark=r["benchmark"], objective=obj, synthesized_by=by, scored_by=r["label"],
+                              count=r["count"], count_K_LQR=c0,
+                              pct_roa_vs_K_LQR=100.0 * (r["count"] / c0 - 1.0) if c0 else np.nan,
+                              count_sampling=r["count_sampling"], J=r["J"], status=r["status"],
+                              synthesis_time_s=s["wall_time_s"].iloc[0] if len(s) else np.nan))
+        out["comparison_cross.csv"] = pd.DataFrame(cross)
+        aud = ev[ev["certified"] == True]  # noqa: E712
+        out["audit.csv"] = aud[["benchmark", "label", "gain_id", "count", "audit_n", "audit_failed",
+                                "audit_left_domain", "audit_worst"]].rename(
+            columns={"label": "estimator_mode", "audit_n": "n_sampled", "audit_failed": "n_failed",
+                     "audit_left_domain": "n_left_domain", "audit_worst": "failing_state"}).reset_index(drop=True)
+    from .compare import pareto_front
+
+    for est, d in syn.groupby("estimator"):
+        pts = []
+        for _, r in d.iterrows():
+            if isinstance(r["front"], str) and r["front"]:
+                for p in json.loads(r["front"]):
+                    pts.append(dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=json.dumps(p[2:])))
+        rows_out = []
+        P = pd.DataFrame(pts)
+        for b, dd in (P.groupby("benchmark", sort=False) if len(P) else []):
+            idx = pareto_front(dd["J"].to_numpy(), dd["count"].to_numpy())
+            for i in idx:
+                rows_out.append(dict(benchmark=b, source="visited", w1=np.nan, w2=np.nan, J=dd["J"].iloc[i],
+                                     count=int(dd["count"].iloc[i]), K=dd["K"].iloc[i]))
+        for _, r in _ok(d).iterrows():
+            rows_out.append(dict(benchmark=r["benchmark"], source="weights", w1=r["w1"], w2=r["w2"], J=r["J"],
+                                 count=int(r["count"]), K=r["K"]))
+        out[f"pareto_{est}.csv"] = pd.DataFrame(rows_out, columns=["benchmark", "source", "w1", "w2", "J", "count", "K"])
+    return out
+
+
 def write_tables(out: Path, specs: dict[str, dict]) -> list[Path]:
     """Pivot ``out/runs.csv`` into the table and figure CSVs; returns the paths written."""
     runs = pd.read_csv(out / "runs.csv")
@@ -171,6 +243,10 @@ def write_tables(out: Path, specs: dict[str, dict]) -> list[Path]:
                 continue
             dep = runs[(runs["experiment"] == spec["gains_from"]) & (runs["spec_hash"] == src["spec_hash"])]
             save(_fig1(spec, dep), "fig1_trajectories.csv")
+            continue
+        if spec["kind"] == "comparison":
+            for fname, df in _comparison(rows).items():
+                save(df, fname)
             continue
         for est, d in rows.groupby("estimator"):
             ok = _ok(d)
@@ -279,6 +355,16 @@ def main(argv=None) -> int:
         try:
             computed, skipped = runner.run(cells, executor=executor, jobs=args.jobs, scheduler=args.scheduler,
                                            progress=not args.quiet)
+            # Comparisons score the gains that stage 1 synthesized: their cells exist only now.
+            stage2 = []
+            done_rows = list(runner.done_rows())
+            for spec in specs.values():
+                if spec["kind"] == "comparison":
+                    stage2 += expand_evaluations(spec, estimators[spec["name"]], args.seed, done_rows)
+            if stage2:
+                c2, s2 = runner.run(stage2, executor=executor, jobs=args.jobs, scheduler=args.scheduler,
+                                    progress=not args.quiet)
+                computed, skipped = computed + c2, skipped + s2
         except KeyboardInterrupt:
             done = len(runner.done())
             print(f"\ninterrupted: {done} finished rows kept in {runner.runs_path}; rerun the same command "

@@ -27,7 +27,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .closedloop import ClosedLoop
+from .compare import audit, sample_inside
 from .estimator import RoaEstimate, RoaEstimator, Status
 from .grid import StateGrid
 from .lqr import lqr_gain
@@ -60,48 +60,22 @@ def _vdp_grid(system):
     return StateGrid(system, 41)
 
 
-def sample_inside(estimate: RoaEstimate, system: ControlSystem, n: int = 200, seed: int = 0,
-                  tries: int = 50) -> np.ndarray:
-    """Up to ``n`` states drawn uniformly from the domain box and kept when inside the
-    estimate (rejection sampling on ``estimate.contains``): not grid points."""
-    rng = np.random.default_rng(seed)
-    lo, hi = system.domain
-    kept = []
-    total = 0
-    for _ in range(tries):
-        x = lo + (hi - lo) * rng.random((20 * n, system.n_states))
-        x = x[estimate.contains(x)]
-        kept.append(x)
-        total += len(x)
-        if total >= n:
-            break
-    return np.concatenate(kept)[:n]
-
-
 def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: int = 3000,
                  tol: float = 0.02, seed: int = 0, substeps: int = 1) -> None:
-    """Simulate states sampled inside ``estimate`` for ``steps`` steps: every trajectory
-    must stay in the domain and end within ``tol`` (domain-scaled) of the origin.
+    """Simulate states sampled inside ``estimate`` (not grid points) for ``steps`` steps:
+    every trajectory must stay in the domain and end within ``tol`` (domain-scaled) of
+    the origin (:func:`roacompare.compare.audit`).
 
     Raises
     ------
     AssertionError
-        Naming the first offending initial state.
+        Naming an offending initial state.
     """
-    x0 = sample_inside(estimate, system, n=n, seed=seed)
-    if len(x0) == 0:
-        return
-    with np.errstate(all="ignore"):  # diverging trajectories are the point of the check
-        traj = ClosedLoop(system, estimate.K, substeps=substeps).simulate(x0, steps)
-    stayed = np.all(system.in_domain(traj), axis=0)
-    final = np.linalg.norm(traj[-1] / system.scale, axis=1)
-    bad = ~(stayed & (final < tol))
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
+    res = audit(estimate, system, n=n, steps=steps, substeps=substeps, tol=tol, seed=seed)
+    if res["n_failed"]:
         raise AssertionError(
-            f"{estimate.estimator} on {system.name}: {int(bad.sum())} of {len(x0)} states inside "
-            f"the estimate fail, e.g. x0 = {x0[i].tolist()} (left domain: {not stayed[i]}, "
-            f"final scaled norm {final[i]:.3g})")
+            f"{estimate.estimator} on {system.name}: {res['n_failed']} of {res['n_sampled']} states inside "
+            f"the estimate fail ({res['n_left_domain']} leave the domain), e.g. x0 = {res['worst_state']}")
 
 
 def _fresh(estimator: RoaEstimator) -> RoaEstimator:
