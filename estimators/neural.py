@@ -520,22 +520,14 @@ class _Trainer:
             pick = np.minimum((u[None, :] * sizes[:, None]).astype(np.int64), sizes[:, None] - 1)
             idx = np.stack([sets[g][pick[g]] for g in range(self.G)])           # (G, B)
             y = np.stack([labels[g][pick[g]] for g in range(self.G)])           # (G, B) bool
-            n_pos = y.sum(axis=1, keepdims=True)
-            n_neg = B - n_pos
-            # Reference's balanced class weights: total / count of the point's class.
-            w = np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(n_neg, 1))
             it = torch.as_tensor(idx, device=self.device)
             x, xn = Xt[it], Xnt[gi, it]
-            yt = self._tensor(y)
-            wt = self._tensor(w)
             for p in params:
                 p.requires_grad_(True)
             Ws = self._kernels(params)
-            V = self._forward(Ws, x)
-            Vn = self._forward(Ws, xn)
-            hinge = torch.clamp(-(2 * yt - 1) * (c - V), min=0.0)
-            decrease = yt * torch.clamp(Vn - V, min=0.0) / (V.detach() + e.eps)
-            per_gain = (wt * hinge + e.decrease_weight * decrease).mean(dim=1)
+            per_gain = _growth_objective(self._forward(Ws, x), self._forward(Ws, xn),
+                                         self._tensor(y), self._tensor(_balanced_weights(y)), c,
+                                         e.decrease_weight, e.eps)
             grads = torch.autograd.grad(per_gain.sum(), params)
             with torch.no_grad():
                 for p, gr in zip(params, grads):
@@ -577,6 +569,7 @@ class _Trainer:
                                "inside": cert.inside[g].copy(),
                                "limited_by": str(cert.limited_by[g]),
                                "margin": float(cert.margin[g]),
+                               "lipschitz_v": float(cert.lipschitz_v[g]),
                                "weights": [p[g].detach().cpu().numpy().copy() for p in params],
                                "kernels": [W[g].detach().cpu().to(torch.float64).numpy().copy()
                                            for W in Ws]}
@@ -618,6 +611,7 @@ class _Trainer:
             d = diag[g]
             d.update({"outer_iters_run": len(history[g]) - 1, "kept_iter": b["iter"],
                       "limited_by": b["limited_by"], "margin": b["margin"],
+                      "lipschitz_v": b["lipschitz_v"],
                       "final_loss": float(loss[g]) if loss is not None else float("nan"),
                       "roa_estimate_fraction": float(roa[g].mean()),
                       "levels": json.dumps([round(h[0], 10) for h in history[g]]),
@@ -625,6 +619,28 @@ class _Trainer:
             out.append({"failed": self.failed[g], "inside": b["inside"], "level": b["level"],
                         "weights": b["weights"], "kernels": b["kernels"], "diagnostics": d})
         return out
+
+
+def _balanced_weights(y):
+    """The reference's class-balanced weights for boolean labels y (G, B): the batch size
+    over the count of the point's own class, per gain (each class then weighs the same)."""
+    B = y.shape[-1]
+    n_pos = y.sum(axis=-1, keepdims=True)
+    return np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(B - n_pos, 1))
+
+
+def _growth_objective(V, Vn, y, w, c, decrease_weight, eps):
+    """Per-gain objective (G,) of the ROA-growth phase on a batch (G, B).
+
+    ``mean(w max(-s (c - V), 0) + lambda y max(Vn - V, 0) / (V + eps))`` with s = +1 for
+    states labelled inside (y = 1) and -1 outside: inside states above the level c and
+    outside states below it are pushed across, and inside states whose V does not
+    decrease along the closed loop are penalized relative to their V (not differentiated,
+    as in the reference).
+    """
+    hinge = torch.clamp(-(2 * y - 1) * (c - V), min=0.0)
+    decrease = y * torch.clamp(Vn - V, min=0.0) / (V.detach() + eps)
+    return (w * hinge + decrease_weight * decrease).mean(dim=-1)
 
 
 def _phi_sq(z, Ws, act):
@@ -651,7 +667,7 @@ def _lyapunov_function(kernels, scale, activation, dtype, chunk):
         out = np.empty(len(x2))
         with torch.no_grad():
             for s in range(0, len(x2), chunk):
-                out[s:s + chunk] = _phi_sq(torch.as_tensor(x2[s:s + chunk], dtype=tdtype) * inv, ws,
+                out[s:s + chunk] = _phi_sq(torch.tensor(x2[s:s + chunk], dtype=tdtype) * inv, ws,
                                           act).numpy()
         return out.reshape(shape)
 

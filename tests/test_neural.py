@@ -1,0 +1,284 @@
+"""Tests of the ``neural`` estimator (Lyapunov neural network, Richards et al. 2018).
+
+Small grids and shortened training keep this file fast; the 251-point figures come from
+``benchmarks/bench_neural.py``.
+"""
+
+import importlib.util
+import pickle
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
+                                reason="the neural estimator needs torch")
+
+import roacompare as rc  # noqa: E402
+
+# Shortened training for the tests that check mechanics rather than quality.
+FAST = dict(pretrain_steps=60, outer_iters=4, inner_steps=5, batch_size=300, pretrain_batch=300)
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    system = rc.benchmark("pendulum_a")
+    return system, rc.StateGrid(system, 61), rc.lqr_gain(system)
+
+
+@pytest.fixture(scope="module")
+def reference_estimates(pendulum):
+    """Default (faithful) hyperparameters at K_LQR, next to quadratic and sampling."""
+    system, grid, K = pendulum
+    est = rc.get_estimator("neural").estimate(system, K, grid)
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    samp = rc.get_estimator("sampling").estimate(system, K, grid)
+    return est, quad, samp
+
+
+def test_registered_with_capabilities():
+    cls = rc.estimator_class("neural")
+    assert cls.__name__ == "NeuralEstimator"
+    assert cls.certified and cls.supports_batch and cls.supports_device and cls.stochastic
+    assert cls.required_modules == ("torch",)
+    assert "seed" in cls.param_names() and "device" in cls.param_names()
+
+
+def test_faithful_defaults():
+    p = rc.get_estimator("neural").get_params()
+    assert tuple(p["layers"]) == (64, 64, 64) and p["activation"] == "tanh" and p["eps"] == 1e-8
+    assert p["dtype"] == "float64" and p["initial_radius"] == 0.1
+    assert (p["pretrain_steps"], p["pretrain_lr"], p["pretrain_batch"]) == (300, 0.1, 1000)
+    assert (p["outer_iters"], p["inner_steps"], p["lr"], p["batch_size"]) == (20, 10, 5e-3, 1000)
+    assert (p["level_multiplier"], p["horizon"], p["decrease_weight"]) == (1.3, 100, 1000.0)
+    assert p["classifier_level"] == 1.0
+
+
+def test_larger_than_quadratic_and_inside_sampling(pendulum, reference_estimates):
+    est, quad, samp = reference_estimates
+    assert est.status == rc.Status.OK and est.certified, est.message
+    # The reference's point: far more of the ROA than the LQR quadratic (measured about
+    # 3x on this grid).
+    assert est.count >= 2 * quad.count, (est.count, quad.count)
+    extra = est.inside & ~samp.inside
+    assert not extra.any(), f"{int(extra.sum())} certified grid points fail in simulation"
+    assert est.count >= 0.4 * samp.count, (est.count, samp.count)
+
+
+def test_states_inside_converge(pendulum, reference_estimates):
+    system, grid, K = pendulum
+    est = reference_estimates[0]
+    rng = np.random.default_rng(3)
+    lo, hi = system.domain
+    x = lo + (hi - lo) * rng.random((20000, 2))
+    x0 = x[est.contains(x)][:300]
+    assert len(x0) >= 100
+    traj = rc.ClosedLoop(system, K).simulate(x0, 1500)
+    assert np.all(system.in_domain(traj)), "a state inside the certified set leaves the domain"
+    final = np.linalg.norm(traj[-1] / system.scale, axis=1)
+    assert final.max() < 0.02, final.max()
+    # V decreases along the simulated trajectories (the certificate's content).
+    V = est.lyapunov(traj[:50])
+    assert np.all(np.diff(V, axis=0) < 0)
+
+
+def test_contains_and_lyapunov(pendulum, reference_estimates):
+    system, grid, K = pendulum
+    est = reference_estimates[0]
+    assert np.array_equal(est.contains(grid.points), est.inside)
+    assert est.contains(np.zeros(2))[0]
+    assert not est.contains(np.array([[1.5, 0.0], [0.0, -1.2]])).any()  # outside the domain
+    V = est.lyapunov(grid.points)
+    assert V[grid.origin_index] == 0.0 and np.all(V[np.arange(len(V)) != grid.origin_index] > 0)
+    assert np.array_equal(est.inside, V < est.level)
+    # The certificate is the shared certifier's, recomputed from the returned V.
+    Vn = est.lyapunov(rc.rk4_step(system, grid.points, K))
+    assert rc.certify(V, Vn, grid).level == est.level
+
+
+def test_growth_objective_by_hand():
+    import torch
+
+    from estimators.neural import _balanced_weights, _growth_objective
+
+    y = np.array([[True, True, True, False]])
+    w = _balanced_weights(y)
+    assert np.allclose(w, [[4 / 3, 4 / 3, 4 / 3, 4.0]])  # each class weighs the same in total
+    V = torch.tensor([[0.5, 2.0, 0.8, 0.25]], dtype=torch.float64, requires_grad=True)
+    Vn = torch.tensor([[0.4, 2.2, 0.7, 1.0]], dtype=torch.float64)
+    obj = _growth_objective(V, Vn, torch.tensor(y, dtype=torch.float64), torch.tensor(w), 1.0,
+                            10.0, 1e-8)
+    # hinge: inside 0.5 and 0.8 below c fine, inside 2.0 above c by 1, outside 0.25
+    # below c by 0.75; decrease: inside 2.0 -> 2.2 grows by 0.2 (relative 0.1).
+    expected = (4 / 3 * 1.0 + 4.0 * 0.75 + 10.0 * 0.2 / (2.0 + 1e-8)) / 4
+    assert np.isclose(obj.item(), expected)
+    (g,) = torch.autograd.grad(obj.sum(), V)
+    # d/dV: inside above c pushed down (+w/4), outside below c pushed up (-w/4); the
+    # decrease term's denominator is not differentiated: -lambda / (V + eps) / 4.
+    assert np.allclose(g.numpy(), [[0.0, (4 / 3 - 10.0 / 2.0) / 4, 0.0, -1.0]])
+
+
+def test_same_seed_same_network_and_estimate():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    a = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    b = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    c = rc.get_estimator("neural", seed=1, **FAST).estimate(system, K, grid)
+    assert all(np.array_equal(u, v) for u, v in zip(a.lyapunov.kernels, b.lyapunov.kernels))
+    assert np.array_equal(a.inside, b.inside) and a.level == b.level
+    assert not np.array_equal(a.lyapunov.kernels[-1], c.lyapunov.kernels[-1])
+
+
+def test_batch_matches_single_and_warm_start():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    Ks = np.stack([K, K * [[1.3, 0.8]], [[-1.0, 0.0]]])  # the last one is not stabilizing
+    est = rc.get_estimator("neural", **FAST)
+    batch = est.estimate_batch(system, Ks, grid)
+    assert [b.status for b in batch] == ["ok", "ok", "unstable"]
+    for Kg, b in zip(Ks[:2], batch[:2]):
+        single = rc.get_estimator("neural", **FAST).estimate(system, Kg, grid)
+        assert np.array_equal(single.inside, b.inside) and single.level == b.level
+        assert not b.diagnostics["warm_started"]
+    # The same gain again: the cached estimate.
+    again = est.estimate(system, K, grid)
+    assert again.diagnostics.get("cached") and np.array_equal(again.inside, batch[0].inside)
+    # A nearby gain starts from the cached network, without pre-training.
+    near = est.estimate(system, K * [[1.04, 0.98]], grid)
+    assert near.status == "ok" and near.diagnostics["warm_started"]
+    assert near.diagnostics["outer_iters_run"] == est.warm_iters
+    assert near.diagnostics["warm_distance"] < est.warm_radius
+    # Without warm starts the same gain is estimated cold, as a fresh instance would.
+    cold = rc.get_estimator("neural", warm_start=False, **FAST)
+    cold.estimate(system, K, grid)
+    c1 = cold.estimate(system, K * [[1.04, 0.98]], grid)
+    c2 = rc.get_estimator("neural", warm_start=False, **FAST).estimate(system, K * [[1.04, 0.98]], grid)
+    assert not c1.diagnostics["warm_started"] and np.array_equal(c1.inside, c2.inside)
+
+
+def _network_gradients(kernels, x, scale):
+    """grad V at x by autograd through the stored layer weights (independent of the
+    estimator's own evaluation code)."""
+    import torch
+
+    xt = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+    z = xt / torch.tensor(scale)
+    for W in kernels:
+        z = torch.tanh(z @ torch.tensor(W).T)
+    (g,) = torch.autograd.grad((z * z).sum(), xt)
+    return g.numpy()
+
+
+def test_lipschitz_certifier_uses_network_gradients():
+    import inspect
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    est = rc.get_estimator("neural", certifier="lipschitz", **FAST).estimate(system, K, grid)
+    assert est.status == "ok", est.message
+    X = grid.points
+    Xn = rc.rk4_step(system, X, K)
+    V, Vn = est.lyapunov(X), est.lyapunov(Xn)
+    grads = _network_gradients(est.lyapunov.kernels, X, system.scale)
+    # The autograd gradients are those of the returned V (central differences).
+    h = 1e-6
+    fd = np.stack([(est.lyapunov(X + h * e) - est.lyapunov(X - h * e)) / (2 * h) for e in np.eye(2)], -1)
+    assert np.allclose(grads, fd, rtol=1e-5, atol=1e-8)
+    # The reported level is the shared certifier's lipschitz level with those gradients.
+    kw = {"next_states": Xn} if "next_states" in inspect.signature(rc.certify).parameters else {}
+    ref = rc.certify(V, Vn, grid, mode="lipschitz", gradients=grads, **kw)
+    assert np.isclose(ref.level, est.level, rtol=1e-9, atol=1e-15)
+    assert np.isclose(ref.lipschitz_v, est.diagnostics["lipschitz_v"], rtol=1e-9)
+    # Margins only shrink the set: the plain grid check of the same V certifies more.
+    assert rc.certify(V, Vn, grid, mode="grid").level >= est.level
+    samp = rc.get_estimator("sampling").estimate(system, K, grid)
+    assert not (est.inside & ~samp.inside).any()
+
+
+def test_classifier_level_option_changes_training():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    a = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    b = rc.get_estimator("neural", classifier_level="current", **FAST).estimate(system, K, grid)
+    assert b.status == "ok" and b.count > 1
+    assert not np.array_equal(a.lyapunov.kernels[-1], b.lyapunov.kernels[-1])
+
+
+def test_three_states_and_float32():
+    system = rc.benchmark("aircraft_pitch")
+    grid = rc.StateGrid(system, 11)
+    est = rc.get_estimator("neural", dtype="float32", **FAST).estimate(system, rc.lqr_gain(system), grid)
+    assert est.status == "ok" and est.inside[grid.origin_index]
+    assert np.array_equal(est.contains(grid.points), est.inside)
+
+
+def test_diverged_training_is_a_failed_estimate():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 21)
+    est = rc.get_estimator("neural", lr=1e200, **FAST).estimate(system, rc.lqr_gain(system), grid)
+    assert est.status == "failed" and "diverged" in est.message and est.count == 0
+
+
+@pytest.mark.parametrize("kw, word", [
+    (dict(layers=(64, 32)), "non-decreasing"),
+    (dict(layers=()), "layers"),
+    (dict(layers="64"), "layers"),
+    (dict(activation="relu"), "activation"),
+    (dict(dtype="float16"), "dtype"),
+    (dict(level_multiplier=1.0), "level_multiplier"),
+    (dict(lr=-1.0), "lr"),
+    (dict(lr=float("nan")), "lr"),
+    (dict(outer_iters=2.5), "outer_iters"),
+    (dict(batch_size=0), "batch_size"),
+    (dict(classifier_level="c_k"), "classifier_level"),
+    (dict(certifier="exact"), "certifier"),
+    (dict(keep="first"), "keep"),
+    (dict(seed=-1), "seed"),
+    (dict(seed=1.5), "seed"),
+    (dict(device="gpu"), "device"),
+    (dict(threads=0), "threads"),
+    (dict(warm_start="yes"), "warm_start"),
+])
+def test_bad_hyperparameters(kw, word):
+    with pytest.raises(ValueError, match=word):
+        rc.get_estimator("neural", **kw)
+
+
+def test_unknown_hyperparameter():
+    with pytest.raises(TypeError):
+        rc.get_estimator("neural", learning_rate=0.1)
+
+
+def test_first_layer_narrower_than_state():
+    system = rc.benchmark("aircraft_pitch")
+    est = rc.get_estimator("neural", layers=(2, 8), **FAST).estimate(system, rc.lqr_gain(system),
+                                                                      rc.StateGrid(system, 5))
+    assert est.status == "failed" and "narrower" in est.message
+
+
+def test_device_selection():
+    import torch
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 21)
+    K = rc.lqr_gain(system)
+    auto = rc.get_estimator("neural", device="auto", **FAST).estimate(system, K, grid)
+    assert auto.diagnostics["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
+    if torch.cuda.is_available():
+        est = rc.get_estimator("neural", device="cuda", **FAST).estimate(system, K, grid)
+        assert est.status == "ok"
+    else:
+        with pytest.raises(RuntimeError, match="CUDA"):
+            rc.get_estimator("neural", device="cuda", **FAST).estimate(system, K, grid)
+
+
+def test_pickles_without_its_cache():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 21)
+    est = rc.get_estimator("neural", **FAST)
+    est.estimate(system, rc.lqr_gain(system), grid)
+    clone = pickle.loads(pickle.dumps(est))
+    assert clone.get_params() == est.get_params() and not clone._estimates
