@@ -282,3 +282,21 @@ def test_pickles_without_its_cache():
     est.estimate(system, rc.lqr_gain(system), grid)
     clone = pickle.loads(pickle.dumps(est))
     assert clone.get_params() == est.get_params() and not clone._estimates
+
+
+# The conformance suite, on a CI-sized configuration (the shortened training still has
+# to certify half of the cubic system's ROA and stay inside van_der_pol's).
+CONFORMANCE = dict(pretrain_steps=100, outer_iters=6, inner_steps=10, batch_size=500,
+                   pretrain_batch=500)
+
+try:
+    from roacompare.testing import parametrize_with_checks
+except ImportError:  # pragma: no cover - older framework without the suite
+    parametrize_with_checks = None
+
+if parametrize_with_checks is not None:
+    from estimators.neural import NeuralEstimator
+
+    @parametrize_with_checks([NeuralEstimator(**CONFORMANCE)])
+    def test_conformance(estimator, check):
+        check(estimator)
