@@ -106,6 +106,12 @@ class NeuralEstimator(RoaEstimator):
         The Lagrange multiplier lambda of the decrease loss.
     classifier_level : float or "current"
         Level c of the hinge classifier: a constant (reference: 1.0) or c_k.
+    boundary_outside : bool
+        Label the grid points on the domain boundary "outside" in the classifier. The
+        shared certifier's containment condition (c <= min V on the boundary) never
+        lets them in, but the reference (whose safe set was not contained in the domain)
+        is blind to it: once the set is limited by the boundary and every gap state
+        converges, its loss is zero and training stalls. False is the reference.
     certifier : {"grid", "lipschitz", "clipped"}
         Mode of :func:`roacompare.certify`, used in every outer iteration.
     keep : {"best", "last"}
@@ -146,7 +152,8 @@ class NeuralEstimator(RoaEstimator):
                  outer_iters: int = 20, inner_steps: int = 10, lr: float = 5e-3,
                  batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int = 100,
                  decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
-                 certifier: str = "grid", keep: str = "best", warm_start: bool = True,
+                 boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
+                 warm_start: bool = True,
                  warm_radius: float = 0.25, warm_iters: int = 3, cache_size: int = 256,
                  seed: int = 0, device: str = "cpu", threads: int | None = 1,
                  eval_chunk: int = 32768):
@@ -180,6 +187,8 @@ class NeuralEstimator(RoaEstimator):
         _positive("decrease_weight", decrease_weight, allow_zero=True)
         if not (classifier_level == "current" or _is_real(classifier_level) and classifier_level > 0):
             raise ValueError(f"classifier_level must be a positive number or 'current', got {classifier_level!r}")
+        if not isinstance(boundary_outside, (bool, np.bool_)):
+            raise ValueError(f"boundary_outside must be a bool, got {boundary_outside!r}")
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         if keep not in ("best", "last"):
@@ -211,6 +220,7 @@ class NeuralEstimator(RoaEstimator):
         self.horizon = horizon
         self.decrease_weight = decrease_weight
         self.classifier_level = classifier_level
+        self.boundary_outside = boundary_outside
         self.certifier = certifier
         self.keep = keep
         self.warm_start = warm_start
@@ -597,7 +607,10 @@ class _Trainer:
                     roa[g, gap] = v_end <= c
                 target = np.flatnonzero(big | roa[g])
                 sets.append(target)
-                labels.append(roa[g, target])
+                lab = roa[g, target]
+                if e.boundary_outside:
+                    lab = lab & ~self.grid.boundary[target]
+                labels.append(lab)
             loss = self._sgd(params, sets, labels, c_train)
             with torch.no_grad():
                 Ws = self._kernels(params)

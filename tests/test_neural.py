@@ -241,6 +241,7 @@ def test_diverged_training_is_a_failed_estimate():
     (dict(device="gpu"), "device"),
     (dict(threads=0), "threads"),
     (dict(warm_start="yes"), "warm_start"),
+    (dict(boundary_outside=1), "boundary_outside"),
 ])
 def test_bad_hyperparameters(kw, word):
     with pytest.raises(ValueError, match=word):
