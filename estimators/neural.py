@@ -82,6 +82,16 @@ class NeuralEstimator(RoaEstimator):
     iterate). Estimates then depend on what this instance estimated before; use
     ``warm_start=False`` (or :meth:`clear_cache`) for history-free estimates.
 
+    **Deviations from the reference**, each for comparability or grid independence:
+    the reported set is the shared certifier's (sublevel set contained in the domain;
+    the reference's uncontained set is ``certifier="clipped"``); pre-training states
+    are drawn from the continuous ball rather than the grid points inside it (the
+    network then does not depend on the grid, so cached networks transfer between
+    grids; on 251 points per axis the two are indistinguishable); the input is scaled by
+    ``system.scale`` (the identity on pendulum_a); ``keep="best"`` reports the best
+    certified iterate instead of the last; the one-step successors Phi_K(x) come from the
+    numpy closed loop (the reference built them in its TensorFlow graph).
+
     Parameters
     ----------
     layers : tuple of int

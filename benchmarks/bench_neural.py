@@ -1,0 +1,157 @@
+"""Speed and size benchmark of the ``neural`` estimator (issue 5); not a timed test.
+
+    python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
+
+Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
+
+speed (pendulum_a, 251 points per axis, K_LQR and gains around it)
+    ``cold`` a fresh instance (target 10 s); ``cache_hit`` the same gain again;
+    ``warm`` a gain 3-5 % away from a cached one (target 2 s); ``cold_float32``;
+    ``batch20_cold`` 20 gains within 10 % of K_LQR on a fresh instance and
+    ``batch20_warm`` the same 20 particles moved by up to 3 % (the next PSO iteration),
+    both with ratios to one cold estimate (target 5x) and, for the warm batch, to one
+    warm estimate.
+sizes (every benchmark at K_LQR, its default grid)
+    fraction of the grid inside ``neural`` (defaults, ``boundary_outside=True``, and
+    ``horizon=1000`` for the slower closed loops),
+    ``quadratic`` and ``sampling``, the share of the sampled ROA neural covers, and
+    the number of neural grid points the simulation rejects (must be 0).
+
+This machine is shared: medians of repeats, and ratios of medians from the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import roacompare as rc
+
+FIELDS = ["case", "system", "points_per_dim", "variant", "value", "unit", "repeats", "min", "max",
+          "target", "meets_target", "note"]
+
+
+def _timed(fn, repeats):
+    out, res = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = fn()
+        out.append(time.perf_counter() - t0)
+    return out, res
+
+
+def _row(case, system, ppd, variant, value, unit, times=None, target=None, note=""):
+    row = {"case": case, "system": system, "points_per_dim": ppd, "variant": variant,
+           "value": value, "unit": unit, "repeats": len(times) if times else "",
+           "min": min(times) if times else "", "max": max(times) if times else "",
+           "target": "" if target is None else target,
+           "meets_target": "" if target is None else bool(value <= target), "note": note}
+    print(f"{case:6s} {system:17s} {variant:28s} {value:10.4g} {unit:8s} {note}", flush=True)
+    return row
+
+
+def speed(repeats):
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 251)
+    K = rc.lqr_gain(system)
+    rows = []
+    rng = np.random.default_rng(0)
+
+    cold_t, est = _timed(lambda: rc.get_estimator("neural").estimate(system, K, grid), repeats)
+    cold = statistics.median(cold_t)
+    rows.append(_row("speed", system.name, 251, "cold", cold, "s", cold_t, 10.0,
+                     f"fraction {est.fraction:.4f}"))
+
+    inst = rc.get_estimator("neural")
+    inst.estimate(system, K, grid)
+    hit_t, _ = _timed(lambda: inst.estimate(system, K, grid), repeats)
+    rows.append(_row("speed", system.name, 251, "cache_hit", statistics.median(hit_t), "s", hit_t))
+
+    nearby = [K * (1 + rng.uniform(0.03, 0.05, (1, 2)) * rng.choice([-1, 1], (1, 2)))
+              for _ in range(repeats)]
+    it = iter(nearby)
+    warm_t, west = _timed(lambda: inst.estimate(system, next(it), grid), repeats)
+    warm = statistics.median(warm_t)
+    rows.append(_row("speed", system.name, 251, "warm", warm, "s", warm_t, 2.0,
+                     f"warm_started {west.diagnostics['warm_started']}, fraction {west.fraction:.4f}"))
+
+    f32_t, f32 = _timed(lambda: rc.get_estimator("neural", dtype="float32").estimate(system, K, grid),
+                        repeats)
+    rows.append(_row("speed", system.name, 251, "cold_float32", statistics.median(f32_t), "s", f32_t,
+                     note=f"fraction {f32.fraction:.4f} (float64: {est.fraction:.4f})"))
+
+    Ks = K[None] * (1 + 0.1 * rng.uniform(-1, 1, (20, 1, 2)))
+    swarm = rc.get_estimator("neural")
+    t0 = time.perf_counter()
+    res = swarm.estimate_batch(system, Ks, grid)
+    tb = time.perf_counter() - t0
+    rows.append(_row("speed", system.name, 251, "batch20_cold", tb, "s", [tb], None,
+                     f"{tb / cold:.2f}x one cold estimate (target 5x); "
+                     f"{tb / 20:.2f} s per gain; mean fraction {np.mean([r.fraction for r in res]):.4f}"))
+    rows.append(_row("speed", system.name, 251, "batch20_cold_ratio", tb / cold, "x", None, 5.0))
+    Ks2 = Ks * (1 + 0.03 * rng.uniform(-1, 1, (20, 1, 2)))
+    t0 = time.perf_counter()
+    res2 = swarm.estimate_batch(system, Ks2, grid)
+    tw = time.perf_counter() - t0
+    n_warm = sum(r.diagnostics["warm_started"] for r in res2)
+    rows.append(_row("speed", system.name, 251, "batch20_warm", tw, "s", [tw], None,
+                     f"{tw / cold:.2f}x one cold, {tw / warm:.2f}x one warm estimate; "
+                     f"{n_warm}/20 warm-started; mean fraction {np.mean([r.fraction for r in res2]):.4f}"))
+    rows.append(_row("speed", system.name, 251, "batch20_warm_ratio_to_cold", tw / cold, "x", None, 5.0))
+    return rows
+
+
+def sizes():
+    rows = []
+    for name in rc.benchmarks():
+        system = rc.benchmark(name)
+        grid = rc.StateGrid(system)
+        ppd = grid.shape[0]
+        K = rc.lqr_gain(system)
+        samp = rc.get_estimator("sampling").estimate(system, K, grid)
+        quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+        rows.append(_row("size", name, ppd, "sampling", samp.fraction, "fraction"))
+        rows.append(_row("size", name, ppd, "quadratic", quad.fraction, "fraction",
+                         note=f"covers {quad.count / max(samp.count, 1):.3f} of sampling"))
+        for variant, kw in (("neural", {}), ("neural_boundary_outside", {"boundary_outside": True}),
+                            ("neural_horizon1000", {"horizon": 1000})):
+            t0 = time.perf_counter()
+            est = rc.get_estimator("neural", **kw).estimate(system, K, grid)
+            dt = time.perf_counter() - t0
+            bad = int((est.inside & ~samp.inside).sum())
+            rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", [dt],
+                             note=f"covers {est.count / max(samp.count, 1):.3f} of sampling; "
+                                  f"{bad} points outside sampling; {dt:.1f} s; "
+                                  f"limited by {est.diagnostics.get('limited_by')}"))
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", default="results")
+    ap.add_argument("--skip-sizes", action="store_true")
+    args = ap.parse_args(argv)
+    print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
+          f"cuda available: {torch.cuda.is_available()}")
+    rows = speed(args.repeats)
+    if not args.skip_sizes:
+        rows += sizes()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "bench_neural.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {out / 'bench_neural.csv'}")
+
+
+if __name__ == "__main__":
+    main()
