@@ -111,7 +111,9 @@ class NeuralEstimator(RoaEstimator):
     level_multiplier : float
         alpha > 1: the gap states lie between c_k and alpha c_k.
     horizon : int
-        Steps of tau the gap states are simulated.
+        Steps of tau the gap states are simulated. The reference's 100 steps (1 s) suit
+        the pendulum; on slower closed loops (aircraft_pitch) the gap states do not
+        converge that fast and the set hardly grows: use about 1000 there.
     decrease_weight : float
         The Lagrange multiplier lambda of the decrease loss.
     classifier_level : float or "current"
