@@ -13,7 +13,6 @@ synthesis or experiments.
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import json
 import math
 import numbers
@@ -30,9 +29,6 @@ __all__ = ["NeuralEstimator"]
 
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
-# The shared certifier's signature is still moving on main (``next_states`` is being
-# dropped from the lipschitz mode); pass it only where it is accepted.
-_CERTIFY_TAKES_NEXT_STATES = "next_states" in inspect.signature(certify).parameters
 
 
 class NeuralEstimator(RoaEstimator):
@@ -476,8 +472,6 @@ class _Trainer:
         if mode == "lipschitz":
             grads[bad] = 0.0
             kw["gradients"] = grads
-            if _CERTIFY_TAKES_NEXT_STATES:
-                kw["next_states"] = self.Xn
         with np.errstate(invalid="ignore", over="ignore"):
             cert = certify(V, Vn, self.grid, mode=mode, **kw)
         return V, cert
