@@ -146,6 +146,7 @@ _COMPARISON.update({
                                and any(y > 0 for y in x), "pairs [w1, w2] of non-negative numbers, not both 0",
                                nonempty=False),
     "pareto_estimators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
+    "evaluators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
     "certifier_modes": _list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes", nonempty=False),
     "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
 })
@@ -327,7 +328,8 @@ def _comparison_syntheses(spec, s, b, est, params, seed):
 
 def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict]) -> list[dict]:
     """Stage 2 of a comparison: one cell per (benchmark, gain) that scores the gain with
-    every estimator (and certifier mode) against ``sampling``. Gains: K_LQR, a seeded
+    every estimator (and certifier mode) against ``sampling``: the synthesizing
+    ``estimators`` plus the spec's installed ``evaluators``. Gains: K_LQR, a seeded
     sample of stabilizing gains from the gain range, and the stage-1 K_O and K_max."""
     from .closedloop import ClosedLoop
     from .lqr import lqr_gain
@@ -335,16 +337,18 @@ def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Itera
 
     evaluators = []
     modes = spec.get("certifier_modes", ["grid"])
-    from .registry import estimator_class
+    from .registry import available_estimators, estimator_class
 
-    for est in estimators:
+    installed = available_estimators(installed_only=True)
+    scorers = list(dict.fromkeys(estimators + [e for e in spec.get("evaluators", []) if e in installed]))
+    for est in scorers:
         params = spec.get("estimator_params", {}).get(est, {})
         cls = estimator_class(est)
         if cls.certified and "certifier" in cls.param_names() and "certifier" not in params:
             evaluators += [(est, {**params, "certifier": m}) for m in modes]
         else:
             evaluators.append((est, params))
-    if "sampling" not in estimators:
+    if "sampling" not in scorers:
         evaluators.append(("sampling", {}))
     synth = {}
     for r in rows:

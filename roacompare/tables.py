@@ -334,6 +334,7 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--fresh", action="store_true", help="discard results already in --out")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--plots", action="store_true", help="also write the figures (PNG; needs matplotlib)")
     args = parser.parse_args(argv)
     argv_list = list(sys.argv[1:] if argv is None else argv)
     if args.jobs < 1:
@@ -374,6 +375,10 @@ def main(argv=None) -> int:
         written = write_tables(out, specs)
         ended = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         written.append(write_report(out, specs, estimators, argv_list, started, ended, computed, skipped))
+        if args.plots:
+            from .plots import make_plots
+
+            written += make_plots(out)
     except (SpecError, RunnerError, ValueError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
