@@ -1,0 +1,493 @@
+"""``quadratic_sdp``: V = x^T P x from the saturation LMIs of Hu, Lin & Chen (2002).
+
+The SDP is a design tool: it picks the shape of the ellipsoid. Its size on the true
+closed loop comes from the shared certifier, like every other estimator's.
+
+Besides the estimator this module exports the LDI construction (:func:`secant_ldi`,
+checked on its own by the tests) and the solver helpers the ``sos`` estimator shares.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import warnings
+import weakref
+
+import numpy as np
+import scipy.linalg
+
+from roacompare import EstimationError, RoaEstimator, Status, certify, rk4_step
+from roacompare.certify import MODES
+
+__all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
+
+#: Solvers the SDP/SOS estimators accept (cvxpy names).
+SOLVERS = ("CLARABEL", "SCS")
+SHAPES = ("box", "ball", "volume")
+_SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7}}
+SECANTS = ("staircase", "segment")
+
+_GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
+_GL_NODES = 0.5 * (_GL_NODES + 1.0)  # on [0, 1]
+_GL_WEIGHTS = 0.5 * _GL_WEIGHTS
+
+
+def check_solver(name, what="solver", allow_none=False):
+    if allow_none and name is None:
+        return
+    if not isinstance(name, str) or name.upper() != name or name not in SOLVERS:
+        raise ValueError(f"unknown {what} {name!r}; use one of {SOLVERS}"
+                         + (" or None" if allow_none else ""))
+
+
+def solve_status(problem, solver, fallback):
+    """Solve a cvxpy problem with ``solver``, retrying with ``fallback`` on a solver error
+    or a non-optimal status. Returns ``(status_word, message)`` with status_word one of
+    ``ok`` / ``inaccurate``; raises :class:`EstimationError` when no solve succeeded."""
+    import cvxpy as cp
+
+    messages = []
+    for name in (solver,) if fallback in (None, solver) else (solver, fallback):
+        try:
+            with warnings.catch_warnings():
+                # an inaccurate solve is reported through the status, not a warning
+                warnings.simplefilter("ignore", UserWarning)
+                problem.solve(solver=name, **_SOLVER_OPTIONS.get(name, {}))
+        except cp.error.SolverError as exc:
+            messages.append(f"{name}: solver error ({exc})")
+            continue
+        st = problem.status
+        if st == cp.OPTIMAL:
+            return Status.OK, f"{name}: optimal"
+        if st == cp.OPTIMAL_INACCURATE:
+            return Status.INACCURATE, f"{name}: optimal_inaccurate"
+        messages.append(f"{name}: {st}")
+    raise EstimationError("; ".join(messages))
+
+
+def secant_ldi(system, active_scale, *, points: int = 9, entries=None, kind: str = "staircase"):
+    """Polytopic (interval-matrix) bound of the secant matrices of ``f`` over a box.
+
+    For every state x in the box ``B = {|x_i| <= active_scale_i * scale_i}`` (clipped
+    to the domain) and input w with ``|w| <= u_max``, integrating along the axes from
+    the origin gives ``f(x, w) = Mx(x, w) x + Mw(x, w) w`` with the staircase secant
+    (see ``_secants``). Each entry of the secant is bounded by its
+    extremes over a ``points``-per-axis sample of ``B x [-u_max, u_max]`` (8-node
+    Gauss-Legendre, central differences for the partial derivatives); the vertices of that interval
+    matrix form a polytope containing every secant. For the pendulums this is exactly
+    the sector bound ``sin(th)/th in [sin(th_max)/th_max, 1]``.
+
+    Parameters
+    ----------
+    system : ControlSystem
+    active_scale : array (n,)
+        Half-width of the box per axis, as a fraction of ``system.scale``.
+    points : int
+        Samples per axis.
+    kind : {"staircase", "segment"}
+        Which secant factorization (see ``_secants``).
+    entries : list of (row, col), optional
+        Treat exactly these entries as varying (so boxes of different sizes give
+        polytopes with the same vertex count); default: those whose range exceeds a
+        relative 1e-7.
+
+    Returns
+    -------
+    vertices : list of (A_k, B_k)
+        Continuous-time vertex matrices, ``(n, n)`` and ``(n, m)``.
+    varying : list of (row, col)
+        Entries of ``[Mx, Mw]`` that vary over the box.
+    """
+    n, m = system.n_states, system.n_inputs
+    lo, hi = system.domain
+    half = np.minimum(np.asarray(active_scale, float) * system.scale, np.maximum(-lo, hi))
+    axes = [np.linspace(-h, h, points) for h in half] + \
+        [np.linspace(-u, u, points) for u in system.u_max]
+    z = np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=-1)  # (S, n+m)
+    M = _secants(system, z, kind)  # (S, n, n+m)
+    mlo, mhi = M.min(axis=0), M.max(axis=0)
+    tol = 1e-7 * (1.0 + np.abs(M).max())
+    varying = [tuple(int(i) for i in ix) for ix in np.argwhere(mhi - mlo > tol)] \
+        if entries is None else [tuple(e) for e in entries]
+    if len(varying) > 8:
+        raise EstimationError(f"system {system.name!r}: {len(varying)} secant entries vary over the "
+                              f"domain; more than 8 gives too many LDI vertices")
+    mid = 0.5 * (mlo + mhi)
+    vertices = []
+    for corner in itertools.product((0, 1), repeat=len(varying)):
+        Mk = mid.copy()
+        for (i, j), c in zip(varying, corner):
+            Mk[i, j] = (mlo, mhi)[c][i, j]
+        vertices.append((Mk[:, :n], Mk[:, n:]))
+    return vertices, varying
+
+
+def _secants(system, z, kind="staircase"):
+    """Secant matrices (S, n, n+m) at the samples z (S, n+m).
+
+    ``kind="segment"``: the mean-value integral ``int_0^1 Df(s z) ds`` along the
+    straight segment from the origin.
+
+    ``kind="staircase"`` (default): column i is
+    ``int_0^1 df/dz_i(z_1..z_{i-1}, s z_i, 0, ..., 0) ds``.: column i is int_0^1 df/dz_i(z_1..z_{i-1}, s z_i, 0, ..., 0) ds.
+
+    Moving along the axes one at a time (states, then inputs) telescopes to
+    ``f(z) - f(0) = sum_i M_i(z) z_i`` exactly, and gives the textbook sector forms with
+    the fewest varying entries (the pendulum's ``sin(th)/th``, the Van der Pol
+    ``mu (x1^2 - 1)``), where the straight-segment secant would couple the axes.
+    """
+    if kind not in SECANTS:
+        raise ValueError(f"unknown secant {kind!r}; use one of {SECANTS}")
+    n, m = system.n_states, system.n_inputs
+    hstep = 1e-6 * np.concatenate([system.scale, np.maximum(system.u_max, 1e-3)])
+    M = np.zeros(z.shape[:1] + (n, n + m))
+    for j in range(n + m):
+        if kind == "segment":
+            base = _GL_NODES[:, None, None] * z[None]
+        else:
+            base = np.zeros((len(_GL_NODES),) + z.shape)
+            base[..., :j] = z[None, :, :j]
+            base[..., j] = _GL_NODES[:, None] * z[None, :, j]
+        e = np.zeros(n + m)
+        e[j] = hstep[j]
+        fp = system.f((base + e)[..., :n], (base + e)[..., n:])
+        fm = system.f((base - e)[..., :n], (base - e)[..., n:])
+        d = (fp - fm) / (2 * hstep[j])  # (G, S, n)
+        M[:, :, j] = np.tensordot(_GL_WEIGHTS, d, axes=(0, 0))
+    return M
+
+
+def active_coordinates(system, *, points: int = 7, kind: str = "staircase") -> np.ndarray:
+    """Boolean (n,): the state coordinates on which the secant matrices depend."""
+    n = system.n_states
+    lo, hi = system.domain
+    half = np.maximum(-lo, hi)
+    rng = np.random.default_rng(0)
+    z = np.concatenate([rng.uniform(-1, 1, (points ** 2, n)) * half,
+                        rng.uniform(-1, 1, (points ** 2, system.n_inputs)) * system.u_max], axis=1)
+    M0 = _secants(system, z, kind)
+    tol = 1e-7 * (1.0 + np.abs(M0).max())
+    active = np.zeros(n, bool)
+    for i in range(n):
+        z2 = z.copy()
+        z2[:, i] *= 0.37
+        active[i] = np.abs(_secants(system, z2, kind) - M0).max() > tol
+    return active
+
+
+def _zoh(A, B, tau):
+    n, m = B.shape
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = A * tau
+    blk[:n, n:] = B * tau
+    E = scipy.linalg.expm(blk)
+    return E[:n, :n], E[:n, n:]
+
+
+class _SdpProgram:
+    """The DPP-parametrized Hu-Lin-Chen SDP for one system and one setting (built once)."""
+
+    def __init__(self, system, n_vertices, shape):
+        import cvxpy as cp
+
+        n, m = system.n_states, system.n_inputs
+        self.n, self.m = n, m
+        self.Q = Q = cp.Variable((n, n), symmetric=True)
+        self.Z = Z = cp.Variable((m, n))
+        self.Acl = [cp.Parameter((n, n)) for _ in range(n_vertices)]
+        self.N = [cp.Parameter((n, m)) for _ in range(n_vertices)]
+        self.bound = cp.Parameter(n, nonneg=True)
+        cons = []
+        for A, N in zip(self.Acl, self.N):
+            M = A @ Q + N @ Z
+            cons.append(cp.bmat([[Q, M.T], [M, Q]]) >> 0)
+        for j in range(m):  # E(P) inside L(H) = {|h_j x| <= 1} (inputs normalized)
+            zj = Z[j:j + 1, :]
+            cons.append(cp.bmat([[np.ones((1, 1)), zj], [zj.T, Q]]) >> 0)
+        cons.append(cp.diag(Q) <= self.bound)
+        if shape == "box":  # alpha * box inside E(P), gamma = 1 / alpha^2
+            self.gamma = g = cp.Variable()
+            signs = [np.array((1.0,) + s) for s in itertools.product((1.0, -1.0), repeat=n - 1)]
+            for v in signs:
+                cons.append(cp.bmat([[cp.reshape(g, (1, 1), order="C"), v[None, :]], [v[:, None], Q]]) >> 0)
+            objective = cp.Minimize(g)
+        elif shape == "ball":  # Q >= beta I: alpha * unit ball inside E(P), gamma = 1 / beta
+            self.gamma = b = cp.Variable()
+            cons.append(Q - b * np.eye(n) >> 0)
+            objective = cp.Maximize(b)
+        else:
+            self.gamma = None
+            cons.append(Q >> 1e-9 * np.eye(n))
+            objective = cp.Maximize(cp.log_det(Q))
+        self.shape = shape
+        self.problem = cp.Problem(objective, cons)
+        if not self.problem.is_dpp():  # pragma: no cover - a programming error
+            raise RuntimeError("the quadratic_sdp program is not DPP")
+
+    def size(self) -> float:
+        """The SDP's own ellipsoid size: alpha with alpha * shape inside E(P)."""
+        if self.shape == "box":
+            return float(1.0 / np.sqrt(self.gamma.value))
+        if self.shape == "ball":
+            return float(np.sqrt(self.gamma.value))
+        return float(np.exp(np.linalg.slogdet(self.Q.value)[1] / (2 * self.n)))
+
+
+class _SystemModel:
+    """Everything of the SDP that depends on the system and the settings but not on the gain."""
+
+    def __init__(self, system, shape, ldi_points, secant):
+        self.S = np.diag(system.scale)
+        self.Sinv = np.diag(1.0 / system.scale)
+        self.U = np.diag(system.u_max)
+        self.secant = secant
+        self.active = active_coordinates(system, kind=secant)
+        lo, hi = system.domain
+        self.contain = np.minimum(-lo, hi) / system.scale  # symmetric ellipsoid inside the box
+        self.ldi_points = ldi_points
+        self._ldi = {}
+        self.system = system
+        # The varying entries (so the vertex count) are those of the full domain; smaller
+        # boxes give narrower, possibly degenerate, intervals on the same entries.
+        self.varying = secant_ldi(system, np.ones(system.n_states), points=ldi_points, kind=secant)[1]
+        self.program = _SdpProgram(system, 2 ** (len(self.varying) + system.n_inputs), shape)
+
+    def ldi(self, r):
+        r = float(r)
+        if r not in self._ldi:
+            scale = np.where(self.active, r, 1.0)
+            verts, _ = secant_ldi(self.system, scale, points=self.ldi_points, entries=self.varying,
+                                  kind=self.secant)
+            tau = self.system.tau
+            disc = []
+            for A, B in verts:
+                Ay = self.Sinv @ A @ self.S
+                By = self.Sinv @ B @ self.U
+                disc.append(_zoh(Ay, By, tau))
+            self._ldi[r] = disc
+        return self._ldi[r]
+
+    def bound(self, r):
+        return np.where(self.active, np.minimum(self.contain, r), self.contain) ** 2
+
+
+class QuadraticSdpEstimator(RoaEstimator):
+    """Quadratic Lyapunov function from the discrete-time saturation LMIs of Hu, Lin & Chen.
+
+    What it certifies: the sublevel set ``{x : x^T P x < c}`` with c from the shared
+    certifier (:func:`roacompare.certify`) on the true closed loop (RK4 of the nonlinear
+    dynamics, saturated input held over tau), exactly like ``quadratic``; only P differs.
+
+    How P is chosen (in domain-scaled coordinates, inputs normalized by u_max): for a
+    region scale r, the nonlinear dynamics on the box ``B_r`` (the domain shrunk by r
+    along the coordinates the nonlinearity depends on) are covered by a polytope of
+    linear systems (:func:`secant_ldi`: interval bounds of the secant matrices,
+    ``sin(th)/th in [sin(th_max)/th_max, 1]`` for the pendulum), each vertex
+    discretized by zero-order hold. The SDP in ``Q = P^-1``, ``Z = H Q``
+
+    * ``[[Q, (A_k Q + B_k (D_i F Q + D_i^- Z))^T], [., Q]] >= 0`` for every LDI vertex k
+      and every 0/1 diagonal D_i (Hu, Lin & Chen 2002, Thm. 1),
+    * ``[[1, z_j], [z_j^T, Q]] >= 0``: E(P) inside the linear region L(H) of H,
+    * ``Q_ii <= (r s_i)^2`` on the nonlinear axes and ``Q_ii`` inside the domain,
+
+    maximizes the ellipsoid E(P) = {x^T P x <= 1} in the chosen shape. r is searched:
+    ``region_candidates`` values on (0, 1], then ``region_refine`` bisection steps
+    around the best, the best being the one whose V certifies the most grid points on
+    the true closed loop.
+
+    Assumptions: ``f(0, 0) = 0``; the LDI is exact for the continuous dynamics up to the
+    sampling of the secant bounds, but the vertex discretization covers the RK4 map
+    only to O(tau^2): the SDP's own level (1, recorded as ``sdp_level``) is a design
+    quantity, never the answer. The certified level is the shared certifier's.
+
+    Parameters
+    ----------
+    certifier : {"grid", "lipschitz", "clipped"}
+        Mode of :func:`roacompare.certify` for the final level (and the r search).
+    solver : {"CLARABEL", "SCS"}
+        cvxpy solver.
+    fallback_solver : {"SCS", "CLARABEL"} or None
+        Tried when ``solver`` errs or returns a non-optimal status.
+    shape : {"box", "ball", "volume"}
+        Objective: largest ``alpha`` with ``alpha * box`` (the domain box, scaled) inside
+        E(P); largest scaled ball inside E(P); or largest volume (log det Q).
+    secant : {"staircase", "segment"}
+        Secant factorization of the nonlinearity: along the axes one at a time
+        (the textbook sector forms) or along the straight segment from the origin.
+    region_candidates : int
+        Number of region scales r tried (evenly spaced on (0, 1]).
+    region_refine : int
+        Bisection steps around the best candidate.
+    ldi_points : int
+        Samples per axis for the secant bounds.
+    """
+
+    name = "quadratic_sdp"
+    certified = True
+    requires_polynomial = False
+    required_modules = ("cvxpy", "clarabel")
+    supports_batch = False
+    stochastic = False
+
+    def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
+                 fallback_solver: str | None = "SCS", shape: str = "volume",
+                 secant: str = "staircase", region_candidates: int = 5, region_refine: int = 2,
+                 ldi_points: int = 9):
+        if certifier not in MODES:
+            raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
+        check_solver(solver)
+        check_solver(fallback_solver, "fallback_solver", allow_none=True)
+        if shape not in SHAPES:
+            raise ValueError(f"unknown shape {shape!r}; use one of {SHAPES}")
+        if secant not in SECANTS:
+            raise ValueError(f"unknown secant {secant!r}; use one of {SECANTS}")
+        for key, val, least in (("region_candidates", region_candidates, 1),
+                                ("region_refine", region_refine, 0), ("ldi_points", ldi_points, 3)):
+            if isinstance(val, bool) or int(val) != val or val < least:
+                raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
+        self.certifier = certifier
+        self.solver = solver
+        self.fallback_solver = fallback_solver
+        self.shape = shape
+        self.secant = secant
+        self.region_candidates = region_candidates
+        self.region_refine = region_refine
+        self.ldi_points = ldi_points
+        self._models = weakref.WeakKeyDictionary()
+
+    # -- the SDP ---------------------------------------------------------------------
+    def _model(self, system) -> _SystemModel:
+        key = (self.shape, int(self.ldi_points), self.secant)
+        per = self._models.setdefault(system, {})
+        if key not in per:
+            per[key] = _SystemModel(system, *key)
+        return per[key]
+
+    def solve_sdp(self, system, K, r):
+        """P (original coordinates) of the SDP at region scale r, with its size and status.
+
+        Returns
+        -------
+        P : array (n, n)
+        info : dict
+            ``status`` (ok / inaccurate), ``message``, ``alpha`` (the SDP's ellipsoid size
+            in its shape), ``solve_time``.
+
+        Raises
+        ------
+        EstimationError
+            Infeasible or failed solve.
+        """
+        model = self._model(system)
+        prog = model.program
+        m = system.n_inputs
+        F = -np.linalg.solve(model.U, np.asarray(K, float)) @ model.S  # scaled, normalized
+        Ds = [np.diag(d) for d in itertools.product((0.0, 1.0), repeat=m)]
+        k = 0
+        for Ad, Bd in model.ldi(r):
+            for D in Ds:
+                prog.Acl[k].value = Ad + Bd @ D @ F
+                prog.N[k].value = Bd @ (np.eye(m) - D)
+                k += 1
+        prog.bound.value = model.bound(r)
+        t0 = time.perf_counter()
+        status, message = solve_status(prog.problem, self.solver, self.fallback_solver)
+        Qy = prog.Q.value
+        if Qy is None or not np.all(np.isfinite(Qy)):
+            raise EstimationError(f"SDP returned no solution ({message})")
+        Qy = 0.5 * (Qy + Qy.T)
+        w = np.linalg.eigvalsh(Qy)
+        if w[0] <= 1e-12 * max(w[-1], 1e-300):
+            raise EstimationError(f"SDP solution Q is singular (eigenvalues {w.tolist()}; {message})")
+        Py = np.linalg.inv(Qy)
+        P = model.Sinv @ Py @ model.Sinv
+        return 0.5 * (P + P.T), dict(status=status, message=message, alpha=prog.size(),
+                                     solve_time=time.perf_counter() - t0)
+
+    # -- estimation ------------------------------------------------------------------
+    def _certify(self, system, loop, grid, P):
+        return certify_quadratic(system, loop.K, grid, P, self.certifier)
+
+    def _estimate(self, system, loop, grid):
+        n_c, n_ref = int(self.region_candidates), int(self.region_refine)
+        if not self._model(system).active.any():  # linear but for saturation: r is moot
+            n_c, n_ref = 1, 0
+        rs = [float(r) for r in np.linspace(1.0 / n_c, 1.0, n_c)]
+        tried = {}
+        errors = []
+
+        def evaluate(r):
+            if r in tried:
+                return tried[r]
+            try:
+                P, info = self.solve_sdp(system, loop.K, r)
+            except EstimationError as exc:
+                errors.append(f"r={r:.3g}: {exc}")
+                tried[r] = None
+                return None
+            cert = self._certify(system, loop, grid, P)
+            tried[r] = (int(cert[0].inside.sum()), P, info, cert)
+            return tried[r]
+
+        for r in rs:
+            evaluate(r)
+        step = 0.5 / n_c
+        for _ in range(n_ref):
+            ok = {r: v for r, v in tried.items() if v is not None}
+            if not ok:
+                break
+            best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
+            for r in (best - step, best + step):
+                if 0.0 < r <= 1.0:
+                    evaluate(float(r))
+            step *= 0.5
+        ok = {r: v for r, v in tried.items() if v is not None}
+        if not ok:
+            raise EstimationError("quadratic_sdp: no region scale gave a solution: " + "; ".join(errors))
+        best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
+        count, P, info, (cert, _) = ok[best]
+        V = _quadratic(P)
+        return self.make_estimate(
+            system, loop.K, grid, inside=cert.inside, level=float(cert.level),
+            lyapunov=V, status=info["status"], message=info["message"],
+            diagnostics={
+                "limited_by": str(cert.limited_by), "margin": float(cert.margin),
+                "sdp_level": 1.0, "sdp_alpha": info["alpha"], "region_scale": float(best),
+                "level_over_sdp_level": float(cert.level),
+                "n_solves": len(tried), "n_failed_solves": len(errors),
+                "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])})
+
+
+def certify_quadratic(system, K, grid, P, mode):
+    """Shared certifier for ``V = x^T P x`` on the true closed loop.
+
+    Returns ``(certificate, values)`` with the certificate's fields as scalars / (N,).
+    In grid mode only the points below the boundary minimum are stepped: the others can
+    never be inside (containment), and their V is at or above the boundary level.
+    """
+    X = grid.points
+    V = np.sum((X @ P) * X, axis=-1)
+    if mode == "lipschitz":
+        Xn = rk4_step(system, X, K)
+        Vn = np.sum((Xn @ P) * Xn, axis=-1)
+        cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X @ P), next_states=Xn)
+    else:
+        Vn = np.full_like(V, np.inf)
+        sel = np.flatnonzero(V < V[grid.boundary].min()) if mode == "grid" else slice(None)
+        xn = rk4_step(system, X[sel], K)
+        Vn[sel] = np.sum((xn @ P) * xn, axis=-1)
+        cert = certify(V, Vn, grid, mode=mode)
+    return cert, V
+
+
+def _quadratic(P):
+    P = np.array(P, float)
+    P.setflags(write=False)
+
+    def V(x):
+        x = np.asarray(x, float)
+        return np.sum((x @ P) * x, axis=-1)
+
+    V.P = P
+    return V
