@@ -25,7 +25,8 @@ __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
 #: Solvers the SDP/SOS estimators accept (cvxpy names).
 SOLVERS = ("CLARABEL", "SCS")
 SHAPES = ("box", "ball", "volume")
-_SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7}}
+_SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7},
+                   "CLARABEL": {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7}}
 SECANTS = ("staircase", "segment")
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)

@@ -1,0 +1,537 @@
+"""``sos``: polynomial Lyapunov function from sum-of-squares programs (Gram matrices, cvxpy).
+
+The SOS programs shape V on a polynomial model of the closed loop; the shared certifier
+sizes the final set on the true closed loop, like every other estimator's.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+import weakref
+
+import numpy as np
+
+from roacompare import EstimationError, RoaEstimator, Status, certify, cost_matrix, rk4_step
+from roacompare.certify import MODES
+
+from ._poly import (MonomialIndex, Poly, box_moments, gram_map, monomials, product_gram_map,
+                    product_map)
+from .sdp import QuadraticSdpEstimator, check_solver, solve_status
+
+__all__ = ["SosEstimator", "closed_loop_model", "DECREASES", "INITIALS"]
+
+DECREASES = ("continuous", "discrete", "best")
+INITIALS = ("quadratic_sdp", "lqr")
+#: V - POSITIVITY * |y|^2 must be SOS (domain-scaled coordinates y).
+POSITIVITY = 1e-4
+
+
+# --------------------------------------------------------------------------------------
+# Polynomial model of the closed loop
+# --------------------------------------------------------------------------------------
+
+def _regions(m):
+    """Saturation regions: one of "lin", "hi", "lo" per input (3^m regions)."""
+    return list(itertools.product(("lin", "hi", "lo"), repeat=m))
+
+
+def _jets(system, order):
+    """State jets X = scale * y (1, n) as an object array, and the list of y variables."""
+    n = system.n_states
+    y = Poly.variables(n, order)
+    X = np.empty((1, n), dtype=object)
+    for i in range(n):
+        X[0, i] = float(system.scale[i]) * y[i]
+    return X, y
+
+
+def _inputs(system, K, region, X):
+    m = system.n_inputs
+    U = np.empty((1, m), dtype=object)
+    for j, kind in enumerate(region):
+        if kind == "lin":
+            U[0, j] = -sum(float(K[j, i]) * X[0, i] for i in range(system.n_states))
+        else:
+            U[0, j] = float(system.u_max[j]) * (1.0 if kind == "hi" else -1.0) + 0.0 * X[0, 0]
+    return U
+
+
+def _model_order(system, order):
+    """Taylor order actually used: for polynomial dynamics, high enough to be exact."""
+    return max(order, 9) if system.polynomial else order
+
+
+def closed_loop_model(system, K, region, order, *, discrete=False):
+    """Polynomial model of the closed loop in one saturation region, domain-scaled.
+
+    Parameters
+    ----------
+    system : ControlSystem
+    K : array (m, n)
+    region : tuple of {"lin", "hi", "lo"}
+        Per input: linear (u = -K x), saturated high (u = u_max) or low (u = -u_max).
+    order : int
+        Taylor order at the origin (exact for polynomial dynamics of at most this degree;
+        for ``system.polynomial`` the order is raised to 9 so the model is exact).
+    discrete : bool
+        False: ``ydot = f(S y, u) / s``. True: one RK4 step of tau with the input held,
+        in Taylor arithmetic truncated at the continuous model's degree (or ``order``
+        if larger).
+
+    Returns
+    -------
+    list of Poly
+        n polynomials in the scaled state y = x / scale.
+    """
+    s = system.scale
+    X, y = _jets(system, _model_order(system, order))
+    U = _inputs(system, K, region, X)
+    F = system.f(X, U)
+    cont = [(F[0, i] / float(s[i])).exact() for i in range(system.n_states)]
+    if not discrete:
+        return cont
+    # RK4 of a polynomial has degree deg(f)^4: truncate at the continuous model's degree
+    X, y = _jets(system, max(order, max(p.degree for p in cont)))
+    U = _inputs(system, K, region, X)
+    h = system.tau
+    f = system.f
+    k1 = f(X, U)
+    k2 = f(X + (0.5 * h) * k1, U)
+    k3 = f(X + (0.5 * h) * k2, U)
+    k4 = f(X + h * k3, U)
+    Xn = X + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return [(Xn[0, i] / float(s[i])).exact() for i in range(system.n_states)]
+
+
+# --------------------------------------------------------------------------------------
+# The two SOS programs (built once per system and settings, DPP)
+# --------------------------------------------------------------------------------------
+
+class _Structure:
+    """Bases, degrees, constant maps and the two parametrized programs."""
+
+    def __init__(self, system, degree, taylor_order, multiplier_degree, discrete, model_degree):
+        import cvxpy as cp
+
+        n, m = system.n_states, system.n_inputs
+        self.n, self.m = n, m
+        self.discrete = discrete
+        v = degree // 2
+        self.degree = degree
+        self.vbasis = monomials(n, 2, degree)  # V has no constant or linear terms
+        nv = len(self.vbasis)
+        self.dd = dd = degree - 1 + model_degree  # degree of the decrease polynomial
+        dl = multiplier_degree + ((dd + multiplier_degree) % 2)
+        self.D = D = max(dd + dl, degree + 2)
+        if (D - degree) % 2:
+            D += 1
+            self.D = D
+        self.d = (D - degree) // 2
+        self.lam_deg = D - dd
+        self.dec_basis = monomials(n, 0, dd)
+        self.lam_basis = monomials(n, 0, self.lam_deg)
+        self.target = monomials(n, 0, D)
+        self.tindex = MonomialIndex(self.target)
+        nT = len(self.target)
+        self.regions = _regions(m)
+        y = Poly.variables(n)
+        self.y = y
+        yy = sum((yi * yi for yi in y), Poly.constant(0.0, n))
+        self.xxd = yy ** self.d
+        self.c_xxd = self.xxd.coefficients(self.target)
+        self.Cxx = product_map(self.xxd, self.vbasis, self.tindex)
+        # Gram bases: without the constant monomial where the polynomial vanishes at 0
+        self.main_basis, self.sig_basis = {}, {}
+        for r in self.regions:
+            lin_all = all(k == "lin" for k in r)
+            self.main_basis[r] = monomials(n, 1 if lin_all else 0, D // 2)
+            self.sig_basis[r] = []
+            for kind in r:
+                dg = 2 if kind == "lin" else 1
+                self.sig_basis[r].append(monomials(n, 1 if lin_all else 0, (D - dg) // 2))
+        self.A = {r: gram_map(self.main_basis[r], self.tindex) for r in self.regions}
+
+        # ---- level program: V fixed, maximize rho -------------------------------------
+        self.L_rho = cp.Variable()
+        self.L_cV = cp.Parameter(nT)
+        self.L_cap = cp.Parameter(nonneg=True)
+        self.L_lam, self.L_Ml, self.L_Ms = {}, {}, {}
+        cons = [self.L_rho <= self.L_cap]
+        for r in self.regions:
+            lam = cp.Variable(len(self.lam_basis))
+            Ml = cp.Parameter((nT, len(self.lam_basis)))
+            G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
+            expr = self.L_cV - self.L_rho * self.c_xxd + Ml @ lam
+            Ms = []
+            for b in self.sig_basis[r]:
+                Sg = cp.Variable((len(b),) * 2, PSD=True)
+                M = cp.Parameter((nT, len(b) ** 2))
+                expr = expr - M @ cp.vec(Sg, order="F")
+                Ms.append(M)
+            cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
+            self.L_lam[r], self.L_Ml[r], self.L_Ms[r] = lam, Ml, Ms
+        self.level = cp.Problem(cp.Maximize(self.L_rho), cons)
+
+        # ---- V program: multipliers lambda fixed, level 1, minimize int_box V -------------
+        lo, hi = system.domain
+        ylo, yhi = lo / system.scale, hi / system.scale
+        self.V_c = c = cp.Variable(nv)
+        self.V_L, self.V_Ms = {}, {}
+        cons = []
+        for r in self.regions:
+            L = cp.Parameter((nT, nv))
+            G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
+            expr = self.Cxx @ c - self.c_xxd + L @ c
+            Ms = []
+            for b in self.sig_basis[r]:
+                Sg = cp.Variable((len(b),) * 2, PSD=True)
+                M = cp.Parameter((nT, len(b) ** 2))
+                expr = expr - M @ cp.vec(Sg, order="F")
+                Ms.append(M)
+            cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
+            self.V_L[r], self.V_Ms[r] = L, Ms
+        # positivity: V - eps |y|^2 SOS
+        t0 = monomials(n, 0, degree)
+        i0 = MonomialIndex(t0)
+        z1 = monomials(n, 1, v)
+        G0 = cp.Variable((len(z1),) * 2, PSD=True)
+        E0 = product_map(Poly.constant(1.0, n), self.vbasis, i0)
+        cons.append(E0 @ c - POSITIVITY * yy.coefficients(t0) == gram_map(z1, i0) @ cp.vec(G0, order="F"))
+        # containment of {V < 1} in the domain: outside slab i, V >= 1
+        zc = monomials(n, 0, v)
+        zt = monomials(n, 0, v - 1)
+        one = Poly.constant(1.0, n).coefficients(t0)
+        for i in range(n):
+            q = (y[i] - float(ylo[i])) * (y[i] - float(yhi[i]))  # >= 0 outside the slab
+            T = cp.Variable((len(zt),) * 2, PSD=True)
+            C = cp.Variable((len(zc),) * 2, PSD=True)
+            cons.append(E0 @ c - one - product_gram_map(q, zt, i0) @ cp.vec(T, order="F")
+                        == gram_map(zc, i0) @ cp.vec(C, order="F"))
+        self.moments = box_moments(self.vbasis, ylo, yhi)
+        self.moments = self.moments / np.abs(self.moments).max()
+        self.vstep = cp.Problem(cp.Minimize(self.moments @ c), cons)
+        for prob in (self.level, self.vstep):
+            if not prob.is_dpp():  # pragma: no cover - a programming error
+                raise RuntimeError("SOS program is not DPP")
+
+
+class _GainData:
+    """Everything that depends on the gain: region models, decrease maps, S-procedure maps."""
+
+    def __init__(self, st: _Structure, system, K, taylor_order):
+        self.models = {r: closed_loop_model(system, K, r, taylor_order, discrete=st.discrete)
+                       for r in st.regions}
+        dindex = MonomialIndex(st.dec_basis)
+        tau = system.tau
+        self.D = {}
+        y = st.y
+        for r, fr in self.models.items():
+            cols = []
+            if st.discrete:
+                phi = [p.truncate(st.dd) for p in fr]
+                maxe = st.vbasis.max(axis=0)
+                powers = []
+                for i in range(st.n):
+                    pw = [Poly.constant(1.0, st.n, st.dd)]
+                    for _ in range(int(maxe[i])):
+                        pw.append(pw[-1] * phi[i])
+                    powers.append(pw)
+            for e in st.vbasis:
+                mono = Poly(e[None, :], [1.0])
+                if st.discrete:
+                    comp = Poly.constant(1.0, st.n, st.dd)
+                    for i, k in enumerate(e):
+                        if k:
+                            comp = comp * powers[i][k]
+                    dec = (comp.exact() - mono) / tau
+                else:
+                    dec = sum((mono.diff(i) * fr[i] for i in range(st.n)), Poly.constant(0.0, st.n))
+                cols.append(dec.coefficients(st.dec_basis) if dec.exps.shape[0] else np.zeros(len(st.dec_basis)))
+            self.D[r] = np.stack(cols, axis=1)  # (n_dec, nv)
+        del dindex, y
+        KS = np.asarray(K, float) * system.scale[None, :] / system.u_max[:, None]  # w = KS y
+        yv = st.y
+        w = [sum((float(KS[j, i]) * yv[i] for i in range(st.n)), Poly.constant(0.0, st.n))
+             for j in range(st.m)]
+        self.Ms = {}
+        for r in st.regions:
+            mats = []
+            for j, (kind, b) in enumerate(zip(r, st.sig_basis[r])):
+                if kind == "lin":
+                    g = 1.0 - w[j] * w[j]
+                elif kind == "hi":  # u = -K x >= u_max
+                    g = -w[j] - 1.0
+                else:
+                    g = w[j] - 1.0
+                mats.append(product_gram_map(g, b, st.tindex))
+            self.Ms[r] = mats
+
+
+class SosEstimator(RoaEstimator):
+    """Polynomial Lyapunov function of even degree from SOS programs.
+
+    What it certifies: ``{x : V(x) < c}`` with V a polynomial of the chosen degree and c
+    from the shared certifier (:func:`roacompare.certify`) on the true closed loop,
+    exactly like every other Lyapunov estimator. The SOS programs choose V.
+
+    Model (domain-scaled coordinates ``y = x / scale``): in each saturation region
+    (per input: linear ``u = -K x``, saturated high, saturated low; ``3^m`` regions)
+    the closed loop is a polynomial: the dynamics themselves when they are polynomial
+    (exact), otherwise their Taylor polynomial at the origin of order ``taylor_order``
+    (computed by truncated Taylor arithmetic on the system's own ``f``). The region is
+    imposed by the S-procedure: ``1 - (k_j y)^2 >= 0`` (normalized), ``-k_j y - 1 >= 0``
+    or ``k_j y - 1 >= 0``, each with an SOS multiplier.
+
+    Level (single SOS program, no bisection; the formulation of Drake's
+    ``RegionOfAttraction``, extended by regions): with V fixed, maximize rho subject to
+    ``(y'y)^d (V - rho) + lambda_r(y) dV_r(y) - sum_j s_rj(y) g_rj(y)`` SOS for every
+    region r, lambda_r free, s_rj SOS. Where the decrease dV_r vanishes inside region
+    r, V >= rho; so dV < 0 on ``{V < rho} \\ {0}`` of the model. dV is ``grad V . f``
+    (``decrease="continuous"``) or ``(V(Phi(y)) - V(y)) / tau`` with Phi the model's RK4
+    step truncated at the model degree (``"discrete"``).
+
+    V (the V-multiplier alternation, ``iterations`` rounds): with the multipliers
+    lambda_r of the last level program fixed and rho = 1, minimize the integral of V
+    over the domain box subject to the same region conditions (now linear in V),
+    ``V - 1e-4 |y|^2`` SOS, and ``{V < 1}`` inside the domain (``V - 1 - t_i(y) (y_i -
+    lo_i)(y_i - hi_i)`` SOS per axis). The previous V scaled by its level is feasible,
+    so a round never loses the model level; each new V gets a new level program.
+    The start is the quadratic V of ``quadratic_sdp`` (``initial="quadratic_sdp"``) or
+    of the LQR cost (``"lqr"``). Every iterate is certified on the true closed loop and
+    the one certifying the most grid points is returned (so the answer never gets worse
+    than the starting quadratic's).
+
+    Assumptions: ``f(0, 0) = 0``; for non-polynomial dynamics the SOS conditions hold
+    for the Taylor model only, and for ``"discrete"`` for the truncated RK4 model; the
+    SOS level (``sos_level``, recorded) is a design quantity. Soundness rests on the
+    shared certifier.
+
+    Parameters
+    ----------
+    degree : int
+        Even degree of V (2, 4, 6, ...).
+    taylor_order : int
+        Order of the Taylor model of non-polynomial dynamics (polynomial dynamics are
+        used exactly).
+    decrease : {"continuous", "discrete", "best"}
+        Decrease condition of the SOS programs; ``"best"`` runs both and keeps the one
+        certifying more grid points on the true closed loop.
+    iterations : int
+        Rounds of the V-multiplier alternation (0: only the level of the initial V).
+    initial : {"quadratic_sdp", "lqr"}
+        Starting quadratic V.
+    multiplier_degree : int
+        Degree of the free multipliers lambda_r (raised by one when parity requires).
+    certifier : {"grid", "lipschitz", "clipped"}
+        Mode of :func:`roacompare.certify`.
+    solver : {"CLARABEL", "SCS"}
+        cvxpy solver.
+    fallback_solver : {"SCS", "CLARABEL"} or None
+        Tried when ``solver`` errs or returns a non-optimal status.
+    """
+
+    name = "sos"
+    certified = True
+    requires_polynomial = False  # builds its own polynomial model
+    required_modules = ("cvxpy", "clarabel")
+    supports_batch = False
+    stochastic = False
+
+    def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
+                 iterations: int = 3, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
+                 certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS"):
+        for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
+                                ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
+                raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
+        if degree % 2:
+            raise ValueError(f"degree must be even (a Lyapunov function of odd degree cannot be "
+                             f"positive definite), got {degree!r}")
+        if decrease not in DECREASES:
+            raise ValueError(f"unknown decrease {decrease!r}; use one of {DECREASES}")
+        if initial not in INITIALS:
+            raise ValueError(f"unknown initial {initial!r}; use one of {INITIALS}")
+        if certifier not in MODES:
+            raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
+        check_solver(solver)
+        check_solver(fallback_solver, "fallback_solver", allow_none=True)
+        self.degree = degree
+        self.taylor_order = taylor_order
+        self.decrease = decrease
+        self.iterations = iterations
+        self.initial = initial
+        self.multiplier_degree = multiplier_degree
+        self.certifier = certifier
+        self.solver = solver
+        self.fallback_solver = fallback_solver
+        self._structures = weakref.WeakKeyDictionary()
+        self._sdp = None
+
+    # -- building blocks -------------------------------------------------------------
+    def _structure(self, system, discrete: bool) -> _Structure:
+        key = (int(self.degree), int(self.taylor_order), int(self.multiplier_degree), discrete)
+        per = self._structures.setdefault(system, {})
+        if key not in per:
+            # model degree from a probe gain (the degree does not depend on the gain)
+            probe = np.ones((system.n_inputs, system.n_states))
+            mdeg = max(p.degree for r in _regions(system.n_inputs)
+                       for p in closed_loop_model(system, probe, r, int(self.taylor_order),
+                                                  discrete=discrete))
+            per[key] = _Structure(system, int(self.degree), int(self.taylor_order),
+                                  int(self.multiplier_degree), discrete, max(mdeg, 1))
+        return per[key]
+
+    def _initial_P(self, system, loop, grid):
+        if self.initial == "quadratic_sdp":
+            if self._sdp is None or self._sdp.solver != self.solver:
+                self._sdp = QuadraticSdpEstimator(certifier=self.certifier, solver=self.solver,
+                                                  fallback_solver=self.fallback_solver)
+            try:
+                est = self._sdp._estimate(system, loop, grid)
+                return est.lyapunov.P, "quadratic_sdp"
+            except EstimationError:
+                pass
+        return cost_matrix(system, loop.K), "lqr"
+
+    def _level(self, st, gd, coefs, cap):
+        """Level program for V = coefs on st.vbasis, rho <= cap.
+
+        Returns (rho, {region: lambda}, status, message)."""
+        V = Poly.from_coefs(st.vbasis, coefs)
+        st.L_cV.value = (st.xxd * V).coefficients(st.target)
+        st.L_cap.value = cap
+        for r in st.regions:
+            dec = Poly.from_coefs(st.dec_basis, gd.D[r] @ coefs)
+            st.L_Ml[r].value = product_map(dec, st.lam_basis, st.tindex)
+            for M, val in zip(st.L_Ms[r], gd.Ms[r]):
+                M.value = val
+        status, message = solve_status(st.level, self.solver, self.fallback_solver)
+        rho = float(st.L_rho.value)
+        if not np.isfinite(rho) or rho <= 0:
+            raise EstimationError(f"SOS level program gave level {rho} ({message})")
+        lams = {r: np.array(st.L_lam[r].value, float) for r in st.regions}
+        return rho, lams, status, message
+
+    def _vstep(self, st, gd, lams):
+        for r in st.regions:
+            lam = Poly.from_coefs(st.lam_basis, lams[r])
+            st.V_L[r].value = product_map(lam, st.dec_basis, st.tindex) @ gd.D[r]
+            for M, val in zip(st.V_Ms[r], gd.Ms[r]):
+                M.value = val
+        status, message = solve_status(st.vstep, self.solver, self.fallback_solver)
+        c = st.V_c.value
+        if c is None or not np.all(np.isfinite(c)):
+            raise EstimationError(f"SOS V program returned no solution ({message})")
+        return np.array(c, float), status, message
+
+    def _certify(self, system, loop, grid, st, coefs):
+        V = _PolyLyapunov(Poly.from_coefs(st.vbasis, coefs), system.scale)
+        X = grid.points
+        vals = V(X)
+        if self.certifier == "lipschitz":
+            Xn = rk4_step(system, X, loop.K)
+            cert = certify(vals, V(Xn), grid, mode="lipschitz", gradients=V.gradient(X), next_states=Xn)
+        else:
+            Vn = np.full_like(vals, np.inf)
+            sel = np.flatnonzero(vals < vals[grid.boundary].min()) if self.certifier == "grid" else slice(None)
+            Vn[sel] = V(rk4_step(system, X[sel], loop.K))
+            cert = certify(vals, Vn, grid, mode=self.certifier)
+        return cert, V
+
+    # -- estimation ------------------------------------------------------------------
+    def _estimate(self, system, loop, grid):
+        modes = {"continuous": (False,), "discrete": (True,), "best": (False, True)}[self.decrease]
+        P, start = self._initial_P(system, loop, grid)
+        results, errors = [], []
+        for discrete in modes:
+            try:
+                results.append(self._run(system, loop, grid, P, discrete))
+            except EstimationError as exc:
+                errors.append(f"{'discrete' if discrete else 'continuous'}: {exc}")
+        if not results:
+            raise EstimationError("sos: " + "; ".join(errors))
+        best = max(results, key=lambda res: res["count"])
+        cert = best["cert"]
+        diagnostics = {k: v for k, v in best.items() if k not in ("cert", "V", "count")}
+        diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start)
+        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
+                                  lyapunov=best["V"], status=best["status"], message=best["message"],
+                                  diagnostics=diagnostics)
+
+    def _run(self, system, loop, grid, P, discrete):
+        st = self._structure(system, discrete)
+        t0 = time.perf_counter()
+        gd = _GainData(st, system, loop.K, int(self.taylor_order))
+        t_model = time.perf_counter() - t0
+        S = np.diag(system.scale)
+        Py = S @ P @ S  # V in scaled coordinates
+        quad = {tuple(e): 0.0 for e in st.vbasis.tolist()}
+        for i in range(st.n):
+            for j in range(st.n):
+                e = [0] * st.n
+                e[i] += 1
+                e[j] += 1
+                quad[tuple(e)] += Py[i, j]
+        coefs = np.array([quad[tuple(e)] for e in st.vbasis.tolist()])
+        # the level is capped at V's minimum on the domain boundary (containment)
+        bnd = grid.points[grid.boundary] / system.scale
+        statuses, messages = [], []
+        best = None
+        rho_hist = []
+        it_done = 0
+        for it in range(int(self.iterations) + 1):
+            cap = float(Poly.from_coefs(st.vbasis, coefs)(bnd).min())
+            try:
+                rho, lams, status, message = self._level(st, gd, coefs, cap)
+            except EstimationError as exc:
+                if it == 0:
+                    raise
+                messages.append(f"iteration {it}: {exc}")
+                break
+            statuses.append(status)
+            messages.append(message)
+            rho_hist.append(rho / cap)
+            cert, V = self._certify(system, loop, grid, st, coefs)
+            count = int(cert.inside.sum())
+            if best is None or count > best["count"]:
+                best = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
+                            iteration=it, status=status, message=message)
+            it_done = it
+            if it == int(self.iterations):
+                break
+            try:
+                new, status, message = self._vstep(st, gd, lams)
+            except EstimationError as exc:
+                messages.append(f"V step {it}: {exc}")
+                break
+            statuses.append(status)
+            coefs = new
+        best.update(decrease="discrete" if discrete else "continuous", iterations_run=it_done,
+                    model_time=t_model, gram_size=max(len(b) for b in st.main_basis.values()),
+                    program_degree=st.D, model_degree=st.dd - st.degree + 1,
+                    model_exact=bool(system.polynomial),
+                    status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
+                    message="; ".join(dict.fromkeys(messages)))
+        return best
+
+
+class _PolyLyapunov:
+    """V(x) = p(x / scale) for states (..., n); also its gradient."""
+
+    def __init__(self, p: Poly, scale):
+        self.poly = p
+        self.scale = np.array(scale, float)
+        self._grad = p.grad()
+
+    def __call__(self, x):
+        return self.poly(np.asarray(x, float) / self.scale)
+
+    def gradient(self, x):
+        y = np.asarray(x, float) / self.scale
+        return np.stack([g(y) for g in self._grad], axis=-1) / self.scale
+
+    @property
+    def degree(self) -> int:
+        return self.poly.degree
