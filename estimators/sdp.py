@@ -54,7 +54,10 @@ def solve_status(problem, solver, fallback):
             with warnings.catch_warnings():
                 # an inaccurate solve is reported through the status, not a warning
                 warnings.simplefilter("ignore", UserWarning)
-                problem.solve(solver=name, **_SOLVER_OPTIONS.get(name, {}))
+                # warm_start=False: cvxpy would otherwise update the cached Clarabel
+                # instance in place, and results would depend on the gains solved before
+                # (a batch would differ from single estimates).
+                problem.solve(solver=name, warm_start=False, **_SOLVER_OPTIONS.get(name, {}))
         except cp.error.SolverError as exc:
             messages.append(f"{name}: solver error ({exc})")
             continue

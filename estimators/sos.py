@@ -340,7 +340,7 @@ class SosEstimator(RoaEstimator):
     stochastic = False
 
     def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
-                 iterations: int = 3, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
+                 iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
                  certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS"):
         for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
                                 ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
