@@ -1,0 +1,159 @@
+"""quadratic_sdp: LDI construction, SDP against quadratic and sampling, soundness, failures."""
+
+import numpy as np
+import pytest
+
+import roacompare as rc
+from roacompare.testing import assert_sound, cubic_system, parametrize_with_checks
+
+cp = pytest.importorskip("cvxpy")
+
+from estimators.sdp import (QuadraticSdpEstimator, active_coordinates, secant_ldi,  # noqa: E402
+                            solve_status)
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 101)
+    K = rc.lqr_gain(system)
+    sampling = rc.get_estimator("sampling").estimate(system, K, grid)
+    return system, grid, K, sampling
+
+
+@pytest.fixture(scope="module")
+def sdp_pendulum(pendulum):
+    system, grid, K, _ = pendulum
+    return rc.get_estimator("quadratic_sdp").estimate(system, K, grid)
+
+
+def test_registered():
+    assert isinstance(rc.get_estimator("quadratic_sdp"), QuadraticSdpEstimator)
+
+
+def test_secant_ldi_is_the_pendulum_sector_bound():
+    # acc/(2 pi) = (g / l) sin(pi x1) / (2 pi) + ...: the secant of x1 is
+    # (g / (2 l)) sin(th)/th, so on |th| <= pi r it spans [(g/2l) sin(pi r)/(pi r), g/2l].
+    system = rc.benchmark("pendulum_a")
+    g_l = system.params["gravity"] / system.params["length"]
+    for r in (0.3, 0.6, 1.0):
+        verts, varying = secant_ldi(system, [r, 1.0], points=41)
+        assert varying == [(1, 0)]
+        vals = sorted(A[1, 0] for A, _ in verts)
+        th = np.pi * r
+        assert vals[0] == pytest.approx(0.5 * g_l * np.sin(th) / th, abs=1e-6)
+        assert vals[1] == pytest.approx(0.5 * g_l, rel=1e-6)
+    assert active_coordinates(system).tolist() == [True, False]
+    # the aircraft model is linear: no varying entry, no active coordinate
+    air = rc.benchmark("aircraft_pitch")
+    assert secant_ldi(air, np.ones(3))[1] == [] and not active_coordinates(air).any()
+
+
+def test_secants_reproduce_the_dynamics():
+    # f(x, w) = Mx x + Mw w must hold exactly at any state for the LDI to contain f.
+    from estimators.sdp import _secants
+
+    rng = np.random.default_rng(1)
+    for name in ("pendulum_a", "vehicle_steering", "van_der_pol"):
+        s = rc.benchmark(name)
+        n = s.n_states
+        z = np.concatenate([rng.uniform(-1, 1, (50, n)) * s.scale,
+                            rng.uniform(-1, 1, (50, 1)) * s.u_max], axis=1)
+        for kind in ("staircase", "segment"):
+            M = _secants(s, z, kind)
+            f = s.f(z[:, :n], z[:, n:])
+            assert np.allclose(np.einsum("sij,sj->si", M, z), f, atol=1e-6), (name, kind)
+
+
+def test_sdp_beats_quadratic_and_stays_in_sampling(pendulum, sdp_pendulum):
+    system, grid, K, sampling = pendulum
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    est = sdp_pendulum
+    assert est.status == rc.Status.OK and est.certified
+    # measured: 21 % vs 8 % of the grid; a P no better than the LQR cost's would fail
+    assert est.count >= 2 * quad.count
+    assert not (est.inside & ~sampling.inside).any()
+    assert est.diagnostics["sdp_level"] == 1.0 and 0 < est.diagnostics["region_scale"] <= 1
+
+
+def test_sdp_sound_in_simulation(pendulum, sdp_pendulum):
+    system = pendulum[0]
+    assert_sound(sdp_pendulum, system, n=150, steps=2000)
+
+
+def test_certified_level_is_the_shared_certifiers(pendulum, sdp_pendulum):
+    system, grid, K, _ = pendulum
+    P = sdp_pendulum.lyapunov.P
+    X = grid.points
+    V = np.sum((X @ P) * X, axis=1)
+    Xn = rc.rk4_step(system, X, K)
+    cert = rc.certify(V, np.sum((Xn @ P) * Xn, axis=1), grid)
+    assert float(cert.level) == pytest.approx(sdp_pendulum.level, rel=1e-12)
+    assert np.array_equal(cert.inside, sdp_pendulum.inside)
+
+
+def test_program_is_built_once_per_system(pendulum):
+    system, grid, K, _ = pendulum
+    est = QuadraticSdpEstimator(region_candidates=2, region_refine=0)
+    est.estimate(system, K, grid)
+    prob = est._model(system).program.problem
+    est.estimate(system, 0.8 * K, grid)
+    assert est._model(system).program.problem is prob
+    assert prob.is_dpp()
+
+
+def test_cubic_system_known_roa():
+    system = cubic_system()
+    grid = rc.StateGrid(system, 61)
+    est = rc.get_estimator("quadratic_sdp").estimate(system, [[0.0]], grid)
+    x = grid.points[:, 0]
+    assert est.ok and not est.inside[np.abs(x) >= 1].any()
+    assert est.inside[np.abs(x) <= 0.9 + 1e-9].all()
+
+
+def test_solve_status_maps_infeasible_to_estimation_error():
+    x = cp.Variable()
+    prob = cp.Problem(cp.Minimize(x), [x >= 1, x <= 0])
+    with pytest.raises(rc.EstimationError, match="CLARABEL: infeasible"):
+        solve_status(prob, "CLARABEL", None)
+    with pytest.raises(rc.EstimationError, match="SCS: infeasible"):
+        solve_status(prob, "CLARABEL", "SCS")
+
+
+def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
+    system, grid, K, _ = pendulum
+
+    def broken(self, *args, **kwargs):
+        raise cp.error.SolverError("simulated breakdown")
+
+    monkeypatch.setattr(cp.Problem, "solve", broken)
+    est = QuadraticSdpEstimator(region_candidates=2, region_refine=0).estimate(system, K, grid)
+    assert est.status == rc.Status.FAILED and est.count == 0 and not est.certified
+    assert "CLARABEL: solver error (simulated breakdown)" in est.message
+    assert "SCS: solver error" in est.message
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    (dict(solver="MOSEK"), "unknown solver"), (dict(solver="clarabel"), "unknown solver"),
+    (dict(fallback_solver="ECOS"), "unknown fallback_solver"), (dict(shape="round"), "unknown shape"),
+    (dict(secant="chord"), "unknown secant"), (dict(certifier="exact"), "unknown certifier"),
+    (dict(region_candidates=0), "region_candidates"), (dict(ldi_points=2.5), "ldi_points"),
+])
+def test_bad_hyperparameters(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        QuadraticSdpEstimator(**kwargs)
+
+
+@pytest.mark.parametrize("shape", ["box", "ball"])
+def test_shape_sets_also_beat_quadratic(pendulum, shape):
+    system, grid, K, sampling = pendulum
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    est = QuadraticSdpEstimator(shape=shape).estimate(system, K, grid)
+    assert est.ok and est.count > quad.count
+    assert not (est.inside & ~sampling.inside).any()
+
+
+# the defaults run in tests/test_conformance.py; here a non-default setting
+@parametrize_with_checks([QuadraticSdpEstimator(shape="box", secant="segment", region_candidates=3)])
+def test_conformance(estimator, check):
+    check(estimator)
