@@ -20,7 +20,7 @@ from ._poly import (MonomialIndex, Poly, box_moments, gram_map, monomials, produ
                     product_map)
 from .sdp import QuadraticSdpEstimator, check_solver, solve_status
 
-__all__ = ["SosEstimator", "closed_loop_model", "DECREASES", "INITIALS"]
+__all__ = ["SosEstimator", "closed_loop_model", "polynomial_level", "DECREASES", "INITIALS"]
 
 DECREASES = ("continuous", "discrete", "best")
 INITIALS = ("quadratic_sdp", "lqr")
@@ -535,3 +535,47 @@ class _PolyLyapunov:
     @property
     def degree(self) -> int:
         return self.poly.degree
+
+
+def polynomial_level(f, V, *, multiplier_degree: int = 2, solver: str = "CLARABEL"):
+    """Largest rho with dV/dt < 0 on ``{V < rho} \\ {0}`` for a polynomial vector field,
+    by the single SOS program the estimator uses per region (no saturation, no cap):
+    maximize rho s.t. ``(y'y)^d (V - rho) + lambda(y) grad V . f`` SOS, lambda free.
+
+    The formulation of Drake's ``RegionOfAttraction`` for a fixed V; the benchmark
+    script runs both on the same problem.
+
+    Parameters
+    ----------
+    f : list of Poly
+        The vector field, n polynomials in n variables.
+    V : Poly
+        Lyapunov candidate (no constant or linear terms).
+
+    Returns
+    -------
+    rho : float
+    """
+    import cvxpy as cp
+
+    n = V.nvars
+    vdot = sum((V.diff(i) * f[i] for i in range(n)), Poly.constant(0.0, n))
+    dd = vdot.degree
+    dl = multiplier_degree + ((dd + multiplier_degree) % 2)
+    D = max(dd + dl, V.degree + 2)
+    D += (D - V.degree) % 2
+    d = (D - V.degree) // 2
+    target = monomials(n, 0, D)
+    index = MonomialIndex(target)
+    y = Poly.variables(n)
+    xxd = sum((yi * yi for yi in y), Poly.constant(0.0, n)) ** d
+    lam_basis = monomials(n, 0, D - dd)
+    z = monomials(n, 1, D // 2)
+    rho = cp.Variable()
+    lam = cp.Variable(len(lam_basis))
+    G = cp.Variable((len(z), len(z)), PSD=True)
+    lhs = (xxd * V).coefficients(target) - rho * xxd.coefficients(target) \
+        + product_map(vdot, lam_basis, index) @ lam
+    prob = cp.Problem(cp.Maximize(rho), [lhs == gram_map(z, index) @ cp.vec(G, order="F")])
+    solve_status(prob, solver, None)
+    return float(rho.value)

@@ -86,6 +86,15 @@ def test_cubic_level_matches_closed_form():
         assert np.array_equal(est.inside, np.abs(x) < 1 - 1e-9)
 
 
+def test_polynomial_level_closed_form():
+    from estimators.sos import polynomial_level
+
+    (x,) = Poly.variables(1)
+    assert polynomial_level([-x + x * x * x], 2.0 * x * x) == pytest.approx(2.0, rel=1e-6)
+    # x' = -x + x^3 with V = x^2 + x^4: V(1) = 2
+    assert polynomial_level([-x + x * x * x], x * x + x ** 4) == pytest.approx(2.0, rel=1e-5)
+
+
 def _exact_level(V, f, x_max, n_dir=720, n_rad=4000):
     """min of V where dV/dt first stops being negative along rays from the origin
     (a 1-D scan plus bisection on each ray), and min V on the domain boundary."""
