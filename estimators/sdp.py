@@ -103,7 +103,7 @@ def secant_ldi(system, active_scale, *, points: int = 9, entries=None, kind: str
     varying : list of (row, col)
         Entries of ``[Mx, Mw]`` that vary over the box.
     """
-    n, m = system.n_states, system.n_inputs
+    n = system.n_states
     lo, hi = system.domain
     half = np.minimum(np.asarray(active_scale, float) * system.scale, np.maximum(-lo, hi))
     axes = [np.linspace(-h, h, points) for h in half] + \

@@ -7,7 +7,6 @@ sizes the final set on the true closed loop, like every other estimator's.
 from __future__ import annotations
 
 import itertools
-import math
 import time
 import weakref
 
@@ -223,10 +222,8 @@ class _GainData:
     def __init__(self, st: _Structure, system, K, taylor_order):
         self.models = {r: closed_loop_model(system, K, r, taylor_order, discrete=st.discrete)
                        for r in st.regions}
-        dindex = MonomialIndex(st.dec_basis)
         tau = system.tau
         self.D = {}
-        y = st.y
         for r, fr in self.models.items():
             cols = []
             if st.discrete:
@@ -250,7 +247,6 @@ class _GainData:
                     dec = sum((mono.diff(i) * fr[i] for i in range(st.n)), Poly.constant(0.0, st.n))
                 cols.append(dec.coefficients(st.dec_basis) if dec.exps.shape[0] else np.zeros(len(st.dec_basis)))
             self.D[r] = np.stack(cols, axis=1)  # (n_dec, nv)
-        del dindex, y
         KS = np.asarray(K, float) * system.scale[None, :] / system.u_max[:, None]  # w = KS y
         yv = st.y
         w = [sum((float(KS[j, i]) * yv[i] for i in range(st.n)), Poly.constant(0.0, st.n))
@@ -454,7 +450,7 @@ class SosEstimator(RoaEstimator):
             raise EstimationError("sos: " + "; ".join(errors))
         best = max(results, key=lambda res: res["count"])
         cert = best["cert"]
-        diagnostics = {k: v for k, v in best.items() if k not in ("cert", "V", "count")}
+        diagnostics = {k: v for k, v in best.items() if k not in ("cert", "V", "count", "status", "message")}
         diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start)
         return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
                                   lyapunov=best["V"], status=best["status"], message=best["message"],
@@ -479,7 +475,6 @@ class SosEstimator(RoaEstimator):
         bnd = grid.points[grid.boundary] / system.scale
         statuses, messages = [], []
         best = None
-        rho_hist = []
         it_done = 0
         for it in range(int(self.iterations) + 1):
             cap = float(Poly.from_coefs(st.vbasis, coefs)(bnd).min())
@@ -492,7 +487,6 @@ class SosEstimator(RoaEstimator):
                 break
             statuses.append(status)
             messages.append(message)
-            rho_hist.append(rho / cap)
             cert, V = self._certify(system, loop, grid, st, coefs)
             count = int(cert.inside.sum())
             if best is None or count > best["count"]:
