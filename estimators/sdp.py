@@ -475,7 +475,7 @@ def certify_quadratic(system, K, grid, P, mode):
     if mode == "lipschitz":
         Xn = rk4_step(system, X, K)
         Vn = np.sum((Xn @ P) * Xn, axis=-1)
-        cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X @ P), next_states=Xn)
+        cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X @ P))
     else:
         Vn = np.full_like(V, np.inf)
         sel = np.flatnonzero(V < V[grid.boundary].min()) if mode == "grid" else slice(None)

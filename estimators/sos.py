@@ -428,7 +428,7 @@ class SosEstimator(RoaEstimator):
         vals = V(X)
         if self.certifier == "lipschitz":
             Xn = rk4_step(system, X, loop.K)
-            cert = certify(vals, V(Xn), grid, mode="lipschitz", gradients=V.gradient(X), next_states=Xn)
+            cert = certify(vals, V(Xn), grid, mode="lipschitz", gradients=V.gradient(X))
         else:
             Vn = np.full_like(vals, np.inf)
             sel = np.flatnonzero(vals < vals[grid.boundary].min()) if self.certifier == "grid" else slice(None)

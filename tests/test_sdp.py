@@ -157,3 +157,9 @@ def test_shape_sets_also_beat_quadratic(pendulum, shape):
 @parametrize_with_checks([QuadraticSdpEstimator(shape="box", secant="segment", region_candidates=3)])
 def test_conformance(estimator, check):
     check(estimator)
+
+
+def test_lipschitz_certifier_is_stricter(pendulum, sdp_pendulum):
+    system, grid, K, _ = pendulum
+    est = QuadraticSdpEstimator(certifier="lipschitz").estimate(system, K, grid)
+    assert est.ok and 0 < est.count <= sdp_pendulum.count
