@@ -147,7 +147,8 @@ _COMPARISON.update({
                                nonempty=False),
     "pareto_estimators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
     "evaluators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
-    "certifier_modes": _list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes", nonempty=False),
+    "certifier_modes": _per_benchmark(_list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes"),
+                                      "a list of certifier modes"),
     "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
 })
 KINDS["comparison"] = _COMPARISON
@@ -253,13 +254,14 @@ def load_spec(name_or_path: str, profile: str = "quick") -> dict:
     return spec
 
 
-def _for_benchmark(value, benchmark):
+def _per_key(value, key):
+    """A spec value given once, or per benchmark / estimator name with a 'default'."""
     if isinstance(value, dict):
-        if benchmark in value:
-            return value[benchmark]
+        if key in value:
+            return value[key]
         if "default" in value:
             return value["default"]
-        raise SpecError(f"no value for benchmark {benchmark!r} and no 'default' in {value!r}")
+        raise SpecError(f"no value for {key!r} and no 'default' in {value!r}")
     return value
 
 
@@ -283,7 +285,7 @@ def expand(spec: dict, estimators: list[str], seed: int) -> list[dict]:
                 cells += _comparison_syntheses(spec, s, b, est, params, seed)
                 continue
             if kind == "grid_sweep":
-                for n in _for_benchmark(s["points"], b):
+                for n in _per_key(s["points"], b):
                     cid = f"{spec['name']}/{b}/{est}/N{n}"
                     cells.append(dict(cell_id=cid, experiment=spec["name"], kind=kind, benchmark=b, estimator=est,
                                       estimator_params=params, points_per_dim=n, seed=_seed(seed, cid),
@@ -301,7 +303,7 @@ def expand(spec: dict, estimators: list[str], seed: int) -> list[dict]:
                                 cell_id=cid, experiment=spec["name"], kind=kind, benchmark=b, estimator=est,
                                 estimator_params=params, objective=obj,
                                 weights=spec["weights"] if obj == "K_O" else [0.0, 1.0], particles=p, run=r,
-                                points_per_dim=_for_benchmark(s["points_per_dim"], b),
+                                points_per_dim=_per_key(s["points_per_dim"], b),
                                 max_iter=s["max_iter"], patience=s["patience"], variant=s.get("variant", "trelea"),
                                 sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
                                 seed=_seed(seed, cid), profile=spec["profile"], spec_hash=spec["spec_hash"]))
@@ -319,7 +321,7 @@ def _comparison_syntheses(spec, s, b, est, params, seed):
         cid = f"{spec['name']}/{b}/{est}/{obj}/p{s['particles'][0]}"
         out.append(dict(cell_id=cid, experiment=spec["name"], kind="synthesis", benchmark=b, estimator=est,
                         estimator_params=params, objective=obj if obj in ("K_O", "K_max") else None, weights=w,
-                        particles=s["particles"][0], run=0, points_per_dim=_for_benchmark(s["points_per_dim"], b),
+                        particles=s["particles"][0], run=0, points_per_dim=_per_key(s["points_per_dim"], b),
                         max_iter=s["max_iter"], patience=s["patience"], variant=s.get("variant", "trelea"),
                         sweep_parameter=None, sweep_value=None, record_front=True, seed=_seed(seed, cid),
                         profile=spec["profile"], spec_hash=spec["spec_hash"]))
@@ -345,7 +347,7 @@ def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Itera
         params = spec.get("estimator_params", {}).get(est, {})
         cls = estimator_class(est)
         if cls.certified and "certifier" in cls.param_names() and "certifier" not in params:
-            evaluators += [(est, {**params, "certifier": m}) for m in modes]
+            evaluators += [(est, {**params, "certifier": m}) for m in _per_key(modes, est)]
         else:
             evaluators.append((est, params))
     if "sampling" not in scorers:
@@ -372,7 +374,7 @@ def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Itera
         for (bb, est, obj), K in sorted(synth.items()):
             if bb == b:
                 gains.append((f"{obj}[{est}]", f"{obj}[{est}]", K))
-        n = _for_benchmark(spec["points_per_dim"], b)
+        n = _per_key(spec["points_per_dim"], b)
         for gid, source, K in gains:
             cid = f"{spec['name']}/{b}/eval/{gid}"
             cells.append(dict(cell_id=cid, experiment=spec["name"], kind="evaluation", benchmark=b, gain_id=gid,
