@@ -395,6 +395,8 @@ class SosEstimator(RoaEstimator):
         """Level program for V = coefs on st.vbasis, rho <= cap.
 
         Returns (rho, {region: lambda}, status, message)."""
+        if not cap > 0:  # an alternation iterate can dip to <= 0 on the boundary numerically
+            raise EstimationError(f"V's minimum on the domain boundary is {cap:.3g}: not a Lyapunov candidate")
         V = Poly.from_coefs(st.vbasis, coefs)
         st.L_cV.value = (st.xxd * V).coefficients(st.target)
         st.L_cap.value = cap

@@ -97,31 +97,50 @@ def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: 
     """Soundness audit: simulate states sampled inside the estimate with a finer
     integrator (RK4 at tau / substeps, input held over tau) for ``steps`` steps.
 
+    A certified set {V < c} is forward invariant: a trajectory from inside it that
+    reaches V >= c, or leaves the domain, refutes the certificate however slowly it
+    converges. That is a *violation*. A trajectory that stays but has not come within
+    ``tol`` of the origin (domain-scaled norm) by the horizon is *undecided*: the horizon
+    was too short to tell. For an estimate without a Lyapunov function, only leaving the
+    domain is a violation.
+
     Returns
     -------
     dict
-        ``n_sampled``, ``n_left_domain``, ``n_not_converged`` (stayed, but not within
-        ``tol`` of the origin in domain-scaled norm at the end), ``n_failed``, and
-        ``worst_state`` (the first failing initial state, or None).
+        ``n_sampled``, ``n_left_domain``, ``n_left_set`` (V reached the level),
+        ``n_failed`` (violations: left the domain or the set), ``n_undecided``,
+        ``n_not_converged`` (stayed in the domain, not within ``tol`` at the horizon,
+        whether or not it left the set), ``worst_state`` (the first violating initial
+        state, or None) and ``worst_unconverged`` (likewise).
     """
     x0 = sample_inside(estimate, system, n=n, seed=seed)
-    out = {"n_sampled": len(x0), "n_left_domain": 0, "n_not_converged": 0, "n_failed": 0, "worst_state": None}
+    out = {"n_sampled": len(x0), "n_left_domain": 0, "n_left_set": 0, "n_failed": 0, "n_undecided": 0,
+           "n_not_converged": 0, "worst_state": None, "worst_unconverged": None}
     if len(x0) == 0:
         return out
+    V = estimate.lyapunov if (estimate.certified and estimate.level is not None) else None
+    level = estimate.level
     cl = ClosedLoop(system, estimate.K, substeps=substeps)
     x = x0.copy()
     stayed = system.in_domain(x)
+    in_set = np.ones(len(x), bool)
     with np.errstate(all="ignore"):  # diverging trajectories are what an audit looks for
         for _ in range(steps):
             x = cl.step(x)
             stayed &= system.in_domain(x)
+            if V is not None:
+                in_set &= V(x) < level
     final = np.linalg.norm(x / system.scale, axis=1)
-    conv = stayed & (final < tol)
-    bad = ~conv
-    out.update(n_left_domain=int(np.count_nonzero(~stayed)), n_not_converged=int(np.count_nonzero(stayed & ~conv)),
-               n_failed=int(np.count_nonzero(bad)))
-    if bad.any():
-        out["worst_state"] = x0[np.flatnonzero(bad)[0]].tolist()
+    violated = ~stayed | ~in_set
+    undecided = ~violated & ~(final < tol)
+    out.update(n_left_domain=int(np.count_nonzero(~stayed)), n_left_set=int(np.count_nonzero(stayed & ~in_set)),
+               n_failed=int(np.count_nonzero(violated)), n_undecided=int(np.count_nonzero(undecided)))
+    not_conv = stayed & ~(final < tol)
+    out["n_not_converged"] = int(np.count_nonzero(not_conv))
+    if violated.any():
+        out["worst_state"] = x0[np.flatnonzero(violated)[0]].tolist()
+    if not_conv.any():
+        out["worst_unconverged"] = x0[np.flatnonzero(not_conv)[0]].tolist()
     return out
 
 

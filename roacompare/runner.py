@@ -46,7 +46,7 @@ ROW_FIELDS = [
     "count", "fraction", "J_lqr", "count_lqr", "pct_cost", "pct_roa", "iterations", "evaluations",
     "estimates", "stop_reason", "pso_parameters", "failures", "level", "certified", "message",
     "gain_id", "gain_source", "count_sampling", "tightness", "coverage", "outside", "audit_n",
-    "audit_failed", "audit_left_domain", "audit_worst", "front",
+    "audit_failed", "audit_left_domain", "audit_left_set", "audit_undecided", "audit_worst", "undecided", "front",
     "wall_time_s", "estimate_time_s",
 ]
 
@@ -150,6 +150,7 @@ _COMPARISON.update({
     "certifier_modes": _per_benchmark(_list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes"),
                                       "a list of certifier modes"),
     "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
+    "reference_horizon": _POS_INT,
 })
 KINDS["comparison"] = _COMPARISON
 
@@ -380,7 +381,8 @@ def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Itera
             cells.append(dict(cell_id=cid, experiment=spec["name"], kind="evaluation", benchmark=b, gain_id=gid,
                               gain_source=source, K=K, evaluators=evaluators, points_per_dim=n,
                               audit_samples=spec.get("audit_samples", 100), audit_steps=spec.get("audit_steps", 1000),
-                              audit_substeps=spec.get("audit_substeps", 10), seed=_seed(seed, cid),
+                              audit_substeps=spec.get("audit_substeps", 10),
+                              reference_horizon=spec.get("reference_horizon", 4), seed=_seed(seed, cid),
                               profile=spec["profile"], spec_hash=spec["spec_hash"], estimator="", estimator_params={}))
     return cells
 
@@ -392,7 +394,11 @@ def _evaluate(cell: dict) -> list[dict]:
     system = benchmark(cell["benchmark"])
     grid = StateGrid(system, cell["points_per_dim"])
     K = np.array(cell["K"], float)
-    ref = get_estimator("sampling").estimate(system, K, grid)
+    # The reference simulates longer than the sampling estimator's default, so slowly
+    # converging gains from the range are decided rather than counted outside.
+    reference = get_estimator("sampling", horizon=cell.get("reference_horizon", 4) * system.horizon)
+    ref = reference.estimate(system, K, grid)
+    undecided = ref.diagnostics.get("undecided_fraction", 0.0) * grid.n_points
     rows = []
     for name, params in cell["evaluators"]:
         t0 = time.perf_counter()
@@ -402,9 +408,10 @@ def _evaluate(cell: dict) -> list[dict]:
                    benchmark=cell["benchmark"], estimator=name, estimator_params=json.dumps(params, sort_keys=True),
                    seed=cell["seed"], points_per_dim=cell["points_per_dim"], n_points=grid.n_points,
                    gain_id=cell["gain_id"], gain_source=cell["gain_source"],
-                   K=json.dumps(np.round(K, 12).tolist()), J=lqr_cost(system, K), count_sampling=ref.count)
+                   K=json.dumps(np.round(K, 12).tolist()), J=lqr_cost(system, K), count_sampling=ref.count,
+                   undecided=int(round(undecided)))
         try:
-            e = ref if (name == "sampling" and not params) else get_estimator(name, **params).estimate(system, K, grid)
+            e = get_estimator(name, **params).estimate(system, K, grid)
             t = tightness(e, ref)
             row.update(status=e.status, count=e.count, fraction=e.fraction, certified=e.certified,
                        level="" if e.level is None else e.level, message=e.message, tightness=t["ratio"],
@@ -413,6 +420,7 @@ def _evaluate(cell: dict) -> list[dict]:
                 a = audit(e, system, n=cell["audit_samples"], steps=cell["audit_steps"],
                           substeps=cell["audit_substeps"], seed=cell["seed"])
                 row.update(audit_n=a["n_sampled"], audit_failed=a["n_failed"], audit_left_domain=a["n_left_domain"],
+                           audit_left_set=a["n_left_set"], audit_undecided=a["n_undecided"],
                            audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
         except Exception as exc:
             row.update(status="failed", message=f"{type(exc).__name__}: {exc}")

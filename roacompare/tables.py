@@ -171,14 +171,19 @@ def _comparison(rows):
     if len(ev):
         ev["label"] = _label(ev)
         cols = ["benchmark", "label", "estimator", "gain_id", "gain_source", "status", "certified", "count",
-                "count_sampling", "tightness", "coverage", "outside", "fraction", "J", "n_points", "estimate_time_s"]
+                "count_sampling", "undecided", "tightness", "coverage", "outside", "fraction", "J", "n_points",
+                "estimate_time_s"]
         out["comparison_tightness.csv"] = ev[cols].rename(columns={"label": "estimator_mode"}).reset_index(drop=True)
         rank = []
+        # A gain whose reference simulation leaves more than 1 % of the grid undecided
+        # (slow closed loops) has no trustworthy "true" size: left out of the summary.
+        ev["decided"] = ev["undecided"].fillna(0) <= 0.01 * ev["n_points"]
         for (b, lab), d in ev.groupby(["benchmark", "label"], sort=False):
-            ok = d[d["status"].isin(["ok", "inaccurate", "unstable"])]
+            n_undecided_gains = int((~d["decided"]).sum())
+            ok = d[d["status"].isin(["ok", "inaccurate", "unstable"]) & d["decided"]]
             r = ranking_agreement(ok["count"].to_numpy(float), ok["count_sampling"].to_numpy(float))
             cert = ok[ok["certified"] == True]  # noqa: E712
-            rank.append(dict(benchmark=b, estimator_mode=lab, **r,
+            rank.append(dict(benchmark=b, estimator_mode=lab, **r, n_gains_undecided=n_undecided_gains,
                              tightness_median=ok["tightness"].median(), tightness_max=ok["tightness"].max(),
                              coverage_median=ok["coverage"].median(),
                              max_outside=ok["outside"].max() if len(ok) else np.nan,
@@ -200,9 +205,10 @@ def _comparison(rows):
         out["comparison_cross.csv"] = pd.DataFrame(cross)
         aud = ev[ev["certified"] == True]  # noqa: E712
         out["audit.csv"] = aud[["benchmark", "label", "gain_id", "count", "audit_n", "audit_failed",
-                                "audit_left_domain", "audit_worst"]].rename(
+                                "audit_left_domain", "audit_left_set", "audit_undecided", "audit_worst"]].rename(
             columns={"label": "estimator_mode", "audit_n": "n_sampled", "audit_failed": "n_failed",
-                     "audit_left_domain": "n_left_domain", "audit_worst": "failing_state"}).reset_index(drop=True)
+                     "audit_left_domain": "n_left_domain", "audit_left_set": "n_left_set",
+                     "audit_undecided": "n_undecided", "audit_worst": "failing_state"}).reset_index(drop=True)
     from .compare import pareto_front
 
     for est, d in syn.groupby("estimator"):

@@ -61,10 +61,12 @@ def _vdp_grid(system):
 
 
 def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: int = 3000,
-                 tol: float = 0.02, seed: int = 0, substeps: int = 1) -> None:
+                 tol: float = 0.02, seed: int = 0, substeps: int = 1, invariant: bool = False) -> None:
     """Simulate states sampled inside ``estimate`` (not grid points) for ``steps`` steps:
     every trajectory must stay in the domain and end within ``tol`` (domain-scaled) of
-    the origin (:func:`roacompare.compare.audit`).
+    the origin, i.e. the states belong to the ROA (:func:`roacompare.compare.audit`).
+    With ``invariant``, a certified set must also never be left (the stronger claim of a
+    Lyapunov certificate, which the grid-mode certifier makes only on grid points).
 
     Raises
     ------
@@ -72,10 +74,13 @@ def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, 
         Naming an offending initial state.
     """
     res = audit(estimate, system, n=n, steps=steps, substeps=substeps, tol=tol, seed=seed)
-    if res["n_failed"]:
+    bad = res["n_left_domain"] + res["n_not_converged"] + (res["n_left_set"] if invariant else 0)
+    if bad:
         raise AssertionError(
-            f"{estimate.estimator} on {system.name}: {res['n_failed']} of {res['n_sampled']} states inside "
-            f"the estimate fail ({res['n_left_domain']} leave the domain), e.g. x0 = {res['worst_state']}")
+            f"{estimate.estimator} on {system.name}: of {res['n_sampled']} states inside the estimate, "
+            f"{res['n_left_domain']} leave the domain, {res['n_not_converged']} do not converge within {steps} "
+            f"steps and {res['n_left_set']} leave the certified set (e.g. x0 = "
+            f"{res['worst_state'] or res['worst_unconverged']})")
 
 
 def _fresh(estimator: RoaEstimator) -> RoaEstimator:

@@ -68,4 +68,4 @@ def test_lipschitz_mode_is_inside_grid_mode_and_sound_between_points(name):
     assert 0 < lip.level <= grid_est.level
     assert not (lip.inside & ~grid_est.inside).any()
     assert lip.count > 0.5 * grid_est.count  # local constants keep it useful
-    assert_sound(lip, s, n=200, steps=3000, substeps=10)
+    assert_sound(lip, s, n=200, steps=3000, substeps=10, invariant=True)  # sound between grid points

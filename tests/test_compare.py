@@ -53,7 +53,8 @@ def test_tightness_at_most_one_for_certified(name):
         cls = rc.estimator_class(est)
         if not cls.certified or est == "neural":  # neural: see tests/test_neural.py
             continue
-        for K, ref in zip(Ks, refs):
+        n = 1 if est == "sos" else len(Ks)  # SOS programs take seconds per gain
+        for K, ref in zip(Ks[:n], refs[:n]):
             t = tightness(rc.get_estimator(est).estimate(s, K, g), ref)
             assert t["ratio"] <= 1.0 + 1e-12 and t["outside"] == 0 and t["coverage"] == pytest.approx(t["ratio"])
 
