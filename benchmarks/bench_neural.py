@@ -1,6 +1,7 @@
 """Speed and size benchmark of the ``neural`` estimator (issue 5); not a timed test.
 
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
+                                      [--synthesis | --only-synthesis] [--max-iter N] [--patience N]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -16,6 +17,10 @@ sizes (every benchmark at K_LQR, its default grid)
     ``horizon=1000`` for the slower closed loops),
     ``quadratic`` and ``sampling``, the share of the sampled ROA neural covers, and
     the number of neural grid points the simulation rejects (must be 0).
+
+synthesis (``--synthesis``)
+    one K_O synthesis on pendulum_a with 20 particles and the paper's stopping rule
+    (target 10 minutes), with iterations, estimator calls and the time share.
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -133,17 +138,37 @@ def sizes():
     return rows
 
 
+def synthesis(max_iter, patience):
+    """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 10 min)."""
+    s = rc.benchmark("pendulum_a")
+    g = rc.StateGrid(s, 251)
+    t0 = time.perf_counter()
+    r = rc.synthesize(s, "neural", objective="K_O", particles=20, seed=0, grid=g, max_iter=max_iter,
+                      patience=patience)
+    wall = time.perf_counter() - t0
+    note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
+            f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / wall:.0f} % of the "
+            f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
+    return [_row("synth", s.name, 251, "K_O 20 particles", wall, "s", [wall], target=600.0, note=note)]
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out", default="results")
     ap.add_argument("--skip-sizes", action="store_true")
+    ap.add_argument("--synthesis", action="store_true", help="also time one K_O synthesis (minutes)")
+    ap.add_argument("--max-iter", type=int, default=15000)
+    ap.add_argument("--patience", type=int, default=100)
+    ap.add_argument("--only-synthesis", action="store_true")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
-    rows = speed(args.repeats)
-    if not args.skip_sizes:
+    rows = [] if args.only_synthesis else speed(args.repeats)
+    if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
+    if args.synthesis or args.only_synthesis:
+        rows += synthesis(args.max_iter, args.patience)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "bench_neural.csv", "w", newline="") as fh:
