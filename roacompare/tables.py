@@ -69,10 +69,11 @@ def _ok(df):
 def _table1(df):
     rows = []
     for obj in ("K_max", "K_O"):
-        d = df[df["objective"] == obj]
+        every = df[df["objective"] == obj]
+        d = _ok(every)
         if d.empty:
             continue
-        rows.append(dict(policy=obj, n_runs=len(d), n_failed=0,
+        rows.append(dict(policy=obj, n_runs=len(d), n_failed=len(every) - len(d),
                          pct_cost=d["pct_cost"].mean(), pct_cost_std=d["pct_cost"].std(ddof=0),
                          pct_roa=d["pct_roa"].mean(), pct_roa_std=d["pct_roa"].std(ddof=0),
                          J_mean=d["J"].mean(), J_lqr=d["J_lqr"].iloc[0], count_mean=d["count"].mean(),
@@ -257,7 +258,7 @@ def write_tables(out: Path, specs: dict[str, dict]) -> list[Path]:
         for est, d in rows.groupby("estimator"):
             ok = _ok(d)
             if name == "table1":
-                save(_table1(ok), f"table1_{est}.csv")
+                save(_table1(d), f"table1_{est}.csv")
             elif name == "table2":
                 save(_table2(ok), f"table2_{est}.csv")
             elif name == "fig2":
