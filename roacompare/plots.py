@@ -31,6 +31,21 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, path: Path, written: list) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+
+
+def _grid(ax, xlabel, ylabel, title=None):
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title)
+    ax.grid(True, ls="--", alpha=0.5)
+
+
 def _fig1(out, plt):
     path = out / "fig1_trajectories.csv"
     if not path.exists():
@@ -48,17 +63,11 @@ def _fig1(out, plt):
                 c = d[(d["initial"] == lab) & (d["controller"] == ctrl)]
                 if len(c):
                     ax.plot(c["t"], np.pi * c["x0"], color=color, label=ctrl)
-            ax.set_title(f"theta0 = {lab}")
-            ax.set_xlabel("time [s]")
-            ax.set_ylabel("theta [rad]")
-            ax.grid(True, ls="--", alpha=0.5)
+            _grid(ax, "time [s]", "theta [rad]", f"theta0 = {lab}")
         axes[0][0].legend()
         fig.suptitle(f"{system.name}: trajectories from rest (K_O, K_max synthesized with {est})")
-        fig.tight_layout()
-        p = out / ("fig1.png" if est == sorted(df["estimator"].unique())[0] else f"fig1_{est}.png")
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        _save(plt, fig, out / ("fig1.png" if est == sorted(df["estimator"].unique())[0] else f"fig1_{est}.png"),
+              written)
     return written
 
 
@@ -70,16 +79,10 @@ def _fig2(out, plt):
         fig, ax = plt.subplots(figsize=(5, 3.6))
         ax.plot(d["value"], d["count"], "s-", label=f"K_O ({est})")
         ax.plot(d["value"], d["count_lqr"], "o--", label="K_LQR")
-        ax.set_xlabel("pendulum mass [kg]")
-        ax.set_ylabel(f"ROA [grid points of {int(d['n_points'].iloc[0])}]")
-        ax.set_title(f"ROA vs mass, torque limit fixed ({est})")
-        ax.grid(True, ls="--", alpha=0.5)
+        _grid(ax, "pendulum mass [kg]", f"ROA [grid points of {int(d['n_points'].iloc[0])}]",
+              f"ROA vs mass, torque limit fixed ({est})")
         ax.legend()
-        fig.tight_layout()
-        p = out / f"fig2_mass_{est}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        _save(plt, fig, out / f"fig2_mass_{est}.png", written)
     return written
 
 
@@ -92,18 +95,11 @@ def _fig3(out, plt):
         for b, dd in d.groupby("benchmark"):
             a1.plot(dd["points_per_dim"], dd["estimate_time_s"], "s-", label=b)
             a2.plot(dd["points_per_dim"], dd["count"], "s-", label=b)
-        a1.set_ylabel("estimate time [s]")
-        a2.set_ylabel("ROA [grid points]")
-        for a in (a1, a2):
-            a.set_xlabel("points per dimension")
-            a.grid(True, ls="--", alpha=0.5)
+        _grid(a1, "points per dimension", "estimate time [s]")
+        _grid(a2, "points per dimension", "ROA [grid points]")
         a1.legend()
         fig.suptitle(f"ROA estimate at K_LQR vs grid resolution ({est})")
-        fig.tight_layout()
-        p = out / f"fig3_grid_{est}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        _save(plt, fig, out / f"fig3_grid_{est}.png", written)
     return written
 
 
@@ -154,11 +150,7 @@ def _roa_pictures(out, plt, points=None):
             ax.set_ylabel(system.state_names[1])
             ax.set_title(f"{bench}: {title}")
             ax.legend(handles=handles, loc="upper right", fontsize=8)
-        fig.tight_layout()
-        p = out / f"roa_{bench}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        _save(plt, fig, out / f"roa_{bench}.png", written)
     return written
 
 
@@ -176,17 +168,10 @@ def _pareto(out, plt):
             w = d[(d["benchmark"] == b) & (d["source"] == "weights")]
             ax.step(v["J"], v["count"], where="post", label="front of visited gains")
             ax.plot(w["J"], w["count"], "o", label="weight sweep")
-            ax.set_xlabel("LQR cost J(K) = lambda_max(P)")
-            ax.set_ylabel("ROA [grid points]")
-            ax.set_title(b)
-            ax.grid(True, ls="--", alpha=0.5)
+            _grid(ax, "LQR cost J(K) = lambda_max(P)", "ROA [grid points]", b)
         axes[0][0].legend(fontsize=8)
         fig.suptitle(f"Pareto front of (J, ROA) with {est}")
-        fig.tight_layout()
-        p = out / f"pareto_{est}.png"
-        fig.savefig(p, dpi=110)
-        plt.close(fig)
-        written.append(p)
+        _save(plt, fig, out / f"pareto_{est}.png", written)
     return written
 
 
