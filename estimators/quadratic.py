@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import RoaEstimator, certify, cost_matrix, rk4_step
+from roacompare import RoaEstimator, certify, cost_matrix, quadratic_form, rk4_step
 from roacompare.certify import MODES
 
 
@@ -58,19 +58,7 @@ class QuadraticEstimator(RoaEstimator):
             P = Ps[g]
             out.append(self.make_estimate(
                 system, loop.K, grid, inside=cert.inside[g], level=cert.level[g],
-                lyapunov=_quadratic(P), diagnostics={
+                lyapunov=quadratic_form(P), diagnostics={
                     "limited_by": str(cert.limited_by[g]), "margin": float(cert.margin[g]),
                     "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}))
         return out
-
-
-def _quadratic(P):
-    P = P.copy()
-    P.setflags(write=False)
-
-    def V(x):
-        x = np.asarray(x, float)
-        return np.sum((x @ P) * x, axis=-1)
-
-    V.P = P
-    return V

@@ -17,7 +17,7 @@ import weakref
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify, rk4_step
+from roacompare import EstimationError, RoaEstimator, Status, certify, quadratic_form, rk4_step
 from roacompare.certify import MODES
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
@@ -451,7 +451,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise EstimationError("quadratic_sdp: no region scale gave a solution: " + "; ".join(errors))
         best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
         count, P, info, (cert, _) = ok[best]
-        V = _quadratic(P)
+        V = quadratic_form(P)
         return self.make_estimate(
             system, loop.K, grid, inside=cert.inside, level=float(cert.level),
             lyapunov=V, status=info["status"], message=info["message"],
@@ -483,15 +483,3 @@ def certify_quadratic(system, K, grid, P, mode):
         Vn[sel] = np.sum((xn @ P) * xn, axis=-1)
         cert = certify(V, Vn, grid, mode=mode)
     return cert, V
-
-
-def _quadratic(P):
-    P = np.array(P, float)
-    P.setflags(write=False)
-
-    def V(x):
-        x = np.asarray(x, float)
-        return np.sum((x @ P) * x, axis=-1)
-
-    V.P = P
-    return V

@@ -24,7 +24,7 @@ from .closedloop import ClosedLoop, as_gain, as_gains, as_states
 from .grid import StateGrid
 from .systems import ControlSystem
 
-__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError"]
+__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form"]
 
 
 class Status:
@@ -328,6 +328,20 @@ class RoaEstimator(abc.ABC):
     def _check_system(self, system: ControlSystem) -> None:
         if self.requires_polynomial and not system.polynomial:
             raise ValueError(f"estimator {self.name!r} needs polynomial dynamics; {system.name!r} is not polynomial")
+
+
+def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
+    """``V(x) = x^T P x`` for states ``(N, n)``, returning ``(N,)``; ``V.P`` is a read-only
+    copy of P. The Lyapunov function of every quadratic estimator."""
+    P = np.array(P, dtype=float)
+    P.setflags(write=False)
+
+    def V(x):
+        x = np.asarray(x, dtype=float)
+        return np.sum((x @ P) * x, axis=-1)
+
+    V.P = P
+    return V
 
 
 def _sublevel_membership(system, V, level):
