@@ -108,6 +108,20 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
 # The two SOS programs (built once per system and settings, DPP)
 # --------------------------------------------------------------------------------------
 
+def _minus_multipliers(expr, bases, n_terms):
+    """Subtract one S-procedure term M_b vec(S_b), S_b PSD, per region-constraint basis b;
+    the M_b are parameters set per gain. Returns (expression, [M_b])."""
+    import cvxpy as cp
+
+    Ms = []
+    for b in bases:
+        Sg = cp.Variable((len(b),) * 2, PSD=True)
+        M = cp.Parameter((n_terms, len(b) ** 2))
+        expr = expr - M @ cp.vec(Sg, order="F")
+        Ms.append(M)
+    return expr, Ms
+
+
 class _Structure:
     """Bases, degrees, constant maps and the two parametrized programs."""
 
@@ -162,13 +176,7 @@ class _Structure:
             lam = cp.Variable(len(self.lam_basis))
             Ml = cp.Parameter((nT, len(self.lam_basis)))
             G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
-            expr = self.L_cV - self.L_rho * self.c_xxd + Ml @ lam
-            Ms = []
-            for b in self.sig_basis[r]:
-                Sg = cp.Variable((len(b),) * 2, PSD=True)
-                M = cp.Parameter((nT, len(b) ** 2))
-                expr = expr - M @ cp.vec(Sg, order="F")
-                Ms.append(M)
+            expr, Ms = _minus_multipliers(self.L_cV - self.L_rho * self.c_xxd + Ml @ lam, self.sig_basis[r], nT)
             cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
             self.L_lam[r], self.L_Ml[r], self.L_Ms[r] = lam, Ml, Ms
         self.level = cp.Problem(cp.Maximize(self.L_rho), cons)
@@ -182,13 +190,7 @@ class _Structure:
         for r in self.regions:
             L = cp.Parameter((nT, nv))
             G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
-            expr = self.Cxx @ c - self.c_xxd + L @ c
-            Ms = []
-            for b in self.sig_basis[r]:
-                Sg = cp.Variable((len(b),) * 2, PSD=True)
-                M = cp.Parameter((nT, len(b) ** 2))
-                expr = expr - M @ cp.vec(Sg, order="F")
-                Ms.append(M)
+            expr, Ms = _minus_multipliers(self.Cxx @ c - self.c_xxd + L @ c, self.sig_basis[r], nT)
             cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
             self.V_L[r], self.V_Ms[r] = L, Ms
         # positivity: V - eps |y|^2 SOS
