@@ -2,6 +2,7 @@
 
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
                                       [--synthesis | --only-synthesis] [--max-iter N] [--patience N]
+                                      [--threads T]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -138,18 +139,19 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience):
+def synthesis(max_iter, patience, threads=1):
     """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 10 min)."""
     s = rc.benchmark("pendulum_a")
     g = rc.StateGrid(s, 251)
     t0 = time.perf_counter()
-    r = rc.synthesize(s, "neural", objective="K_O", particles=20, seed=0, grid=g, max_iter=max_iter,
-                      patience=patience)
+    r = rc.synthesize(s, rc.get_estimator("neural", threads=threads), objective="K_O", particles=20, seed=0,
+                      grid=g, max_iter=max_iter, patience=patience)
     wall = time.perf_counter() - t0
     note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
             f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / wall:.0f} % of the "
             f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
-    return [_row("synth", s.name, 251, "K_O 20 particles", wall, "s", [wall], target=600.0, note=note)]
+    return [_row("synth", s.name, 251, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall], target=600.0,
+                 note=note)]
 
 
 def main(argv=None):
@@ -161,6 +163,7 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=15000)
     ap.add_argument("--patience", type=int, default=100)
     ap.add_argument("--only-synthesis", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of the synthesis' estimator")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
@@ -168,7 +171,7 @@ def main(argv=None):
     if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
-        rows += synthesis(args.max_iter, args.patience)
+        rows += synthesis(args.max_iter, args.patience, args.threads)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "bench_neural.csv", "w", newline="") as fh:
