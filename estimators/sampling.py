@@ -107,7 +107,6 @@ class SamplingEstimator(RoaEstimator):
 
 def _jacobian(fun, x, scale):
     """Central-difference Jacobian of ``fun`` (rows in, rows out) at one state."""
-    n = len(x)
     h = 1e-6 * scale
     E = np.diag(h)
     cols = (fun(x + E) - fun(x - E)) / (2 * h[:, None])

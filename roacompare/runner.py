@@ -24,10 +24,9 @@ import os
 import sys
 import time
 import tomllib
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from typing import Callable, Iterable
 
 import numpy as np
 

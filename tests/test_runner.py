@@ -1,11 +1,9 @@
 """Specs, the runner's resume and executors, and the tables CLI end to end (smoke profile)."""
 
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pandas as pd
 import pytest
