@@ -511,10 +511,7 @@ class _Trainer:
                 p.requires_grad_(True)
             V = self._forward(self._kernels(params), zt * scale)
             per_gain = ((V - target) ** 2).mean(dim=1)
-            grads = torch.autograd.grad(per_gain.sum(), params)
-            with torch.no_grad():
-                for p, gr in zip(params, grads):
-                    p -= e.pretrain_lr * gr
+            _sgd_step(params, per_gain, e.pretrain_lr)
             loss = per_gain.detach()
         return loss
 
@@ -544,10 +541,7 @@ class _Trainer:
             per_gain = _growth_objective(self._forward(Ws, x), self._forward(Ws, xn),
                                          self._tensor(y), self._tensor(_balanced_weights(y)), c,
                                          e.decrease_weight, e.eps)
-            grads = torch.autograd.grad(per_gain.sum(), params)
-            with torch.no_grad():
-                for p, gr in zip(params, grads):
-                    p -= e.lr * gr
+            _sgd_step(params, per_gain, e.lr)
             last = per_gain.detach()
         return last
 
@@ -638,6 +632,15 @@ class _Trainer:
             out.append({"failed": self.failed[g], "inside": b["inside"], "level": b["level"],
                         "weights": b["weights"], "kernels": b["kernels"], "diagnostics": d})
         return out
+
+
+def _sgd_step(params, per_gain, lr):
+    """One plain SGD step on every gain's network at once: the per-gain losses are
+    independent, so the gradient of their sum is each network's own gradient."""
+    grads = torch.autograd.grad(per_gain.sum(), params)
+    with torch.no_grad():
+        for p, gr in zip(params, grads):
+            p -= lr * gr
 
 
 def _balanced_weights(y):
