@@ -5,7 +5,8 @@ Three kinds of rows (column ``kind``):
 ``per_gain``
     pendulum_a, grid 251: wall time of one estimate per gain after the first solve
     (programs compiled), for gains around K_LQR. Targets: quadratic_sdp <= 0.5 s,
-    sos degree 4 <= 3 s.
+    sos degree 4 <= 3 s. Also sos degree 4 with ``symmetry="none"`` (the full
+    programs), for the speed-up of the symmetry reduction.
 ``fraction``
     every benchmark at K_LQR (grid 251 per axis, 41 for the 3-state aircraft):
     fraction of the grid for sampling, quadratic, quadratic_sdp, sos degree 2/4/6, with
@@ -46,11 +47,13 @@ def _row(**kw):
     return {k: kw.get(k, "") for k in FIELDS}
 
 
-def _estimators():
+def _estimators(full=False):
     yield "quadratic", None, rc.get_estimator("quadratic")
     yield "quadratic_sdp", None, rc.get_estimator("quadratic_sdp")
     for d in (2, 4, 6):
         yield "sos", d, rc.get_estimator("sos", degree=d)
+    if full:  # the programs without the symmetry reduction, for the before/after ratio
+        yield "sos(symmetry=none)", 4, rc.get_estimator("sos", degree=4, symmetry="none")
 
 
 def per_gain(rows, quick):
@@ -58,7 +61,7 @@ def per_gain(rows, quick):
     grid = rc.StateGrid(system, 101 if quick else 251)
     K0 = rc.lqr_gain(system)
     factors = (0.8, 0.9, 1.1, 1.25) if not quick else (0.9, 1.1)
-    for name, degree, est in _estimators():
+    for name, degree, est in _estimators(full=True):
         if name == "quadratic":
             continue
         est.estimate(system, K0, grid)  # first solve: builds and compiles the programs

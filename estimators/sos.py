@@ -19,10 +19,12 @@ from ._poly import (MonomialIndex, Poly, box_moments, gram_map, monomials, produ
                     product_map)
 from .sdp import QuadraticSdpEstimator, check_solver, solve_status
 
-__all__ = ["SosEstimator", "closed_loop_model", "polynomial_level", "DECREASES", "INITIALS"]
+__all__ = ["SosEstimator", "closed_loop_model", "is_odd_symmetric", "polynomial_level", "DECREASES",
+           "INITIALS", "SYMMETRIES"]
 
 DECREASES = ("continuous", "discrete", "best")
 INITIALS = ("quadratic_sdp", "lqr")
+SYMMETRIES = ("auto", "none")
 #: V - POSITIVITY * |y|^2 must be SOS (domain-scaled coordinates y).
 POSITIVITY = 1e-4
 
@@ -34,6 +36,63 @@ POSITIVITY = 1e-4
 def _regions(m):
     """Saturation regions: one of "lin", "hi", "lo" per input (3^m regions)."""
     return list(itertools.product(("lin", "hi", "lo"), repeat=m))
+
+
+def _mirror(region):
+    """The region seen from -y: saturated high and low swap."""
+    return tuple({"hi": "lo", "lo": "hi"}.get(k, k) for k in region)
+
+
+def _kept_regions(m, symmetric):
+    """All regions, or one of each mirror pair (the first saturated input high)."""
+    regions = _regions(m)
+    if not symmetric:
+        return regions
+    return [r for r in regions if next((k for k in r if k != "lin"), "hi") == "hi"]
+
+
+def _parity_blocks(basis, symmetric):
+    """Gram bases: the whole basis, or its even- and odd-degree monomials.
+
+    An even polynomial is SOS iff it has a Gram matrix that is block diagonal in these
+    two blocks (average a Gram matrix of p(y) with that of p(-y)); so the split is exact.
+    """
+    if not symmetric:
+        return [basis]
+    par = basis.sum(axis=1) % 2
+    return [basis[par == k] for k in (0, 1) if np.any(par == k)]
+
+
+def _even(basis, symmetric):
+    return basis[basis.sum(axis=1) % 2 == 0] if symmetric else basis
+
+
+def is_odd_symmetric(system, *, taylor_order: int = 5, discrete: bool = False, rtol: float = 1e-12) -> bool:
+    """Whether the closed loop's polynomial model is odd, ``F(-y) = -F(y)``, for any gain.
+
+    True when the domain box is symmetric about the origin, the linear region's model
+    has only odd monomials and each saturated region's model is the mirror image of its
+    mirror region's (``F_lo(y) = -F_hi(-y)``), checked on the models of a probe gain
+    (u = -K x is odd in x for every K, so the property is the dynamics'). The pendulums,
+    the steering model, the aircraft and Van der Pol all are.
+    """
+    lo, hi = system.domain
+    if not np.allclose(lo, -hi, rtol=rtol, atol=0.0):
+        return False
+    probe = np.linspace(0.7, 1.3, system.n_inputs * system.n_states).reshape(system.n_inputs, system.n_states)
+    models = {r: closed_loop_model(system, probe, r, taylor_order, discrete=discrete)
+              for r in _regions(system.n_inputs)}
+    for r, F in models.items():
+        G = models[_mirror(r)]
+        for p, q in zip(F, G):
+            # q(y) must equal -p(-y): coefficient -(-1)^|e| c_e of p
+            flipped = Poly(p.exps, -p.coefs * (-1.0) ** p.exps.sum(axis=1), nvars=p.nvars) if len(p.coefs) \
+                else p
+            diff = (q - flipped).exact()
+            scale = max(p.max_abs_coef(), q.max_abs_coef(), 1e-300)
+            if diff.exps.shape[0] and diff.max_abs_coef() > rtol * scale:
+                return False
+    return True
 
 
 def _jets(system, order):
@@ -108,32 +167,57 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
 # The two SOS programs (built once per system and settings, DPP)
 # --------------------------------------------------------------------------------------
 
-def _minus_multipliers(expr, bases, n_terms):
-    """Subtract one S-procedure term M_b vec(S_b), S_b PSD, per region-constraint basis b;
+def _gram(blocks):
+    """PSD Gram variables, one per block: (list of variables, list of vec expressions)."""
+    import cvxpy as cp
+
+    G = [cp.Variable((len(b),) * 2, PSD=True) for b in blocks]
+    return G, [cp.vec(g, order="F") for g in G]
+
+
+def _sos_equal(expr, blocks, index, rows):
+    """``expr == z^T G z`` with one PSD block per Gram basis, on the target rows ``rows``."""
+    _, vecs = _gram(blocks)
+    rhs = sum(gram_map(b, index)[rows] @ v for b, v in zip(blocks, vecs))
+    return expr[rows] == rhs
+
+
+def _minus_multipliers(expr, blocks, n_terms):
+    """Subtract one S-procedure term M_b vec(S_b), S_b PSD, per multiplier Gram block b;
     the M_b are parameters set per gain. Returns (expression, [M_b])."""
     import cvxpy as cp
 
     Ms = []
-    for b in bases:
-        Sg = cp.Variable((len(b),) * 2, PSD=True)
+    _, vecs = _gram(blocks)
+    for b, v in zip(blocks, vecs):
         M = cp.Parameter((n_terms, len(b) ** 2))
-        expr = expr - M @ cp.vec(Sg, order="F")
+        expr = expr - M @ v
         Ms.append(M)
     return expr, Ms
 
 
 class _Structure:
-    """Bases, degrees, constant maps and the two parametrized programs."""
+    """Bases, degrees, constant maps and the two parametrized programs.
 
-    def __init__(self, system, degree, taylor_order, multiplier_degree, discrete, model_degree):
+    With ``symmetric`` (an odd closed-loop model, :func:`is_odd_symmetric`) V, the
+    multipliers of the linear region and the certificate polynomials are even: V keeps
+    only even-degree monomials, the Gram matrices split into even and odd blocks, the
+    mirror regions (saturated low) are implied by the kept ones (substitute -y) and
+    dropped. By convexity and symmetry of the programs (symmetrize any solution) the
+    reduced programs have the same optimum as the full ones.
+    """
+
+    def __init__(self, system, degree, taylor_order, multiplier_degree, discrete, model_degree,
+                 symmetric=False):
         import cvxpy as cp
 
         n, m = system.n_states, system.n_inputs
         self.n, self.m = n, m
         self.discrete = discrete
+        self.symmetric = sym = bool(symmetric)
         v = degree // 2
         self.degree = degree
-        self.vbasis = monomials(n, 2, degree)  # V has no constant or linear terms
+        self.vbasis = _even(monomials(n, 2, degree), sym)  # V has no constant or linear terms
         nv = len(self.vbasis)
         self.dd = dd = degree - 1 + model_degree  # degree of the decrease polynomial
         dl = multiplier_degree + ((dd + multiplier_degree) % 2)
@@ -144,27 +228,31 @@ class _Structure:
         self.d = (D - degree) // 2
         self.lam_deg = D - dd
         self.dec_basis = monomials(n, 0, dd)
-        self.lam_basis = monomials(n, 0, self.lam_deg)
         self.target = monomials(n, 0, D)
         self.tindex = MonomialIndex(self.target)
         nT = len(self.target)
-        self.regions = _regions(m)
+        self.regions = _kept_regions(m, sym)
         y = Poly.variables(n)
         self.y = y
         yy = sum((yi * yi for yi in y), Poly.constant(0.0, n))
         self.xxd = yy ** self.d
         self.c_xxd = self.xxd.coefficients(self.target)
         self.Cxx = product_map(self.xxd, self.vbasis, self.tindex)
-        # Gram bases: without the constant monomial where the polynomial vanishes at 0
-        self.main_basis, self.sig_basis = {}, {}
+        # Gram bases: without the constant monomial where the polynomial vanishes at 0;
+        # an all-linear region of a symmetric model has even polynomials only
+        self.main_blocks, self.sig_blocks, self.lam_basis, self.rows = {}, {}, {}, {}
+        even_rows = np.flatnonzero(self.target.sum(axis=1) % 2 == 0)
         for r in self.regions:
             lin_all = all(k == "lin" for k in r)
-            self.main_basis[r] = monomials(n, 1 if lin_all else 0, D // 2)
-            self.sig_basis[r] = []
-            for kind in r:
+            even = sym and lin_all
+            self.main_blocks[r] = _parity_blocks(monomials(n, 1 if lin_all else 0, D // 2), even)
+            self.sig_blocks[r] = []
+            for j, kind in enumerate(r):
                 dg = 2 if kind == "lin" else 1
-                self.sig_basis[r].append(monomials(n, 1 if lin_all else 0, (D - dg) // 2))
-        self.A = {r: gram_map(self.main_basis[r], self.tindex) for r in self.regions}
+                for b in _parity_blocks(monomials(n, 1 if lin_all else 0, (D - dg) // 2), even):
+                    self.sig_blocks[r].append((j, b))
+            self.lam_basis[r] = _even(monomials(n, 0, self.lam_deg), even)
+            self.rows[r] = even_rows if even else np.arange(nT)
 
         # ---- level program: V fixed, maximize rho -------------------------------------
         self.L_rho = cp.Variable()
@@ -173,11 +261,11 @@ class _Structure:
         self.L_lam, self.L_Ml, self.L_Ms = {}, {}, {}
         cons = [self.L_rho <= self.L_cap]
         for r in self.regions:
-            lam = cp.Variable(len(self.lam_basis))
-            Ml = cp.Parameter((nT, len(self.lam_basis)))
-            G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
-            expr, Ms = _minus_multipliers(self.L_cV - self.L_rho * self.c_xxd + Ml @ lam, self.sig_basis[r], nT)
-            cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
+            lam = cp.Variable(len(self.lam_basis[r]))
+            Ml = cp.Parameter((nT, len(self.lam_basis[r])))
+            expr, Ms = _minus_multipliers(self.L_cV - self.L_rho * self.c_xxd + Ml @ lam,
+                                          [b for _, b in self.sig_blocks[r]], nT)
+            cons.append(_sos_equal(expr, self.main_blocks[r], self.tindex, self.rows[r]))
             self.L_lam[r], self.L_Ml[r], self.L_Ms[r] = lam, Ml, Ms
         self.level = cp.Problem(cp.Maximize(self.L_rho), cons)
 
@@ -189,27 +277,27 @@ class _Structure:
         cons = []
         for r in self.regions:
             L = cp.Parameter((nT, nv))
-            G = cp.Variable((len(self.main_basis[r]),) * 2, PSD=True)
-            expr, Ms = _minus_multipliers(self.Cxx @ c - self.c_xxd + L @ c, self.sig_basis[r], nT)
-            cons.append(expr == self.A[r] @ cp.vec(G, order="F"))
+            expr, Ms = _minus_multipliers(self.Cxx @ c - self.c_xxd + L @ c,
+                                          [b for _, b in self.sig_blocks[r]], nT)
+            cons.append(_sos_equal(expr, self.main_blocks[r], self.tindex, self.rows[r]))
             self.V_L[r], self.V_Ms[r] = L, Ms
         # positivity: V - eps |y|^2 SOS
         t0 = monomials(n, 0, degree)
         i0 = MonomialIndex(t0)
-        z1 = monomials(n, 1, v)
-        G0 = cp.Variable((len(z1),) * 2, PSD=True)
+        r0 = np.flatnonzero(t0.sum(axis=1) % 2 == 0) if sym else np.arange(len(t0))
         E0 = product_map(Poly.constant(1.0, n), self.vbasis, i0)
-        cons.append(E0 @ c - POSITIVITY * yy.coefficients(t0) == gram_map(z1, i0) @ cp.vec(G0, order="F"))
-        # containment of {V < 1} in the domain: outside slab i, V >= 1
-        zc = monomials(n, 0, v)
-        zt = monomials(n, 0, v - 1)
+        cons.append(_sos_equal(E0 @ c - POSITIVITY * yy.coefficients(t0),
+                               _parity_blocks(monomials(n, 1, v), sym), i0, r0))
+        # containment of {V < 1} in the domain: outside slab i, V >= 1 (the slab's
+        # polynomial is even when the box is symmetric, so the multiplier is too)
         one = Poly.constant(1.0, n).coefficients(t0)
         for i in range(n):
             q = (y[i] - float(ylo[i])) * (y[i] - float(yhi[i]))  # >= 0 outside the slab
-            T = cp.Variable((len(zt),) * 2, PSD=True)
-            C = cp.Variable((len(zc),) * 2, PSD=True)
-            cons.append(E0 @ c - one - product_gram_map(q, zt, i0) @ cp.vec(T, order="F")
-                        == gram_map(zc, i0) @ cp.vec(C, order="F"))
+            expr = E0 @ c - one
+            for b in _parity_blocks(monomials(n, 0, v - 1), sym):
+                T = cp.Variable((len(b),) * 2, PSD=True)
+                expr = expr - product_gram_map(q, b, i0) @ cp.vec(T, order="F")
+            cons.append(_sos_equal(expr, _parity_blocks(monomials(n, 0, v), sym), i0, r0))
         self.moments = box_moments(self.vbasis, ylo, yhi)
         self.moments = self.moments / np.abs(self.moments).max()
         self.vstep = cp.Problem(cp.Minimize(self.moments @ c), cons)
@@ -256,7 +344,8 @@ class _GainData:
         self.Ms = {}
         for r in st.regions:
             mats = []
-            for j, (kind, b) in enumerate(zip(r, st.sig_basis[r])):
+            for j, b in st.sig_blocks[r]:
+                kind = r[j]
                 if kind == "lin":
                     g = 1.0 - w[j] * w[j]
                 elif kind == "hi":  # u = -K x >= u_max
@@ -328,6 +417,11 @@ class SosEstimator(RoaEstimator):
         cvxpy solver.
     fallback_solver : {"SCS", "CLARABEL"} or None
         Tried when ``solver`` errs or returns a non-optimal status.
+    symmetry : {"auto", "none"}
+        ``"auto"``: when the closed-loop model is odd (:func:`is_odd_symmetric`; all the
+        built-in benchmarks) solve the symmetry-reduced programs (even V, block-diagonal
+        Gram matrices, mirror regions dropped), which have the same optimum at about
+        half the cost. ``"none"``: always the full programs. Recorded as ``symmetric``.
     """
 
     name = "sos"
@@ -339,7 +433,8 @@ class SosEstimator(RoaEstimator):
 
     def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
                  iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
-                 certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS"):
+                 certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS",
+                 symmetry: str = "auto"):
         for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
                                 ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
@@ -353,6 +448,8 @@ class SosEstimator(RoaEstimator):
             raise ValueError(f"unknown initial {initial!r}; use one of {INITIALS}")
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
+        if symmetry not in SYMMETRIES:
+            raise ValueError(f"unknown symmetry {symmetry!r}; use one of {SYMMETRIES}")
         check_solver(solver)
         check_solver(fallback_solver, "fallback_solver", allow_none=True)
         self.degree = degree
@@ -364,21 +461,25 @@ class SosEstimator(RoaEstimator):
         self.certifier = certifier
         self.solver = solver
         self.fallback_solver = fallback_solver
+        self.symmetry = symmetry
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None
 
     # -- building blocks -------------------------------------------------------------
     def _structure(self, system, discrete: bool) -> _Structure:
-        key = (int(self.degree), int(self.taylor_order), int(self.multiplier_degree), discrete)
+        key = (int(self.degree), int(self.taylor_order), int(self.multiplier_degree), discrete,
+               self.symmetry)
         per = self._structures.setdefault(system, {})
         if key not in per:
+            symmetric = self.symmetry == "auto" and is_odd_symmetric(
+                system, taylor_order=int(self.taylor_order), discrete=discrete)
             # model degree from a probe gain (the degree does not depend on the gain)
             probe = np.ones((system.n_inputs, system.n_states))
             mdeg = max(p.degree for r in _regions(system.n_inputs)
                        for p in closed_loop_model(system, probe, r, int(self.taylor_order),
                                                   discrete=discrete))
             per[key] = _Structure(system, int(self.degree), int(self.taylor_order),
-                                  int(self.multiplier_degree), discrete, max(mdeg, 1))
+                                  int(self.multiplier_degree), discrete, max(mdeg, 1), symmetric)
         return per[key]
 
     def _initial_P(self, system, loop, grid):
@@ -404,7 +505,7 @@ class SosEstimator(RoaEstimator):
         st.L_cap.value = cap
         for r in st.regions:
             dec = Poly.from_coefs(st.dec_basis, gd.D[r] @ coefs)
-            st.L_Ml[r].value = product_map(dec, st.lam_basis, st.tindex)
+            st.L_Ml[r].value = product_map(dec, st.lam_basis[r], st.tindex)
             for M, val in zip(st.L_Ms[r], gd.Ms[r]):
                 M.value = val
         status, message = solve_status(st.level, self.solver, self.fallback_solver)
@@ -416,7 +517,7 @@ class SosEstimator(RoaEstimator):
 
     def _vstep(self, st, gd, lams):
         for r in st.regions:
-            lam = Poly.from_coefs(st.lam_basis, lams[r])
+            lam = Poly.from_coefs(st.lam_basis[r], lams[r])
             st.V_L[r].value = product_map(lam, st.dec_basis, st.tindex) @ gd.D[r]
             for M, val in zip(st.V_Ms[r], gd.Ms[r]):
                 M.value = val
@@ -507,7 +608,8 @@ class SosEstimator(RoaEstimator):
             statuses.append(status)
             coefs = new
         best.update(decrease="discrete" if discrete else "continuous", iterations_run=it_done,
-                    model_time=t_model, gram_size=max(len(b) for b in st.main_basis.values()),
+                    model_time=t_model, gram_size=max(len(b) for bs in st.main_blocks.values() for b in bs),
+                    symmetric=st.symmetric,
                     program_degree=st.D, model_degree=st.dd - st.degree + 1,
                     model_exact=bool(system.polynomial),
                     status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,

@@ -10,7 +10,7 @@ from roacompare.testing import assert_sound, cubic_system, parametrize_with_chec
 cp = pytest.importorskip("cvxpy")
 
 from estimators._poly import MonomialIndex, Poly, gram_map, monomials, product_gram_map  # noqa: E402
-from estimators.sos import SosEstimator, closed_loop_model  # noqa: E402
+from estimators.sos import SosEstimator, closed_loop_model, is_odd_symmetric  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- helper
@@ -147,6 +147,67 @@ def test_van_der_pol_level_matches_ray_bisection(degree):
     assert 0.97 * exact <= est.level <= 1.15 * exact
 
 
+# ----------------------------------------------------------------------------- symmetry
+def _quadratic_drift_rhs(x, u, params):
+    return -x + x * x + u  # x' = x (x - 1) at u = 0: not odd
+
+
+def test_symmetry_detection():
+    for name in rc.benchmarks():
+        assert is_odd_symmetric(rc.benchmark(name)), name
+        assert is_odd_symmetric(rc.benchmark(name), discrete=True), name
+    cubic = cubic_system()
+    assert is_odd_symmetric(cubic)
+    shifted = rc.ControlSystem(**{**_fields(cubic), "domain": ([-1.5], [1.2])})
+    assert not is_odd_symmetric(shifted)  # odd dynamics, asymmetric box
+    assert not is_odd_symmetric(_quadratic_drift())
+
+
+def _fields(system):
+    import dataclasses
+    return {f.name: getattr(system, f.name) for f in dataclasses.fields(system) if f.init}
+
+
+def _quadratic_drift():
+    return rc.ControlSystem(**{**_fields(cubic_system()), "name": "quadratic_drift",
+                               "rhs": _quadratic_drift_rhs})
+
+
+def test_asymmetric_system_gets_the_full_programs():
+    # x' = -x + x^2 on [-1.5, 1.5]: dV/dt = 2 p x^2 (x - 1) vanishes at x = 1 only, so the
+    # level of V = p x^2 is V(1) = p (the boundary cap V(-1.5) is larger). An even
+    # reduction would drop the odd coefficients of the certificate and get it wrong.
+    system = _quadratic_drift()
+    grid = rc.StateGrid(system, 61)
+    est = SosEstimator(degree=2, initial="lqr", iterations=0).estimate(system, [[0.0]], grid)
+    assert est.status == rc.Status.OK, est.message
+    assert est.diagnostics["symmetric"] is False
+    p = float(est.lyapunov(np.array([[1.0]]))[0])
+    assert est.diagnostics["sos_level"] == pytest.approx(p, rel=1e-4)
+
+
+def test_symmetry_reduction_keeps_the_optimum():
+    # the reduced programs (even V, split Gram matrices, no mirror region) have the
+    # optimum of the full ones: same level for the same V, same sets after alternation
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 61)
+    K = rc.lqr_gain(system) * np.array([[0.9, 1.1]])
+    res = {}
+    for sym in ("auto", "none"):
+        est = SosEstimator(symmetry=sym, iterations=0).estimate(system, K, grid)
+        alt = SosEstimator(symmetry=sym).estimate(system, K, grid)
+        res[sym] = est, alt
+    (e_auto, a_auto), (e_none, a_none) = res["auto"], res["none"]
+    assert e_auto.diagnostics["symmetric"] and not e_none.diagnostics["symmetric"]
+    assert e_auto.diagnostics["sos_level"] == pytest.approx(e_none.diagnostics["sos_level"], rel=1e-5)
+    assert np.array_equal(e_auto.inside, e_none.inside)
+    assert abs(a_auto.count - a_none.count) <= 0.005 * a_none.count
+    assert a_auto.count > e_auto.count  # the alternation still helps
+    # the reduced V is even: V(-x) = V(x)
+    x = np.random.default_rng(3).uniform(-1, 1, (50, 2)) * system.scale
+    assert np.allclose(a_auto.lyapunov(x), a_auto.lyapunov(-x), rtol=1e-12)
+
+
 # ----------------------------------------------------------------------------- pendulum
 @pytest.fixture(scope="module")
 def pendulum():
@@ -211,6 +272,7 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     (dict(initial="zero"), "unknown initial"), (dict(solver="MOSEK"), "unknown solver"),
     (dict(fallback_solver="OSQP"), "unknown fallback_solver"), (dict(iterations=-1), "iterations"),
     (dict(taylor_order=0), "taylor_order"), (dict(certifier="exact"), "unknown certifier"),
+    (dict(symmetry="even"), "unknown symmetry"),
 ])
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
