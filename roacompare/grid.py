@@ -58,7 +58,7 @@ class StateGrid:
         self.system_name = system.name
         self.lo, self.hi = lo, hi
         self.shape = shape
-        self.axes = tuple(np.linspace(lo[i], hi[i], shape[i]) for i in range(n))
+        self.axes = tuple(_axis(lo[i], hi[i], shape[i]) for i in range(n))
         self.spacing = (hi - lo) / (np.array(shape) - 1)
 
     @property
@@ -101,3 +101,18 @@ class StateGrid:
 
     def __repr__(self) -> str:
         return f"StateGrid({self.system_name!r}, shape={self.shape})"
+
+
+def _axis(lo, hi, n):
+    """``linspace(lo, hi, n)``, made exactly antisymmetric when ``lo == -hi``.
+
+    linspace's points are not exact mirror images in floating point (``a[n-1-k]`` and
+    ``-a[k]`` can differ in the last bit); averaging with the reversed negated axis
+    (a sign-symmetric rounding) makes point ``N-1-i`` of the grid exactly ``-x_i``, so
+    estimators may rely on the symmetry of odd closed loops bit for bit.
+    """
+    a = np.linspace(lo, hi, n)
+    if lo == -hi:
+        a = 0.5 * (a - a[::-1])
+    return a
+
