@@ -75,8 +75,18 @@ class NeuralEstimator(RoaEstimator):
     (relative Frobenius distance) of a cached one starts from that network, skips
     pre-training and runs ``warm_iters`` outer iterations, which is what makes the
     estimator usable inside a particle swarm (each particle restarts from its previous
-    iterate). Estimates then depend on what this instance estimated before; use
+    iterate). Within one batch, gains without a cached neighbour are split greedily (in
+    batch order) into leaders, each farther than ``warm_radius`` from every earlier
+    leader, trained cold together, and followers, then warm-started from the nearest
+    leader: a batch gives exactly what estimating the leaders and then the followers one
+    at a time gives. Estimates then depend on what this instance estimated before; use
     ``warm_start=False`` (or :meth:`clear_cache`) for history-free estimates.
+    On a grid symmetric about the origin (every built-in benchmark) V, which is even
+    for the odd tanh, is evaluated on half the grid during growth and mirrored, and so
+    is V(Phi_K(x)) when the closed loop is odd (checked bit for bit); successors are
+    evaluated in increasing V only up to the first point that fails to decrease (the
+    grid level cannot depend on the others). The reported certificate is recomputed on
+    every grid point with the reported V.
 
     **Deviations from the reference**, each for comparability or grid independence:
     the reported set is the shared certifier's (sublevel set contained in the domain;
@@ -306,17 +316,31 @@ class NeuralEstimator(RoaEstimator):
                 cold.append(i)
             else:
                 warm.append((i, near))
+        cold, followers = self._leaders(loops, cold)
         device = _resolve_device(self.device)
         old_threads = torch.get_num_threads()
         if self.threads is not None:
             torch.set_num_threads(int(self.threads))
         try:
-            # Cold and warm gains are trained as separate batches, so a gain's estimate
-            # does not depend on which other gains share its batch.
+            # Cold and warm gains are trained as separate batches (stacking does not
+            # change a network's training), so a batch gives what estimating its gains one
+            # after another gives, leaders first.
             if cold:
                 res = _Trainer(self, system, [loops[i] for i in cold], grid, device).run(None)
                 for i, r in zip(cold, res):
                     out[i] = self._finish(system, loops[i], grid, skey, r)
+            if followers:
+                late = []
+                for i in followers:
+                    near = self._nearest_network(skey, loops[i].K)
+                    if near is None:  # its leader failed or left the cache
+                        late.append(i)
+                    else:
+                        warm.append((i, near))
+                if late:
+                    res = _Trainer(self, system, [loops[i] for i in late], grid, device).run(None)
+                    for i, r in zip(late, res):
+                        out[i] = self._finish(system, loops[i], grid, skey, r)
             if warm:
                 starts = [w for _, (w, _) in warm]
                 res = _Trainer(self, system, [loops[i] for i, _ in warm], grid, device).run(starts)
@@ -327,6 +351,26 @@ class NeuralEstimator(RoaEstimator):
             if self.threads is not None:
                 torch.set_num_threads(old_threads)
         return out
+
+    def _leaders(self, loops, cold):
+        """Split the gains without a cached neighbour into leaders (trained cold) and
+        followers (warm-started from the leaders' networks once those are cached).
+
+        Greedy in batch order: a gain is a leader when it is farther than
+        ``warm_radius`` from every earlier leader. Without warm starts (or a cache) every
+        gain is a leader.
+        """
+        if not (self.warm_start and self.cache_size > 0) or len(cold) < 2:
+            return cold, []
+        leaders, followers = [], []
+        for i in cold:
+            K = loops[i].K
+            if any(np.linalg.norm(K - loops[j].K) <= self.warm_radius * max(np.linalg.norm(loops[j].K), 1e-12)
+                   for j in leaders):
+                followers.append(i)
+            else:
+                leaders.append(i)
+        return leaders, followers
 
     def _finish(self, system, loop, grid, skey, r):
         if r["failed"]:
@@ -377,6 +421,25 @@ class _Trainer:
         self.end = np.full((self.G,) + self.X.shape, np.nan)               # gap rollouts
         self.have_end = np.zeros((self.G, len(self.X)), bool)
         self.failed = [""] * self.G
+        self.fold, self.odd = self._symmetry()
+
+    def _symmetry(self):
+        """Mirror map of the grid and which closed loops are odd.
+
+        With an odd activation and no biases phi is odd, so V(-x) = V(x). When the grid
+        is symmetric about the origin (C order: point N-1-i is exactly -x_i, as
+        :class:`roacompare.StateGrid` makes it for a symmetric box) V is evaluated on one
+        half during growth and mirrored (``fold[i]`` = min(i, N-1-i)); when moreover the
+        closed loop is odd (Phi_K(-x) = -Phi_K(x), checked bit for bit on the grid's own
+        successors) so is V(Phi_K(x)). Returns (fold or None, bool per gain).
+        """
+        N = len(self.X)
+        if self.e.activation != "tanh" or not np.array_equal(self.X[::-1], -self.X):
+            return None, np.zeros(self.G, bool)
+        i = np.arange(N)
+        fold = np.minimum(i, N - 1 - i)
+        odd = np.array([np.array_equal(xn[::-1], -xn, equal_nan=True) for xn in self.Xn])
+        return fold, odd
 
     # -- parameters -------------------------------------------------------------
     def _tensor(self, a):
@@ -441,28 +504,40 @@ class _Trainer:
             V[s:s + chunk] = v.detach().cpu().numpy()
         return (V, G_) if grad else V
 
-    def _certify(self, Ws):
-        """Values on the grid and the shared certifier's certificate, for every gain."""
+    def _certify(self, Ws, exact=False):
+        """Values on the grid and the shared certifier's certificate, for every gain.
+
+        During growth V is evaluated on half of a symmetric grid and mirrored (see
+        :meth:`_symmetry`); that is V mathematically, but the network's value at -x can
+        differ from its value at x in the last bit. ``exact=True`` evaluates every grid
+        point, as the reported Lyapunov function does: the reported certificate is
+        computed that way, so it is the one ``contains`` and a re-certification see.
+        """
         mode = self.e.certifier
         N = len(self.X)
         V = np.empty((self.G, N))
         Vn = np.full((self.G, N), np.inf)
         grads = np.empty((self.G, N, self.n)) if mode == "lipschitz" else None
         bnd = self.grid.boundary
+        half = None if self.fold is None or exact else np.arange((N + 1) // 2)
         for g in range(self.G):
             if mode == "lipschitz":
                 V[g], grads[g] = self._values(Ws, g, self.X, grad=True)
                 Vn[g] = self._values(Ws, g, self.Xn[g])
                 continue
-            V[g] = self._values(Ws, g, self.X)
-            if mode == "grid":
-                # Only states below the boundary minimum can be certified (containment);
-                # the others fail at their own V >= that minimum, which never lowers the
-                # level, so their successors need not be evaluated.
-                sel = np.flatnonzero(V[g] < V[g, bnd].min())
+            if half is None:
+                V[g] = self._values(Ws, g, self.X)
             else:
-                sel = slice(None)
-            Vn[g, sel] = self._values(Ws, g, self.Xn[g][sel])
+                V[g] = self._values(Ws, g, self.X[half])[self.fold]
+            # Only states below the boundary minimum can be certified (containment); the
+            # others fail at their own V >= that minimum, which never lowers the level.
+            cand = np.flatnonzero(V[g] < V[g, bnd].min()) if mode == "grid" else np.arange(N)
+            mirrored = half is not None and self.odd[g]
+            if mirrored:
+                cand = cand[cand < len(half)]
+            self._successors(Ws, g, V[g], Vn[g], cand)
+            if mirrored:
+                Vn[g] = Vn[g][self.fold]
         bad = ~np.isfinite(V).all(axis=1)
         for g in np.flatnonzero(bad):
             self.failed[g] = self.failed[g] or "the network's V is not finite on the grid (training diverged)"
@@ -475,6 +550,22 @@ class _Trainer:
         with np.errstate(invalid="ignore", over="ignore"):
             cert = certify(V, Vn, self.grid, mode=mode, **kw)
         return V, cert
+
+    def _successors(self, Ws, g, V, Vn, cand):
+        """Fill ``Vn[cand]`` = V(Phi_K(x)) lazily, in increasing V: the grid and clipped
+        levels are the smallest V of a point that fails to decrease, so once a chunk
+        holds a failing point, the later (larger-V) points cannot change the level nor
+        be inside; they keep Vn = inf (counted as failing above that level)."""
+        order = cand[np.argsort(V[cand], kind="stable")]
+        start, size = 0, 4096
+        while start < len(order):
+            idx = order[start:start + size]
+            Vn[idx] = self._values(Ws, g, self.Xn[g][idx])
+            with np.errstate(invalid="ignore"):
+                if np.any((V[idx] > 0) & ~(Vn[idx] - V[idx] < 0)):
+                    return
+            start += size
+            size *= 2
 
     def _rollout_end(self, g, idx):
         """End states of ``horizon`` closed-loop steps from grid points idx (cached)."""
@@ -618,6 +709,15 @@ class _Trainer:
             roa |= cert.inside
             record(k, V, cert, params, Ws)
 
+        if self.fold is not None and e.certifier != "lipschitz":
+            # the kept iterates' certificates, recomputed on every grid point
+            kept = [self._tensor(np.stack([best[g]["kernels"][j] for g in range(G)]))
+                    for j in range(len(best[0]["kernels"]))]
+            _, cert = self._certify(kept, exact=True)
+            for g in range(G):
+                best[g].update(count=int(cert.inside[g].sum()), level=float(cert.level[g]),
+                               inside=cert.inside[g].copy(), limited_by=str(cert.limited_by[g]),
+                               margin=float(cert.margin[g]))
         out = []
         for g in range(G):
             b = best[g]

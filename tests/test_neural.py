@@ -157,6 +157,54 @@ def test_batch_matches_single_and_warm_start():
     assert not c1.diagnostics["warm_started"] and np.array_equal(c1.inside, c2.inside)
 
 
+def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
+    # Within a batch, gains near an earlier cold-started ("leader") gain start from its
+    # network: the batch gives exactly what one-after-another estimates give.
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    Ks = np.stack([K, K * [[1.04, 0.98]], K * [[1.5, 0.6]], K * [[1.52, 0.61]]])
+    batch = rc.get_estimator("neural", **FAST).estimate_batch(system, Ks, grid)
+    assert [b.diagnostics["warm_started"] for b in batch] == [False, True, False, True]
+    seq = rc.get_estimator("neural", **FAST)
+    # the sequential order: leaders first (they are trained before their followers)
+    single = {i: seq.estimate(system, Ks[i], grid) for i in (0, 2, 1, 3)}
+    for i, b in enumerate(batch):
+        assert np.array_equal(single[i].inside, b.inside) and single[i].level == b.level, i
+    # without warm starts every gain is trained cold
+    cold = rc.get_estimator("neural", warm_start=False, **FAST).estimate_batch(system, Ks[:2], grid)
+    assert not any(b.diagnostics["warm_started"] for b in cold)
+
+
+def test_mirrored_and_lazy_grid_evaluation_changes_nothing(monkeypatch):
+    # V is even (tanh, no biases) and the pendulum's closed loop odd: V and V(Phi) are
+    # evaluated on half the grid, successors only up to the first failing level. The
+    # estimate must be the one of the plain full evaluation.
+    from estimators import neural
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    tr = neural._Trainer(rc.get_estimator("neural"), system, [rc.ClosedLoop(system, K)], grid, "cpu")
+    assert tr.fold is not None and tr.odd.all()
+    own = (tr.fold == np.arange(grid.n_points))[:, None]
+    assert np.array_equal(grid.points[tr.fold], np.where(own, grid.points, -grid.points))
+    leaky = neural._Trainer(rc.get_estimator("neural", activation="leaky_relu"), system,
+                            [rc.ClosedLoop(system, K)], grid, "cpu")
+    assert leaky.fold is None  # leaky ReLU is not odd: V is not even
+    fast = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+
+    def full(self, Ws, g, V, Vn, cand):
+        Vn[cand] = self._values(Ws, g, self.Xn[g][cand])
+
+    monkeypatch.setattr(neural._Trainer, "_symmetry", lambda self: (None, np.zeros(self.G, bool)))
+    monkeypatch.setattr(neural._Trainer, "_successors", full)
+    plain = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    assert np.array_equal(fast.inside, plain.inside)
+    assert fast.level == pytest.approx(plain.level, rel=1e-12)
+    assert fast.diagnostics["counts"] == plain.diagnostics["counts"]
+
+
 def _network_gradients(kernels, x, scale):
     """grad V at x by autograd through the stored layer weights (independent of the
     estimator's own evaluation code)."""
