@@ -29,6 +29,10 @@ SYMMETRIES = ("auto", "none")
 POSITIVITY = 1e-4
 
 
+class _NoLevel(EstimationError):
+    """The level program solved, but certifies no positive level for this V."""
+
+
 # --------------------------------------------------------------------------------------
 # Polynomial model of the closed loop
 # --------------------------------------------------------------------------------------
@@ -388,7 +392,10 @@ class SosEstimator(RoaEstimator):
     The start is the quadratic V of ``quadratic_sdp`` (``initial="quadratic_sdp"``) or
     of the LQR cost (``"lqr"``). Every iterate is certified on the true closed loop and
     the one certifying the most grid points is returned (so the answer never gets worse
-    than the starting quadratic's).
+    than the starting quadratic's). When the level program proves no positive level for
+    the starting V (a decrease that is only semidefinite near the origin, as for many
+    aircraft gains), the starting V's certificate is reported, ``sos_level`` NaN and
+    the message saying so; a solver failure is a failed estimate.
 
     Assumptions: ``f(0, 0) = 0``; for non-polynomial dynamics the SOS conditions hold
     for the Taylor model only, and for ``"discrete"`` for the truncated RK4 model; the
@@ -499,7 +506,7 @@ class SosEstimator(RoaEstimator):
 
         Returns (rho, {region: lambda}, status, message)."""
         if not cap > 0:  # an alternation iterate can dip to <= 0 on the boundary numerically
-            raise EstimationError(f"V's minimum on the domain boundary is {cap:.3g}: not a Lyapunov candidate")
+            raise _NoLevel(f"V's minimum on the domain boundary is {cap:.3g}: not a Lyapunov candidate")
         V = Poly.from_coefs(st.vbasis, coefs)
         st.L_cV.value = (st.xxd * V).coefficients(st.target)
         st.L_cap.value = cap
@@ -510,8 +517,10 @@ class SosEstimator(RoaEstimator):
                 M.value = val
         status, message = solve_status(st.level, self.solver, self.fallback_solver)
         rho = float(st.L_rho.value)
-        if not np.isfinite(rho) or rho <= 0:
+        if not np.isfinite(rho):
             raise EstimationError(f"SOS level program gave level {rho} ({message})")
+        if rho <= 0:  # solved: the conditions prove no positive level for this V
+            raise _NoLevel(f"SOS level program gave level {rho:.3g} ({message})")
         lams = {r: np.array(st.L_lam[r].value, float) for r in st.regions}
         return rho, lams, status, message
 
@@ -585,6 +594,20 @@ class SosEstimator(RoaEstimator):
             cap = float(Poly.from_coefs(st.vbasis, coefs)(bnd).min())
             try:
                 rho, lams, status, message = self._level(st, gd, coefs, cap)
+            except _NoLevel as exc:
+                if it == 0:
+                    # The SOS conditions prove nothing for the starting V (typically a
+                    # decrease that is only semidefinite near the origin): report the
+                    # starting V's own certificate on the true closed loop.
+                    cert, V = self._certify(system, loop, grid, st, coefs)
+                    best = dict(count=int(cert.inside.sum()), cert=cert, V=V, sos_level=float("nan"),
+                                sos_level_over_cap=float("nan"), iteration=0, status=Status.OK,
+                                message="")
+                    messages.append(f"{exc}; reported the starting V's certificate")
+                    statuses.append(Status.OK)
+                else:
+                    messages.append(f"iteration {it}: {exc}")
+                break
             except EstimationError as exc:
                 if it == 0:
                     raise

@@ -266,6 +266,21 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     assert "simulated breakdown" in est.message
 
 
+def test_no_positive_sos_level_reports_the_starting_certificate():
+    # On many aircraft gains the starting V (quadratic_sdp's) decreases only
+    # semidefinitely near the origin and the level program proves rho = 0: the estimate
+    # is then the starting V's certificate on the true loop, never a failure below it.
+    system = rc.benchmark("aircraft_pitch")
+    grid = rc.StateGrid(system, 15)
+    K = np.array([[4.692, 38.065, 2.963]])
+    sdp = rc.get_estimator("quadratic_sdp").estimate(system, K, grid)
+    est = SosEstimator().estimate(system, K, grid)
+    assert est.status == rc.Status.OK, est.message
+    assert sdp.count > 0 and est.count >= sdp.count
+    if np.isnan(est.diagnostics["sos_level"]):
+        assert "starting V" in est.message and est.count == sdp.count
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(degree=3), "degree must be even"), (dict(degree=0), "degree must be an integer >= 2"),
     (dict(degree=4.0), "degree must be an integer"), (dict(decrease="both"), "unknown decrease"),
