@@ -11,7 +11,10 @@ The estimate is ``{x : V(x) < c}``; on the grid, the points with ``V(x_i) < c``.
 Modes (``mode=``):
 
 ``"grid"`` (default)
-    margin 0: the paper's grid check. Sound on the grid points, not in between.
+    the paper's grid check, with no margin beyond rounding: a decrease must exceed
+    ``ROUNDING * V(x_i)`` (1e-12 relative), so that an equilibrium (dV = 0 exactly,
+    computed as +-1e-16 depending on how V was evaluated) always fails. Sound on the
+    grid points, not in between.
 ``"lipschitz"``
     Sound between grid points (Berkenkamp et al., NeurIPS 2017): the margin at x_i is
     ``L_dV,i * r`` with r the largest distance from a state to its nearest grid point and
@@ -28,7 +31,7 @@ Modes (``mode=``):
     differences) over the 3^n neighbourhood of each grid point: an estimate of the
     true bound, not an interval-arithmetic one.
 ``"clipped"``
-    The reference implementation's semantics (safe_learning): margin 0 and no
+    The reference implementation's semantics (safe_learning): the grid mode's margin and no
     containment condition; the set is the grid points below the first failing level,
     even where the sublevel set would leave the domain. Only for reproducing the
     reference; not comparable to the others.
@@ -48,6 +51,9 @@ from .grid import StateGrid
 __all__ = ["certify", "Certificate", "MODES"]
 
 MODES = ("grid", "lipschitz", "clipped")
+#: Relative decrease a grid point must exceed in the grid and clipped modes: far above
+#: the rounding of any evaluation of V (1e-15), far below any real decrease per step.
+ROUNDING = 1e-12
 
 
 @dataclass(frozen=True)
@@ -64,7 +70,8 @@ class Certificate:
         ``"decrease"`` (a point failed the decrease condition), ``"boundary"`` (the
         sublevel set reached the domain boundary) or ``"none"``.
     margin : array (...,)
-        The largest decrease margin applied inside the set (0 in grid and clipped modes).
+        The largest decrease margin applied inside the set (0 in grid and clipped modes:
+        their rounding floor ``ROUNDING * V`` is not counted).
     lipschitz_v, lipschitz_dv : array (...,)
         Largest local Lipschitz constants of V and dV used inside the set (NaN outside
         the lipschitz mode).
@@ -117,7 +124,7 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
     if mode == "lipschitz":
         return _certify_lipschitz(V, dV, positive, grid, gradients)
 
-    fails = positive & ~(dV < 0)
+    fails = positive & ~(dV < -ROUNDING * V)
     c_dec = _masked_min(V, fails)
     if mode == "grid":
         c_box = V[..., grid.boundary].min(axis=-1)

@@ -34,6 +34,21 @@ def test_containment_and_clipped_semantics():
     assert clipped.inside.all() and clipped.limited_by == "none"
 
 
+def test_rounding_noise_at_an_equilibrium_is_not_a_decrease():
+    # x = +-1 is an equilibrium: V(Phi(x)) = V(x) exactly, but evaluated another way it
+    # can come out a few ulps lower. That must not certify the equilibrium; a real
+    # decrease (relative 1e-9 here) still counts.
+    s, g, x = _cubic()
+    V = x ** 2
+    Vn = 0.5 * V
+    eq = np.flatnonzero(np.abs(np.abs(x) - 1) < 1e-12)
+    Vn[eq] = V[eq] * (1 - 4e-16)
+    assert rc.certify(V, Vn, g).level == pytest.approx(1.0)
+    Vn[eq] = V[eq] * (1 - 1e-9)
+    assert rc.certify(V, Vn, g).level == pytest.approx(1.5 ** 2)
+    assert rc.certify(V, Vn, g, mode="clipped").inside.all()
+
+
 def test_nan_next_values_count_as_failures():
     s, g, x = _cubic()
     V = x ** 2
