@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from roacompare import EstimationError, RoaEstimator, Status, certify, cost_matrix, rk4_step
-from roacompare.certify import MODES
+from roacompare.certify import MODES, ROUNDING
 
 __all__ = ["NeuralEstimator"]
 
@@ -504,14 +504,14 @@ class _Trainer:
             V[s:s + chunk] = v.detach().cpu().numpy()
         return (V, G_) if grad else V
 
-    def _certify(self, Ws, exact=False):
-        """Values on the grid and the shared certifier's certificate, for every gain.
+    def _certify(self, Ws):
+        """Values on the grid, successors' values and the shared certifier's
+        certificate, for every gain.
 
-        During growth V is evaluated on half of a symmetric grid and mirrored (see
-        :meth:`_symmetry`); that is V mathematically, but the network's value at -x can
-        differ from its value at x in the last bit. ``exact=True`` evaluates every grid
-        point, as the reported Lyapunov function does: the reported certificate is
-        computed that way, so it is the one ``contains`` and a re-certification see.
+        On a symmetric grid V is evaluated on one half and mirrored (see
+        :meth:`_symmetry`): that is V mathematically, but the network's value at -x can
+        differ from its value at x in the last bits; :meth:`_exact` repairs the reported
+        certificate.
         """
         mode = self.e.certifier
         N = len(self.X)
@@ -519,7 +519,7 @@ class _Trainer:
         Vn = np.full((self.G, N), np.inf)
         grads = np.empty((self.G, N, self.n)) if mode == "lipschitz" else None
         bnd = self.grid.boundary
-        half = None if self.fold is None or exact else np.arange((N + 1) // 2)
+        half = None if self.fold is None else np.arange((N + 1) // 2)
         for g in range(self.G):
             if mode == "lipschitz":
                 V[g], grads[g] = self._values(Ws, g, self.X, grad=True)
@@ -549,7 +549,30 @@ class _Trainer:
             kw["gradients"] = grads
         with np.errstate(invalid="ignore", over="ignore"):
             cert = certify(V, Vn, self.grid, mode=mode, **kw)
-        return V, cert
+        return V, Vn, cert
+
+    def _exact(self, Ws, V, Vn, level, rtol=1e-9):
+        """The certificate of the networks Ws as plain evaluation on every grid point
+        would give it, from mirrored values V, Vn (G, N) (changed in place).
+
+        Mirrored and direct values differ only by rounding (relative 1e-15, far below
+        ``rtol``), so only the decisions within ``rtol`` of a threshold can differ: the
+        points within rtol of the level (inside or not; their successors decide the
+        level) and of a zero decrease, and the boundary (the containment level). Those
+        are re-evaluated directly, then the shared certifier runs on the result.
+        """
+        bnd = self.grid.boundary
+        for g in range(self.G):
+            lev = float(level[g])
+            with np.errstate(invalid="ignore"):
+                at_level = np.abs(V[g] - lev) <= rtol * abs(lev)
+                at_zero = np.isfinite(Vn[g]) & (np.abs(Vn[g] - V[g]) <= rtol * np.abs(V[g]))
+            idx = np.flatnonzero(bnd | at_level | at_zero)
+            V[g, idx] = self._values(Ws, g, self.X[idx])
+            step = idx[np.isfinite(Vn[g, idx]) | at_level[idx]]
+            Vn[g, step] = self._values(Ws, g, self.Xn[g][step])
+        with np.errstate(invalid="ignore", over="ignore"):
+            return certify(V, Vn, self.grid, mode=self.e.certifier)
 
     def _successors(self, Ws, g, V, Vn, cand):
         """Fill ``Vn[cand]`` = V(Phi_K(x)) lazily, in increasing V: the grid and clipped
@@ -562,7 +585,7 @@ class _Trainer:
             idx = order[start:start + size]
             Vn[idx] = self._values(Ws, g, self.Xn[g][idx])
             with np.errstate(invalid="ignore"):
-                if np.any((V[idx] > 0) & ~(Vn[idx] - V[idx] < 0)):
+                if np.any((V[idx] > 0) & ~(Vn[idx] - V[idx] < -ROUNDING * V[idx])):
                     return
             start += size
             size *= 2
@@ -656,17 +679,20 @@ class _Trainer:
             iters = int(e.warm_iters)
         with torch.no_grad():
             Ws = self._kernels(params)
-        V, cert = self._certify(Ws)
+        V, Vn, cert = self._certify(Ws)
         roa = cert.inside | self.init_set[None, :]
         history = [[] for _ in range(G)]
         best = [None] * G
 
-        def record(k, V, cert, params, Ws):
+        mirrored = self.fold is not None and e.certifier != "lipschitz"
+
+        def record(k, V, Vn, cert, params, Ws):
             for g in range(G):
                 count = int(cert.inside[g].sum())
                 history[g].append((float(cert.level[g]), count))
                 if e.keep == "last" or best[g] is None or count > best[g]["count"]:
                     best[g] = {"iter": k, "count": count, "level": float(cert.level[g]),
+                               "values": (V[g].copy(), Vn[g].copy()) if mirrored else None,
                                "inside": cert.inside[g].copy(),
                                "limited_by": str(cert.limited_by[g]),
                                "margin": float(cert.margin[g]),
@@ -675,7 +701,7 @@ class _Trainer:
                                "kernels": [W[g].detach().cpu().to(torch.float64).numpy().copy()
                                            for W in Ws]}
 
-        record(0, V, cert, params, Ws)
+        record(0, V, Vn, cert, params, Ws)
         alpha = float(e.level_multiplier)
         loss = None
         for k in range(1, iters + 1):
@@ -705,15 +731,16 @@ class _Trainer:
             loss = self._sgd(params, sets, labels, c_train)
             with torch.no_grad():
                 Ws = self._kernels(params)
-            V, cert = self._certify(Ws)
+            V, Vn, cert = self._certify(Ws)
             roa |= cert.inside
-            record(k, V, cert, params, Ws)
+            record(k, V, Vn, cert, params, Ws)
 
-        if self.fold is not None and e.certifier != "lipschitz":
-            # the kept iterates' certificates, recomputed on every grid point
+        if mirrored:
+            # the kept iterates' certificates as direct evaluation gives them
             kept = [self._tensor(np.stack([best[g]["kernels"][j] for g in range(G)]))
                     for j in range(len(best[0]["kernels"]))]
-            _, cert = self._certify(kept, exact=True)
+            cert = self._exact(kept, np.stack([b["values"][0] for b in best]),
+                               np.stack([b["values"][1] for b in best]), [b["level"] for b in best])
             for g in range(G):
                 best[g].update(count=int(cert.inside[g].sum()), level=float(cert.level[g]),
                                inside=cert.inside[g].copy(), limited_by=str(cert.limited_by[g]),
