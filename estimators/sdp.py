@@ -27,6 +27,10 @@ SOLVERS = ("CLARABEL", "SCS")
 SHAPES = ("box", "ball", "volume")
 _SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7},
                    "CLARABEL": {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7}}
+#: A second try with the same solver before the fallback: Clarabel's numerical failures
+#: on the SOS V step (a feasible set with little interior) mostly go away with 10x its
+#: default static regularization.
+_RETRY_OPTIONS = {"CLARABEL": {"static_regularization_constant": 1e-7}}
 SECANTS = ("staircase", "segment")
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
@@ -43,13 +47,19 @@ def check_solver(name, what="solver", allow_none=False):
 
 
 def solve_status(problem, solver, fallback):
-    """Solve a cvxpy problem with ``solver``, retrying with ``fallback`` on a solver error
-    or a non-optimal status. Returns ``(status_word, message)`` with status_word one of
+    """Solve a cvxpy problem with ``solver``, retrying (Clarabel: once more with stronger
+    regularization, then ``fallback``) on a solver error or a non-optimal status. Returns ``(status_word, message)`` with status_word one of
     ``ok`` / ``inaccurate``; raises :class:`EstimationError` when no solve succeeded."""
     import cvxpy as cp
 
     messages = []
-    for name in (solver,) if fallback in (None, solver) else (solver, fallback):
+    attempts = [(solver, solver, _SOLVER_OPTIONS.get(solver, {}))]
+    if solver in _RETRY_OPTIONS:
+        attempts.append((solver, f"{solver} (regularized)",
+                         {**_SOLVER_OPTIONS.get(solver, {}), **_RETRY_OPTIONS[solver]}))
+    if fallback not in (None, solver):
+        attempts.append((fallback, fallback, _SOLVER_OPTIONS.get(fallback, {})))
+    for name, label, options in attempts:
         try:
             with warnings.catch_warnings():
                 # an inaccurate solve is reported through the status, not a warning
@@ -57,16 +67,16 @@ def solve_status(problem, solver, fallback):
                 # warm_start=False: cvxpy would otherwise update the cached Clarabel
                 # instance in place, and results would depend on the gains solved before
                 # (a batch would differ from single estimates).
-                problem.solve(solver=name, warm_start=False, **_SOLVER_OPTIONS.get(name, {}))
+                problem.solve(solver=name, warm_start=False, **options)
         except cp.error.SolverError as exc:
-            messages.append(f"{name}: solver error ({exc})")
+            messages.append(f"{label}: solver error ({exc})")
             continue
         st = problem.status
         if st == cp.OPTIMAL:
-            return Status.OK, f"{name}: optimal"
+            return Status.OK, "; ".join(messages + [f"{label}: optimal"])
         if st == cp.OPTIMAL_INACCURATE:
-            return Status.INACCURATE, f"{name}: optimal_inaccurate"
-        messages.append(f"{name}: {st}")
+            return Status.INACCURATE, "; ".join(messages + [f"{label}: optimal_inaccurate"])
+        messages.append(f"{label}: {st}")
     raise EstimationError("; ".join(messages))
 
 

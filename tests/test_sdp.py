@@ -120,6 +120,26 @@ def test_solve_status_maps_infeasible_to_estimation_error():
         solve_status(prob, "CLARABEL", "SCS")
 
 
+def test_clarabel_failure_is_retried_regularized_before_the_fallback(monkeypatch):
+    x = cp.Variable(2)
+    prob = cp.Problem(cp.Minimize(cp.sum(x)), [x >= 1])
+    calls = []
+    real = cp.Problem.solve
+
+    def flaky(self, *args, **kwargs):
+        calls.append((kwargs.get("solver"), kwargs.get("static_regularization_constant")))
+        if kwargs.get("solver") == "CLARABEL" and "static_regularization_constant" not in kwargs:
+            raise cp.error.SolverError("simulated numerical failure")
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(cp.Problem, "solve", flaky)
+    status, message = solve_status(prob, "CLARABEL", "SCS")
+    assert status == rc.Status.OK and prob.value == pytest.approx(2.0, rel=1e-6)
+    assert calls == [("CLARABEL", None), ("CLARABEL", 1e-7)]  # SCS never needed
+    assert "CLARABEL: solver error (simulated numerical failure)" in message
+    assert message.endswith("CLARABEL (regularized): optimal")
+
+
 def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     system, grid, K, _ = pendulum
 
