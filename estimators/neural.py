@@ -85,8 +85,10 @@ class NeuralEstimator(RoaEstimator):
     for the odd tanh, is evaluated on half the grid during growth and mirrored, and so
     is V(Phi_K(x)) when the closed loop is odd (checked bit for bit); successors are
     evaluated in increasing V only up to the first point that fails to decrease (the
-    grid level cannot depend on the others). The reported certificate is recomputed on
-    every grid point with the reported V.
+    grid level cannot depend on the others). Mirrored values differ from direct ones by
+    rounding only, so the reported certificate re-evaluates directly the points whose
+    decisions lie within 1e-9 of a threshold and the boundary: it is the certificate of
+    the reported V, evaluated point by point.
 
     **Deviations from the reference**, each for comparability or grid independence:
     the reported set is the shared certifier's (sublevel set contained in the domain;
