@@ -186,13 +186,13 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
 
 def test_ctrl_c_keeps_finished_rows(tmp_path):
     out = tmp_path / "int"
-    proc = subprocess.Popen(_cli(out, "--estimator", "quadratic", "--estimator", "sampling"),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # the quick profile's table2 runs for minutes: the interrupt always arrives mid-run
+    cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick",
+           "--quiet", "--out", str(out), "--estimator", "quadratic", "--estimator", "sampling"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert _wait_rows(out / "runs.csv", 1, proc), "the run finished before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    if proc.returncode == 0:
-        pytest.skip("finished before the interrupt arrived")
     assert proc.returncode == 130 and "finished rows kept" in err
     rows = pd.read_csv(out / "runs.csv")
     assert len(rows) >= 1 and rows["status"].notna().all()
