@@ -189,7 +189,10 @@ def test_ctrl_c_keeps_finished_rows(tmp_path):
     # the quick profile's table2 runs for minutes: the interrupt always arrives mid-run
     cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick",
            "--quiet", "--out", str(out), "--estimator", "quadratic", "--estimator", "sampling"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell without job control starts background jobs with SIGINT ignored, and Python
+    # then installs no KeyboardInterrupt handler: give the child a terminal's default.
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert _wait_rows(out / "runs.csv", 1, proc), "the run finished before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
