@@ -27,6 +27,8 @@ from roacompare.certify import MODES, ROUNDING
 
 __all__ = ["NeuralEstimator"]
 
+#: Cached networks that also keep their V on the last grid (0.5 MB each at 251^2 points).
+_VALUES_KEPT = 64
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 
@@ -271,26 +273,34 @@ class NeuralEstimator(RoaEstimator):
     def _fingerprint(self) -> str:
         return json.dumps(self.get_params(), sort_keys=True, default=str)
 
-    def _nearest_network(self, skey, K):
+    def _nearest_network(self, skey, K, grid_shape):
+        """(weights, distance, V on the grid or None) of the nearest cached network within
+        ``warm_radius``, or None."""
         if not self.warm_start:
             return None
         best, best_d = None, math.inf
-        for K2, weights in self._networks.get(skey, {}).values():
+        for K2, weights, values in self._networks.get(skey, {}).values():
             d = np.linalg.norm(K - K2) / max(np.linalg.norm(K2), 1e-12)
             if d < best_d:
-                best, best_d = (weights, d), d
+                V = values[1] if values is not None and values[0] == grid_shape else None
+                best, best_d = (weights, d, V), d
         if best is None or best_d > self.warm_radius:
             return None
         return best
 
-    def _remember(self, skey, ekey, K, weights, estimate):
+    def _remember(self, skey, ekey, K, weights, estimate, values=None):
+        """Cache a trained network (and its V on the grid, for the most recent
+        ``_VALUES_KEPT`` networks: a warm start from it then skips one evaluation)."""
         if self.cache_size == 0:
             return
         nets = self._networks.setdefault(skey, OrderedDict())
-        nets[K.tobytes()] = (K.copy(), weights)
+        nets[K.tobytes()] = (K.copy(), weights, values)
         nets.move_to_end(K.tobytes())
         while len(nets) > self.cache_size:
             nets.popitem(last=False)
+        for key in list(nets)[:-_VALUES_KEPT]:
+            if nets[key][2] is not None:
+                nets[key] = nets[key][:2] + (None,)
         self._estimates[ekey] = estimate
         self._estimates.move_to_end(ekey)
         while len(self._estimates) > self.cache_size:
@@ -313,7 +323,7 @@ class NeuralEstimator(RoaEstimator):
                 out[i] = dataclasses.replace(hit, wall_time=0.0,
                                              diagnostics={**hit.diagnostics, "cached": True})
                 continue
-            near = self._nearest_network(skey, loop.K)
+            near = self._nearest_network(skey, loop.K, grid.shape)
             if near is None:
                 cold.append(i)
             else:
@@ -334,7 +344,7 @@ class NeuralEstimator(RoaEstimator):
             if followers:
                 late = []
                 for i in followers:
-                    near = self._nearest_network(skey, loops[i].K)
+                    near = self._nearest_network(skey, loops[i].K, grid.shape)
                     if near is None:  # its leader failed or left the cache
                         late.append(i)
                     else:
@@ -344,9 +354,10 @@ class NeuralEstimator(RoaEstimator):
                     for i, r in zip(late, res):
                         out[i] = self._finish(system, loops[i], grid, skey, r)
             if warm:
-                starts = [w for _, (w, _) in warm]
-                res = _Trainer(self, system, [loops[i] for i, _ in warm], grid, device).run(starts)
-                for (i, (_, dist)), r in zip(warm, res):
+                starts = [w for _, (w, _, _) in warm]
+                known = [v for _, (_, _, v) in warm]
+                res = _Trainer(self, system, [loops[i] for i, _ in warm], grid, device).run(starts, known)
+                for (i, (_, dist, _)), r in zip(warm, res):
                     r["diagnostics"]["warm_distance"] = float(dist)
                     out[i] = self._finish(system, loops[i], grid, skey, r)
         finally:
@@ -383,7 +394,8 @@ class NeuralEstimator(RoaEstimator):
                                   self.eval_chunk)
         est = self.make_estimate(system, loop.K, grid, inside=r["inside"], level=r["level"],
                                  lyapunov=lyap, diagnostics=r["diagnostics"])
-        self._remember(skey, (skey, grid.shape, loop.K.tobytes()), loop.K, r["weights"], est)
+        values = None if r["values"] is None else (grid.shape, r["values"])
+        self._remember(skey, (skey, grid.shape, loop.K.tobytes()), loop.K, r["weights"], est, values)
         return est
 
 
@@ -506,14 +518,15 @@ class _Trainer:
             V[s:s + chunk] = v.detach().cpu().numpy()
         return (V, G_) if grad else V
 
-    def _certify(self, Ws):
+    def _certify(self, Ws, known=None):
         """Values on the grid, successors' values and the shared certifier's
         certificate, for every gain.
 
         On a symmetric grid V is evaluated on one half and mirrored (see
         :meth:`_symmetry`): that is V mathematically, but the network's value at -x can
         differ from its value at x in the last bits; :meth:`_exact` repairs the reported
-        certificate.
+        certificate. ``known[g]``: gain g's V on the grid, already computed (a warm
+        start's cached network), or None.
         """
         mode = self.e.certifier
         N = len(self.X)
@@ -527,7 +540,9 @@ class _Trainer:
                 V[g], grads[g] = self._values(Ws, g, self.X, grad=True)
                 Vn[g] = self._values(Ws, g, self.Xn[g])
                 continue
-            if half is None:
+            if known is not None and known[g] is not None:
+                V[g] = known[g]
+            elif half is None:
                 V[g] = self._values(Ws, g, self.X)
             else:
                 V[g] = self._values(Ws, g, self.X[half])[self.fold]
@@ -592,17 +607,24 @@ class _Trainer:
             start += size
             size *= 2
 
-    def _rollout_end(self, g, idx):
-        """End states of ``horizon`` closed-loop steps from grid points idx (cached)."""
-        todo = idx[~self.have_end[g, idx]]
-        if len(todo):
-            x = self.X[todo]
+    def _rollouts(self, gaps):
+        """End states of ``horizon`` closed-loop steps from the grid points ``gaps[g]`` of
+        every gain, simulated once (cached) and all gains in one RK4 loop with a gain per
+        state (a state's trajectory does not depend on which others share the loop)."""
+        todo = [(g, idx[~self.have_end[g, idx]]) for g, idx in enumerate(gaps)]
+        todo = [(g, t) for g, t in todo if len(t)]
+        if todo:
+            x = np.concatenate([self.X[t] for _, t in todo])
+            K = np.concatenate([np.broadcast_to(self.Ks[g], (len(t),) + self.Ks[g].shape) for g, t in todo])
             with np.errstate(all="ignore"):
                 for _ in range(int(self.e.horizon)):
-                    x = rk4_step(self.system, x, self.Ks[g])
-            self.end[g, todo] = x
-            self.have_end[g, todo] = True
-        return self.end[g, idx]
+                    x = rk4_step(self.system, x, K)
+            start = 0
+            for g, t in todo:
+                self.end[g, t] = x[start:start + len(t)]
+                self.have_end[g, t] = True
+                start += len(t)
+        return [self.end[g, idx] for g, idx in enumerate(gaps)]
 
     # -- phases -------------------------------------------------------------------------
     def _pretrain(self, params):
@@ -661,11 +683,12 @@ class _Trainer:
             last = per_gain.detach()
         return last
 
-    def run(self, starts):
+    def run(self, starts, known=None):
         """Train and certify; returns one result dict per gain.
 
         ``starts``: None for a cold start (initialization and pre-training), else one
-        cached weight list per gain (warm start, no pre-training).
+        cached weight list per gain (warm start, no pre-training); ``known``: the cached
+        networks' V on this grid (or None per gain).
         """
         e = self.e
         G = self.G
@@ -681,7 +704,7 @@ class _Trainer:
             iters = int(e.warm_iters)
         with torch.no_grad():
             Ws = self._kernels(params)
-        V, Vn, cert = self._certify(Ws)
+        V, Vn, cert = self._certify(Ws, known if e.certifier != "lipschitz" else None)
         roa = cert.inside | self.init_set[None, :]
         history = [[] for _ in range(G)]
         best = [None] * G
@@ -709,16 +732,18 @@ class _Trainer:
         for k in range(1, iters + 1):
             if all(self.failed):
                 break
-            sets, labels, c_train = [], [], np.empty(G)
+            sets, labels, c_train, bigs, gaps = [], [], np.empty(G), [], []
             for g in range(G):
                 init_level = V[g, self.init_set].max() if self.init_set.any() else 0.0
                 c = max(float(cert.level[g]), float(init_level))
                 c_train[g] = c
                 small = V[g] <= c
-                big = V[g] <= alpha * c
-                gap = np.flatnonzero(big & ~small & ~roa[g])
+                bigs.append(V[g] <= alpha * c)
+                gaps.append(np.flatnonzero(bigs[g] & ~small & ~roa[g]))
+            ends = self._rollouts(gaps)
+            for g in range(G):
+                c, big, gap, end = c_train[g], bigs[g], gaps[g], ends[g]
                 if len(gap):
-                    end = self._rollout_end(g, gap)
                     ok = np.all(np.isfinite(end), axis=1)
                     v_end = np.full(len(gap), np.inf)
                     if ok.any():
@@ -759,7 +784,8 @@ class _Trainer:
                       "levels": json.dumps([round(h[0], 10) for h in history[g]]),
                       "counts": json.dumps([h[1] for h in history[g]])})
             out.append({"failed": self.failed[g], "inside": b["inside"], "level": b["level"],
-                        "weights": b["weights"], "kernels": b["kernels"], "diagnostics": d})
+                        "weights": b["weights"], "kernels": b["kernels"], "diagnostics": d,
+                        "values": None if b["values"] is None else b["values"][0]})
         return out
 
 

@@ -17,6 +17,7 @@ import roacompare as rc  # noqa: E402
 
 # Shortened training for the tests that check mechanics rather than quality.
 FAST = dict(pretrain_steps=60, outer_iters=4, inner_steps=5, batch_size=300, pretrain_batch=300)
+FAST_WARM_ITERS = 3  # the default warm_iters
 
 
 @pytest.fixture(scope="module")
@@ -174,6 +175,45 @@ def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
     # without warm starts every gain is trained cold
     cold = rc.get_estimator("neural", warm_start=False, **FAST).estimate_batch(system, Ks[:2], grid)
     assert not any(b.diagnostics["warm_started"] for b in cold)
+
+
+def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
+    # A warm start takes the cached network's V on the grid instead of evaluating it
+    # again: the same numbers, so the same estimate as with the values dropped.
+    from estimators import neural
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    near = K * [[1.03, 0.98]]
+    half = (grid.n_points + 1) // 2
+    grid_evals = []
+    real = neural._Trainer._values
+
+    def counting(self, Ws, g, x, grad=False):
+        grid_evals[-1] += len(x) == half
+        return real(self, Ws, g, x, grad)
+
+    monkeypatch.setattr(neural._Trainer, "_values", counting)
+    runs = []
+    for drop in (False, True):
+        est = rc.get_estimator("neural", **FAST)
+        grid_evals.append(0)
+        est.estimate(system, K, grid)
+        (entry,) = next(iter(est._networks.values())).values()
+        assert entry[2] is not None and entry[2][0] == grid.shape
+        if drop:
+            nets = next(iter(est._networks.values()))
+            key = next(iter(nets))
+            nets[key] = nets[key][:2] + (None,)
+        grid_evals.append(0)
+        runs.append(est.estimate(system, near, grid))
+    # warm estimates: one grid evaluation per growth iteration, plus the start's unless reused
+    assert grid_evals[1::2] == [FAST_WARM_ITERS, FAST_WARM_ITERS + 1]
+    a, b = runs
+    assert a.diagnostics["warm_started"] and b.diagnostics["warm_started"]
+    assert np.array_equal(a.inside, b.inside) and a.level == b.level
+    assert a.diagnostics["counts"] == b.diagnostics["counts"]
 
 
 def test_mirrored_and_lazy_grid_evaluation_changes_nothing(monkeypatch):
