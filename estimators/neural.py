@@ -280,7 +280,7 @@ class NeuralEstimator(RoaEstimator):
             return None
         best, best_d = None, math.inf
         for K2, weights, values in self._networks.get(skey, {}).values():
-            d = np.linalg.norm(K - K2) / max(np.linalg.norm(K2), 1e-12)
+            d = _relative_distance(K, K2)
             if d < best_d:
                 V = values[1] if values is not None and values[0] == grid_shape else None
                 best, best_d = (weights, d, V), d
@@ -377,9 +377,7 @@ class NeuralEstimator(RoaEstimator):
             return cold, []
         leaders, followers = [], []
         for i in cold:
-            K = loops[i].K
-            if any(np.linalg.norm(K - loops[j].K) <= self.warm_radius * max(np.linalg.norm(loops[j].K), 1e-12)
-                   for j in leaders):
+            if any(_relative_distance(loops[i].K, loops[j].K) <= self.warm_radius for j in leaders):
                 followers.append(i)
             else:
                 leaders.append(i)
@@ -534,7 +532,7 @@ class _Trainer:
         Vn = np.full((self.G, N), np.inf)
         grads = np.empty((self.G, N, self.n)) if mode == "lipschitz" else None
         bnd = self.grid.boundary
-        half = None if self.fold is None else np.arange((N + 1) // 2)
+        half = None if self.fold is None else (N + 1) // 2  # points 0..half-1
         for g in range(self.G):
             if mode == "lipschitz":
                 V[g], grads[g] = self._values(Ws, g, self.X, grad=True)
@@ -545,13 +543,13 @@ class _Trainer:
             elif half is None:
                 V[g] = self._values(Ws, g, self.X)
             else:
-                V[g] = self._values(Ws, g, self.X[half])[self.fold]
+                V[g] = self._values(Ws, g, self.X[:half])[self.fold]
             # Only states below the boundary minimum can be certified (containment); the
             # others fail at their own V >= that minimum, which never lowers the level.
             cand = np.flatnonzero(V[g] < V[g, bnd].min()) if mode == "grid" else np.arange(N)
             mirrored = half is not None and self.odd[g]
             if mirrored:
-                cand = cand[cand < len(half)]
+                cand = cand[cand < half]
             self._successors(Ws, g, V[g], Vn[g], cand)
             if mirrored:
                 Vn[g] = Vn[g][self.fold]
@@ -704,7 +702,7 @@ class _Trainer:
             iters = int(e.warm_iters)
         with torch.no_grad():
             Ws = self._kernels(params)
-        V, Vn, cert = self._certify(Ws, known if e.certifier != "lipschitz" else None)
+        V, Vn, cert = self._certify(Ws, known)
         roa = cert.inside | self.init_set[None, :]
         history = [[] for _ in range(G)]
         best = [None] * G
@@ -893,6 +891,11 @@ def _resolve_device(device):
             raise RuntimeError(f"device={device!r} requested but only {torch.cuda.device_count()} "
                                f"CUDA device(s) are visible")
     return torch.device(device)
+
+
+def _relative_distance(K, K_ref):
+    """``|K - K_ref|_F / |K_ref|_F``: how far a gain is from a cached (or leading) one."""
+    return np.linalg.norm(K - K_ref) / max(np.linalg.norm(K_ref), 1e-12)
 
 
 def _system_key(system):
