@@ -172,16 +172,15 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
 # --------------------------------------------------------------------------------------
 
 def _gram(blocks):
-    """PSD Gram variables, one per block: (list of variables, list of vec expressions)."""
+    """vec(G_b) of a new PSD Gram variable G_b per block (column-major, as gram_map)."""
     import cvxpy as cp
 
-    G = [cp.Variable((len(b),) * 2, PSD=True) for b in blocks]
-    return G, [cp.vec(g, order="F") for g in G]
+    return [cp.vec(cp.Variable((len(b),) * 2, PSD=True), order="F") for b in blocks]
 
 
 def _sos_equal(expr, blocks, index, rows):
     """``expr == z^T G z`` with one PSD block per Gram basis, on the target rows ``rows``."""
-    _, vecs = _gram(blocks)
+    vecs = _gram(blocks)
     rhs = sum(gram_map(b, index)[rows] @ v for b, v in zip(blocks, vecs))
     return expr[rows] == rhs
 
@@ -192,7 +191,7 @@ def _minus_multipliers(expr, blocks, n_terms):
     import cvxpy as cp
 
     Ms = []
-    _, vecs = _gram(blocks)
+    vecs = _gram(blocks)
     for b, v in zip(blocks, vecs):
         M = cp.Parameter((n_terms, len(b) ** 2))
         expr = expr - M @ v
@@ -298,9 +297,9 @@ class _Structure:
         for i in range(n):
             q = (y[i] - float(ylo[i])) * (y[i] - float(yhi[i]))  # >= 0 outside the slab
             expr = E0 @ c - one
-            for b in _parity_blocks(monomials(n, 0, v - 1), sym):
-                T = cp.Variable((len(b),) * 2, PSD=True)
-                expr = expr - product_gram_map(q, b, i0) @ cp.vec(T, order="F")
+            tblocks = _parity_blocks(monomials(n, 0, v - 1), sym)
+            for b, t in zip(tblocks, _gram(tblocks)):
+                expr = expr - product_gram_map(q, b, i0) @ t
             cons.append(_sos_equal(expr, _parity_blocks(monomials(n, 0, v), sym), i0, r0))
         self.moments = box_moments(self.vbasis, ylo, yhi)
         self.moments = self.moments / np.abs(self.moments).max()
