@@ -13,7 +13,7 @@ Three kinds of rows (column ``kind``):
     the time of the first and of a repeated estimate.
 ``drake``
     the same continuous-time polynomial level problem (fixed V, maximize rho with
-    ``dV/dt < 0`` on ``{V < rho}``) solved by ``estimators.sos.polynomial_level`` and
+    ``dV/dt < 0`` on ``{V < rho}``) solved by ``roacompare.estimators.sos.polynomial_level`` and
     by Drake's ``RegionOfAttraction`` (if pydrake is importable): time and level
     ratios. Problems: van_der_pol at K = 0 (exact) and pendulum_a's linear-region
     Taylor model at K_LQR, V the quadratic of quadratic_sdp, domain-scaled coordinates.
@@ -32,8 +32,8 @@ import time
 import numpy as np
 
 import roacompare as rc
-from estimators._poly import Poly
-from estimators.sos import closed_loop_model, polynomial_level
+from roacompare.estimators._poly import Poly
+from roacompare.estimators.sos import closed_loop_model, polynomial_level
 
 FIELDS = ["kind", "system", "estimator", "degree", "gain", "points_per_dim", "fraction", "count",
           "status", "level", "time_first", "time", "time_drake", "level_drake", "time_ratio",

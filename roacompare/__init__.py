@@ -19,7 +19,7 @@ from .certify import Certificate, certify
 from .registry import (PluginWarning, available_estimators, estimator_class, get_estimator,
                        register_estimator)
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402  (one source: pyproject reads it too)
 
 __all__ = [
     "ControlSystem", "Param", "benchmark", "benchmarks",

@@ -166,7 +166,7 @@ _PER_ESTIMATOR = {"points_per_dim", "max_iter", "patience", "runs", "particles",
 
 def available_experiments() -> list[str]:
     """Names of the specs shipped in the ``experiments`` package."""
-    return sorted(p.name[:-5] for p in resources.files("experiments").iterdir() if p.name.endswith(".toml"))
+    return sorted(p.name[:-5] for p in resources.files("roacompare.experiments").iterdir() if p.name.endswith(".toml"))
 
 
 def _read_spec(name_or_path: str) -> tuple[dict, str]:
@@ -177,7 +177,7 @@ def _read_spec(name_or_path: str) -> tuple[dict, str]:
         names = available_experiments()
         if name_or_path not in names:
             raise SpecError(f"unknown experiment {name_or_path!r}; available: {', '.join(names)}")
-        res = resources.files("experiments") / f"{name_or_path}.toml"
+        res = resources.files("roacompare.experiments") / f"{name_or_path}.toml"
         text, where = res.read_text(), f"experiments/{name_or_path}.toml"
     try:
         return tomllib.loads(text), where
@@ -497,15 +497,18 @@ def code_version() -> str:
         from . import __version__
 
         h = hashlib.sha256()
-        for pkg in ("roacompare", "estimators"):
+        seen = set()
+        for pkg in ("roacompare", "roacompare.estimators"):
             try:
-                root = resources.files(pkg)
+                root = Path(str(resources.files(pkg)))
             except ModuleNotFoundError:
                 continue
-            for p in sorted(root.iterdir(), key=lambda q: q.name):
-                if p.name.endswith(".py"):
-                    h.update(p.name.encode())
-                    h.update(p.read_bytes())
+            for p in sorted(root.rglob("*.py")):
+                if p.resolve() in seen:
+                    continue
+                seen.add(p.resolve())
+                h.update(p.relative_to(root).as_posix().encode())
+                h.update(p.read_bytes())
         _CODE_VERSION = f"{__version__}+{h.hexdigest()[:12]}"
     return _CODE_VERSION
 

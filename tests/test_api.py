@@ -22,7 +22,7 @@ def test_estimator_hyperparameters_documented_and_strict(name):
         assert p in doc, f"{name}: hyperparameter {p!r} not documented in the class docstring"
     with pytest.raises(TypeError):
         cls(definitely_not_a_parameter=1)
-    assert cls.__module__.startswith("estimators") or cls.__module__.startswith("roacompare_")
+    assert cls.__module__.startswith("roacompare.estimators") or cls.__module__.startswith("roacompare_")
 
 
 def test_framework_does_not_import_estimators():
@@ -32,5 +32,5 @@ def test_framework_does_not_import_estimators():
     root = pathlib.Path(rc.__file__).parent
     for path in root.glob("*.py"):
         text = path.read_text()
-        assert not re.search(r"^\s*(from|import)\s+estimators", text, re.M), \
+        assert not re.search(r"^\s*(from|import)\s+(roacompare)?\.?estimators", text, re.M), \
             f"{path.name} imports the estimators package by path"

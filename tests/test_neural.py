@@ -99,7 +99,7 @@ def test_contains_and_lyapunov(pendulum, reference_estimates):
 def test_growth_objective_by_hand():
     import torch
 
-    from estimators.neural import _balanced_weights, _growth_objective
+    from roacompare.estimators.neural import _balanced_weights, _growth_objective
 
     y = np.array([[True, True, True, False]])
     w = _balanced_weights(y)
@@ -180,7 +180,7 @@ def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
 def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
     # A warm start takes the cached network's V on the grid instead of evaluating it
     # again: the same numbers, so the same estimate as with the values dropped.
-    from estimators import neural
+    from roacompare.estimators import neural
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 41)
@@ -220,7 +220,7 @@ def test_mirrored_and_lazy_grid_evaluation_changes_nothing(monkeypatch):
     # V is even (tanh, no biases) and the pendulum's closed loop odd: V and V(Phi) are
     # evaluated on half the grid, successors only up to the first failing level. The
     # estimate must be the one of the plain full evaluation.
-    from estimators import neural
+    from roacompare.estimators import neural
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 41)
@@ -384,7 +384,7 @@ except ImportError:  # pragma: no cover - older framework without the suite
     parametrize_with_checks = None
 
 if parametrize_with_checks is not None:
-    from estimators.neural import NeuralEstimator
+    from roacompare.estimators.neural import NeuralEstimator
 
     @parametrize_with_checks([NeuralEstimator(**CONFORMANCE)])
     def test_conformance(estimator, check):

@@ -80,9 +80,9 @@ def test_malformed_classes_refused():
 
 
 def test_broken_entry_points_are_refused_with_warning(monkeypatch):
-    eps = [EntryPoint("quadratic", "estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+    eps = [EntryPoint("quadratic", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
            EntryPoint("ghost", "no_such_module_xyz:Est", registry.ENTRY_POINT_GROUP),
-           EntryPoint("misnamed", "estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+           EntryPoint("misnamed", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
            EntryPoint("quadratic", f"{__name__}:_Clash", registry.ENTRY_POINT_GROUP)]
     monkeypatch.setattr(registry, "entry_points", lambda group: eps)
     monkeypatch.setattr(registry, "_REGISTRY", {})
@@ -96,7 +96,7 @@ def test_broken_entry_points_are_refused_with_warning(monkeypatch):
     messages = " ".join(str(w.message) for w in caught)
     assert "ghost" in messages and "misnamed" in messages and "clashes" in messages
     assert set(registry.rejected_plugins()) == {"ghost", "misnamed", "quadratic"}
-    assert rc.estimator_class("quadratic").__module__ == "estimators.quadratic"
+    assert rc.estimator_class("quadratic").__module__ == "roacompare.estimators.quadratic"
     with pytest.raises(ValueError, match="refused at registration: ModuleNotFoundError"):
         rc.get_estimator("ghost")
 

@@ -8,7 +8,7 @@ from roacompare.testing import assert_sound, cubic_system, parametrize_with_chec
 
 cp = pytest.importorskip("cvxpy")
 
-from estimators.sdp import (QuadraticSdpEstimator, active_coordinates, secant_ldi,  # noqa: E402
+from roacompare.estimators.sdp import (QuadraticSdpEstimator, active_coordinates, secant_ldi,  # noqa: E402
                             solve_status)
 
 
@@ -51,7 +51,7 @@ def test_secant_ldi_is_the_pendulum_sector_bound():
 
 def test_secants_reproduce_the_dynamics():
     # f(x, w) = Mx x + Mw w must hold exactly at any state for the LDI to contain f.
-    from estimators.sdp import _secants
+    from roacompare.estimators.sdp import _secants
 
     rng = np.random.default_rng(1)
     for name in ("pendulum_a", "vehicle_steering", "van_der_pol"):

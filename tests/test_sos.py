@@ -9,8 +9,8 @@ from roacompare.testing import assert_sound, cubic_system, parametrize_with_chec
 
 cp = pytest.importorskip("cvxpy")
 
-from estimators._poly import MonomialIndex, Poly, gram_map, monomials, product_gram_map  # noqa: E402
-from estimators.sos import SosEstimator, closed_loop_model, is_odd_symmetric  # noqa: E402
+from roacompare.estimators._poly import MonomialIndex, Poly, gram_map, monomials, product_gram_map  # noqa: E402
+from roacompare.estimators.sos import SosEstimator, closed_loop_model, is_odd_symmetric  # noqa: E402
 
 
 # ----------------------------------------------------------------------------- helper
@@ -87,7 +87,7 @@ def test_cubic_level_matches_closed_form():
 
 
 def test_polynomial_level_closed_form():
-    from estimators.sos import polynomial_level
+    from roacompare.estimators.sos import polynomial_level
 
     (x,) = Poly.variables(1)
     assert polynomial_level([-x + x * x * x], 2.0 * x * x) == pytest.approx(2.0, rel=1e-6)
