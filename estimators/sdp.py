@@ -17,7 +17,7 @@ import weakref
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify, quadratic_form, rk4_step
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
@@ -343,6 +343,7 @@ class QuadraticSdpEstimator(RoaEstimator):
     required_modules = ("cvxpy", "clarabel")
     supports_batch = False
     stochastic = False
+    certifier_modes = MODES
 
     def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
                  fallback_solver: str | None = "SCS", shape: str = "volume",
@@ -421,7 +422,8 @@ class QuadraticSdpEstimator(RoaEstimator):
 
     # -- estimation ------------------------------------------------------------------
     def _certify(self, system, loop, grid, P):
-        return certify_quadratic(system, loop.K, grid, P, self.certifier)
+        V = quadratic_form(P)
+        return certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient), None
 
     def _estimate(self, system, loop, grid):
         n_c, n_ref = int(self.region_candidates), int(self.region_refine)
@@ -471,25 +473,3 @@ class QuadraticSdpEstimator(RoaEstimator):
                 "level_over_sdp_level": float(cert.level),
                 "n_solves": len(tried), "n_failed_solves": len(errors),
                 "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])})
-
-
-def certify_quadratic(system, K, grid, P, mode):
-    """Shared certifier for ``V = x^T P x`` on the true closed loop.
-
-    Returns ``(certificate, values)`` with the certificate's fields as scalars / (N,).
-    In grid mode only the points below the boundary minimum are stepped: the others can
-    never be inside (containment), and their V is at or above the boundary level.
-    """
-    X = grid.points
-    V = np.sum((X @ P) * X, axis=-1)
-    if mode == "lipschitz":
-        Xn = rk4_step(system, X, K)
-        Vn = np.sum((Xn @ P) * Xn, axis=-1)
-        cert = certify(V, Vn, grid, mode="lipschitz", gradients=2.0 * (X @ P))
-    else:
-        Vn = np.full_like(V, np.inf)
-        sel = np.flatnonzero(V < V[grid.boundary].min()) if mode == "grid" else slice(None)
-        xn = rk4_step(system, X[sel], K)
-        Vn[sel] = np.sum((xn @ P) * xn, axis=-1)
-        cert = certify(V, Vn, grid, mode=mode)
-    return cert, V

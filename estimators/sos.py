@@ -12,7 +12,7 @@ import weakref
 
 import numpy as np
 
-from roacompare import EstimationError, RoaEstimator, Status, certify, cost_matrix, rk4_step
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, rk4_held
 from roacompare.certify import MODES
 
 from ._poly import (MonomialIndex, Poly, box_moments, gram_map, monomials, product_gram_map,
@@ -157,13 +157,7 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
     # RK4 of a polynomial has degree deg(f)^4: truncate at the continuous model's degree
     X, y = _jets(system, max(order, max(p.degree for p in cont)))
     U = _inputs(system, K, region, X)
-    h = system.tau
-    f = system.f
-    k1 = f(X, U)
-    k2 = f(X + (0.5 * h) * k1, U)
-    k3 = f(X + (0.5 * h) * k2, U)
-    k4 = f(X + h * k3, U)
-    Xn = X + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    Xn = rk4_held(system.f, X, U, system.tau)
     return [(Xn[0, i] / float(s[i])).exact() for i in range(system.n_states)]
 
 
@@ -436,6 +430,7 @@ class SosEstimator(RoaEstimator):
     required_modules = ("cvxpy", "clarabel")
     supports_batch = False
     stochastic = False
+    certifier_modes = MODES
 
     def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
                  iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
@@ -537,17 +532,7 @@ class SosEstimator(RoaEstimator):
 
     def _certify(self, system, loop, grid, st, coefs):
         V = _PolyLyapunov(Poly.from_coefs(st.vbasis, coefs), system.scale)
-        X = grid.points
-        vals = V(X)
-        if self.certifier == "lipschitz":
-            Xn = rk4_step(system, X, loop.K)
-            cert = certify(vals, V(Xn), grid, mode="lipschitz", gradients=V.gradient(X))
-        else:
-            Vn = np.full_like(vals, np.inf)
-            sel = np.flatnonzero(vals < vals[grid.boundary].min()) if self.certifier == "grid" else slice(None)
-            Vn[sel] = V(rk4_step(system, X[sel], loop.K))
-            cert = certify(vals, Vn, grid, mode=self.certifier)
-        return cert, V
+        return certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient), V
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):

@@ -11,11 +11,11 @@ V, the estimate being ``{V < c}``), *estimate* (a :class:`RoaEstimate`).
 """
 
 from .systems import ControlSystem, Param, benchmark, benchmarks
-from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_step
+from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
 from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
 from .grid import StateGrid
 from .estimator import EstimationError, RoaEstimate, RoaEstimator, Status, quadratic_form
-from .certify import Certificate, certify
+from .certify import Certificate, certify, certify_lyapunov
 from .registry import (PluginWarning, available_estimators, estimator_class, get_estimator,
                        register_estimator)
 
@@ -23,11 +23,11 @@ from ._version import __version__  # noqa: E402  (one source: pyproject reads it
 
 __all__ = [
     "ControlSystem", "Param", "benchmark", "benchmarks",
-    "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step",
+    "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_held", "rk4_step",
     "cost_matrix", "lqr_cost", "lqr_costs", "lqr_gain",
     "StateGrid",
     "EstimationError", "RoaEstimate", "RoaEstimator", "Status", "quadratic_form",
-    "Certificate", "certify",
+    "Certificate", "certify", "certify_lyapunov",
     "PluginWarning", "available_estimators", "estimator_class", "get_estimator", "register_estimator",
 ]
 

@@ -36,7 +36,14 @@ Modes (``mode=``):
     even where the sublevel set would leave the domain. Only for reproducing the
     reference; not comparable to the others.
 
-This module knows only arrays and grids: nothing of systems or estimators.
+Two entry points: :func:`certify` takes V and V(Phi(x)) already evaluated on the grid
+(arrays, vectorized over gains); :func:`certify_lyapunov` is the front end every
+Lyapunov estimator calls: it takes the function V (optionally its gradient) and the
+closed loop, and owns which successors are computed (only the points below the boundary
+minimum, in increasing V, up to the first failing one), the gradients of the lipschitz
+mode and the exploitation of symmetry, so a new mode is added in one place.
+
+This module knows only arrays, grids and maps: nothing of systems or estimators.
 """
 
 from __future__ import annotations
@@ -48,7 +55,7 @@ import scipy.ndimage
 
 from .grid import StateGrid
 
-__all__ = ["certify", "Certificate", "MODES"]
+__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES"]
 
 MODES = ("grid", "lipschitz", "clipped")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -75,6 +82,9 @@ class Certificate:
     lipschitz_v, lipschitz_dv : array (...,)
         Largest local Lipschitz constants of V and dV used inside the set (NaN outside
         the lipschitz mode).
+    values, next_values : array (N,) or None
+        From :func:`certify_lyapunov`: V on the grid and V(Phi(x)) where it was computed
+        (``inf`` where the successor was not needed).
     """
 
     level: np.ndarray
@@ -83,6 +93,8 @@ class Certificate:
     margin: np.ndarray
     lipschitz_v: np.ndarray
     lipschitz_dv: np.ndarray
+    values: np.ndarray | None = None
+    next_values: np.ndarray | None = None
 
 
 def _masked_min(values, mask):
@@ -229,3 +241,130 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     return Certificate(level=level, inside=inside, limited_by=limited, margin=worst,
                        lipschitz_v=np.where(inside, L_V, 0.0).max(axis=-1),
                        lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1))
+
+
+def _symmetric_grid(X) -> bool:
+    """Point N-1-i is exactly -x_i (a StateGrid over a box symmetric about 0)."""
+    return bool(np.array_equal(X[::-1], -X))
+
+
+def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=None, values=None,
+                     successors=None, even: bool = False, rtol: float = 1e-9) -> Certificate:
+    """The certifier front end: the certified level of one Lyapunov function V for one
+    closed loop on ``grid``.
+
+    Parameters
+    ----------
+    V : callable
+        ``V(x)`` for states ``(M, n)``, returning ``(M,)``.
+    step : callable or None
+        The closed loop ``Phi(x)`` for states ``(M, n)`` (a :class:`ClosedLoop`'s
+        ``step``); not called when ``successors`` is given.
+    grid : StateGrid
+    mode : {"grid", "lipschitz", "clipped"}
+    gradient : callable, optional
+        ``grad V(x)`` ``(M, n)``, used by the lipschitz mode (finite differences of V on
+        the grid when omitted).
+    values : array (N,), optional
+        V on the grid points, when the caller has it already.
+    successors : array (N, n), optional
+        ``Phi(x_i)`` for every grid point, when the caller has them already.
+    even : bool
+        V is even, V(-x) = V(x) (a caller's declaration). On a grid symmetric about the
+        origin V is then evaluated on one half and mirrored, and so is V(Phi(x)) when the
+        successors show the closed loop to be odd bit for bit. Mirrored values are V
+        mathematically but may differ from direct evaluation by rounding, so the points
+        whose decision lies within ``rtol`` of a threshold, and the boundary, are
+        re-evaluated directly before the level is final: the certificate is that of V
+        evaluated point by point.
+
+    Returns
+    -------
+    Certificate
+        Scalar level; ``values`` and ``next_values`` filled.
+
+    Notes
+    -----
+    In the grid and clipped modes only the points that can be inside are stepped (grid:
+    below the minimum of V on the box boundary), in increasing V, and only up to the
+    first chunk that holds a point failing the decrease: the level is the smallest V of
+    a failing point, so the later (larger V) points can neither lower it nor be inside.
+    They keep ``next_values = inf`` (failing, at a V at or above the level).
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
+    X = grid.points
+    N = len(X)
+    half = (N + 1) // 2 if even and _symmetric_grid(X) else None
+    fold = None if half is None else np.minimum(np.arange(N), N - 1 - np.arange(N))
+    if values is not None:
+        Vx = np.array(values, dtype=float)
+    elif fold is not None:
+        Vx = np.asarray(V(X[:half]), float)[fold]
+    else:
+        Vx = np.asarray(V(X), float)
+    if Vx.shape != (N,):
+        raise ValueError(f"V must return one value per state: got shape {Vx.shape} for {N} grid points")
+    if np.isnan(Vx).any():
+        raise ValueError("V is NaN at some grid points")
+
+    def succ(idx):
+        return successors[idx] if successors is not None else step(X[idx])
+
+    if mode == "lipschitz":
+        Xn = successors if successors is not None else step(X)
+        with np.errstate(invalid="ignore", over="ignore"):
+            Vn = np.asarray(V(Xn), float)
+        grads = None if gradient is None else np.asarray(gradient(X), float)
+        cert = certify(Vx, Vn, grid, mode="lipschitz", gradients=grads)
+        return _with_values(cert, Vx, Vn)
+
+    odd = fold is not None and successors is not None and np.array_equal(
+        successors[::-1], -successors, equal_nan=True)
+    Vn = np.full(N, np.inf)
+    cand = np.flatnonzero(Vx < Vx[grid.boundary].min()) if mode == "grid" else np.arange(N)
+    if odd:
+        cand = cand[cand < half]
+    _lazy_successors(V, succ, Vx, Vn, cand)
+    if odd:
+        Vn = Vn[fold]
+    with np.errstate(invalid="ignore", over="ignore"):
+        cert = certify(Vx, Vn, grid, mode=mode)
+    if fold is None or values is not None and not odd:
+        return _with_values(cert, Vx, Vn)
+    # Repair the mirrored decisions: re-evaluate directly every point whose decision
+    # lies within rtol of a threshold (the level, a zero decrease) and the boundary.
+    lev = float(cert.level)
+    with np.errstate(invalid="ignore"):
+        at_level = np.abs(Vx - lev) <= rtol * abs(lev)
+        at_zero = np.isfinite(Vn) & (np.abs(Vn - Vx) <= rtol * np.abs(Vx))
+    idx = np.flatnonzero(grid.boundary | at_level | at_zero)
+    Vx[idx] = np.asarray(V(X[idx]), float)
+    stepped = idx[np.isfinite(Vn[idx]) | at_level[idx]]
+    if len(stepped):
+        with np.errstate(invalid="ignore", over="ignore"):
+            Vn[stepped] = np.asarray(V(succ(stepped)), float)
+    with np.errstate(invalid="ignore", over="ignore"):
+        cert = certify(Vx, Vn, grid, mode=mode)
+    return _with_values(cert, Vx, Vn)
+
+
+def _lazy_successors(V, succ, Vx, Vn, cand):
+    """Fill ``Vn[cand]`` = V(Phi(x)) in increasing V, in doubling chunks, until a chunk
+    holds a point that fails the decrease (see :func:`certify_lyapunov`)."""
+    order = cand[np.argsort(Vx[cand], kind="stable")]
+    start, size = 0, 4096
+    while start < len(order):
+        idx = order[start:start + size]
+        with np.errstate(invalid="ignore", over="ignore"):
+            Vn[idx] = np.asarray(V(succ(idx)), float)
+            if np.any((Vx[idx] > 0) & ~(Vn[idx] - Vx[idx] < -ROUNDING * Vx[idx])):
+                return
+        start += size
+        size *= 2
+
+
+def _with_values(cert: Certificate, V, Vn) -> Certificate:
+    import dataclasses
+
+    return dataclasses.replace(cert, values=V, next_values=Vn)

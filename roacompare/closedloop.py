@@ -10,7 +10,7 @@ import numpy as np
 
 from .systems import ControlSystem
 
-__all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step"]
+__all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step", "rk4_held"]
 
 
 def as_gain(system: ControlSystem, K) -> np.ndarray:
@@ -78,27 +78,41 @@ def _control(system: ControlSystem, K: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.clip(u, -system.u_max, system.u_max)
 
 
-def rk4_step(system: ControlSystem, x: np.ndarray, K: np.ndarray, dt: float | None = None) -> np.ndarray:
-    """One RK4 step of length ``dt`` (default ``system.tau``) with the input held.
+def rk4_held(f, x, u, h: float, substeps: int = 1):
+    """``substeps`` RK4 steps of ``xdot = f(x, u)`` covering a total time ``h``, ``u`` held.
+
+    The one integrator of roacompare: the closed loop, the sampling reference, the
+    soundness audit (``substeps > 1``) and the polynomial models of the SOS estimator
+    (``x`` a numpy object array of Taylor polynomials) all call it.
+    """
+    dt = h / substeps
+    for _ in range(substeps):
+        k1 = f(x, u)
+        k2 = f(x + (0.5 * dt) * k1, u)
+        k3 = f(x + (0.5 * dt) * k2, u)
+        k4 = f(x + dt * k3, u)
+        x = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return x
+
+
+def rk4_step(system: ControlSystem, x: np.ndarray, K: np.ndarray, dt: float | None = None,
+             substeps: int = 1) -> np.ndarray:
+    """One step of length ``dt`` (default ``system.tau``) of the closed loop, input held.
 
     Parameters
     ----------
     x : array (..., n)
     K : array (m, n), or (..., m, n) broadcasting against x's leading dimensions
         (one gain per row: how a batch of gains is stepped in one call).
+    substeps : int
+        RK4 sub-steps within the step (the input is still computed once, at the start).
 
     Returns
     -------
     x_next : array (..., n)
     """
     h = system.tau if dt is None else dt
-    u = _control(system, K, x)
-    f = system.f
-    k1 = f(x, u)
-    k2 = f(x + (0.5 * h) * k1, u)
-    k3 = f(x + (0.5 * h) * k2, u)
-    k4 = f(x + h * k3, u)
-    return x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+    return rk4_held(system.f, x, _control(system, K, x), h, substeps)
 
 
 class ClosedLoop:
@@ -125,19 +139,7 @@ class ClosedLoop:
     # The map itself -------------------------------------------------------------
     def step(self, x: np.ndarray) -> np.ndarray:
         """``Phi_K(x)`` for states ``x`` of shape ``(N, n)`` (or any ``(..., n)``)."""
-        if self.substeps == 1:
-            return rk4_step(self.system, x, self.K)
-        # Input held over tau: computed once, from the state at the start of the step.
-        u = _control(self.system, self.K, x)
-        h = self.system.tau / self.substeps
-        f = self.system.f
-        for _ in range(self.substeps):
-            k1 = f(x, u)
-            k2 = f(x + (0.5 * h) * k1, u)
-            k3 = f(x + (0.5 * h) * k2, u)
-            k4 = f(x + h * k3, u)
-            x = x + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        return x
+        return rk4_step(self.system, x, self.K, substeps=self.substeps)
 
     __call__ = step
 

@@ -178,6 +178,9 @@ class RoaEstimator(abc.ABC):
         accepts a ``device`` hyperparameter (cpu / cuda).
     ``stochastic``
         the result depends on a ``seed`` hyperparameter.
+    ``certifier_modes``
+        the modes of :func:`roacompare.certify_lyapunov` its ``certifier``
+        hyperparameter accepts (empty: no choice of certifier).
     """
 
     name: ClassVar[str] = ""
@@ -187,6 +190,7 @@ class RoaEstimator(abc.ABC):
     supports_batch: ClassVar[bool] = False
     supports_device: ClassVar[bool] = False
     stochastic: ClassVar[bool] = False
+    certifier_modes: ClassVar[tuple[str, ...]] = ()
 
     # -- parameters (sklearn-style: derived from the signature) -----------------
     @classmethod
@@ -332,7 +336,8 @@ class RoaEstimator(abc.ABC):
 
 def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     """``V(x) = x^T P x`` for states ``(N, n)``, returning ``(N,)``; ``V.P`` is a read-only
-    copy of P. The Lyapunov function of every quadratic estimator."""
+    copy of P and ``V.gradient(x)`` is ``2 x P``. The Lyapunov function of every
+    quadratic estimator."""
     P = np.array(P, dtype=float)
     P.setflags(write=False)
 
@@ -340,7 +345,11 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
         x = np.asarray(x, dtype=float)
         return np.sum((x @ P) * x, axis=-1)
 
+    def gradient(x):
+        return 2.0 * (np.asarray(x, dtype=float) @ P)
+
     V.P = P
+    V.gradient = gradient
     return V
 
 

@@ -42,9 +42,12 @@ def _validate(cls, name: str, origin: str) -> None:
         raise TypeError(f"plug-in {name!r} ({origin}) declares name {cls.name!r}; the entry-point "
                         f"name and the class's `name` must agree")
     for attr, kind in (("certified", bool), ("requires_polynomial", bool), ("supports_batch", bool),
-                       ("supports_device", bool), ("stochastic", bool), ("required_modules", tuple)):
+                       ("supports_device", bool), ("stochastic", bool), ("required_modules", tuple),
+                       ("certifier_modes", tuple)):
         if not isinstance(getattr(cls, attr), kind):
             raise TypeError(f"plug-in {name!r} ({origin}): capability {attr!r} must be a {kind.__name__}")
+    if cls.certifier_modes and "certifier" not in cls.param_names():
+        raise TypeError(f"plug-in {name!r} ({origin}) declares certifier_modes but takes no `certifier`")
     cls.param_names()  # raises for positional hyperparameters
     if cls.stochastic and "seed" not in cls.param_names():
         raise TypeError(f"plug-in {name!r} ({origin}) is stochastic but takes no `seed`")
