@@ -99,7 +99,7 @@ def _plain_rk4(system, K, points, horizon):
     for _ in range(horizon):
         x = cl.step(x)
         ok &= system.in_domain(x)
-    return ok & (np.linalg.norm(x / system.scale, axis=1) <= system.converge_radius)
+    return ok & (np.linalg.norm(x / system.scale, axis=1) <= system.hint("converge_radius"))
 
 
 @register_case("sampling")
@@ -115,12 +115,12 @@ def _sampling(repeats):
         est.estimate(s, K, g)
         t_s.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        _plain_rk4(s, K, g.points, s.horizon)
+        _plain_rk4(s, K, g.points, s.hint("horizon"))
         t_p.append(time.perf_counter() - t0)
     ratio = statistics.median(t_p) / statistics.median(t_s)
-    return [_row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.horizon}"),
+    return [_row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.hint('horizon')}"),
             _row("sampling", "sampling estimator", s.name, 251, t_s, ">= 4x faster than plain", ratio,
-                 ratio >= 4.0, f"horizon {s.horizon}")]
+                 ratio >= 4.0, f"horizon {s.hint('horizon')}")]
 
 
 @register_case("synthesis")

@@ -9,28 +9,40 @@ import scipy.stats
 
 from .closedloop import ClosedLoop
 from .estimator import RoaEstimate
+from .reference import ReferenceRoa
 from .systems import ControlSystem
 
 __all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "pareto_front", "sample_inside"]
 
 
-def tightness(estimate: RoaEstimate, reference: RoaEstimate) -> dict:
-    """How close an estimate is to the reference (sampled) ROA on the same grid.
+def tightness(estimate: RoaEstimate, reference) -> dict:
+    """How close an estimate is to the reference (simulated) ROA on the same grid.
+
+    Parameters
+    ----------
+    estimate : RoaEstimate
+    reference : ReferenceRoa or RoaEstimate
+        The three-valued reference (:func:`roacompare.reference.reference_roa`), or a
+        two-valued estimate used as the reference (then "not inside" means outside).
 
     Returns
     -------
     dict
-        ``ratio`` = |E| / |S|, ``coverage`` = |E and S| / |S| (the fraction of the sampled
-        ROA the estimate covers), ``outside`` = |E minus S| (grid points the estimate claims
-        and simulation refutes). ratio and coverage are NaN when |S| = 0.
+        ``ratio`` = |E| / |S|, ``coverage`` = |E and S| / |S| (the fraction of the
+        reference ROA S the estimate covers), ``outside`` = |E and O| (grid points the
+        estimate claims and simulation refutes: O the reference's outside points;
+        undecided points count as neither), ``undecided`` = |E and U|. ratio and
+        coverage are NaN when |S| = 0.
     """
     if estimate.inside.shape != reference.inside.shape:
         raise ValueError("estimate and reference are on different grids")
+    out_mask = reference.outside if isinstance(reference, ReferenceRoa) else ~reference.inside
     s = reference.count
     both = int(np.count_nonzero(estimate.inside & reference.inside))
     return {"ratio": estimate.count / s if s else float("nan"),
             "coverage": both / s if s else float("nan"),
-            "outside": int(np.count_nonzero(estimate.inside & ~reference.inside))}
+            "outside": int(np.count_nonzero(estimate.inside & out_mask)),
+            "undecided": int(np.count_nonzero(estimate.inside & ~reference.inside & ~out_mask))}
 
 
 def discordant_pairs(a, b) -> tuple[int, int, int]:

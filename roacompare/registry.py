@@ -1,11 +1,16 @@
 """Estimator registry, fed by the ``roacompare.estimators`` entry-point group.
 
 The built-in estimators register through the same group as any third-party plug-in
-(see pyproject.toml); roacompare never imports ``estimators`` by module path.
-A plug-in that does not load, is not a :class:`RoaEstimator` subclass, names itself
-differently from its entry point, or clashes with a registered name is refused: it is
-left out with a :class:`PluginWarning` naming it, and asking for it by name raises an
-error that repeats the reason.
+(see pyproject.toml); roacompare never imports ``roacompare.estimators`` by module path.
+Entry points load lazily: listing the registered names imports no estimator module; a
+class is imported when it is asked for (by name, or to tell which are usable,
+``available_estimators(installed_only=True)``), and estimator modules import their heavy
+dependencies (torch, cvxpy) only when they estimate, so ``required_modules`` decides
+"registered but unavailable" versus usable. A plug-in that does not load, is not a
+:class:`RoaEstimator` subclass, names itself differently from its entry point, or clashes
+with a registered name is refused when it is loaded: it is left out with a
+:class:`PluginWarning` naming it, and asking for it by name raises an error that repeats
+the reason.
 """
 
 from __future__ import annotations
@@ -64,7 +69,9 @@ def register_estimator(cls: type[RoaEstimator], *, origin: str = "runtime") -> t
         Another class is registered under the same name.
     """
     _load_entry_points()
-    _register(cls, cls.name if isinstance(getattr(cls, "name", None), str) else repr(cls), origin)
+    name = cls.name if isinstance(getattr(cls, "name", None), str) else repr(cls)
+    _resolve(name)  # a pending entry point of that name is loaded first (and clashes)
+    _register(cls, name, origin)
     return cls
 
 
@@ -77,25 +84,43 @@ def _register(cls, name: str, origin: str) -> None:
     _ORIGIN[name] = origin
 
 
+_PENDING: dict[str, object] = {}   # name -> entry point not loaded yet
+
+
 def _load_entry_points() -> None:
+    """Read the entry-point group (names only; nothing is imported)."""
     global _LOADED
     if _LOADED:
         return
     _LOADED = True
     seen: dict[str, str] = {}
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
-        origin = f"entry point {ep.name} = {ep.value}"
         if ep.name in seen and seen[ep.name] == ep.value:
             continue  # the same distribution seen twice on sys.path
-        seen.setdefault(ep.name, ep.value)
-        try:
-            cls = ep.load()
-            _register(cls, ep.name, origin)
-        except Exception as exc:  # a broken plug-in must not break the framework
-            reason = f"{type(exc).__name__}: {exc}"
-            _REJECTED[ep.name] = reason
-            warnings.warn(f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {reason}",
+        if ep.name in seen:
+            _REJECTED[ep.name] = (f"ValueError: estimator name {ep.name!r} from entry point {ep.value} clashes "
+                                  f"with the one from entry point {seen[ep.name]}")
+            warnings.warn(f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {_REJECTED[ep.name]}",
                           PluginWarning, stacklevel=3)
+            continue
+        seen[ep.name] = ep.value
+        if ep.name not in _REGISTRY:
+            _PENDING[ep.name] = ep
+
+
+def _resolve(name: str) -> None:
+    """Import a pending entry point, validating it (refused with a warning)."""
+    ep = _PENDING.pop(name, None)
+    if ep is None:
+        return
+    origin = f"entry point {ep.name} = {ep.value}"
+    try:
+        _register(ep.load(), ep.name, origin)
+    except Exception as exc:  # a broken plug-in must not break the framework
+        reason = f"{type(exc).__name__}: {exc}"
+        _REJECTED[ep.name] = reason
+        warnings.warn(f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {reason}",
+                      PluginWarning, stacklevel=4)
 
 
 def missing_modules(cls: type[RoaEstimator]) -> list[str]:
@@ -104,24 +129,28 @@ def missing_modules(cls: type[RoaEstimator]) -> list[str]:
 
 
 def available_estimators(*, installed_only: bool = False) -> list[str]:
-    """Registered estimator names, sorted; with ``installed_only``, only those whose
-    required modules are importable."""
+    """Registered estimator names, sorted, without importing any of them; with
+    ``installed_only``, only those that load and whose required modules are importable."""
     _load_entry_points()
-    names = sorted(_REGISTRY)
-    if installed_only:
-        names = [n for n in names if not missing_modules(_REGISTRY[n])]
-    return names
+    if not installed_only:
+        return sorted(set(_REGISTRY) | set(_PENDING))
+    for name in list(_PENDING):
+        _resolve(name)
+    return sorted(n for n in _REGISTRY if not missing_modules(_REGISTRY[n]))
 
 
 def rejected_plugins() -> dict[str, str]:
-    """Plug-ins refused at registration: name -> reason."""
+    """Plug-ins refused at registration (loading every pending one): name -> reason."""
     _load_entry_points()
+    for name in list(_PENDING):
+        _resolve(name)
     return dict(_REJECTED)
 
 
 def estimator_class(name: str) -> type[RoaEstimator]:
-    """The registered class for ``name``."""
+    """The registered class for ``name`` (imports its module on first use)."""
     _load_entry_points()
+    _resolve(name)
     if name in _REGISTRY:
         return _REGISTRY[name]
     if name in _REJECTED:

@@ -1,94 +1,152 @@
-"""Benchmark control systems: continuous dynamics, limits, weights and search ranges.
+"""Control systems and their registry: dynamics, limits, weights, search ranges, hints.
 
-A :class:`ControlSystem` is pure data plus a vectorized right-hand side ``f(x, u)``.
-It knows nothing of feedback gains, grids or estimators; the closed loop lives in
-:mod:`roacompare.closedloop`.
+A :class:`ControlSystem` is data plus a vectorized right-hand side. It knows nothing of
+feedback gains, grids or estimators; the closed loop lives in :mod:`roacompare.closedloop`.
 
-Shapes (the one dynamics signature used everywhere in roacompare):
-``x`` is ``(..., n)``, ``u`` is ``(..., m)``, ``f(x, u)`` returns ``(..., n)``; any
-leading batch dimensions broadcast.
+Shapes (the one dynamics signature used everywhere in roacompare): ``x`` is ``(..., n)``,
+``u`` is ``(..., m)``, ``f(x, u)`` returns ``(..., n)``; leading batch dimensions
+broadcast. A system with parameters gets them as a third argument, ``f(x, u, p)``.
+
+Systems are registered by name like estimators: the entry-point group
+``roacompare.systems`` (a factory ``factory(**params) -> ControlSystem``) and
+:func:`register_system` for in-process use. The five benchmarks of this module are
+registered through the same group (see pyproject.toml); :func:`benchmark` builds any
+registered system by name, :func:`benchmarks` lists them.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import numbers
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import KW_ONLY, dataclass, field
 from functools import cached_property
+from importlib.metadata import entry_points
 from types import MappingProxyType
-from typing import Callable, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import scipy.signal
 
-__all__ = ["ControlSystem", "benchmark", "benchmarks", "Param"]
+__all__ = ["ControlSystem", "Param", "benchmark", "benchmarks", "register_system", "HINTS",
+           "SYSTEM_ENTRY_POINT_GROUP"]
 
 #: Sampling time of every discrete closed loop and of the ZOH discretization (s).
 TAU = 0.01
+SYSTEM_ENTRY_POINT_GROUP = "roacompare.systems"
+
+#: Named per-system hints that estimators and the reference read, with the fallback a
+#: system without the hint gets and what it means.
+HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType({
+    "horizon": (1000, "steps of tau the reference ROA simulates a grid point before calling it undecided "
+                      "(and re-simulating it with a doubling horizon)"),
+    "converge_radius": (0.02, "radius, in domain-scaled coordinates x / max(|lo|, |hi|), of the ball that "
+                              "counts as converged to the origin"),
+    "neural_horizon": (100, "steps the neural estimator simulates its gap states (the reference code's 100; "
+                            "slow closed loops need more)"),
+})
+
+#: Grid points per axis by state dimension when a system sets none.
+POINTS_PER_DIM = {1: 201, 2: 251, 3: 41, 4: 15}
 
 
 @dataclass(frozen=True)
 class Param:
-    """A documented physical parameter: default value, unit and source."""
+    """A documented physical parameter: default value, unit, source and physical range.
+
+    Parameters
+    ----------
+    default : float
+    unit : str
+    doc : str
+        Meaning and source.
+    low, high : float
+        Closed range of admissible values.
+    positive : bool
+        The value must be strictly positive (a mass, a length).
+    """
 
     default: float
-    unit: str
-    doc: str
+    unit: str = ""
+    doc: str = ""
+    low: float = -math.inf
+    high: float = math.inf
+    positive: bool = False
+
+    def check(self, name: str, value, system: str) -> float:
+        """``value`` as a float, or a ValueError naming the parameter and its range."""
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+            raise ValueError(f"parameter {name!r} of {system!r} must be a finite number, got {value!r}")
+        v = float(value)
+        if not (self.low <= v <= self.high) or (self.positive and not v > 0):
+            raise ValueError(f"parameter {name!r} of {system!r} must be in {self.range_text()}"
+                             f"{' ' + self.unit if self.unit else ''}, got {v!r}")
+        return v
+
+    def range_text(self) -> str:
+        lo = "(0" if self.positive and self.low <= 0 else f"[{self.low:g}"
+        return f"{lo}, {self.high:g}]"
 
 
 @dataclass(frozen=True, eq=False)
 class ControlSystem:
     """A continuous-time control system with saturated input and a state domain.
 
+    ``ControlSystem(name, f, domain, u_max)`` is a complete system; everything else has
+    a documented default.
+
     Parameters
     ----------
     name : str
-        Benchmark name.
-    rhs : callable
-        ``rhs(x, u, params) -> xdot`` with ``x`` of shape ``(..., n)``, ``u`` of shape
-        ``(..., m)``; vectorized over leading dimensions.
-    params : mapping
-        Parameter values by name (units in ``param_docs``).
-    param_docs : mapping
-        ``name -> "unit; meaning and source"``.
+        Name (the registry name for registered systems).
+    f : callable
+        ``f(x, u) -> xdot``, ``x`` of shape ``(..., n)``, ``u`` of shape ``(..., m)``,
+        vectorized over leading dimensions, ``f(0, 0) = 0``. With ``params``:
+        ``f(x, u, p)``, p the mapping of parameter values.
     domain : (lo, hi)
-        State domain box S, arrays of shape ``(n,)``.
-    u_max : array of shape (m,)
+        State domain box S, two sequences of n numbers, containing the origin.
+    u_max : sequence of m numbers
         Input limits; the applied input is ``clip(-K x, -u_max, u_max)``.
-    Q, R : arrays
-        LQR weights, ``(n, n)`` and ``(m, m)``.
-    gain_range : (lo, hi)
-        The paper's gain search range, arrays of shape ``(m, n)``.
-    state_names, input_names : tuple of str
-        Names with units, for tables and plots.
-    default_points_per_dim : int
-        Default grid resolution per axis.
-    horizon : int
-        Default simulation horizon (discrete steps) of the sampling estimator.
-    converge_radius : float
-        Radius, in domain-scaled coordinates ``x / max(|lo|, |hi|)``, of the ball that
-        counts as "converged to the origin".
+    Q, R : arrays, optional
+        LQR weights ``(n, n)`` and ``(m, m)``; default identities.
+    gain_range : (lo, hi), optional
+        Gain search range, arrays ``(m, n)``; default the box ``K_LQR +- max(|K_LQR|, 1)``
+        entry by entry (from the Riccati gain of Q, R).
+    params : mapping, optional
+        Parameter name -> :class:`Param` (or a plain number); values are range-checked
+        here and passed to ``f`` as its third argument.
+    state_names, input_names : tuple of str, optional
+        Names with units; default ``x0, x1, ...`` and ``u0, ...``.
+    points_per_dim : int, optional
+        Default grid resolution per axis; default by state dimension (251 for 2 states,
+        41 for 3, 201 for 1, 15 for 4, else 7).
+    hints : mapping, optional
+        Per-system values estimators may read (:data:`HINTS`: ``horizon``,
+        ``converge_radius``, ``neural_horizon``); :meth:`hint` returns the documented
+        fallback for a hint the system does not set.
     polynomial : bool
-        True when ``rhs`` is polynomial in ``x`` for inputs inside the limits
-        (so SOS programs apply exactly).
+        Declared once: True when ``f`` is polynomial in ``x`` for inputs inside the
+        limits (SOS programs then use the dynamics exactly instead of a Taylor model).
     description : str
-        One paragraph: model, coordinates, source, calibration of the domain.
+        Model, coordinates, source, calibration of the domain.
+    tau : float
+        Sampling time of the discrete closed loop (s).
     """
 
     name: str
-    rhs: Callable[[np.ndarray, np.ndarray, Mapping[str, float]], np.ndarray]
-    params: Mapping[str, float]
-    param_docs: Mapping[str, str]
+    f: Callable[..., np.ndarray]
     domain: tuple[np.ndarray, np.ndarray]
     u_max: np.ndarray
-    Q: np.ndarray
-    R: np.ndarray
-    gain_range: tuple[np.ndarray, np.ndarray]
-    state_names: tuple[str, ...]
-    input_names: tuple[str, ...]
-    default_points_per_dim: int
-    horizon: int
-    converge_radius: float = 0.02
+    _: KW_ONLY
+    Q: np.ndarray | None = None
+    R: np.ndarray | None = None
+    gain_range: tuple[np.ndarray, np.ndarray] | None = None
+    params: Mapping[str, Any] = field(default_factory=dict)
+    state_names: tuple[str, ...] | None = None
+    input_names: tuple[str, ...] | None = None
+    points_per_dim: int | None = None
+    hints: Mapping[str, Any] = field(default_factory=dict)
     polynomial: bool = False
     description: str = ""
     tau: float = TAU
@@ -100,30 +158,86 @@ class ControlSystem:
             a.setflags(write=False)
             return a
 
-        Q, R = frozen(self.Q, 2), frozen(self.R, 2)
-        n, m = Q.shape[0], R.shape[0]
-        lo, hi = (frozen(a, 1) for a in self.domain)
-        glo, ghi = (frozen(a, 2) for a in self.gain_range)
-        u_max = frozen(self.u_max, 1)
         problems = []
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"a system needs a non-empty name, got {self.name!r}")
+        if not callable(self.f):
+            raise ValueError(f"system {self.name!r}: f must be callable f(x, u), got {self.f!r}")
+        try:
+            lo, hi = (frozen(a, 1) for a in self.domain)
+        except (TypeError, ValueError):
+            raise ValueError(f"system {self.name!r}: domain must be (lo, hi), two sequences of numbers, "
+                             f"got {self.domain!r}") from None
+        n = lo.shape[0]
+        u_max = frozen(self.u_max, 1)
+        m = u_max.shape[0]
+        Q = frozen(np.eye(n) if self.Q is None else self.Q, 2)
+        R = frozen(np.eye(m) if self.R is None else self.R, 2)
         if Q.shape != (n, n) or R.shape != (m, m):
-            problems.append(f"Q {Q.shape} and R {R.shape} must be square")
-        if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi):
-            problems.append(f"domain must be two arrays of shape ({n},) with lo < hi")
-        if not (np.all(lo <= 0) and np.all(hi >= 0)):
+            problems.append(f"Q {Q.shape} and R {R.shape} must be ({n}, {n}) and ({m}, {m})")
+        if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi) \
+                or not np.all(np.isfinite(lo) & np.isfinite(hi)):
+            problems.append(f"domain must be two finite arrays of shape ({n},) with lo < hi")
+        elif not (np.all(lo <= 0) and np.all(hi >= 0)):
             problems.append("the domain must contain the origin")
-        if u_max.shape != (m,) or not np.all(u_max > 0):
-            problems.append(f"u_max must be {m} positive limits")
-        if glo.shape != (m, n) or ghi.shape != (m, n) or not np.all(glo <= ghi):
-            problems.append(f"gain_range must be two arrays of shape ({m}, {n}) with lo <= hi")
-        if len(self.state_names) != n or len(self.input_names) != m:
+        if m == 0 or not np.all(np.isfinite(u_max) & (u_max > 0)):
+            problems.append(f"u_max must be {max(m, 1)} positive finite limit(s)")
+        state_names = tuple(self.state_names) if self.state_names is not None else \
+            tuple(f"x{i}" for i in range(n))
+        input_names = tuple(self.input_names) if self.input_names is not None else \
+            tuple(f"u{j}" for j in range(m))
+        if len(state_names) != n or len(input_names) != m:
             problems.append("state_names/input_names do not match the dimensions")
+        ppd = POINTS_PER_DIM.get(n, 7) if self.points_per_dim is None else self.points_per_dim
+        if isinstance(ppd, bool) or not isinstance(ppd, numbers.Integral) or ppd < 2:
+            problems.append(f"points_per_dim must be an integer >= 2, got {ppd!r}")
+        if not (isinstance(self.tau, numbers.Real) and self.tau > 0):
+            problems.append(f"tau must be positive, got {self.tau!r}")
         if problems:
             raise ValueError(f"system {self.name!r}: " + "; ".join(problems))
-        for k, v in dict(Q=Q, R=R, domain=(lo, hi), gain_range=(glo, ghi), u_max=u_max).items():
+        specs = {}
+        for k, v in dict(self.params).items():
+            spec = v if isinstance(v, Param) else Param(float(v) if _is_number(v) else v)
+            spec.check(k, spec.default, self.name)
+            specs[k] = spec
+        for k, v in dict(Q=Q, R=R, domain=(lo, hi), u_max=u_max, state_names=state_names,
+                         input_names=input_names, points_per_dim=int(ppd)).items():
             object.__setattr__(self, k, v)
-        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
-        object.__setattr__(self, "param_docs", MappingProxyType(dict(self.param_docs)))
+        object.__setattr__(self, "param_specs", MappingProxyType(specs))
+        object.__setattr__(self, "params", MappingProxyType({k: p.default for k, p in specs.items()}))
+        object.__setattr__(self, "hints", MappingProxyType(dict(self.hints)))
+        # f as given stays in _model; self.f is always the two-argument dynamics
+        object.__setattr__(self, "_model", self.f)
+        if specs:
+            object.__setattr__(self, "f", _WithParams(self.f, self.params))
+        x0, u0 = np.zeros((1, n)), np.zeros((1, m))
+        try:
+            f0 = np.asarray(self.f(x0, u0), dtype=float)
+        except Exception as exc:
+            raise ValueError(f"system {self.name!r}: f(x, u) fails on x of shape (1, {n}), u of shape (1, {m}): "
+                             f"{type(exc).__name__}: {exc}") from exc
+        if f0.shape != (1, n):
+            raise ValueError(f"system {self.name!r}: f(x, u) must return shape (..., {n}), got {f0.shape} "
+                             f"for x of shape (1, {n})")
+        if not np.allclose(f0, 0.0, atol=1e-9 * (1 + np.abs(hi).max())):
+            raise ValueError(f"system {self.name!r}: the origin must be an equilibrium, f(0, 0) = {f0[0].tolist()}")
+        if self.gain_range is None:
+            object.__setattr__(self, "gain_range", self._default_gain_range())
+        glo, ghi = (frozen(a, 2) for a in self.gain_range)
+        if glo.shape != (m, n) or ghi.shape != (m, n) or not np.all(glo <= ghi):
+            raise ValueError(f"system {self.name!r}: gain_range must be two arrays of shape ({m}, {n}) with lo <= hi")
+        object.__setattr__(self, "gain_range", (glo, ghi))
+
+    def _default_gain_range(self):
+        from .lqr import lqr_gain
+
+        try:
+            K = lqr_gain(self)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise ValueError(f"system {self.name!r}: no gain_range given and no LQR gain to centre one on "
+                             f"({exc}); pass gain_range=(lo, hi)") from None
+        w = np.maximum(np.abs(K), 1.0)
+        return K - w, K + w
 
     # -- shapes -----------------------------------------------------------------
     @property
@@ -140,20 +254,31 @@ class ControlSystem:
         lo, hi = self.domain
         return np.maximum(np.abs(lo), np.abs(hi))
 
+    @property
+    def default_points_per_dim(self) -> int:
+        """Grid points per axis of ``StateGrid(system)``."""
+        return self.points_per_dim
+
+    @property
+    def param_docs(self) -> Mapping[str, str]:
+        """``name -> "unit; meaning and source"`` of each parameter."""
+        return MappingProxyType({k: f"{p.unit}; {p.doc}" for k, p in self.param_specs.items()})
+
+    def hint(self, key: str, default=None):
+        """The system's value of a hint (:data:`HINTS`), else its documented fallback
+        (else ``default`` for a hint :data:`HINTS` does not know)."""
+        if key in self.hints:
+            return self.hints[key]
+        if key in HINTS:
+            return HINTS[key][0]
+        if default is None:
+            raise KeyError(f"system {self.name!r} has no hint {key!r} and there is no fallback; "
+                           f"known hints: {', '.join(HINTS)}")
+        return default
+
     # -- dynamics ---------------------------------------------------------------
-    def f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Continuous dynamics ``xdot = f(x, u)``.
-
-        Parameters
-        ----------
-        x : array (..., n)
-        u : array (..., m)
-
-        Returns
-        -------
-        xdot : array (..., n)
-        """
-        return self.rhs(x, u, self.params)
+    # ``self.f(x, u)``: the dynamics (with the parameter values bound for a system with
+    # parameters); the field as given is kept in ``_model``.
 
     def saturate(self, u: np.ndarray) -> np.ndarray:
         """Clip ``u`` (..., m) to ``[-u_max, u_max]``."""
@@ -203,40 +328,121 @@ class ControlSystem:
 
     # -- variants ---------------------------------------------------------------
     def with_params(self, **overrides: float) -> "ControlSystem":
-        """The same benchmark with some parameters changed (see :func:`benchmark`)."""
-        if self._factory is None:
-            raise TypeError(f"system {self.name!r} was not built by a benchmark factory")
+        """The same system with some parameters changed.
+
+        A registered system is rebuilt by its factory (so quantities it derives from
+        parameters follow them, unless the factory keeps them fixed, like pendulum_a's
+        torque limit); any other system keeps its domain, limits and weights.
+
+        Raises
+        ------
+        ValueError
+            Unknown parameter, non-finite value or a value outside the parameter's range.
+        """
         merged = dict(self.params)
-        merged.update(overrides)
-        return benchmark(self.name, **merged)
+        for key, value in overrides.items():
+            if key not in self.param_specs:
+                raise ValueError(f"system {self.name!r} has no parameter {key!r}; parameters: "
+                                 f"{', '.join(self.param_specs) or 'none'}")
+            merged[key] = self.param_specs[key].check(key, value, self.name)
+        if self._factory is not None:
+            return _finish(self._factory(**merged), self.name, self._factory)
+        specs = {k: dataclasses.replace(p, default=merged[k]) for k, p in self.param_specs.items()}
+        kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init and f.name != "_"}
+        kw.update(params=specs, f=self._model)
+        return ControlSystem(**kw)
 
     def __repr__(self) -> str:
-        ps = ", ".join(f"{k}={v:g}" for k, v in self.params.items())
-        return f"ControlSystem({self.name!r}, n={self.n_states}, m={self.n_inputs}, {ps})"
+        ps = "".join(f", {k}={v:g}" for k, v in self.params.items())
+        return f"ControlSystem({self.name!r}, n={self.n_states}, m={self.n_inputs}{ps})"
+
+
+class _WithParams:
+    """``f(x, u)`` of a model ``f(x, u, p)`` with its parameter values bound (picklable
+    when the model is a module-level function)."""
+
+    __slots__ = ("model", "params")
+
+    def __init__(self, model, params):
+        self.model, self.params = model, params
+
+    def __call__(self, x, u):
+        return self.model(x, u, self.params)
+
+    def __reduce__(self):
+        return (_WithParams, (self.model, dict(self.params)))
+
+
+def _is_number(v):
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _values(system: str, specs: Mapping[str, Param], overrides: Mapping[str, Any]) -> dict[str, Param]:
+    """The parameter specs of a factory with the overridden values (checked)."""
+    unknown = [k for k in overrides if k not in specs]
+    if unknown:
+        raise ValueError(f"system {system!r} has no parameter {unknown[0]!r}; parameters: {', '.join(specs)}")
+    return {k: dataclasses.replace(p, default=p.check(k, overrides[k], system)) if k in overrides else p
+            for k, p in specs.items()}
 
 
 # --------------------------------------------------------------------------------------
-# Benchmarks
+# Registry (entry points, loaded lazily)
 # --------------------------------------------------------------------------------------
 
-_BENCHMARKS: dict[str, tuple[Callable[..., ControlSystem], dict[str, Param]]] = {}
+_FACTORIES: dict[str, Callable[..., ControlSystem] | None] = {}   # None: entry point not loaded yet
+_EP: dict[str, Any] = {}
+_LOADED = False
+#: The paper's order, then the validation benchmark; other systems follow by name.
+_ORDER = ("pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol")
 
 
-def _register(name: str, params: dict[str, Param]):
-    def deco(factory):
-        _BENCHMARKS[name] = (factory, params)
-        return factory
+def _scan() -> None:
+    global _LOADED
+    if _LOADED:
+        return
+    _LOADED = True
+    for ep in sorted(entry_points(group=SYSTEM_ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
+        if ep.name in _EP and _EP[ep.name].value != ep.value:
+            warnings.warn(f"roacompare refused system plug-in {ep.name!r} ({ep.value}): the name is taken by "
+                          f"{_EP[ep.name].value}", UserWarning, stacklevel=3)
+            continue
+        _EP[ep.name] = ep
+        _FACTORIES.setdefault(ep.name, None)
 
-    return deco
+
+def register_system(name: str, factory: Callable[..., ControlSystem]) -> None:
+    """Register a system factory under ``name`` for this process.
+
+    ``factory(**params)`` returns the :class:`ControlSystem` (named ``name``) with the
+    given parameter values; called with no arguments it gives the defaults. Plug-in
+    packages register through the entry-point group ``roacompare.systems`` instead, which
+    every process (process pools, Dask workers) reads.
+
+    Raises
+    ------
+    ValueError
+        The name is taken by another factory.
+    TypeError
+        ``factory`` is not callable.
+    """
+    _scan()
+    if not callable(factory):
+        raise TypeError(f"system factory for {name!r} must be callable, got {factory!r}")
+    old = _FACTORIES.get(name)
+    if name in _FACTORIES and old is not factory and not (old is None and _EP[name].load() is factory):
+        raise ValueError(f"system name {name!r} is already registered")
+    _FACTORIES[name] = factory
 
 
 def benchmarks() -> list[str]:
-    """Names of the built-in benchmarks, in the order of the paper."""
-    return list(_BENCHMARKS)
+    """Names of every registered system: the paper's benchmarks first, in its order."""
+    _scan()
+    return sorted(_FACTORIES, key=lambda n: (_ORDER.index(n) if n in _ORDER else len(_ORDER), n))
 
 
 def benchmark(name: str, **overrides: float) -> ControlSystem:
-    """Build a benchmark system, optionally with changed parameters.
+    """Build a registered system by name, optionally with changed parameters.
 
     Parameters
     ----------
@@ -255,43 +461,50 @@ def benchmark(name: str, **overrides: float) -> ControlSystem:
     Raises
     ------
     ValueError
-        Unknown benchmark, unknown parameter, or a non-finite / non-positive value.
+        Unknown system, unknown parameter, or a value that is not finite or outside the
+        parameter's physical range.
     """
-    if name not in _BENCHMARKS:
+    _scan()
+    if name not in _FACTORIES:
         raise ValueError(f"unknown benchmark {name!r}; available: {', '.join(benchmarks())}")
-    factory, spec = _BENCHMARKS[name]
-    values = {}
-    for key, value in overrides.items():
-        if key not in spec:
-            raise ValueError(
-                f"benchmark {name!r} has no parameter {key!r}; parameters: {', '.join(spec)}")
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
-            raise ValueError(f"parameter {key!r} of {name!r} must be a finite number, got {value!r}")
-        values[key] = float(value)
-    params = {k: values.get(k, p.default) for k, p in spec.items()}
-    docs = {k: f"{p.unit}; {p.doc}" for k, p in spec.items()}
-    system = factory(MappingProxyType(params))
-    return _finish(system, MappingProxyType(docs), factory)
+    factory = _FACTORIES[name]
+    if factory is None:
+        try:
+            factory = _EP[name].load()
+        except Exception as exc:
+            raise ValueError(f"system plug-in {name!r} ({_EP[name].value}) does not load: "
+                             f"{type(exc).__name__}: {exc}") from exc
+        _FACTORIES[name] = factory
+    system = factory()
+    if not isinstance(system, ControlSystem):
+        raise TypeError(f"system factory {name!r} returned {type(system).__name__}, not a ControlSystem")
+    system = _finish(system, name, factory)
+    return system.with_params(**overrides) if overrides else system
 
 
-def _finish(system: ControlSystem, docs, factory) -> ControlSystem:
-    object.__setattr__(system, "param_docs", docs)
+def _finish(system: ControlSystem, name: str, factory) -> ControlSystem:
+    if system.name != name:
+        raise ValueError(f"system factory {name!r} built a system named {system.name!r}")
     object.__setattr__(system, "_factory", factory)
     return system
 
+
+# --------------------------------------------------------------------------------------
+# The built-in benchmarks (registered through the entry-point group, like plug-ins)
+# --------------------------------------------------------------------------------------
 
 def _stack(*cols):
     return np.stack(np.broadcast_arrays(*cols), axis=-1)
 
 
 _PENDULUM_A = {
-    "mass": Param(0.15, "kg", "pendulum mass; Richards et al. (2018) safe_learning example"),
-    "length": Param(0.5, "m", "pendulum length"),
-    "friction": Param(0.1, "N m s/rad", "viscous friction coefficient b"),
-    "gravity": Param(9.81, "m/s^2", "gravitational acceleration"),
+    "mass": Param(0.15, "kg", "pendulum mass; Richards et al. (2018) safe_learning example", positive=True),
+    "length": Param(0.5, "m", "pendulum length", positive=True),
+    "friction": Param(0.1, "N m s/rad", "viscous friction coefficient b", low=0.0),
+    "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
     "u_max": Param(0.15 * 9.81 * 0.5 * math.sin(math.pi / 3), "N m",
                    "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed "
-                   "when the mass is overridden (paper Fig. 2)"),
+                   "when the mass is overridden (paper Fig. 2)", positive=True),
 }
 
 
@@ -305,14 +518,16 @@ def _pendulum_a_rhs(x, u, p):
     return _stack(omega / np.pi, acc / (2 * np.pi))
 
 
-@_register("pendulum_a", _PENDULUM_A)
-def _pendulum_a(p):
+def pendulum_a(**params) -> ControlSystem:
+    """The ``pendulum_a`` benchmark (registered as ``pendulum_a``); ``params`` override its defaults."""
+    p = _values("pendulum_a", _PENDULUM_A, params)
+    v = {k: s.default for k, s in p.items()}
     return ControlSystem(
-        name="pendulum_a", rhs=_pendulum_a_rhs, params=p, param_docs={},
+        "pendulum_a", _pendulum_a_rhs, params=p,
         domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0], Q=np.eye(2), R=np.eye(1),
         gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
         state_names=("theta/pi", "omega/(2 pi)"), input_names=("torque/u_max",),
-        default_points_per_dim=251, horizon=500, converge_radius=0.02,
+        points_per_dim=251, hints={"horizon": 500, "converge_radius": 0.02},
         description=(
             "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
             "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
@@ -321,12 +536,12 @@ def _pendulum_a(p):
 
 
 _PENDULUM_B = {
-    "mass": Param(1.0, "kg", "pendulum mass (paper Table 2, pendulum B)"),
-    "length": Param(1.0, "m", "pendulum length"),
-    "friction": Param(1.0, "N m s/rad", "viscous friction coefficient b"),
-    "gravity": Param(9.81, "m/s^2", "gravitational acceleration"),
+    "mass": Param(1.0, "kg", "pendulum mass (paper Table 2, pendulum B)", positive=True),
+    "length": Param(1.0, "m", "pendulum length", positive=True),
+    "friction": Param(1.0, "N m s/rad", "viscous friction coefficient b", low=0.0),
+    "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
     "u_max": Param(1.0 * 9.81 * 1.0 * math.sin(math.pi / 3), "N m",
-                   "torque limit m g l sin(60 deg) at the nominal parameters"),
+                   "torque limit m g l sin(60 deg) at the nominal parameters", positive=True),
 }
 
 
@@ -338,14 +553,16 @@ def _pendulum_b_rhs(x, u, p):
     return _stack(omega, acc)
 
 
-@_register("pendulum_b", _PENDULUM_B)
-def _pendulum_b(p):
+def pendulum_b(**params) -> ControlSystem:
+    """The ``pendulum_b`` benchmark (registered as ``pendulum_b``); ``params`` override its defaults."""
+    p = _values("pendulum_b", _PENDULUM_B, params)
+    v = {k: s.default for k, s in p.items()}
     return ControlSystem(
-        name="pendulum_b", rhs=_pendulum_b_rhs, params=p, param_docs={},
-        domain=([-3.0, -8.0], [3.0, 8.0]), u_max=[p["u_max"]], Q=np.eye(2), R=np.eye(1),
+        "pendulum_b", _pendulum_b_rhs, params=p,
+        domain=([-3.0, -8.0], [3.0, 8.0]), u_max=[v["u_max"]], Q=np.eye(2), R=np.eye(1),
         gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
         state_names=("theta [rad]", "omega [rad/s]"), input_names=("torque [N m]",),
-        default_points_per_dim=251, horizon=600, converge_radius=0.02,
+        points_per_dim=251, hints={"horizon": 600, "converge_radius": 0.02},
         description=(
             "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
             "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
@@ -354,9 +571,9 @@ def _pendulum_b(p):
 
 
 _VEHICLE = {
-    "a": Param(1.5, "m", "distance rear axle to centre of mass (Astrom & Murray, Example 2.8)"),
-    "b": Param(3.0, "m", "wheel base"),
-    "delta_max": Param(0.5, "rad", "steering angle limit"),
+    "a": Param(1.5, "m", "distance rear axle to centre of mass (Astrom & Murray, Example 2.8)", low=0.0),
+    "b": Param(3.0, "m", "wheel base", positive=True),
+    "delta_max": Param(0.5, "rad", "steering angle limit", high=1.5, positive=True),
 }
 
 
@@ -369,14 +586,16 @@ def _vehicle_rhs(x, u, p):
     return _stack(np.sin(x[..., 1] + alpha), tan_d)
 
 
-@_register("vehicle_steering", _VEHICLE)
-def _vehicle(p):
+def vehicle_steering(**params) -> ControlSystem:
+    """The ``vehicle_steering`` benchmark (registered as ``vehicle_steering``); ``params`` override its defaults."""
+    p = _values("vehicle_steering", _VEHICLE, params)
+    v = {k: s.default for k, s in p.items()}
     return ControlSystem(
-        name="vehicle_steering", rhs=_vehicle_rhs, params=p, param_docs={},
-        domain=([-12.0, -3.0], [12.0, 3.0]), u_max=[p["delta_max"]], Q=np.eye(2), R=np.eye(1),
+        "vehicle_steering", _vehicle_rhs, params=p,
+        domain=([-12.0, -3.0], [12.0, 3.0]), u_max=[v["delta_max"]], Q=np.eye(2), R=np.eye(1),
         gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
         state_names=("y/b", "theta [rad]"), input_names=("delta [rad]",),
-        default_points_per_dim=251, horizon=2500, converge_radius=0.02,
+        points_per_dim=251, hints={"horizon": 2500, "converge_radius": 0.02},
         description=(
             "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
             "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
@@ -388,7 +607,7 @@ def _vehicle(p):
 
 _AIRCRAFT = {
     "elevator_max": Param(0.25, "rad", "elevator deflection limit (about 14 deg); chosen, "
-                          "with the domain, so the ROA is a fraction of the box"),
+                          "with the domain, so the ROA is a fraction of the box", positive=True),
 }
 
 _AIRCRAFT_A = np.array([[-0.313, 56.7, 0.0], [-0.0139, -0.426, 0.0], [0.0, 56.7, 0.0]])
@@ -399,17 +618,19 @@ def _aircraft_rhs(x, u, p):
     return x @ _AIRCRAFT_A.T + u[..., :1] * _AIRCRAFT_B
 
 
-@_register("aircraft_pitch", _AIRCRAFT)
-def _aircraft(p):
+def aircraft_pitch(**params) -> ControlSystem:
+    """The ``aircraft_pitch`` benchmark (registered as ``aircraft_pitch``); ``params`` override its defaults."""
+    p = _values("aircraft_pitch", _AIRCRAFT, params)
+    v = {k: s.default for k, s in p.items()}
     C = np.array([[0.0, 0.0, 1.0]])
     return ControlSystem(
-        name="aircraft_pitch", rhs=_aircraft_rhs, params=p, param_docs={},
-        domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max=[p["elevator_max"]],
+        "aircraft_pitch", _aircraft_rhs, params=p,
+        domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max=[v["elevator_max"]],
         Q=2.0 * C.T @ C, R=np.eye(1),
         gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
         state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
         input_names=("delta_e [rad]",),
-        default_points_per_dim=41, horizon=3000, converge_radius=0.02, polynomial=True,
+        points_per_dim=41, hints={"horizon": 3000, "converge_radius": 0.02}, polynomial=True,
         description=(
             "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
             "rate, pitch angle) with a saturated elevator; the saturation is the only "
@@ -420,7 +641,7 @@ def _aircraft(p):
 
 _VDP = {
     "mu": Param(1.0, "1", "Van der Pol damping parameter"),
-    "u_max": Param(5.0, "1", "input limit (the input enters the second state)"),
+    "u_max": Param(5.0, "1", "input limit (the input enters the second state)", positive=True),
 }
 
 
@@ -429,14 +650,16 @@ def _vdp_rhs(x, u, p):
     return _stack(-x2, x1 + p["mu"] * (x1 * x1 - 1.0) * x2 + u[..., 0])
 
 
-@_register("van_der_pol", _VDP)
-def _vdp(p):
+def van_der_pol(**params) -> ControlSystem:
+    """The ``van_der_pol`` benchmark (registered as ``van_der_pol``); ``params`` override its defaults."""
+    p = _values("van_der_pol", _VDP, params)
+    v = {k: s.default for k, s in p.items()}
     return ControlSystem(
-        name="van_der_pol", rhs=_vdp_rhs, params=p, param_docs={},
-        domain=([-3.0, -3.0], [3.0, 3.0]), u_max=[p["u_max"]], Q=np.eye(2), R=np.eye(1),
+        "van_der_pol", _vdp_rhs, params=p,
+        domain=([-3.0, -3.0], [3.0, 3.0]), u_max=[v["u_max"]], Q=np.eye(2), R=np.eye(1),
         gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
         state_names=("x1", "x2"), input_names=("u",),
-        default_points_per_dim=251, horizon=1500, converge_radius=0.02, polynomial=True,
+        points_per_dim=251, hints={"horizon": 1500, "converge_radius": 0.02}, polynomial=True,
         description=(
             "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
             "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "

@@ -31,6 +31,7 @@ from .compare import audit, sample_inside
 from .estimator import RoaEstimate, RoaEstimator, Status
 from .grid import StateGrid
 from .lqr import lqr_gain
+from .reference import reference_roa
 from .registry import missing_modules
 from .systems import ControlSystem, benchmark
 
@@ -38,17 +39,16 @@ __all__ = ["check_estimator", "parametrize_with_checks", "checks_for", "cubic_sy
            "assert_sound", "sample_inside"]
 
 
-def _cubic_rhs(x, u, p):
+def _cubic_rhs(x, u):
     return -x + x ** 3 + u
 
 
 def cubic_system() -> ControlSystem:
     """x' = -x + x^3 + u on [-1.5, 1.5], |u| <= 1: with K = 0 the ROA is (-1, 1)."""
     return ControlSystem(
-        name="cubic", rhs=_cubic_rhs, params={}, param_docs={},
-        domain=([-1.5], [1.5]), u_max=[1.0], Q=[[1.0]], R=[[1.0]], gain_range=([[-1.0]], [[1.0]]),
-        state_names=("x",), input_names=("u",), default_points_per_dim=61, horizon=2000,
-        converge_radius=0.01, polynomial=True,
+        "cubic", _cubic_rhs, ([-1.5], [1.5]), [1.0], gain_range=([[-1.0]], [[1.0]]),
+        state_names=("x",), input_names=("u",), points_per_dim=61,
+        hints={"horizon": 2000, "converge_radius": 0.01}, polynomial=True,
         description="Scalar reference system with the closed-form ROA (-1, 1) at K = 0.")
 
 
@@ -95,6 +95,9 @@ def check_capabilities(estimator: RoaEstimator) -> None:
     for attr in ("certified", "requires_polynomial", "supports_batch", "supports_device", "stochastic"):
         assert isinstance(getattr(cls, attr), bool), f"capability {attr} must be a bool class constant"
     assert isinstance(cls.required_modules, tuple)
+    assert isinstance(cls.certifier_modes, tuple)
+    if cls.certifier_modes:
+        assert "certifier" in cls.param_names(), "certifier_modes needs a `certifier` hyperparameter"
     assert not missing_modules(cls), f"required modules missing: {missing_modules(cls)}"
     if cls.stochastic:
         assert "seed" in cls.param_names(), "a stochastic estimator must take a `seed`"
@@ -158,16 +161,15 @@ def check_certified_sound(estimator: RoaEstimator) -> None:
     assert_sound(est, system, n=150, steps=3000)
 
 
-def check_subset_of_sampling(estimator: RoaEstimator) -> None:
-    """A certified estimate contains no grid point whose simulated trajectory fails."""
-    from .registry import get_estimator
-
+def check_subset_of_reference(estimator: RoaEstimator) -> None:
+    """A certified estimate contains no grid point that the simulated reference ROA
+    (:func:`roacompare.reference.reference_roa`) finds outside."""
     system = _vdp()
     grid = _vdp_grid(system)
     K = lqr_gain(system)
     est = estimator.estimate(system, K, grid)
-    ref = get_estimator("sampling").estimate(system, K, grid)
-    extra = est.inside & ~ref.inside
+    ref = reference_roa(system, K, grid)
+    extra = est.inside & ref.outside
     assert not extra.any(), f"{int(extra.sum())} certified grid points fail in simulation, " \
                             f"e.g. {grid.points[np.flatnonzero(extra)[0]].tolist()}"
 
@@ -252,7 +254,7 @@ _ALL: list[tuple[Callable[[RoaEstimator], None], Callable[[type], bool]]] = [
     (check_origin_inside, lambda c: True),
     (check_known_roa, lambda c: True),
     (check_certified_sound, lambda c: c.certified),
-    (check_subset_of_sampling, lambda c: c.certified),
+    (check_subset_of_reference, lambda c: c.certified),
     (check_deterministic, lambda c: True),
     (check_record, lambda c: True),
     (check_bad_gains, lambda c: True),

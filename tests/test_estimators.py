@@ -18,7 +18,7 @@ def _plain_sampling(system, K, points, horizon):
         for _ in range(horizon):
             x = cl.step(x)
             ok &= system.in_domain(x)
-    return ok & (np.linalg.norm(x / system.scale, axis=1) <= system.converge_radius)
+    return ok & (np.linalg.norm(x / system.scale, axis=1) <= system.hint("converge_radius"))
 
 
 @pytest.mark.parametrize("name", TWO_STATE)
@@ -28,7 +28,7 @@ def test_sampling_matches_plain_simulation(name):
     g = rc.StateGrid(s, 61)
     est = rc.get_estimator("sampling").estimate(s, K, g)
     # the plain loop runs twice the horizon so that slow convergers are decided
-    ref = _plain_sampling(s, K, g.points, 2 * s.horizon)
+    ref = _plain_sampling(s, K, g.points, 2 * s.hint("horizon"))
     disagree = est.inside != ref
     assert disagree.mean() < 0.003, f"{int(disagree.sum())} grid points classified differently"
     assert est.diagnostics["undecided_fraction"] < 0.01

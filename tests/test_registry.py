@@ -89,9 +89,12 @@ def test_broken_entry_points_are_refused_with_warning(monkeypatch):
     monkeypatch.setattr(registry, "_ORIGIN", {})
     monkeypatch.setattr(registry, "_REJECTED", {})
     monkeypatch.setattr(registry, "_LOADED", False)
+    monkeypatch.setattr(registry, "_PENDING", {})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        names = rc.available_estimators()
+        listed = rc.available_estimators()  # names only: nothing loaded yet
+        names = rc.available_estimators(installed_only=True)
+    assert listed == ["ghost", "misnamed", "quadratic"]
     assert names == ["quadratic"]
     messages = " ".join(str(w.message) for w in caught)
     assert "ghost" in messages and "misnamed" in messages and "clashes" in messages
@@ -112,3 +115,17 @@ def test_missing_required_module(monkeypatch):
     assert "needs_ghost" not in rc.available_estimators(installed_only=True)
     with pytest.raises(ImportError, match="no_such_module_xyz"):
         rc.get_estimator("needs_ghost")
+
+
+def test_listing_imports_no_estimator_module():
+    import subprocess
+    import sys
+
+    code = ("import sys, roacompare as rc; names = rc.available_estimators(); "
+            "bad = sorted(m for m in sys.modules if m.startswith('roacompare.estimators') or m == 'torch'); "
+            "assert {'neural', 'quadratic', 'sampling', 'sos', 'quadratic_sdp'} <= set(names), names; "
+            "assert not bad, bad; rc.benchmarks(); "
+            "assert 'torch' not in sys.modules; rc.estimator_class('neural'); "
+            "assert 'torch' not in sys.modules, 'loading the neural class imported torch'; print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]

@@ -87,8 +87,12 @@ def test_bad_benchmark_requests(kwargs, word):
 
 
 def test_custom_system_validation():
+    f = lambda x, u: x  # noqa: E731
     with pytest.raises(ValueError, match="contain the origin"):
-        rc.ControlSystem(name="bad", rhs=lambda x, u, p: x, params={}, param_docs={},
-                         domain=([1.0], [2.0]), u_max=[1.0], Q=[[1.0]], R=[[1.0]],
-                         gain_range=([[0.0]], [[1.0]]), state_names=("x",), input_names=("u",),
-                         default_points_per_dim=11, horizon=10)
+        rc.ControlSystem("bad", f, ([1.0], [2.0]), [1.0], gain_range=([[0.0]], [[1.0]]))
+    with pytest.raises(ValueError, match="positive finite limit"):
+        rc.ControlSystem("bad", f, ([-1.0], [1.0]), [0.0], gain_range=([[0.0]], [[1.0]]))
+    with pytest.raises(ValueError, match="equilibrium"):
+        rc.ControlSystem("bad", lambda x, u: x + 1.0, ([-1.0], [1.0]), [1.0], gain_range=([[0.0]], [[1.0]]))
+    with pytest.raises(ValueError, match=r"must return shape \(\.\.\., 2\)"):
+        rc.ControlSystem("bad", lambda x, u: x[..., :1], ([-1.0, -1.0], [1.0, 1.0]), [1.0])

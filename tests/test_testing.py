@@ -46,7 +46,7 @@ class RenamesParams(_Base):
 @pytest.mark.parametrize("estimator, check", [
     (Everything(), testing.check_known_roa),
     (Everything(), testing.check_certified_sound),
-    (Everything(), testing.check_subset_of_sampling),
+    (Everything(), testing.check_subset_of_reference),
     (Random(), testing.check_deterministic),
     (Random(), testing.check_contains_matches_grid),
     (RenamesParams(), testing.check_params),

@@ -1,0 +1,307 @@
+"""The simulated reference ROA: every grid point simulated on the discrete closed loop,
+classified three ways -- inside (converged), outside (left the domain or reached another
+attractor), undecided (still on its way when the horizon ran out).
+
+A framework service, not an estimator: the comparison, the audit, the plots and the
+conformance suite call it, and the ``sampling`` estimator wraps it. Undecided points
+are re-simulated from where they stopped with a doubling horizon up to ``max_horizon``;
+what is still undecided then is reported as such, never counted as inside or as a
+failure.
+
+Speed: all gains' trajectories advance in one stacked array (one gain per row), and a
+trajectory is dropped as soon as it leaves the domain or enters an attracting invariant
+set (the origin's: the LQR-cost ellipsoid at a fraction of its grid-certified level; or
+that of a stable equilibrium other than the origin, which saturated pendulums have).
+
+This module knows systems, closed loops, grids and the certifier; no estimator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg
+
+from .certify import certify
+from .closedloop import ClosedLoop, as_gains, rk4_step
+from .grid import StateGrid
+from .lqr import cost_matrix
+from .systems import ControlSystem
+
+__all__ = ["ReferenceRoa", "reference_roa", "reference_roas", "simulate_membership"]
+
+
+@dataclass(frozen=True, eq=False)
+class ReferenceRoa:
+    """The three-valued simulated ROA of one gain on one grid.
+
+    Attributes
+    ----------
+    K : array (m, n)
+    inside, outside, undecided : bool arrays (N,)
+        Converged to the origin; left the domain or reached another attractor; neither
+        within ``horizon`` (after the doubling re-simulations). A partition of the grid.
+    horizon : int
+        First simulation horizon (steps of tau).
+    max_horizon : int
+        The longest horizon any undecided point was simulated for.
+    steps : int
+        Point-steps simulated (work).
+    terminal_level : float
+        Level of the origin's terminal ellipsoid (0 when none).
+    spurious_attractors : int
+        Stable equilibria other than the origin that were found.
+    stable : bool
+        False for a gain that is not Schur stable (then every point is outside).
+    attractors : tuple
+        The attracting invariant sets used, as (center, P, level, to_origin).
+    """
+
+    K: np.ndarray
+    inside: np.ndarray
+    outside: np.ndarray
+    undecided: np.ndarray
+    horizon: int
+    max_horizon: int
+    steps: int
+    terminal_level: float
+    spurious_attractors: int
+    stable: bool = True
+    attractors: tuple = field(default=(), repr=False)
+
+    @property
+    def count(self) -> int:
+        return int(np.count_nonzero(self.inside))
+
+    @property
+    def n_undecided(self) -> int:
+        return int(np.count_nonzero(self.undecided))
+
+    @property
+    def n_points(self) -> int:
+        return int(self.inside.size)
+
+    @property
+    def fraction(self) -> float:
+        return self.count / self.n_points if self.n_points else 0.0
+
+
+def reference_roa(system: ControlSystem, K, grid: StateGrid | None = None, *, horizon: int | None = None,
+                  max_horizon: int | None = None, radius: float | None = None,
+                  terminal_fraction: float = 0.5, check_every: int = 10) -> ReferenceRoa:
+    """The simulated ROA of ``ClosedLoop(system, K)`` on ``grid``: see :func:`reference_roas`."""
+    return reference_roas(system, np.asarray(K, float)[None], grid, horizon=horizon, max_horizon=max_horizon,
+                          radius=radius, terminal_fraction=terminal_fraction, check_every=check_every)[0]
+
+
+def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, horizon: int | None = None,
+                   max_horizon: int | None = None, radius: float | None = None,
+                   terminal_fraction: float = 0.5, check_every: int = 10) -> list[ReferenceRoa]:
+    """Simulated three-valued ROAs of a batch of gains ``(G, m, n)``.
+
+    Parameters
+    ----------
+    system : ControlSystem
+    Ks : array (G, m, n)
+    grid : StateGrid, optional
+        Default ``StateGrid(system)``.
+    horizon : int, optional
+        Steps of tau; default the system's ``horizon`` hint.
+    max_horizon : int, optional
+        Undecided points are re-simulated with a doubling total horizon up to this many
+        steps; default ``8 * horizon``. ``max_horizon = horizon`` simulates once.
+    radius : float, optional
+        A trajectory counts as converged when it ends within this domain-scaled radius
+        of the origin; default the system's ``converge_radius`` hint.
+    terminal_fraction : float
+        Fraction of the certified quadratic level used as the origin's terminal set (0:
+        none, only the final radius test decides).
+    check_every : int
+        Steps between checks for finished trajectories.
+
+    Returns
+    -------
+    list of ReferenceRoa
+    """
+    Ks = as_gains(system, Ks)
+    grid = StateGrid(system) if grid is None else grid
+    horizon = int(system.hint("horizon") if horizon is None else horizon)
+    max_horizon = 8 * horizon if max_horizon is None else int(max_horizon)
+    radius = float(system.hint("converge_radius") if radius is None else radius)
+    if horizon < 1 or max_horizon < horizon:
+        raise ValueError(f"need 1 <= horizon <= max_horizon, got {horizon} and {max_horizon}")
+    if not 0.0 <= terminal_fraction < 1.0:
+        raise ValueError(f"terminal_fraction must be in [0, 1), got {terminal_fraction!r}")
+    N = grid.n_points
+    stable = [ClosedLoop(system, K).is_stable for K in Ks]
+    out: list[ReferenceRoa | None] = [None] * len(Ks)
+    todo = [g for g in range(len(Ks)) if stable[g]]
+    for g in range(len(Ks)):
+        if not stable[g]:
+            z = np.zeros(N, bool)
+            out[g] = ReferenceRoa(Ks[g], z, ~z, z.copy(), horizon, horizon, 0, 0.0, 0, stable=False)
+    if not todo:
+        return out  # type: ignore[return-value]
+    sub = Ks[todo]
+    sets = [_attractors(system, K, grid, terminal_fraction) if terminal_fraction > 0 else [] for K in sub]
+    inside, work, open_, ends = _simulate(system, sub, grid.points, sets, horizon, radius, check_every)
+    longest = np.full(len(sub), horizon)
+    for j in range(len(sub)):
+        total = horizon
+        while open_[j].any() and total < max_horizon:
+            extra = min(total, max_horizon - total)  # doubling: simulate as long again
+            idx = np.flatnonzero(open_[j])
+            ins, w, op, en = _simulate(system, sub[j:j + 1], ends[j][idx], [sets[j]], extra, radius, check_every)
+            inside[j, idx] = ins[0]
+            open_[j, idx] = op[0]
+            ends[j][idx] = en[0]
+            work[j] += w[0]
+            total += extra
+            longest[j] = total
+    for j, g in enumerate(todo):
+        sg = sets[j]
+        outside = ~inside[j] & ~open_[j]
+        out[g] = ReferenceRoa(
+            Ks[g], inside[j], outside, open_[j].copy(), horizon, int(longest[j]), int(work[j]),
+            sg[0][2] if sg and sg[0][3] else 0.0, sum(not t[3] for t in sg), attractors=tuple(sg))
+    return out  # type: ignore[return-value]
+
+
+def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, horizon: int | None = None,
+                        radius: float | None = None, check_every: int = 10) -> np.ndarray:
+    """Inside (converged within one ``horizon``) mask ``(M,)`` for arbitrary states ``x``
+    (M, n), with the attracting sets of ``reference`` (the same gain)."""
+    horizon = int(system.hint("horizon") if horizon is None else horizon)
+    radius = float(system.hint("converge_radius") if radius is None else radius)
+    return _simulate(system, reference.K[None], np.asarray(x, float), [list(reference.attractors)], horizon,
+                     radius, check_every)[0][0]
+
+
+def _attractors(system, K, grid, terminal_fraction):
+    """Sets known to be forward invariant and attracting, as (center, P, level, to_origin).
+
+    The origin's is the LQR-cost ellipsoid; each Schur-stable equilibrium other than
+    the origin (saturated pendulums have them) gets one from its own linearization.
+    Levels come from the shared certifier on the grid (one step of Phi from every grid
+    point), scaled by ``terminal_fraction``.
+    """
+    if terminal_fraction == 0.0:
+        return []
+    X = grid.points
+    Xn = rk4_step(system, X, K)
+    sets = [(np.zeros(system.n_states), cost_matrix(system, K), True)]
+    for xe in _stable_equilibria(system, K):
+        J = _jacobian(lambda z: rk4_step(system, z, K), xe, system.scale)
+        sets.append((xe, scipy.linalg.solve_discrete_lyapunov(J.T, np.eye(len(xe))), False))
+    out = []
+    for center, P, to_origin in sets:
+        d, dn = X - center, Xn - center
+        level = certify(np.sum((d @ P) * d, axis=-1), np.sum((dn @ P) * dn, axis=-1), grid).level
+        if level > 0:
+            out.append((center, P, float(terminal_fraction * level), to_origin))
+    return out
+
+
+def _jacobian(fun, x, scale):
+    """Central-difference Jacobian of ``fun`` (rows in, rows out) at one state."""
+    h = 1e-6 * scale
+    E = np.diag(h)
+    cols = (fun(x + E) - fun(x - E)) / (2 * h[:, None])
+    return cols.T
+
+
+def _stable_equilibria(system, K, per_axis=9, iters=40):
+    """Equilibria of xdot = f(x, sat(-K x)) in the domain other than the origin whose
+    discrete closed loop is Schur stable. Vectorized damped Newton from a coarse grid."""
+    lo, hi = system.domain
+    n = system.n_states
+    x = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], per_axis) for i in range(n)],
+                             indexing="ij"), -1).reshape(-1, n)
+    h = 1e-7 * system.scale
+
+    def F(z):
+        u = np.clip(z @ (-K.T), -system.u_max, system.u_max)
+        return system.f(z, u)
+
+    with np.errstate(all="ignore"):
+        for _ in range(iters):
+            fx = F(x)
+            J = np.stack([(F(x + h[j] * np.eye(n)[j]) - F(x - h[j] * np.eye(n)[j])) / (2 * h[j])
+                          for j in range(n)], axis=-1)
+            ok = np.abs(np.linalg.det(J)) > 1e-12
+            step = np.zeros_like(x)
+            step[ok] = np.linalg.solve(J[ok], fx[ok][..., None])[..., 0]
+            x = np.clip(x - step, lo, hi)
+        res = np.linalg.norm(F(x) / system.scale, axis=1)
+    roots = x[(res < 1e-9) & np.all(np.isfinite(x), axis=1)]
+    roots = roots[np.linalg.norm(roots / system.scale, axis=1) > 1e-6]
+    found = []
+    for r in roots:
+        if all(np.linalg.norm((r - q) / system.scale) > 1e-6 for q in found):
+            found.append(r)
+    stable = []
+    for r in found:
+        J = _jacobian(lambda z: rk4_step(system, z, K), r, system.scale)
+        if np.max(np.abs(np.linalg.eigvals(J))) < 1.0:
+            stable.append(r)
+    return stable
+
+
+def _simulate(system, Ks, X0, sets, horizon, radius, check_every):
+    """Simulate every state of ``X0`` (N, n) under every gain of ``Ks`` (G, m, n).
+
+    ``sets[g]`` are gain g's attracting invariant sets (center, P, level, to_origin):
+    entering one decides the state (inside when it is the origin's).
+
+    Returns (inside (G, N), point-steps simulated (G,), undecided (G, N): still in the
+    domain at the horizon, in no attracting set and not within ``radius``, and their
+    end states (G, N, n), NaN elsewhere).
+    """
+    lo, hi = system.domain
+    inv_scale = 1.0 / system.scale
+    r2 = radius * radius
+    G, N = len(Ks), len(X0)
+    inside = np.zeros((G, N), dtype=bool)
+    gi = np.repeat(np.arange(G), N)          # rows stay sorted by gain under compaction
+    si = np.tile(np.arange(N), G)
+    x = np.tile(np.asarray(X0, dtype=float), (G, 1))
+    K_rows = Ks[0] if G == 1 else Ks[gi]
+    ok = np.all((x >= lo) & (x <= hi), axis=1)
+    work = np.zeros(G, dtype=np.int64)
+    undecided = np.zeros((G, N), dtype=bool)
+    ends = np.full((G, N, system.n_states), np.nan)
+    with np.errstate(all="ignore"):
+        for r in range(1, horizon + 1):
+            x = rk4_step(system, x, K_rows)
+            ok &= np.all((x >= lo) & (x <= hi), axis=1)
+            if r % check_every == 0 or r == horizon:
+                bounds = np.searchsorted(gi, np.arange(G + 1))
+                work += (r - (r - 1) // check_every * check_every) * np.diff(bounds)
+                done = ~ok
+                for g in range(G):
+                    a, b = bounds[g], bounds[g + 1]
+                    if a == b:
+                        continue
+                    for center, P, level, to_origin in sets[g]:
+                        d = x[a:b] - center
+                        hit = ok[a:b] & (np.sum((d @ P) * d, axis=1) < level)
+                        if to_origin:
+                            inside[g, si[a:b][hit]] = True
+                        done[a:b] |= hit
+                if r == horizon:
+                    open_ = ok & ~done
+                    conv = open_ & (np.sum((x * inv_scale) ** 2, axis=1) <= r2)
+                    inside[gi[conv], si[conv]] = True
+                    still = open_ & ~conv
+                    undecided[gi[still], si[still]] = True
+                    ends[gi[still], si[still]] = x[still]
+                    break
+                if done.any():
+                    keep = ~done
+                    x, gi, si, ok = x[keep], gi[keep], si[keep], ok[keep]
+                    if G > 1:
+                        K_rows = K_rows[keep]
+                if len(x) == 0:
+                    break
+    return inside, work, undecided, ends
