@@ -7,6 +7,7 @@ sizes the final set on the true closed loop, like every other estimator's.
 from __future__ import annotations
 
 import itertools
+import re
 import time
 import weakref
 
@@ -120,6 +121,22 @@ def _inputs(system, K, region, X):
     return U
 
 
+def _taylor(system, X, U):
+    """``f`` evaluated on Taylor jets, or an EstimationError naming what the polynomial
+    model does not support (a function without a Taylor rule, a comparison, abs...)."""
+    try:
+        return system.f(X, U)
+    except (TypeError, AttributeError) as exc:
+        text = str(exc)
+        hit = re.search(r"no callable (\w+) method", text)
+        what = f"the function np.{hit.group(1)}" if hit else \
+            ("a comparison or branch on the state (np.clip, np.where, abs, ...)" if "not supported between" in text
+             or "abs()" in text else f"an operation ({text})")
+        raise EstimationError(
+            f"the dynamics of {system.name!r} use {what}, which the polynomial (Taylor) model does not support "
+            f"(supported: + - * /, integer powers, sin, cos, tan, exp, arctan)") from None
+
+
 def _model_order(system, order):
     """Taylor order actually used: for polynomial dynamics, high enough to be exact."""
     return max(order, 9) if system.polynomial else order
@@ -150,14 +167,14 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
     s = system.scale
     X, y = _jets(system, _model_order(system, order))
     U = _inputs(system, K, region, X)
-    F = system.f(X, U)
+    F = _taylor(system, X, U)
     cont = [(F[0, i] / float(s[i])).exact() for i in range(system.n_states)]
     if not discrete:
         return cont
     # RK4 of a polynomial has degree deg(f)^4: truncate at the continuous model's degree
     X, y = _jets(system, max(order, max(p.degree for p in cont)))
     U = _inputs(system, K, region, X)
-    Xn = rk4_held(system.f, X, U, system.tau)
+    Xn = rk4_held(lambda x, u: _taylor(system, x, u), X, U, system.tau)
     return [(Xn[0, i] / float(s[i])).exact() for i in range(system.n_states)]
 
 

@@ -34,3 +34,25 @@ def test_framework_does_not_import_estimators():
         text = path.read_text()
         assert not re.search(r"^\s*(from|import)\s+(roacompare)?\.?estimators", text, re.M), \
             f"{path.name} imports the estimators package by path"
+
+
+def test_decoy_estimators_and_experiments_packages_in_the_working_directory(tmp_path):
+    # Research code often has its own estimators/ and experiments/ packages: roacompare's
+    # are roacompare.estimators and roacompare.experiments, so a user's cannot shadow them.
+    import subprocess
+    import sys
+
+    for pkg in ("estimators", "experiments"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "__init__.py").write_text("raise ImportError('the user decoy was imported')\n")
+    code = ("import roacompare as rc; names = rc.available_estimators(installed_only=True); "
+            "assert {'quadratic', 'sampling', 'neural', 'sos', 'quadratic_sdp'} <= set(names), names; "
+            "from roacompare.runner import available_experiments; "
+            "assert 'table1' in available_experiments(); print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
+    cli = [sys.executable, "-m", "roacompare.tables", "--experiment", "table1", "--profile", "smoke", "--quiet",
+           "--estimator", "quadratic", "--out", str(tmp_path / "out")]
+    proc = subprocess.run(cli, capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert (tmp_path / "out" / "table1_quadratic.csv").exists()

@@ -298,3 +298,13 @@ def test_bad_hyperparameters(kwargs, word):
 @parametrize_with_checks([SosEstimator(degree=2, decrease="discrete", initial="lqr", iterations=1)])
 def test_conformance(estimator, check):
     check(estimator)
+
+
+def test_unsupported_function_is_a_failed_estimate_naming_it():
+    def f(x, u):
+        return np.stack([x[..., 1], -np.sinh(x[..., 0]) - x[..., 1] + u[..., 0]], axis=-1)
+
+    system = rc.ControlSystem("sinh_plant", f, ([-1.0, -1.0], [1.0, 1.0]), [2.0])
+    est = rc.get_estimator("sos", initial="lqr").estimate(system, rc.lqr_gain(system), rc.StateGrid(system, 21))
+    assert est.status == "failed" and est.count == 0
+    assert "np.sinh" in est.message and "sinh_plant" in est.message
