@@ -2,10 +2,13 @@
 
 A spec (TOML in the ``experiments`` package, or a path) names a *kind* and its settings,
 with per-profile overrides under ``[profiles.<name>]`` and per-estimator overrides under
-``[profiles.<name>.estimator_overrides.<estimator>]``. It expands into cells
-(experiment x benchmark x sweep value x estimator x swarm size x objective x run), each
-a pure function of its settings and a seed derived from the run seed and the cell id,
-so any executor (in-process, a local process pool, a Dask cluster) gives the same rows.
+``[profiles.<name>.estimator_overrides.<estimator>]``. The kind (:mod:`roacompare.kinds`)
+declares the schema, expands the spec into cells, runs a cell and pivots the rows; this
+module is generic. Each cell is a pure function of its settings and a seed derived from
+the run seed and the cell id, so any executor (in-process, a local process pool, a Dask
+cluster) gives the same rows. :meth:`Runner.run_experiments` runs stages: it asks every
+kind for cells given the rows on disk and runs the new ones until no kind has new cells
+(a comparison's evaluation cells exist once its syntheses are on disk).
 
 Rows are appended to ``runs.csv`` one complete line per write, fsynced, as cells finish;
 a manifest (``manifest.json``) records the code version, seed, profile and spec hashes,
@@ -19,20 +22,20 @@ import csv
 import hashlib
 import io
 import json
-import math
 import os
 import sys
 import time
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Iterable
 
-import numpy as np
+from .kinds import KINDS, ExperimentKind, SpecError
+from .registry import available_estimators, estimator_class, missing_modules
+from .systems import benchmarks
 
-__all__ = ["SpecError", "RunnerError", "load_spec", "available_experiments", "expand", "expand_evaluations",
-           "run_cell",
-           "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
+__all__ = ["SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
+           "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
 
 PROFILES = ("smoke", "quick", "paper")
 
@@ -50,120 +53,11 @@ ROW_FIELDS = [
 ]
 
 
-class SpecError(ValueError):
-    """A malformed experiment spec: the message names the file, the key and what was expected."""
-
-
 class RunnerError(RuntimeError):
     """The runner refuses to proceed (mixed results, unreachable scheduler, ...)."""
 
 
 # ----------------------------------------------------------------------------- specs
-def _is_int(v):
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_num(v):
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def _list_of(pred, what, nonempty=True):
-    def check(v):
-        if not isinstance(v, list) or (nonempty and not v) or not all(pred(x) for x in v):
-            return f"a {'non-empty ' if nonempty else ''}list of {what}"
-        return None
-
-    return check
-
-
-def _scalar(pred, what):
-    return lambda v: None if pred(v) else what
-
-
-def _per_benchmark(check_value, what):
-    def check(v):
-        if isinstance(v, dict):
-            if not v or not all(isinstance(k, str) for k in v):
-                return f"{what}, or a table of benchmark name (or 'default') -> {what}"
-            for val in v.values():
-                if check_value(val) is not None:
-                    return f"{what}, or a table of benchmark name (or 'default') -> {what}"
-            return None
-        return check_value(v)
-
-    return check
-
-
-def _sweep(v):
-    if not isinstance(v, dict) or set(v) != {"parameter", "values"} or not isinstance(v["parameter"], str) \
-            or not isinstance(v["values"], list) or not v["values"] or not all(_is_num(x) for x in v["values"]):
-        return "a table {parameter = NAME, values = [numbers, ...]} with a non-empty list"
-    return None
-
-
-def _estimator_params(v):
-    if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(p, dict) for k, p in v.items()):
-        return "a table of estimator name -> table of hyperparameters"
-    return None
-
-
-_STR = _scalar(lambda v: isinstance(v, str) and v != "", "a non-empty string")
-_POS_INT = _scalar(lambda v: _is_int(v) and v >= 1, "an integer >= 1")
-_NONNEG_INT = _scalar(lambda v: _is_int(v) and v >= 0, "an integer >= 0")
-_STRS = _list_of(lambda x: isinstance(x, str) and x, "strings")
-_INTS_GE2 = _list_of(lambda x: _is_int(x) and x >= 2, "integers >= 2")
-_PPD = _per_benchmark(_scalar(lambda v: _is_int(v) and v >= 2, "an integer >= 2"), "an integer >= 2")
-
-_COMMON = {"name": _STR, "kind": _STR, "description": _STR, "benchmarks": _STRS, "estimators": _STRS,
-           "estimator_params": _estimator_params}
-
-KINDS: dict[str, dict[str, Callable]] = {
-    "synthesis": {
-        **_COMMON,
-        "objectives": _list_of(lambda x: x in ("K_O", "K_max"), "objective names ('K_O', 'K_max')"),
-        "particles": _list_of(lambda x: _is_int(x) and x >= 1, "integers >= 1"),
-        "weights": _scalar(lambda v: isinstance(v, list) and len(v) == 2 and all(_is_num(x) and x >= 0 for x in v)
-                           and any(x > 0 for x in v), "two non-negative numbers [w1, w2], not both 0"),
-        "variant": _scalar(lambda v: v in ("trelea", "classic"), "'trelea' or 'classic'"),
-        "runs": _POS_INT, "max_iter": _NONNEG_INT, "patience": _POS_INT, "points_per_dim": _PPD,
-        "sweep": _sweep,
-    },
-    "grid_sweep": {**_COMMON, "points": _per_benchmark(_INTS_GE2, "a non-empty list of integers >= 2")},
-    "trajectories": {
-        **_COMMON, "gains_from": _STR,
-        "initial_states": _list_of(lambda x: isinstance(x, list) and x and all(_is_num(y) for y in x),
-                                   "lists of numbers"),
-        "labels": _STRS, "steps": _POS_INT, "every": _POS_INT,
-    },
-}
-_COMPARISON = {
-    k: v for k, v in KINDS["synthesis"].items() if k != "sweep"
-}
-_COMPARISON.update({
-    "sample_gains": _NONNEG_INT,
-    "pareto_weights": _list_of(lambda x: isinstance(x, list) and len(x) == 2 and all(_is_num(y) and y >= 0 for y in x)
-                               and any(y > 0 for y in x), "pairs [w1, w2] of non-negative numbers, not both 0",
-                               nonempty=False),
-    "pareto_estimators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
-    "evaluators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
-    "certifier_modes": _per_benchmark(_list_of(lambda x: x in ("grid", "lipschitz", "clipped"), "certifier modes"),
-                                      "a list of certifier modes"),
-    "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
-    "reference_horizon": _POS_INT,
-})
-KINDS["comparison"] = _COMPARISON
-
-REQUIRED = {
-    "synthesis": ["name", "kind", "benchmarks", "objectives", "particles", "runs", "max_iter", "patience",
-                  "points_per_dim", "weights"],
-    "grid_sweep": ["name", "kind", "benchmarks", "points"],
-    "trajectories": ["name", "kind", "gains_from", "benchmarks", "initial_states", "labels", "steps"],
-    "comparison": ["name", "kind", "benchmarks", "objectives", "particles", "max_iter", "patience", "points_per_dim",
-                   "weights", "sample_gains"],
-}
-_PER_ESTIMATOR = {"points_per_dim", "max_iter", "patience", "runs", "particles", "points"}
-
-
 def available_experiments() -> list[str]:
     """Names of the specs shipped in the ``experiments`` package."""
     return sorted(p.name[:-5] for p in resources.files("roacompare.experiments").iterdir() if p.name.endswith(".toml"))
@@ -185,22 +79,32 @@ def _read_spec(name_or_path: str) -> tuple[dict, str]:
         raise SpecError(f"{where}: not valid TOML: {exc}") from None
 
 
-def _validate(table: dict, kind: str, where: str, context: str) -> None:
-    schema = KINDS[kind]
+def _validate(table: dict, kind: ExperimentKind, where: str, context: str) -> None:
     for key, value in table.items():
-        if key not in schema:
-            raise SpecError(f"{where}: unknown key {context + key!r} for kind {kind!r}; "
-                            f"known keys: {', '.join(sorted(schema))}")
-        problem = schema[key](value)
+        if key not in kind.schema:
+            raise SpecError(f"{where}: unknown key {context + key!r} for kind {kind.name!r}; "
+                            f"known keys: {', '.join(sorted(kind.schema))}")
+        problem = kind.schema[key](value)
         if problem:
             raise SpecError(f"{where}: key {context + key!r}: expected {problem}, got {value!r}")
 
 
-def load_spec(name_or_path: str, profile: str = "quick") -> dict:
+def check_systems(names: Iterable[str], where: str = "--system") -> list[str]:
+    """The names, if every one is a registered system; else :class:`SpecError`."""
+    names = list(names)
+    unknown = [b for b in names if b not in benchmarks()]
+    if unknown:
+        raise SpecError(f"{where}: unknown benchmark(s) {unknown}; available: {', '.join(benchmarks())}")
+    return names
+
+
+def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] | None = None) -> dict:
     """Read, validate and resolve a spec for a profile.
 
     Returns a dict of the spec's keys with the profile's overrides applied, plus
-    ``estimator_overrides`` (estimator -> keys), ``source`` and ``spec_hash``.
+    ``estimator_overrides`` (estimator -> keys), ``source`` and ``spec_hash``. With
+    ``systems`` the spec runs on these systems instead of its ``benchmarks`` (part of the
+    hash).
 
     Raises
     ------
@@ -211,9 +115,9 @@ def load_spec(name_or_path: str, profile: str = "quick") -> dict:
     if profile not in PROFILES:
         raise SpecError(f"unknown profile {profile!r}; use one of {', '.join(PROFILES)}")
     raw, where = _read_spec(name_or_path)
-    kind = raw.get("kind")
-    if kind not in KINDS:
-        raise SpecError(f"{where}: key 'kind': expected one of {', '.join(KINDS)}, got {kind!r}")
+    kind = KINDS.get(raw.get("kind"))
+    if kind is None:
+        raise SpecError(f"{where}: key 'kind': expected one of {', '.join(KINDS)}, got {raw.get('kind')!r}")
     profiles = raw.pop("profiles", {})
     if not isinstance(profiles, dict) or not all(isinstance(v, dict) for v in profiles.values()):
         raise SpecError(f"{where}: key 'profiles': expected tables [profiles.<name>]")
@@ -227,25 +131,22 @@ def load_spec(name_or_path: str, profile: str = "quick") -> dict:
     if not isinstance(overrides, dict):
         raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides': expected tables per estimator")
     for est, table in overrides.items():
+        context = f"profiles.{profile}.estimator_overrides.{est}"
         if not isinstance(table, dict):
-            raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': expected a table")
-        bad = set(table) - _PER_ESTIMATOR
+            raise SpecError(f"{where}: key {context!r}: expected a table")
+        bad = set(table) - kind.per_estimator
         if bad:
-            raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': cannot override "
-                            f"{sorted(bad)}; overridable: {sorted(_PER_ESTIMATOR)}")
-        _validate(table, kind, where, f"profiles.{profile}.estimator_overrides.{est}.")
+            raise SpecError(f"{where}: key {context!r}: cannot override {sorted(bad)}; "
+                            f"overridable: {sorted(kind.per_estimator)}")
+        _validate(table, kind, where, context + ".")
     spec = {**raw, **prof}
-    missing = [k for k in REQUIRED[kind] if k not in spec]
+    if systems is not None:
+        spec["benchmarks"] = check_systems(systems)
+    missing = [k for k in kind.required if k not in spec]
     if missing:
-        raise SpecError(f"{where}: missing key(s) {missing} for kind {kind!r} (profile {profile!r})")
-    if kind == "trajectories" and len(spec["labels"]) != len(spec["initial_states"]):
-        raise SpecError(f"{where}: 'labels' must have one entry per initial state")
-    from .systems import benchmarks
-
-    unknown = [b for b in spec["benchmarks"] if b not in benchmarks()]
-    if unknown:
-        raise SpecError(f"{where}: key 'benchmarks': unknown benchmark(s) {unknown}; "
-                        f"available: {', '.join(benchmarks())}")
+        raise SpecError(f"{where}: missing key(s) {missing} for kind {kind.name!r} (profile {profile!r})")
+    kind.check(spec, where)
+    check_systems(spec["benchmarks"], f"{where}: key 'benchmarks'")
     spec["estimator_overrides"] = overrides
     spec["profile"] = profile
     spec["source"] = where
@@ -254,237 +155,72 @@ def load_spec(name_or_path: str, profile: str = "quick") -> dict:
     return spec
 
 
-def _per_key(value, key):
-    """A spec value given once, or per benchmark / estimator name with a 'default'."""
-    if isinstance(value, dict):
-        if key in value:
-            return value[key]
-        if "default" in value:
-            return value["default"]
-        raise SpecError(f"no value for {key!r} and no 'default' in {value!r}")
-    return value
+def with_dependencies(names: Iterable[str], profile: str = "quick") -> list[str]:
+    """The experiments, each preceded by those whose rows it reads (fig1 reads table1's)."""
+    names = list(dict.fromkeys(names))
+    for n in list(names):
+        spec = load_spec(n, profile)
+        for dep in KINDS[spec["kind"]].dependencies(spec):
+            if dep not in names:
+                names.insert(names.index(n), dep)
+    return names
+
+
+def resolve_estimators(specs: Iterable[dict], requested: list[str] | None = None) -> dict[str, list[str]]:
+    """Experiment name -> estimators: the requested ones (which must be installed), or the
+    installed ones among each spec's ``estimators`` (all installed ones without the key)."""
+    specs = list(specs)
+    installed = available_estimators(installed_only=True)
+    if requested:
+        for name in requested:
+            cls = estimator_class(name)  # unknown names raise with the list
+            if name not in installed:
+                raise RunnerError(f"estimator {name!r} is registered but needs modules {missing_modules(cls)}")
+        return {s["name"]: list(requested) for s in specs}
+    return {s["name"]: [e for e in s.get("estimators", installed) if e in installed] for s in specs}
+
+
+def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] | None = None,
+         systems: list[str] | None = None) -> tuple[dict[str, dict], dict[str, list[str]]]:
+    """Resolve experiment names (with their dependencies) into specs and estimators.
+
+    Returns ``(specs, estimators)``: name -> resolved spec, name -> estimator names.
+    """
+    if systems is not None:
+        check_systems(systems)
+    specs: dict[str, dict] = {}
+    for n in with_dependencies(names, profile):
+        spec = load_spec(n, profile, systems=systems)
+        other = specs.setdefault(spec["name"], spec)
+        if other["source"] != spec["source"]:
+            raise SpecError(f"two experiments named {spec['name']!r}: {other['source']} and {spec['source']}")
+    return specs, resolve_estimators(specs.values(), estimators)
 
 
 # ----------------------------------------------------------------------------- cells
-def _seed(global_seed: int, cell_id: str) -> int:
-    return int(hashlib.sha256(f"{global_seed}:{cell_id}".encode()).hexdigest()[:8], 16)
+def expand(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict] = ()) -> list[dict]:
+    """The cells of a resolved spec for the given estimators, given the rows on disk."""
+    return KINDS[spec["kind"]].expand(spec, estimators, seed, rows)
 
 
-def expand(spec: dict, estimators: list[str], seed: int) -> list[dict]:
-    """The cells of a resolved spec for the given estimators: plain dicts (picklable)."""
-    kind = spec["kind"]
-    cells = []
-    if kind == "trajectories":
-        return cells
-    for est in estimators:
-        ov = spec["estimator_overrides"].get(est, {})
-        s = {**spec, **ov}
-        params = spec.get("estimator_params", {}).get(est, {})
-        for b in s["benchmarks"]:
-            if kind == "comparison":
-                cells += _comparison_syntheses(spec, s, b, est, params, seed)
-                continue
-            if kind == "grid_sweep":
-                for n in _per_key(s["points"], b):
-                    cid = f"{spec['name']}/{b}/{est}/N{n}"
-                    cells.append(dict(cell_id=cid, experiment=spec["name"], kind=kind, benchmark=b, estimator=est,
-                                      estimator_params=params, points_per_dim=n, seed=_seed(seed, cid),
-                                      profile=spec["profile"], spec_hash=spec["spec_hash"]))
-                continue
-            sweep = s.get("sweep")
-            values = [None] if sweep is None else sweep["values"]
-            for value in values:
-                for p in s["particles"]:
-                    for obj in s["objectives"]:
-                        for r in range(s["runs"]):
-                            sw = "" if value is None else f"/{sweep['parameter']}={value:g}"
-                            cid = f"{spec['name']}/{b}{sw}/{est}/{obj}/p{p}/r{r}"
-                            cells.append(dict(
-                                cell_id=cid, experiment=spec["name"], kind=kind, benchmark=b, estimator=est,
-                                estimator_params=params, objective=obj,
-                                weights=spec["weights"] if obj == "K_O" else [0.0, 1.0], particles=p, run=r,
-                                points_per_dim=_per_key(s["points_per_dim"], b),
-                                max_iter=s["max_iter"], patience=s["patience"], variant=s.get("variant", "trelea"),
-                                sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
-                                seed=_seed(seed, cid), profile=spec["profile"], spec_hash=spec["spec_hash"]))
-    return cells
-
-
-def _comparison_syntheses(spec, s, b, est, params, seed):
-    """Stage 1 of a comparison: each estimator's K_O and K_max (cross-evaluation) and, for
-    the Pareto front, a sweep of weights; the visited front is recorded."""
-    jobs = [(obj, spec["weights"] if obj == "K_O" else [0.0, 1.0]) for obj in s["objectives"]]
-    if est in spec.get("pareto_estimators", [est]):
-        jobs += [(f"w={w[0]:g},{w[1]:g}", list(w)) for w in spec.get("pareto_weights", [])]
-    out = []
-    for obj, w in jobs:
-        cid = f"{spec['name']}/{b}/{est}/{obj}/p{s['particles'][0]}"
-        out.append(dict(cell_id=cid, experiment=spec["name"], kind="synthesis", benchmark=b, estimator=est,
-                        estimator_params=params, objective=obj if obj in ("K_O", "K_max") else None, weights=w,
-                        particles=s["particles"][0], run=0, points_per_dim=_per_key(s["points_per_dim"], b),
-                        max_iter=s["max_iter"], patience=s["patience"], variant=s.get("variant", "trelea"),
-                        sweep_parameter=None, sweep_value=None, record_front=True, seed=_seed(seed, cid),
-                        profile=spec["profile"], spec_hash=spec["spec_hash"]))
-    return out
-
-
-def expand_evaluations(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict]) -> list[dict]:
-    """Stage 2 of a comparison: one cell per (benchmark, gain) that scores the gain with
-    every estimator (and certifier mode) against ``sampling``: the synthesizing
-    ``estimators`` plus the spec's installed ``evaluators``. Gains: K_LQR, a seeded
-    sample of stabilizing gains from the gain range, and the stage-1 K_O and K_max."""
-    from .closedloop import ClosedLoop
-    from .lqr import lqr_gain
-    from .systems import benchmark
-
-    evaluators = []
-    modes = spec.get("certifier_modes", ["grid"])
-    from .registry import available_estimators, estimator_class
-
-    installed = available_estimators(installed_only=True)
-    scorers = list(dict.fromkeys(estimators + [e for e in spec.get("evaluators", []) if e in installed]))
-    for est in scorers:
-        params = spec.get("estimator_params", {}).get(est, {})
-        cls = estimator_class(est)
-        if cls.certified and "certifier" in cls.param_names() and "certifier" not in params:
-            evaluators += [(est, {**params, "certifier": m}) for m in _per_key(modes, est)]
-        else:
-            evaluators.append((est, params))
-    if "sampling" not in scorers:
-        evaluators.append(("sampling", {}))
-    synth = {}
-    for r in rows:
-        if r.get("experiment") == spec["name"] and r.get("kind") == "synthesis" and r.get("objective") in ("K_O", "K_max") \
-                and r.get("status") in ("ok", "inaccurate") and r.get("spec_hash") == spec["spec_hash"]:
-            synth[(r["benchmark"], r["estimator"], r["objective"])] = json.loads(r["K"])
-    cells = []
-    for b in spec["benchmarks"]:
-        system = benchmark(b)
-        gains = [("K_LQR", "K_LQR", lqr_gain(system).tolist())]
-        rng = np.random.default_rng(_seed(seed, f"{spec['name']}/{b}/sample"))
-        lo, hi = system.gain_range
-        tries = 0
-        k = 0
-        while k < spec["sample_gains"] and tries < 200 * max(1, spec["sample_gains"]):
-            tries += 1
-            K = lo + (hi - lo) * rng.random(lo.shape)
-            if ClosedLoop(system, K).is_stable:
-                gains.append((f"sample{k}", "sample", K.tolist()))
-                k += 1
-        for (bb, est, obj), K in sorted(synth.items()):
-            if bb == b:
-                gains.append((f"{obj}[{est}]", f"{obj}[{est}]", K))
-        n = _per_key(spec["points_per_dim"], b)
-        for gid, source, K in gains:
-            cid = f"{spec['name']}/{b}/eval/{gid}"
-            cells.append(dict(cell_id=cid, experiment=spec["name"], kind="evaluation", benchmark=b, gain_id=gid,
-                              gain_source=source, K=K, evaluators=evaluators, points_per_dim=n,
-                              audit_samples=spec.get("audit_samples", 100), audit_steps=spec.get("audit_steps", 1000),
-                              audit_substeps=spec.get("audit_substeps", 10),
-                              reference_horizon=spec.get("reference_horizon", 4), seed=_seed(seed, cid),
-                              profile=spec["profile"], spec_hash=spec["spec_hash"], estimator="", estimator_params={}))
-    return cells
-
-
-def _evaluate(cell: dict) -> list[dict]:
-    from . import StateGrid, benchmark, get_estimator, lqr_cost
-    from .compare import audit, tightness
-
-    system = benchmark(cell["benchmark"])
-    grid = StateGrid(system, cell["points_per_dim"])
-    K = np.array(cell["K"], float)
-    # The reference simulates longer than the sampling estimator's default, so slowly
-    # converging gains from the range are decided rather than counted outside.
-    reference = get_estimator("sampling", horizon=cell.get("reference_horizon", 4) * system.horizon)
-    ref = reference.estimate(system, K, grid)
-    undecided = ref.diagnostics.get("undecided_fraction", 0.0) * grid.n_points
-    rows = []
-    for name, params in cell["evaluators"]:
-        t0 = time.perf_counter()
-        row = {k: "" for k in ROW_FIELDS}
-        row.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind="evaluation",
-                   profile=cell["profile"], spec_hash=cell["spec_hash"], code_version=code_version(),
-                   benchmark=cell["benchmark"], estimator=name, estimator_params=json.dumps(params, sort_keys=True),
-                   seed=cell["seed"], points_per_dim=cell["points_per_dim"], n_points=grid.n_points,
-                   gain_id=cell["gain_id"], gain_source=cell["gain_source"],
-                   K=json.dumps(np.round(K, 12).tolist()), J=lqr_cost(system, K), count_sampling=ref.count,
-                   undecided=int(round(undecided)))
-        try:
-            e = get_estimator(name, **params).estimate(system, K, grid)
-            t = tightness(e, ref)
-            row.update(status=e.status, count=e.count, fraction=e.fraction, certified=e.certified,
-                       level="" if e.level is None else e.level, message=e.message, tightness=t["ratio"],
-                       coverage=t["coverage"], outside=t["outside"], estimate_time_s=e.wall_time)
-            if e.certified and cell["audit_samples"] > 0:
-                a = audit(e, system, n=cell["audit_samples"], steps=cell["audit_steps"],
-                          substeps=cell["audit_substeps"], seed=cell["seed"])
-                row.update(audit_n=a["n_sampled"], audit_failed=a["n_failed"], audit_left_domain=a["n_left_domain"],
-                           audit_left_set=a["n_left_set"], audit_undecided=a["n_undecided"],
-                           audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
-        except Exception as exc:
-            row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
-        row["wall_time_s"] = time.perf_counter() - t0
-        rows.append(row)
-    return rows
-
-
-def run_cell(cell: dict):
-    """Compute one cell; returns its runs.csv row (timing columns end in ``_s``).
+def run_cell(cell: dict) -> list[dict]:
+    """Compute one cell; returns its runs.csv rows (timing columns end in ``_s``).
 
     An estimator failure is a row with status ``failed`` and the message; only a bug
-    in the framework escapes as an exception. An evaluation cell returns a list of rows
-    (one per estimator).
+    in the framework escapes as an exception.
     """
-    if cell["kind"] == "evaluation":
-        return _evaluate(cell)
-    from . import StateGrid, benchmark, get_estimator, lqr_gain
-    from .synthesis import synthesize
-
-    t0 = time.perf_counter()
-    row = {k: "" for k in ROW_FIELDS}
-    row.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind=cell["kind"], profile=cell["profile"],
-               spec_hash=cell["spec_hash"], code_version=code_version(), benchmark=cell["benchmark"],
-               estimator=cell["estimator"], estimator_params=json.dumps(cell["estimator_params"], sort_keys=True),
-               seed=cell["seed"], points_per_dim=cell["points_per_dim"])
-    overrides = {}
-    if cell.get("sweep_parameter"):
-        overrides[cell["sweep_parameter"]] = cell["sweep_value"]
-        row.update(sweep_parameter=cell["sweep_parameter"], sweep_value=cell["sweep_value"])
-    try:
-        system = benchmark(cell["benchmark"], **overrides)
-        est = get_estimator(cell["estimator"], **cell["estimator_params"])
-        grid = StateGrid(system, cell["points_per_dim"])
-        row["n_points"] = grid.n_points
-        if cell["kind"] == "grid_sweep":
-            K = lqr_gain(system)
-            t1 = time.perf_counter()
-            e = est.estimate(system, K, grid)
-            dt = time.perf_counter() - t1
-            row.update(status=e.status, K=json.dumps(np.round(K, 12).tolist()), count=e.count,
-                       fraction=e.fraction, level="" if e.level is None else e.level, certified=e.certified,
-                       message=e.message, estimate_time_s=dt)
-        else:
-            res = synthesize(system, est, cell["weights"], objective=cell["objective"], particles=cell["particles"],
-                             seed=cell["seed"], grid=grid, max_iter=cell["max_iter"], patience=cell["patience"],
-                             variant=cell["variant"], record=cell.get("record_front", False))
-            rec = res.to_record()
-            if res.visited is not None:
-                from .compare import pareto_front
-
-                v = res.visited
-                idx = pareto_front(v["J"], v["count"])[:64]
-                rec["front"] = json.dumps([[float(v["J"][i]), int(v["count"][i])] + np.round(v["K"][i], 8).ravel().tolist()
-                                           for i in idx])
-            rec["level"] = "" if res.estimate.level is None else res.estimate.level
-            rec["certified"] = res.estimate.certified
-            row.update({k: v for k, v in rec.items() if k in row and k not in ("seed",)})
-            row.update(particles=cell["particles"], run=cell["run"], objective=rec["objective"])
-    except Exception as exc:  # recorded, the run goes on
-        row.update(status="failed", message=f"{type(exc).__name__}: {exc}")
-        if cell["kind"] != "grid_sweep":
-            row.update(objective=cell["objective"], particles=cell["particles"], run=cell["run"])
-    row["wall_time_s"] = time.perf_counter() - t0
-    return row
+    common = {k: "" for k in ROW_FIELDS}
+    common.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind=cell["kind"], profile=cell["profile"],
+                  spec_hash=cell["spec_hash"], code_version=code_version(), benchmark=cell["benchmark"],
+                  estimator=cell.get("estimator", ""), estimator_params=cell.get("estimator_params", {}),
+                  seed=cell["seed"], points_per_dim=cell["points_per_dim"])
+    rows = []
+    for r in KINDS[cell["unit"]].run(cell):
+        row = {**common, **{k: v for k, v in r.items() if k in common}}
+        if isinstance(row["estimator_params"], dict):
+            row["estimator_params"] = json.dumps(row["estimator_params"], sort_keys=True)
+        rows.append(row)
+    return rows
 
 
 _CODE_VERSION: str | None = None
@@ -668,6 +404,27 @@ class Runner:
     def done_rows(self) -> list[dict]:
         return self.runs.rows()
 
+    def run_experiments(self, specs: dict[str, dict], estimators: dict[str, list[str]], *,
+                        executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
+                        progress: bool = True) -> tuple[int, int]:
+        """Register the specs and run their cells in stages until no kind has new cells.
+
+        Returns (computed, skipped) over all stages.
+        """
+        for spec in specs.values():
+            self.register(spec)
+        seen: set[str] = set()
+        computed = skipped = 0
+        while True:
+            rows = self.done_rows()
+            cells = [c for spec in specs.values() for c in expand(spec, estimators[spec["name"]], self.seed, rows)
+                     if c["cell_id"] not in seen]
+            if not cells:
+                return computed, skipped
+            seen.update(c["cell_id"] for c in cells)
+            c, s = self.run(cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress)
+            computed, skipped = computed + c, skipped + s
+
     def run(self, cells: list[dict], *, executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
             progress: bool = True) -> tuple[int, int]:
         """Run the cells not on disk yet. Returns (computed, skipped)."""
@@ -680,8 +437,7 @@ class Runner:
             return 0, skipped
         bar = _Progress(len(todo), enabled=progress)
         n = 0
-        for result in EXECUTORS[executor](todo, jobs, scheduler):
-            rows = result if isinstance(result, list) else [result]
+        for rows in EXECUTORS[executor](todo, jobs, scheduler):
             self.runs.append(rows)
             n += 1
             bar.update(rows[0])

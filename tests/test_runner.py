@@ -92,7 +92,8 @@ def test_every_output_file(tmp_path):
     assert main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0
     for name in ["runs.csv", "report.csv", "table1_quadratic.csv", "table1_sampling.csv", "table2_quadratic.csv",
                  "fig1_trajectories.csv", "fig2_mass_quadratic.csv", "fig3_grid_quadratic.csv",
-                 "fig3_grid_sampling.csv"]:
+                 "fig3_grid_sampling.csv", "comparison_tightness.csv", "comparison_ranking.csv",
+                 "comparison_cross.csv", "audit.csv", "pareto_quadratic.csv"]:
         df = pd.read_csv(out / name)  # plain CSV, no options
         assert len(df) > 0, name
     t2 = pd.read_csv(out / "table2_quadratic.csv")
@@ -231,5 +232,6 @@ def test_dask_scheduler_that_does_not_answer(tmp_path, capsys):
 def test_estimator_failure_rows_recorded(tmp_path, monkeypatch):
     cell = expand(load_spec(_write(tmp_path, GOOD)), ["quadratic"], 0)[0]
     cell["estimator_params"] = {"certifier": "exact"}  # the estimator refuses it
-    row = runner.run_cell(cell)
+    [row] = runner.run_cell(cell)
     assert row["status"] == "failed" and "certifier" in row["message"]
+    assert set(row) == set(runner.ROW_FIELDS)
