@@ -1,11 +1,11 @@
 """``python -m roacompare.plots DIR``: the paper's figures and the comparison's, as PNG.
 
 Reads the CSV files that ``python -m roacompare.tables`` wrote in DIR and writes, with
-fixed names: ``fig1.png`` (trajectories), ``fig2_mass_<estimator>.png``,
-``fig3_grid_<estimator>.png``, ``roa_<benchmark>.png`` (the sampled ROA of K_LQR and of
-a synthesized K_O with every certified estimator's set outlined; recomputed here, which
-takes seconds per estimator), and ``pareto_<estimator>.png``. Needs matplotlib (the
-``plots`` extra).
+fixed names: ``fig1.png`` (trajectories; ``fig1_<benchmark>_<estimator>.png`` for further
+systems and estimators), ``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.png``,
+``roa_<benchmark>.png`` (the simulated reference ROA of K_LQR and of a synthesized K_O,
+with every certified estimator's set outlined; recomputed here, which takes seconds per
+estimator), and ``pareto_<estimator>.png``. Needs matplotlib (the ``plots`` extra).
 """
 
 from __future__ import annotations
@@ -16,6 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+
+from .estimator import Status
+from .grid import StateGrid
+from .lqr import lqr_gain
+from .reference import reference_roa
+from .registry import available_estimators, estimator_class, get_estimator
+from .systems import benchmark
 
 __all__ = ["make_plots", "main"]
 
@@ -50,24 +57,24 @@ def _fig1(out, plt):
     path = out / "fig1_trajectories.csv"
     if not path.exists():
         return []
-    from . import benchmark
-
     df = pd.read_csv(path)
-    system = benchmark("pendulum_a")
+    first_bench = df["benchmark"].iloc[0] if len(df) else None
     written = []
-    for est, d in df.groupby("estimator"):
+    for (bench, est), d in df.groupby(["benchmark", "estimator"], sort=False):
+        system = benchmark(bench)
         labels = list(dict.fromkeys(d["initial"]))
         fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 3.4), squeeze=False)
         for ax, lab in zip(axes[0], labels):
             for ctrl, color in (("K_LQR", "tab:blue"), ("K_O", "tab:red"), ("K_max", "tab:green")):
                 c = d[(d["initial"] == lab) & (d["controller"] == ctrl)]
                 if len(c):
-                    ax.plot(c["t"], np.pi * c["x0"], color=color, label=ctrl)
-            _grid(ax, "time [s]", "theta [rad]", f"theta0 = {lab}")
+                    ax.plot(c["t"], c["x0"], color=color, label=ctrl)
+            _grid(ax, "time [s]", system.state_names[0], f"from {lab}")
         axes[0][0].legend()
-        fig.suptitle(f"{system.name}: trajectories from rest (K_O, K_max synthesized with {est})")
-        _save(plt, fig, out / ("fig1.png" if est == sorted(df["estimator"].unique())[0] else f"fig1_{est}.png"),
-              written)
+        fig.suptitle(f"{system.name}: trajectories (K_O, K_max synthesized with {est})")
+        first_est = sorted(df.loc[df["benchmark"] == bench, "estimator"].unique())[0]
+        stem = "fig1" + ("" if bench == first_bench else f"_{bench}") + ("" if est == first_est else f"_{est}")
+        _save(plt, fig, out / f"{stem}.png", written)
     return written
 
 
@@ -79,8 +86,8 @@ def _fig2(out, plt):
         fig, ax = plt.subplots(figsize=(5, 3.6))
         ax.plot(d["value"], d["count"], "s-", label=f"K_O ({est})")
         ax.plot(d["value"], d["count_lqr"], "o--", label="K_LQR")
-        _grid(ax, "pendulum mass [kg]", f"ROA [grid points of {int(d['n_points'].iloc[0])}]",
-              f"ROA vs mass, torque limit fixed ({est})")
+        param = d["parameter"].iloc[0] if len(d) else "parameter"
+        _grid(ax, param, f"ROA [grid points of {int(d['n_points'].iloc[0])}]", f"ROA vs {param} ({est})")
         ax.legend()
         _save(plt, fig, out / f"fig2_mass_{est}.png", written)
     return written
@@ -103,13 +110,15 @@ def _fig3(out, plt):
     return written
 
 
-def _synthesized_K_O(runs, bench):
-    d = runs[(runs["benchmark"] == bench) & (runs["objective"] == "K_O") & (runs["status"] == "ok")
+def _synthesized_K_O(runs, bench, certified):
+    """The K_O of the largest swarm's first run, preferring a certified estimator's
+    (alphabetically first) over an uncertified one's."""
+    d = runs[(runs["benchmark"] == bench) & (runs["objective"] == "K_O") & (runs["status"] == Status.OK)
              & (runs["kind"] == "synthesis")]
     if not len(d):
         return None, None
-    pref = d[d["estimator"] == "quadratic"] if (d["estimator"] == "quadratic").any() else d
-    r = pref.sort_values(["particles", "run"], ascending=[False, True]).iloc[0]
+    d = d.assign(_uncertified=~d["estimator"].isin(certified))
+    r = d.sort_values(["_uncertified", "estimator", "particles", "run"], ascending=[True, True, False, True]).iloc[0]
     return np.array(json.loads(r["K"]), float), r["estimator"]
 
 
@@ -117,9 +126,6 @@ def _roa_pictures(out, plt, points=None):
     path = out / "runs.csv"
     if not path.exists():
         return []
-    from . import StateGrid, benchmark, get_estimator, lqr_gain
-    from .registry import available_estimators, estimator_class
-
     runs = pd.read_csv(path)
     used = [e for e in dict.fromkeys(runs["estimator"].dropna()) if e in available_estimators(installed_only=True)]
     certified = [e for e in used if estimator_class(e).certified]
@@ -131,16 +137,16 @@ def _roa_pictures(out, plt, points=None):
             continue
         grid = StateGrid(system, points or min(system.default_points_per_dim, 151))
         gains = [("K_LQR", lqr_gain(system))]
-        K_O, by = _synthesized_K_O(runs, bench)
+        K_O, by = _synthesized_K_O(runs, bench, certified)
         if K_O is not None:
             gains.append((f"K_O ({by})", K_O))
         fig, axes = plt.subplots(1, len(gains), figsize=(5.2 * len(gains), 4.4), squeeze=False)
         X = grid.points[:, 0].reshape(grid.shape)
         Y = grid.points[:, 1].reshape(grid.shape)
         for ax, (title, K) in zip(axes[0], gains):
-            ref = get_estimator("sampling").estimate(system, K, grid)
+            ref = reference_roa(system, K, grid)
             ax.contourf(X, Y, grid.reshape(ref.inside.astype(float)), levels=[0.5, 1.5], colors=["#9ecae1"])
-            handles = [plt.Rectangle((0, 0), 1, 1, color="#9ecae1", label=f"sampling ({ref.fraction:.0%})")]
+            handles = [plt.Rectangle((0, 0), 1, 1, color="#9ecae1", label=f"simulated ({ref.fraction:.0%})")]
             for c, name in zip(colors, certified):
                 e = get_estimator(name).estimate(system, K, grid)
                 if e.count:
