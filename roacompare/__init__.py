@@ -10,7 +10,7 @@ rows of shape ``(N, n)``), *u* (inputs ``(N, m)``), *K* (a feedback gain ``(m, n
 V, the estimate being ``{V < c}``), *estimate* (a :class:`RoaEstimate`).
 """
 
-from .systems import ControlSystem, Param, benchmark, benchmarks
+from .systems import ControlSystem, Param, benchmark, benchmarks, register_system
 from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
 from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
 from .grid import StateGrid
@@ -22,7 +22,7 @@ from .registry import (PluginWarning, available_estimators, estimator_class, get
 from ._version import __version__  # noqa: E402  (one source: pyproject reads it too)
 
 __all__ = [
-    "ControlSystem", "Param", "benchmark", "benchmarks",
+    "ControlSystem", "Param", "benchmark", "benchmarks", "register_system",
     "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_held", "rk4_step",
     "cost_matrix", "lqr_cost", "lqr_costs", "lqr_gain",
     "StateGrid",

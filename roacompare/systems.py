@@ -352,9 +352,66 @@ class ControlSystem:
         kw.update(params=specs, f=self._model)
         return ControlSystem(**kw)
 
+    # -- the control ecosystem ----------------------------------------------------
+    @classmethod
+    def from_statespace(cls, ss, *, domain, u_max, name: str = "statespace", Q=None, R=None,
+                        **kwargs) -> "ControlSystem":
+        """A linear plant with input saturation from a ``control.StateSpace``
+        (python-control, the ``control`` extra).
+
+        ``xdot = A x + B sat(u)`` for a continuous ``ss`` (the discrete closed loop then
+        uses ``tau`` = 0.01 s or ``kwargs["tau"]``). A discrete ``ss`` with sampling time
+        dt is turned into the continuous model whose zero-order hold over dt is exactly
+        (A, B) (the matrix logarithm of ZOH's block exponential), with ``tau = dt``: the
+        LQR discretization then gives back A and B, and the closed loop's RK4 step
+        reproduces them to RK4's accuracy, O((|A| dt)^5). C and D are not used (the
+        state is the output).
+
+        Parameters
+        ----------
+        ss : control.StateSpace
+        domain, u_max, name, Q, R, **kwargs
+            As for :class:`ControlSystem`; Q, R default to identities.
+        """
+        A, B = np.asarray(ss.A, float), np.asarray(ss.B, float)
+        n, m = B.shape
+        dt = ss.dt
+        if dt not in (0, None, True) and dt > 0:
+            import scipy.linalg
+
+            blk = np.zeros((n + m, n + m))
+            blk[:n, :n], blk[:n, n:], blk[n:, n:] = A, B, np.eye(m)
+            L = np.real(scipy.linalg.logm(blk)) / float(dt)
+            A, B = L[:n, :n], L[:n, n:]
+            kwargs.setdefault("tau", float(dt))
+        elif dt is True:
+            raise ValueError("a discrete StateSpace needs a numeric sampling time dt, got dt=True")
+        model = _LinearModel(A, B)
+        return cls(name, model, domain, u_max, Q=Q, R=R, polynomial=True, **kwargs)
+
+    def to_statespace(self, *, discrete: bool = False):
+        """The linearization at the origin as a ``control.StateSpace`` (state output):
+        continuous ``(A, B)``, or with ``discrete=True`` the zero-order hold
+        ``(A_tau, B_tau)`` with ``dt = tau``, the model of the LQR cost."""
+        import control
+
+        A, B = self.discretization if discrete else self.linearization
+        n, m = B.shape
+        return control.ss(A, B, np.eye(n), np.zeros((n, m)), *((self.tau,) if discrete else ()))
+
     def __repr__(self) -> str:
         ps = "".join(f", {k}={v:g}" for k, v in self.params.items())
         return f"ControlSystem({self.name!r}, n={self.n_states}, m={self.n_inputs}{ps})"
+
+
+class _LinearModel:
+    """``f(x, u) = x A^T + u B^T`` (picklable)."""
+
+    def __init__(self, A, B):
+        self.A, self.B = np.array(A, float), np.array(B, float)
+
+    def __call__(self, x, u):
+        return x @ self.A.T + u @ self.B.T
 
 
 class _WithParams:

@@ -96,3 +96,88 @@ def test_custom_system_validation():
         rc.ControlSystem("bad", lambda x, u: x + 1.0, ([-1.0], [1.0]), [1.0], gain_range=([[0.0]], [[1.0]]))
     with pytest.raises(ValueError, match=r"must return shape \(\.\.\., 2\)"):
         rc.ControlSystem("bad", lambda x, u: x[..., :1], ([-1.0, -1.0], [1.0, 1.0]), [1.0])
+
+
+@pytest.mark.parametrize("name", rc.benchmarks()[:5])
+def test_lqr_gain_agrees_with_python_control(name):
+    control = pytest.importorskip("control")
+    s = rc.benchmark(name)
+    Ad, Bd = s.discretization
+    K, _, _ = control.dlqr(Ad, Bd, s.Q, s.R)
+    assert np.allclose(rc.lqr_gain(s), K, rtol=1e-7, atol=1e-9)
+    d = s.to_statespace(discrete=True)
+    assert d.dt == s.tau and np.allclose(d.A, Ad) and np.allclose(d.B, Bd)
+    c = s.to_statespace()
+    assert c.dt == 0 and np.allclose(c.A, s.linearization[0])
+
+
+def test_from_statespace_continuous_and_discrete():
+    control = pytest.importorskip("control")
+    A, B = np.array([[0.0, 1.0], [2.0, -0.5]]), np.array([[0.0], [1.0]])
+    ct = control.ss(A, B, np.eye(2), np.zeros((2, 1)))
+    sys_c = rc.ControlSystem.from_statespace(ct, domain=([-1, -2], [1, 2]), u_max=[3.0], name="lin")
+    assert np.allclose(sys_c.linearization[0], A, atol=1e-7) and np.allclose(sys_c.linearization[1], B, atol=1e-7)
+    x, u = np.array([[0.3, -0.2]]), np.array([[0.7]])
+    assert np.allclose(sys_c.f(x, u), x @ A.T + u @ B.T)
+    # a discrete plant with its own sampling time: LQR sees exactly its (A, B)
+    dt = control.c2d(ct, 0.05)
+    sys_d = rc.ControlSystem.from_statespace(dt, domain=([-1, -2], [1, 2]), u_max=[3.0], name="lin_d")
+    assert sys_d.tau == 0.05
+    Ad, Bd = sys_d.discretization
+    assert np.allclose(Ad, dt.A, atol=1e-10) and np.allclose(Bd, dt.B, atol=1e-10)
+    K, _, _ = control.dlqr(dt.A, dt.B, np.eye(2), np.eye(1))
+    assert np.allclose(rc.lqr_gain(sys_d), K, atol=1e-7)
+    # the closed loop's RK4 step reproduces the discrete plant (input inside the limits)
+    step = rc.ClosedLoop(sys_d, K).step(np.array([[0.01, 0.02]]))
+    assert np.allclose(step, np.array([[0.01, 0.02]]) @ (dt.A - dt.B @ K).T, rtol=1e-6)
+
+
+def test_parameters_outside_their_range_are_refused_with_name_and_range():
+    with pytest.raises(ValueError, match=r"'mass' of 'pendulum_a' must be in \(0, inf\] kg"):
+        rc.benchmark("pendulum_a", mass=-0.1)
+    with pytest.raises(ValueError, match="'length'"):
+        rc.benchmark("pendulum_b", length=0.0)
+    with pytest.raises(ValueError, match="'delta_max'"):
+        rc.benchmark("vehicle_steering", delta_max=2.0)
+
+
+def test_user_system_with_defaults_and_parameters():
+    def f(x, u, p):
+        return np.stack([x[..., 1], p["k"] * np.sin(x[..., 0]) - x[..., 1] + u[..., 0]], axis=-1)
+
+    s = rc.ControlSystem("mine", f, ([-2.0, -3.0], [2.0, 3.0]), [2.0],
+                         params={"k": rc.Param(1.0, "1/s^2", "stiffness", positive=True)})
+    assert np.array_equal(s.Q, np.eye(2)) and np.array_equal(s.R, np.eye(1)) and s.points_per_dim == 251
+    K = rc.lqr_gain(s)
+    lo, hi = s.gain_range  # K_LQR +- max(|K_LQR|, 1)
+    assert np.allclose(hi - K, np.maximum(np.abs(K), 1.0)) and np.allclose(K - lo, hi - K)
+    assert s.hint("horizon") == rc.systems.HINTS["horizon"][0]
+    t = s.with_params(k=2.0)
+    assert t.params == {"k": 2.0} and t.f(np.array([[0.5, 0.0]]), np.zeros((1, 1)))[0, 1] == pytest.approx(
+        2.0 * np.sin(0.5))
+    with pytest.raises(ValueError, match="'k' of 'mine' must be in"):
+        s.with_params(k=-1.0)
+    with pytest.raises(ValueError, match="no parameter 'kk'"):
+        s.with_params(kk=1.0)
+    est = rc.get_estimator("quadratic").estimate(s, K, rc.StateGrid(s, 41))
+    assert est.ok and est.count > 0
+    r = rc.synthesize(s, "quadratic", objective="K_max", particles=4, seed=0, grid=rc.StateGrid(s, 31), max_iter=2,
+                      patience=2)
+    assert r.count >= r.count_lqr > 0
+
+
+def test_register_system_in_process(monkeypatch):
+    from roacompare import systems
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+
+    def toy(**params):
+        return rc.ControlSystem("toy_sys", lambda x, u: -x + u, ([-1.0], [1.0]), [1.0])
+
+    rc.register_system("toy_sys", toy)
+    assert "toy_sys" in rc.benchmarks()
+    assert rc.benchmark("toy_sys").name == "toy_sys"
+    with pytest.raises(ValueError, match="already registered"):
+        rc.register_system("toy_sys", lambda **p: None)
+    with pytest.raises(ValueError, match="unknown benchmark 'nope'"):
+        rc.benchmark("nope")
