@@ -12,8 +12,12 @@ def _blocks():
     return re.findall(r"```python\n(.*?)```", README.read_text(), re.S)
 
 
+def _block(word):
+    return next(b for b in _blocks() if word in b)
+
+
 def test_api_example_runs():
-    code = _blocks()[0]
+    code = _block("rc.benchmark(\"pendulum_a\")")
     ns: dict = {}
     exec(compile(code, "README-api", "exec"), ns)
     est = ns["est"]
@@ -21,7 +25,7 @@ def test_api_example_runs():
 
 
 def test_plugin_example_passes_conformance():
-    code = _blocks()[1]
+    code = _block("class BallEstimator")
     ns: dict = {}
     exec(compile(code, "README-plugin", "exec"), ns)
     from roacompare.testing import check_estimator
@@ -31,3 +35,15 @@ def test_plugin_example_passes_conformance():
     assert est.get_params() == {"certifier": "grid"}
     assert np.isfinite(est.estimate(__import__("roacompare").benchmark("van_der_pol"),
                                     [[0.0, 0.0]]).level)
+
+
+def test_own_system_example_runs(monkeypatch):
+    from roacompare import systems
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+    ns: dict = {}
+    exec(compile(_block("rc.ControlSystem(\"my_pendulum\""), "README-system", "exec"), ns)
+    import roacompare as rc
+
+    assert ns["r"].count >= ns["r"].count_lqr > 0
+    assert rc.benchmark("my_pendulum") is ns["plant"] or rc.benchmark("my_pendulum").name == "my_pendulum"
