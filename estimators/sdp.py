@@ -9,6 +9,7 @@ checked on its own by the tests) and the solver helpers the ``sos`` estimator sh
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
 import warnings
@@ -17,7 +18,7 @@ import weakref
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, quadratic_form
 from roacompare.certify import MODES
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
@@ -31,6 +32,25 @@ _SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7},
 #: on the SOS V step (a feasible set with little interior) mostly go away with 10x its
 #: default static regularization.
 _RETRY_OPTIONS = {"CLARABEL": {"static_regularization_constant": 1e-7}}
+
+
+def _solver_options(name):
+    """Options of solver ``name``. Clarabel runs single-threaded where it can: its default
+    multithreaded factorization gives the same iterates on these small SDPs (hundreds of
+    rows) at about 3x the time."""
+    options = dict(_SOLVER_OPTIONS.get(name, {}))
+    if name == "CLARABEL" and _clarabel_has_threads():
+        options["max_threads"] = 1
+    return options
+
+
+@functools.cache
+def _clarabel_has_threads():
+    try:
+        import clarabel
+        return hasattr(clarabel.DefaultSettings(), "max_threads")
+    except Exception:  # pragma: no cover - clarabel missing or too old
+        return False
 SECANTS = ("staircase", "segment")
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
@@ -53,12 +73,11 @@ def solve_status(problem, solver, fallback):
     import cvxpy as cp
 
     messages = []
-    attempts = [(solver, solver, _SOLVER_OPTIONS.get(solver, {}))]
+    attempts = [(solver, solver, _solver_options(solver))]
     if solver in _RETRY_OPTIONS:
-        attempts.append((solver, f"{solver} (regularized)",
-                         {**_SOLVER_OPTIONS.get(solver, {}), **_RETRY_OPTIONS[solver]}))
+        attempts.append((solver, f"{solver} (regularized)", {**_solver_options(solver), **_RETRY_OPTIONS[solver]}))
     if fallback not in (None, solver):
-        attempts.append((fallback, fallback, _SOLVER_OPTIONS.get(fallback, {})))
+        attempts.append((fallback, fallback, _solver_options(fallback)))
     for name, label, options in attempts:
         try:
             with warnings.catch_warnings():
@@ -308,7 +327,9 @@ class QuadraticSdpEstimator(RoaEstimator):
     maximizes the ellipsoid E(P) = {x^T P x <= 1} in the chosen shape. r is searched:
     ``region_candidates`` values on (0, 1], then ``region_refine`` bisection steps
     around the best, the best being the one whose V certifies the most grid points on
-    the true closed loop.
+    the true closed loop. The LQR-cost ellipsoid (``quadratic``'s V) is one more
+    candidate, certified the same way; the one certifying more grid points is reported
+    (``lqr_candidate``).
 
     Assumptions: ``f(0, 0) = 0``; the LDI is exact for the continuous dynamics up to the
     sampling of the secant bounds, but the vertex discretization covers the RK4 map
@@ -335,6 +356,12 @@ class QuadraticSdpEstimator(RoaEstimator):
         Bisection steps around the best candidate.
     ldi_points : int
         Samples per axis for the secant bounds.
+    lqr_candidate : bool
+        Also certify the LQR-cost ellipsoid ``P(K)`` (:func:`roacompare.cost_matrix`, the
+        V of ``quadratic``) and report it when it certifies more grid points than the
+        SDP's best P (diagnostic ``candidate``: ``"sdp"`` or ``"lqr"``), so the estimate
+        is never smaller than ``quadratic``'s at the same gain (where the SDP solves).
+        Costs one certification.
     """
 
     name = "quadratic_sdp"
@@ -348,7 +375,7 @@ class QuadraticSdpEstimator(RoaEstimator):
     def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
                  fallback_solver: str | None = "SCS", shape: str = "volume",
                  secant: str = "staircase", region_candidates: int = 5, region_refine: int = 2,
-                 ldi_points: int = 9):
+                 ldi_points: int = 9, lqr_candidate: bool = True):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         check_solver(solver)
@@ -368,7 +395,10 @@ class QuadraticSdpEstimator(RoaEstimator):
         self.secant = secant
         self.region_candidates = region_candidates
         self.region_refine = region_refine
+        if not isinstance(lqr_candidate, (bool, np.bool_)):
+            raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
         self.ldi_points = ldi_points
+        self.lqr_candidate = bool(lqr_candidate)
         self._models = weakref.WeakKeyDictionary()
 
     # -- the SDP ---------------------------------------------------------------------
@@ -463,13 +493,21 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise EstimationError("quadratic_sdp: no region scale gave a solution: " + "; ".join(errors))
         best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
         count, P, info, (cert, _) = ok[best]
+        candidate = "sdp"
+        if self.lqr_candidate:
+            # the LQR-cost ellipsoid, certified the same way: never less than `quadratic`
+            P_lqr = cost_matrix(system, loop.K)
+            cert_lqr, _ = self._certify(system, loop, grid, P_lqr)
+            if int(cert_lqr.inside.sum()) > count:
+                P, cert, candidate = P_lqr, cert_lqr, "lqr"
         V = quadratic_form(P)
         return self.make_estimate(
             system, loop.K, grid, inside=cert.inside, level=float(cert.level),
             lyapunov=V, status=info["status"], message=info["message"],
             diagnostics={
                 "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                "sdp_level": 1.0, "sdp_alpha": info["alpha"], "region_scale": float(best),
+                "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
+                "region_scale": float(best),
                 "level_over_sdp_level": float(cert.level),
                 "n_solves": len(tried), "n_failed_solves": len(errors),
                 "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])})
