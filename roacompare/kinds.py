@@ -201,7 +201,8 @@ class ExperimentKind:
     def _per_estimator_specs(spec: dict, estimators: list[str]):
         """(estimator, spec with its overrides, its hyperparameters) per estimator."""
         for est in estimators:
-            yield est, {**spec, **spec["estimator_overrides"].get(est, {})}, spec.get("estimator_params", {}).get(est, {})
+            params = spec.get("estimator_params", {}).get(est, {})
+            yield est, {**spec, **spec["estimator_overrides"].get(est, {})}, params
 
     @staticmethod
     def _per_estimator_tables(rows: pd.DataFrame, stem: str, table: Callable) -> dict[str, pd.DataFrame]:
@@ -399,8 +400,10 @@ class GridSweepKind(ExperimentKind):
 
     def pivot(self, spec, rows, context):
         cols = ["benchmark", "points_per_dim", "n_points", "count", "fraction", "status", "estimate_time_s"]
-        return self._per_estimator_tables(
-            rows, self.output(spec), lambda d: d[cols].sort_values(["benchmark", "points_per_dim"]).reset_index(drop=True))
+        def table(d):
+            return d[cols].sort_values(["benchmark", "points_per_dim"]).reset_index(drop=True)
+
+        return self._per_estimator_tables(rows, self.output(spec), table)
 
 
 # ----------------------------------------------------------------------------- trajectories
@@ -501,7 +504,7 @@ class ComparisonKind(SynthesisKind):
                 "weights", "sample_gains")
 
     def check(self, spec, where):
-        pass
+        """No cross-key checks: a comparison has no ``table`` or ``sweep``."""
 
     def _syntheses(self, spec, estimators, seed):
         cells = []
@@ -616,7 +619,8 @@ class ComparisonKind(SynthesisKind):
 def _mode_label(df):
     """Estimator label with its certifier mode when it has one: quadratic[lipschitz]."""
     def one(r):
-        p = json.loads(r["estimator_params"]) if isinstance(r["estimator_params"], str) and r["estimator_params"] else {}
+        p = r["estimator_params"]
+        p = json.loads(p) if isinstance(p, str) and p else {}
         return f"{r['estimator']}[{p['certifier']}]" if "certifier" in p else r["estimator"]
 
     return df.apply(one, axis=1)
@@ -678,7 +682,8 @@ def _pareto_tables(syn):
         for _, r in _usable(d).iterrows():
             rows_out.append(dict(benchmark=r["benchmark"], source="weights", w1=r["w1"], w2=r["w2"], J=r["J"],
                                  count=int(r["count"]), K=r["K"]))
-        out[f"pareto_{est}.csv"] = pd.DataFrame(rows_out, columns=["benchmark", "source", "w1", "w2", "J", "count", "K"])
+        out[f"pareto_{est}.csv"] = pd.DataFrame(rows_out, columns=["benchmark", "source", "w1", "w2", "J", "count",
+                                                                   "K"])
     return out
 
 
