@@ -4,6 +4,7 @@ Small grids and shortened training keep this file fast; the 251-point figures co
 ``benchmarks/bench_neural.py``.
 """
 
+import dataclasses
 import importlib.util
 import pickle
 
@@ -99,7 +100,7 @@ def test_contains_and_lyapunov(pendulum, reference_estimates):
 def test_growth_objective_by_hand():
     import torch
 
-    from roacompare.estimators.neural import _balanced_weights, _growth_objective
+    from roacompare.estimators.neural.trainer import _balanced_weights, _growth_objective
 
     y = np.array([[True, True, True, False]])
     w = _balanced_weights(y)
@@ -180,7 +181,7 @@ def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
 def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
     # A warm start takes the cached network's V on the grid instead of evaluating it
     # again: the same numbers, so the same estimate as with the values dropped.
-    from roacompare.estimators import neural
+    from roacompare.estimators.neural import network
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 41)
@@ -188,24 +189,22 @@ def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
     near = K * [[1.03, 0.98]]
     half = (grid.n_points + 1) // 2
     grid_evals = []
-    real = neural._Trainer._values
+    real = network.NetworkFunction.__call__
 
-    def counting(self, Ws, g, x, grad=False):
+    def counting(self, x):
         grid_evals[-1] += len(x) == half
-        return real(self, Ws, g, x, grad)
+        return real(self, x)
 
-    monkeypatch.setattr(neural._Trainer, "_values", counting)
+    monkeypatch.setattr(network.NetworkFunction, "__call__", counting)
     runs = []
     for drop in (False, True):
         est = rc.get_estimator("neural", **FAST)
         grid_evals.append(0)
         est.estimate(system, K, grid)
-        (entry,) = next(iter(est._networks.values())).values()
-        assert entry[2] is not None and entry[2][0] == grid.shape
+        (entry,) = est._cache._entries.values()
+        assert entry.values is not None and entry.values[0] == grid.shape
         if drop:
-            nets = next(iter(est._networks.values()))
-            key = next(iter(nets))
-            nets[key] = nets[key][:2] + (None,)
+            entry.values = None
         grid_evals.append(0)
         runs.append(est.estimate(system, near, grid))
     # warm estimates: one grid evaluation per growth iteration, plus the start's unless reused
@@ -216,33 +215,39 @@ def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
     assert a.diagnostics["counts"] == b.diagnostics["counts"]
 
 
-def test_mirrored_and_lazy_grid_evaluation_changes_nothing(monkeypatch):
-    # V is even (tanh, no biases) and the pendulum's closed loop odd: V and V(Phi) are
-    # evaluated on half the grid, successors only up to the first failing level. The
-    # estimate must be the one of the plain full evaluation.
-    from roacompare.estimators import neural
+def test_certifier_front_end_changes_nothing(monkeypatch):
+    # V is even (tanh, no biases) and the pendulum's closed loop odd: the certifier front
+    # end evaluates V and V(Phi) on half the grid, successors only up to the first failing
+    # level, and repairs near-threshold points. The estimate must be the one of the plain
+    # full evaluation.
+    from roacompare.estimators.neural import trainer
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 41)
     K = rc.lqr_gain(system)
-    tr = neural._Trainer(rc.get_estimator("neural"), system, [rc.ClosedLoop(system, K)], grid, "cpu")
-    assert tr.fold is not None and tr.odd.all()
-    own = (tr.fold == np.arange(grid.n_points))[:, None]
-    assert np.array_equal(grid.points[tr.fold], np.where(own, grid.points, -grid.points))
-    leaky = neural._Trainer(rc.get_estimator("neural", activation="leaky_relu"), system,
-                            [rc.ClosedLoop(system, K)], grid, "cpu")
-    assert leaky.fold is None  # leaky ReLU is not odd: V is not even
+    calls = []
+    front_end = trainer.certify_lyapunov
+
+    def spy(V, step, grid, **kw):
+        calls.append(kw)
+        return front_end(V, step, grid, **kw)
+
+    monkeypatch.setattr(trainer, "certify_lyapunov", spy)
     fast = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    assert calls and all(kw["even"] and kw["mode"] == "grid" and kw["successors"] is not None for kw in calls)
+    calls.clear()
+    rc.get_estimator("neural", activation="leaky_relu", **FAST).estimate(system, K, grid)
+    assert calls and not any(kw["even"] for kw in calls)  # leaky ReLU is not odd: V is not even
 
-    def full(self, Ws, g, V, Vn, cand):
-        Vn[cand] = self._values(Ws, g, self.Xn[g][cand])
+    def plain(V, step, grid, *, mode, successors, values=None, **kw):
+        Vx, Vn = V(grid.points), V(successors)
+        return dataclasses.replace(rc.certify(Vx, Vn, grid, mode=mode), values=Vx, next_values=Vn)
 
-    monkeypatch.setattr(neural._Trainer, "_symmetry", lambda self: (None, np.zeros(self.G, bool)))
-    monkeypatch.setattr(neural._Trainer, "_successors", full)
-    plain = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
-    assert np.array_equal(fast.inside, plain.inside)
-    assert fast.level == pytest.approx(plain.level, rel=1e-12)
-    assert fast.diagnostics["counts"] == plain.diagnostics["counts"]
+    monkeypatch.setattr(trainer, "certify_lyapunov", plain)
+    plain_est = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    assert np.array_equal(fast.inside, plain_est.inside)
+    assert fast.level == pytest.approx(plain_est.level, rel=1e-12)
+    assert fast.diagnostics["counts"] == plain_est.diagnostics["counts"]
 
 
 def _network_gradients(kernels, x, scale):
@@ -370,7 +375,8 @@ def test_pickles_without_its_cache():
     est = rc.get_estimator("neural", **FAST)
     est.estimate(system, rc.lqr_gain(system), grid)
     clone = pickle.loads(pickle.dumps(est))
-    assert clone.get_params() == est.get_params() and not clone._estimates
+    assert len(est._cache) == 1
+    assert clone.get_params() == est.get_params() and len(clone._cache) == 0
 
 
 # The conformance suite, on a CI-sized configuration (the shortened training still has

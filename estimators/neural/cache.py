@@ -1,0 +1,112 @@
+"""The ``neural`` estimator's one cache: trained networks by gain.
+
+A :class:`NetworkCache` holds, per system (and hyperparameters) and gain, the trained
+network's free parameters, its estimate on each grid it was reported on and, for the most
+recent networks, its V on the last grid. It answers exact hits (the cached estimate) and
+nearest-neighbour look-ups (the warm start of a nearby gain), least recently used dropped.
+It stores whatever it is given and must not import torch.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["NetworkCache", "WarmStart", "relative_distance"]
+
+#: Cached networks that also keep their V on the last grid (0.5 MB each at 251^2 points).
+VALUES_KEPT = 64
+
+
+def relative_distance(K, K_ref) -> float:
+    """``|K - K_ref|_F / |K_ref|_F``: how far a gain is from a cached (or leading) one."""
+    return float(np.linalg.norm(K - K_ref) / max(np.linalg.norm(K_ref), 1e-12))
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """The nearest cached network of a gain.
+
+    Attributes
+    ----------
+    weights : list of array
+        Its free parameters.
+    distance : float
+        :func:`relative_distance` of the gain to the cached one.
+    values : array (N,) or None
+        Its V on the grid asked about, when kept.
+    """
+
+    weights: list
+    distance: float
+    values: np.ndarray | None
+
+
+@dataclass
+class _Entry:
+    K: np.ndarray
+    weights: list
+    estimates: dict = field(default_factory=dict)   # grid shape -> RoaEstimate
+    values: tuple | None = None                     # (grid shape, V on that grid)
+
+
+class NetworkCache:
+    """Trained networks keyed by (system key, gain), at most ``size`` of them.
+
+    Parameters
+    ----------
+    size : int
+        Networks kept; 0 keeps none.
+    """
+
+    def __init__(self, size: int):
+        self.size = int(size)
+        self._entries: OrderedDict = OrderedDict()   # (system key, K bytes) -> _Entry
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def clear(self) -> None:
+        self._entries.clear()
+
+    def estimate(self, skey, grid_shape, K):
+        """The cached estimate of gain K on a grid of this shape, or None."""
+        key = (skey, K.tobytes())
+        entry = self._entries.get(key)
+        if entry is None or grid_shape not in entry.estimates:
+            return None
+        self._entries.move_to_end(key)
+        return entry.estimates[grid_shape]
+
+    def nearest(self, skey, K, grid_shape, radius) -> WarmStart | None:
+        """The network of the nearest cached gain within relative distance ``radius``."""
+        best, best_d = None, np.inf
+        for (sk, _), entry in self._entries.items():
+            if sk != skey:
+                continue
+            d = relative_distance(K, entry.K)
+            if d < best_d:
+                best, best_d = entry, d
+        if best is None or best_d > radius:
+            return None
+        values = best.values[1] if best.values is not None and best.values[0] == grid_shape else None
+        return WarmStart(weights=best.weights, distance=best_d, values=values)
+
+    def add(self, skey, K, weights, grid_shape, estimate, values=None) -> None:
+        """Cache gain K's network trained on a grid of this shape, its estimate there and
+        its V on that grid (kept for the ``VALUES_KEPT`` most recent networks: a warm start
+        from it then skips one evaluation). The estimates of the gain on other grids stay."""
+        if self.size == 0:
+            return
+        key = (skey, K.tobytes())
+        old = self._entries.pop(key, None)
+        entry = _Entry(K=K.copy(), weights=weights, estimates=old.estimates if old else {})
+        entry.estimates[grid_shape] = estimate
+        entry.values = None if values is None else (grid_shape, values)
+        self._entries[key] = entry
+        while len(self._entries) > self.size:
+            self._entries.popitem(last=False)
+        for key in list(self._entries)[:-VALUES_KEPT]:
+            self._entries[key].values = None

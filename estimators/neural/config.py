@@ -1,0 +1,144 @@
+"""The validated, frozen hyperparameters of the ``neural`` estimator.
+
+:class:`NeuralConfig` checks every hyperparameter once, with the messages the estimator
+raises, and is what the trainer reads. This module must not import torch: the estimator
+validates its keyword arguments with it when it is constructed, and the registry lists and
+constructs estimators on machines without torch.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass
+
+import numpy as np
+
+from roacompare.certify import MODES
+
+__all__ = ["NeuralConfig", "ACTIVATIONS", "DTYPES"]
+
+#: Activation and dtype names (network.py maps them to torch).
+ACTIVATIONS = ("tanh", "leaky_relu")
+DTYPES = ("float64", "float32")
+
+
+@dataclass(frozen=True)
+class NeuralConfig:
+    """Hyperparameters of :class:`~roacompare.estimators.neural.NeuralEstimator` (documented
+    there, with their defaults: its signature is the one source of both), validated;
+    ``layers`` normalized to a tuple of int.
+
+    Raises
+    ------
+    ValueError
+        A hyperparameter out of its range, naming it.
+    """
+
+    layers: tuple[int, ...]
+    activation: str
+    eps: float
+    dtype: str
+    initial_radius: float
+    pretrain_steps: int
+    pretrain_lr: float
+    pretrain_batch: int
+    outer_iters: int
+    inner_steps: int
+    lr: float
+    batch_size: int
+    level_multiplier: float
+    horizon: int
+    decrease_weight: float
+    classifier_level: float | str
+    boundary_outside: bool
+    certifier: str
+    keep: str
+    warm_start: bool
+    warm_radius: float
+    warm_iters: int
+    cache_size: int
+    seed: int
+    device: str
+    threads: int | None
+    eval_chunk: int
+
+    def __post_init__(self):
+        object.__setattr__(self, "layers", _layers(self.layers))
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {self.activation!r}; use one of {sorted(ACTIVATIONS)}")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"unknown dtype {self.dtype!r}; use one of {sorted(DTYPES)}")
+        _positive("eps", self.eps)
+        _positive("initial_radius", self.initial_radius)
+        _count("pretrain_steps", self.pretrain_steps, minimum=0)
+        _positive("pretrain_lr", self.pretrain_lr)
+        _count("pretrain_batch", self.pretrain_batch)
+        _count("outer_iters", self.outer_iters, minimum=0)
+        _count("inner_steps", self.inner_steps, minimum=0)
+        _positive("lr", self.lr)
+        _count("batch_size", self.batch_size)
+        _positive("level_multiplier", self.level_multiplier)
+        if not self.level_multiplier > 1.0:
+            raise ValueError(f"level_multiplier must be > 1 (the gap c_k < V <= alpha c_k is empty "
+                             f"otherwise), got {self.level_multiplier!r}")
+        _count("horizon", self.horizon)
+        _positive("decrease_weight", self.decrease_weight, allow_zero=True)
+        c = self.classifier_level
+        if not (c == "current" or _is_real(c) and c > 0):
+            raise ValueError(f"classifier_level must be a positive number or 'current', got {c!r}")
+        _flag("boundary_outside", self.boundary_outside)
+        if self.certifier not in MODES:
+            raise ValueError(f"unknown certifier mode {self.certifier!r}; use one of {MODES}")
+        if self.keep not in ("best", "last"):
+            raise ValueError(f"keep must be 'best' or 'last', got {self.keep!r}")
+        _flag("warm_start", self.warm_start)
+        _positive("warm_radius", self.warm_radius, allow_zero=True)
+        _count("warm_iters", self.warm_iters, minimum=0)
+        _count("cache_size", self.cache_size, minimum=0)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+        _check_device_name(self.device)
+        if self.threads is not None:
+            _count("threads", self.threads)
+        _count("eval_chunk", self.eval_chunk)
+
+
+def _layers(layers) -> tuple[int, ...]:
+    try:
+        dims = [int(w) for w in layers]
+    except (TypeError, ValueError):
+        raise ValueError(f"layers must be a sequence of positive integers, got {layers!r}") from None
+    if not dims or any(w != v or w < 1 for w, v in zip(dims, layers)) or isinstance(layers, str):
+        raise ValueError(f"layers must be a non-empty sequence of positive integers, got {layers!r}")
+    if any(b < a for a, b in zip(dims, dims[1:])):
+        raise ValueError(f"layers must be non-decreasing (each layer keeps or widens its input, so "
+                         f"phi has a trivial nullspace), got {layers!r}")
+    return tuple(dims)
+
+
+def _is_real(v):
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _positive(name, v, allow_zero=False):
+    if not _is_real(v) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        what = "non-negative" if allow_zero else "positive"
+        raise ValueError(f"{name} must be a {what} finite number, got {v!r}")
+
+
+def _count(name, v, minimum=1):
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
+
+
+def _flag(name, v):
+    if not isinstance(v, (bool, np.bool_)):
+        raise ValueError(f"{name} must be a bool, got {v!r}")
+
+
+def _check_device_name(device):
+    if isinstance(device, str) and (device in ("cpu", "cuda", "auto")
+                                    or device.startswith("cuda:") and device[5:].isdigit()):
+        return
+    raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}")

@@ -1,0 +1,279 @@
+"""The ``neural`` estimator class: hyperparameters, the cache and the estimator contract.
+
+This module knows the estimator contract, the public roacompare API and its own package's
+config and cache; it must not import torch at import time (the registry lists and
+constructs estimators without it): the network and the trainer are imported when an
+estimate is made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Sequence
+
+import numpy as np
+
+from roacompare import RoaEstimator, Status
+from roacompare.certify import MODES
+
+from .cache import NetworkCache, relative_distance
+from .config import NeuralConfig
+
+__all__ = ["NeuralEstimator"]
+
+
+class NeuralEstimator(RoaEstimator):
+    """Lyapunov neural network V(x) = phi(x)^T phi(x), grown towards the ROA.
+
+    **Network** (as the reference): phi has ``len(layers)`` layers without biases; layer
+    l maps d_in to d_out >= d_in with weight ``W = [G1^T G1 + eps I ; G2]`` (G1 of shape
+    ``ceil((d_in + 1) / 2) x d_in``, G2 of shape ``(d_out - d_in) x d_in`` only when the
+    layer widens), so W has full column rank, phi has a trivial nullspace and V is
+    positive definite. Xavier-uniform initialization. phi acts on the domain-scaled state
+    ``x / system.scale``: the identity on ``pendulum_a`` (the reference's normalized
+    coordinates), the same normalization for the benchmarks in physical units.
+
+    **Pre-training**: V is fitted (mean squared error, plain SGD) to the quadratic
+    ``z^T P_z z / max|P_z|``, P_z the LQR-cost matrix P(K) in scaled coordinates
+    normalized as the reference normalizes its LQR P, on states drawn uniformly from the
+    initial safe set, the ball ``|x / scale| <= initial_radius``.
+
+    **ROA growth**: ``outer_iters`` times: c_k is the current certified level (but at
+    least the largest V over the grid points of the initial safe set, which the
+    reference always counts as safe); the gap states ``c_k < V <= level_multiplier c_k``
+    are simulated ``horizon`` steps on the closed loop and join the ROA estimate when
+    they end with ``V <= c_k``; the training set is the grid points with
+    ``V <= level_multiplier c_k`` plus the ROA estimate, labelled by membership; then
+    ``inner_steps`` SGD steps on batches drawn with replacement minimize the
+    class-balanced hinge loss ``w max(-y (c - V(x)), 0)`` plus
+    ``decrease_weight * 1[inside] max(dV, 0) / (V + eps)`` (denominator not
+    differentiated), dV = V(Phi_K(x)) - V(x); then the certified level is recomputed with
+    :func:`roacompare.certify_lyapunov` on the whole grid and its set joins the ROA estimate.
+
+    The classifier level c: the paper's algorithm places the decision boundary at the
+    current level c_k, but the reference code feeds the constant 1.0 (``safe_level``),
+    and the paper's figures were produced with that code: ``classifier_level=1.0`` is
+    the faithful default, ``classifier_level="current"`` uses c_k.
+
+    **Certificate**: the estimate is ``{x : V(x) < c}`` with c the shared certifier's
+    level of the trained V on the true closed loop (``certifier`` mode; in the
+    ``"lipschitz"`` mode with the autograd gradients of V at the grid points).
+    ``contains(x)`` evaluates the network at arbitrary states.
+
+    **Speed**: ``estimate_batch`` trains the networks of all gains at once (stacked
+    weights, batched matmul). Every trained network is cached by gain: an exact hit
+    returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
+    (relative Frobenius distance) of a cached one starts from that network, skips
+    pre-training and runs ``warm_iters`` outer iterations, which is what makes the
+    estimator usable inside a particle swarm (each particle restarts from its previous
+    iterate). Within one batch, gains without a cached neighbour are split greedily (in
+    batch order) into leaders, each farther than ``warm_radius`` from every earlier
+    leader, trained cold together, and followers, then warm-started from the nearest
+    leader: a batch gives exactly what estimating the leaders and then the followers one
+    at a time gives. Estimates then depend on what this instance estimated before; use
+    ``warm_start=False`` (or :meth:`clear_cache`) for history-free estimates.
+    Every iterate is certified by :func:`roacompare.certify_lyapunov` with V declared
+    even for the odd tanh: on a grid symmetric about the origin (every built-in
+    benchmark) V is evaluated on half the grid and mirrored, and so is V(Phi_K(x)) when
+    the closed loop is odd (checked bit for bit); successors are evaluated in increasing
+    V only up to the first point that fails to decrease (the grid level cannot depend on
+    the others), and the points whose decisions lie within 1e-9 of a threshold are
+    re-evaluated directly: the certificate is that of V evaluated point by point.
+
+    **Deviations from the reference**, each for comparability or grid independence:
+    the reported set is the shared certifier's (sublevel set contained in the domain;
+    the reference's uncontained set is ``certifier="clipped"``); pre-training states
+    are drawn from the continuous ball rather than the grid points inside it (the
+    network then does not depend on the grid, so cached networks transfer between
+    grids; on 251 points per axis the two are indistinguishable); the input is scaled by
+    ``system.scale`` (the identity on pendulum_a); ``keep="best"`` reports the best
+    certified iterate instead of the last; the one-step successors Phi_K(x) come from the
+    numpy closed loop (the reference built them in its TensorFlow graph).
+
+    Parameters
+    ----------
+    layers : tuple of int
+        Widths of phi's layers, non-decreasing and at least the state dimension.
+    activation : {"tanh", "leaky_relu"}
+    eps : float
+        The ``eps I`` of each layer's weight, and the ``eps`` of the decrease loss.
+    dtype : {"float64", "float32"}
+    initial_radius : float
+        Radius of the initial safe set in domain-scaled coordinates.
+    pretrain_steps, pretrain_lr, pretrain_batch : int, float, int
+        Pre-training SGD (0 steps skips it).
+    outer_iters, inner_steps : int
+        ROA growth iterations, and SGD steps per iteration.
+    lr, batch_size : float, int
+        SGD of the growth phase; batches drawn with replacement.
+    level_multiplier : float
+        alpha > 1: the gap states lie between c_k and alpha c_k.
+    horizon : int
+        Steps of tau the gap states are simulated. The reference's 100 steps (1 s) suit
+        the pendulum; on slower closed loops (aircraft_pitch) the gap states do not
+        converge that fast and the set hardly grows: use about 1000 there.
+    decrease_weight : float
+        The Lagrange multiplier lambda of the decrease loss.
+    classifier_level : float or "current"
+        Level c of the hinge classifier: a constant (reference: 1.0) or c_k.
+    boundary_outside : bool
+        Label the grid points on the domain boundary "outside" in the classifier. The
+        shared certifier's containment condition (c <= min V on the boundary) never
+        lets them in, but the reference (whose safe set was not contained in the domain)
+        is blind to it: once the set is limited by the boundary and every gap state
+        converges, its loss is zero and training stalls. False is the reference.
+    certifier : {"grid", "lipschitz", "clipped"}
+        Mode of :func:`roacompare.certify`, used in every outer iteration.
+    keep : {"best", "last"}
+        Report the iterate with the largest certified set (every iterate is certified by
+        the same certifier, so this is as sound) or the last one (the reference).
+    warm_start : bool
+        Start from the network of the nearest cached gain within ``warm_radius``.
+    warm_radius : float
+        Largest ``|K - K'|_F / |K'|_F`` for a warm start.
+    warm_iters : int
+        Outer iterations after a warm start.
+    cache_size : int
+        Trained networks (and estimates) kept per instance, least recently used dropped.
+    seed : int
+        Seeds the initialization and every random draw; same seed, same network and same
+        estimate on CPU.
+    device : {"cpu", "cuda", "cuda:N", "auto"}
+        Where the network is trained and evaluated ("auto": cuda when available). The
+        dynamics and the certifier stay in numpy.
+    threads : int or None
+        torch CPU threads during an estimate (restored afterwards); None keeps torch's
+        setting. 1 by default: results then do not depend on the machine's core count,
+        and parallel runners do not oversubscribe.
+    eval_chunk : int
+        Grid points per network evaluation call.
+    """
+
+    name = "neural"
+    certified = True
+    required_modules = ("torch",)
+    supports_batch = True
+    supports_device = True
+    stochastic = True
+    certifier_modes = MODES
+
+    def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
+                 eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
+                 pretrain_steps: int = 300, pretrain_lr: float = 0.1, pretrain_batch: int = 1000,
+                 outer_iters: int = 20, inner_steps: int = 10, lr: float = 5e-3,
+                 batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int = 100,
+                 decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
+                 boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
+                 warm_start: bool = True,
+                 warm_radius: float = 0.25, warm_iters: int = 3, cache_size: int = 256,
+                 seed: int = 0, device: str = "cpu", threads: int | None = 1,
+                 eval_chunk: int = 32768):
+        params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
+        del params["self"]
+        NeuralConfig(**params)  # validates (ValueError naming the hyperparameter)
+        vars(self).update(params)
+        self._cache = NetworkCache(cache_size)
+
+    # -- cache --------------------------------------------------------------------------
+    def clear_cache(self) -> None:
+        """Forget every cached estimate and network (the next estimates start cold)."""
+        self._cache.clear()
+
+    def __getstate__(self):
+        # Ship the hyperparameters only: cached estimates hold closures, and a worker
+        # process starts with its own cache.
+        return {**self.__dict__, "_cache": NetworkCache(self.cache_size)}
+
+    def _nearest(self, skey, K, grid_shape):
+        return self._cache.nearest(skey, K, grid_shape, self.warm_radius) if self.warm_start else None
+
+    # -- estimator contract -------------------------------------------------------------
+    def _estimate(self, system, loop, grid):
+        return self._estimate_batch(system, [loop], grid)[0]
+
+    def _estimate_batch(self, system, loops, grid):
+        from .network import resolve_device
+        from .trainer import Trainer, torch_threads
+
+        config = NeuralConfig(**self.get_params())
+        skey = (_system_key(system), json.dumps(self.get_params(), sort_keys=True, default=str))
+        out: list = [None] * len(loops)
+        cold, warm = [], []
+        for i, loop in enumerate(loops):
+            hit = self._cache.estimate(skey, grid.shape, loop.K)
+            if hit is not None:
+                out[i] = dataclasses.replace(hit, wall_time=0.0, diagnostics={**hit.diagnostics, "cached": True})
+                continue
+            near = self._nearest(skey, loop.K, grid.shape)
+            if near is None:
+                cold.append(i)
+            else:
+                warm.append((i, near))
+        cold, followers = self._leaders(loops, cold)
+        device = resolve_device(self.device)
+
+        def train(idx, starts=None):
+            res = Trainer(config, system, [loops[i] for i in idx], grid, device).run(
+                None if starts is None else [s.weights for s in starts],
+                None if starts is None else [s.values for s in starts])
+            for j, (i, r) in enumerate(zip(idx, res)):
+                extra = {} if starts is None else {"warm_distance": starts[j].distance}
+                out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)
+
+        with torch_threads(self.threads):
+            # Cold and warm gains are trained as separate batches (stacking does not
+            # change a network's training), so a batch gives what estimating its gains one
+            # after another gives, leaders first.
+            if cold:
+                train(cold)
+            late = []
+            for i in followers:
+                near = self._nearest(skey, loops[i].K, grid.shape)
+                if near is None:  # its leader failed or left the cache
+                    late.append(i)
+                else:
+                    warm.append((i, near))
+            if late:
+                train(late)
+            if warm:
+                train([i for i, _ in warm], [near for _, near in warm])
+        return out
+
+    def _leaders(self, loops, cold):
+        """Split the gains without a cached neighbour into leaders (trained cold) and
+        followers (warm-started from the leaders' networks once those are cached).
+
+        Greedy in batch order: a gain is a leader when it is farther than
+        ``warm_radius`` from every earlier leader. Without warm starts (or a cache) every
+        gain is a leader.
+        """
+        if not (self.warm_start and self.cache_size > 0) or len(cold) < 2:
+            return cold, []
+        leaders, followers = [], []
+        for i in cold:
+            if any(relative_distance(loops[i].K, loops[j].K) <= self.warm_radius for j in leaders):
+                followers.append(i)
+            else:
+                leaders.append(i)
+        return leaders, followers
+
+    def _finish(self, system, loop, grid, skey, config, r, extra):
+        from .network import lyapunov_function
+
+        diagnostics = {**r.diagnostics, **extra}
+        if r.failed:
+            return self.make_estimate(system, loop.K, grid, inside=np.zeros(grid.n_points, bool),
+                                      status=Status.FAILED, message=r.failed, diagnostics=diagnostics)
+        est = self.make_estimate(system, loop.K, grid, inside=r.inside, level=r.level,
+                                 lyapunov=lyapunov_function(r.kernels, config, system.scale),
+                                 diagnostics=diagnostics)
+        self._cache.add(skey, loop.K, r.weights, grid.shape, est, r.values)
+        return est
+
+
+def _system_key(system):
+    lo, hi = system.domain
+    return (system.name, tuple(sorted((k, float(v)) for k, v in system.params.items())),
+            tuple(lo.tolist()), tuple(hi.tolist()), tuple(np.ravel(system.u_max).tolist()),
+            float(system.tau))

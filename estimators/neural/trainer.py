@@ -1,0 +1,353 @@
+"""Batched training of the Lyapunov networks of several gains (torch).
+
+:class:`Trainer` pre-trains and grows the networks of G closed loops of one system on one
+grid at once and certifies every iterate with :func:`roacompare.certify_lyapunov`; it
+returns one :class:`TrainedNetwork` per gain. This module knows the network and the
+certifier front end, nothing of the estimator's cache or of estimates.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from roacompare import Certificate, EstimationError, certify, certify_lyapunov, cost_matrix, rk4_step
+
+from .config import NeuralConfig
+from .network import EVEN, Parametrization
+
+__all__ = ["Trainer", "TrainedNetwork", "Iterate", "torch_threads"]
+
+
+@dataclass(frozen=True)
+class Iterate:
+    """One certified growth iterate of one gain's network (the one kept is reported).
+
+    Attributes
+    ----------
+    iteration : int
+        Outer iteration (0: the initial network).
+    count : int
+        Grid points inside its certified set.
+    certificate : Certificate
+        The certifier front end's certificate, with V on the grid.
+    weights, kernels : list of array
+        Free parameters and layer weights W (float64) of the network.
+    """
+
+    iteration: int
+    count: int
+    certificate: Certificate
+    weights: list
+    kernels: list
+
+
+@dataclass(frozen=True)
+class TrainedNetwork:
+    """The outcome of training one gain's network.
+
+    Attributes
+    ----------
+    failed : str
+        Why training failed ("" when it did not).
+    inside : bool array (N,)
+        The kept iterate's certified grid points.
+    level : float
+        Its certified level.
+    weights, kernels : list of array
+        Its free parameters (a warm start's input) and layer weights W.
+    diagnostics : dict
+        Scalars for the estimate (history of levels and counts as JSON strings).
+    values : array (N,)
+        Its V on the grid (reused by a warm start from it on the same grid).
+    """
+
+    failed: str
+    inside: np.ndarray
+    level: float
+    weights: list
+    kernels: list
+    diagnostics: dict
+    values: np.ndarray
+
+
+@contextlib.contextmanager
+def torch_threads(threads):
+    """torch's CPU threads set to ``threads`` (None: unchanged), restored afterwards."""
+    old = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        if threads is not None:
+            torch.set_num_threads(old)
+
+
+class Trainer:
+    """Trains the networks of G closed loops of one system on one grid at once.
+
+    Parameters are stacked along a leading gain axis; every gain's loss is a mean over its
+    own batch and the objective is their sum, so one SGD step on the stack is G
+    independent SGD steps. Random draws are shared by the gains (the same uniform numbers
+    index each gain's own training set), so a gain trains exactly as it would alone.
+    Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
+    grid's successors (one RK4 step, computed once) and V declared even for an odd
+    activation.
+    """
+
+    def __init__(self, config: NeuralConfig, system, loops, grid, device):
+        self.cfg = config
+        self.system = system
+        self.grid = grid
+        self.G = len(loops)
+        self.Ks = np.stack([lp.K for lp in loops])
+        self.n = system.n_states
+        self.net = Parametrization(config, self.n, system.scale, device)
+        if self.net.dims[1] < self.n:
+            raise EstimationError(f"the first layer ({self.net.dims[1]}) is narrower than the state "
+                                  f"dimension {self.n}: phi would have a nullspace")
+        self.inv_scale = 1.0 / np.asarray(system.scale, float)
+        self.X = np.asarray(grid.points, float)
+        self.Xn = rk4_step(system, self.X[None], self.Ks[:, None])          # (G, N, n)
+        self.rng = np.random.default_rng(config.seed)
+        self.init_set = np.linalg.norm(self.X * self.inv_scale, axis=1) <= config.initial_radius
+        self.end = np.full((self.G,) + self.X.shape, np.nan)               # gap rollouts
+        self.have_end = np.zeros((self.G, len(self.X)), bool)
+        self.failed = [""] * self.G
+        self.even = config.activation in EVEN
+
+    # -- certification ---------------------------------------------------------------
+    def _certify(self, Ws, known=None) -> list[Certificate]:
+        """The certificate (with V on the grid) of every gain's network.
+
+        ``known[g]``: gain g's V on the grid, already computed (a warm start's cached
+        network), or None. A gain whose V is not finite on the grid has failed: it gets
+        the certificate of V = 0 (nothing inside) from then on.
+        """
+        mode = self.cfg.certifier
+        certs = []
+        for g in range(self.G):
+            cert = None
+            if not self.failed[g]:
+                V = self.net.function(Ws, g)
+                try:
+                    cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
+                                            gradient=V.gradient if mode == "lipschitz" else None,
+                                            values=None if known is None else known[g], even=self.even)
+                except ValueError:  # the front end refuses a V that is NaN on the grid
+                    pass
+                if cert is None or not np.isfinite(cert.values).all():
+                    self.failed[g] = "the network's V is not finite on the grid (training diverged)"
+            certs.append(cert if cert is not None else self._nothing())
+        return certs
+
+    def _nothing(self) -> Certificate:
+        N = len(self.X)
+        V, Vn = np.zeros(N), np.full(N, np.inf)
+        cert = certify(V, Vn, self.grid, mode=self.cfg.certifier, gradients=np.zeros((N, self.n)))
+        return dataclasses.replace(cert, values=V, next_values=Vn)
+
+    def _rollouts(self, gaps):
+        """End states of ``horizon`` closed-loop steps from the grid points ``gaps[g]`` of
+        every gain, simulated once (cached) and all gains in one RK4 loop with a gain per
+        state (a state's trajectory does not depend on which others share the loop)."""
+        todo = [(g, idx[~self.have_end[g, idx]]) for g, idx in enumerate(gaps)]
+        todo = [(g, t) for g, t in todo if len(t)]
+        if todo:
+            x = np.concatenate([self.X[t] for _, t in todo])
+            K = np.concatenate([np.broadcast_to(self.Ks[g], (len(t),) + self.Ks[g].shape) for g, t in todo])
+            with np.errstate(all="ignore"):
+                for _ in range(int(self.cfg.horizon)):
+                    x = rk4_step(self.system, x, K)
+            start = 0
+            for g, t in todo:
+                self.end[g, t] = x[start:start + len(t)]
+                self.have_end[g, t] = True
+                start += len(t)
+        return [self.end[g, idx] for g, idx in enumerate(gaps)]
+
+    # -- phases -------------------------------------------------------------------------
+    def _pretrain(self, params):
+        cfg = self.cfg
+        n = self.n
+        S = np.diag(1.0 / self.inv_scale)
+        targets = []
+        for K in self.Ks:
+            Pz = S @ cost_matrix(self.system, K) @ S
+            targets.append(Pz / np.abs(Pz).max())
+        Pz = self.net.tensor(np.stack(targets))                                   # (G, n, n)
+        scale = self.net.tensor(1.0 / self.inv_scale)
+        loss = None
+        for _ in range(int(cfg.pretrain_steps)):
+            # Uniform in the ball |z| <= r (z scaled coordinates), shared by the gains.
+            d = self.rng.standard_normal((int(cfg.pretrain_batch), n))
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-300)
+            z = d * (cfg.initial_radius * self.rng.random((len(d), 1)) ** (1.0 / n))
+            zt = self.net.tensor(z)
+            target = torch.einsum("bi,gij,bj->gb", zt, Pz, zt)
+            for p in params:
+                p.requires_grad_(True)
+            V = self.net.forward(self.net.kernels(params), zt * scale)
+            per_gain = ((V - target) ** 2).mean(dim=1)
+            _sgd_step(params, per_gain, cfg.pretrain_lr)
+            loss = per_gain.detach()
+        return loss
+
+    def _sgd(self, params, sets, labels, c_train):
+        """``inner_steps`` steps of the growth objective; sets[g] indexes the grid."""
+        cfg = self.cfg
+        B = int(cfg.batch_size)
+        sizes = np.array([len(s) for s in sets])
+        Xt = self.net.tensor(self.X)
+        Xnt = self.net.tensor(self.Xn)
+        gi = torch.arange(self.G, device=self.net.device)[:, None]
+        if cfg.classifier_level == "current":
+            c = self.net.tensor(c_train)[:, None]
+        else:
+            c = float(cfg.classifier_level)
+        last = None
+        for _ in range(int(cfg.inner_steps)):
+            u = self.rng.random(B)
+            pick = np.minimum((u[None, :] * sizes[:, None]).astype(np.int64), sizes[:, None] - 1)
+            idx = np.stack([sets[g][pick[g]] for g in range(self.G)])           # (G, B)
+            y = np.stack([labels[g][pick[g]] for g in range(self.G)])           # (G, B) bool
+            it = torch.as_tensor(idx, device=self.net.device)
+            x, xn = Xt[it], Xnt[gi, it]
+            for p in params:
+                p.requires_grad_(True)
+            Ws = self.net.kernels(params)
+            per_gain = _growth_objective(self.net.forward(Ws, x), self.net.forward(Ws, xn),
+                                         self.net.tensor(y), self.net.tensor(_balanced_weights(y)), c,
+                                         cfg.decrease_weight, cfg.eps)
+            _sgd_step(params, per_gain, cfg.lr)
+            last = per_gain.detach()
+        return last
+
+    def _grow(self, params, Ws, certs, roa):
+        """One ROA-growth iteration's training data, then its SGD steps (``params`` in
+        place); returns the loss per gain."""
+        alpha = float(self.cfg.level_multiplier)
+        sets, labels, c_train, bigs, gaps = [], [], np.empty(self.G), [], []
+        for g, cert in enumerate(certs):
+            V = cert.values
+            init_level = V[self.init_set].max() if self.init_set.any() else 0.0
+            c = max(float(cert.level), float(init_level))
+            c_train[g] = c
+            bigs.append(V <= alpha * c)
+            gaps.append(np.flatnonzero(bigs[g] & ~(V <= c) & ~roa[g]))
+        ends = self._rollouts(gaps)
+        for g in range(self.G):
+            c, big, gap, end = c_train[g], bigs[g], gaps[g], ends[g]
+            if len(gap):
+                ok = np.all(np.isfinite(end), axis=1)
+                v_end = np.full(len(gap), np.inf)
+                if ok.any():
+                    v_end[ok] = self.net.function(Ws, g)(end[ok])
+                roa[g, gap] = v_end <= c
+            target = np.flatnonzero(big | roa[g])
+            sets.append(target)
+            lab = roa[g, target]
+            if self.cfg.boundary_outside:
+                lab = lab & ~self.grid.boundary[target]
+            labels.append(lab)
+        return self._sgd(params, sets, labels, c_train)
+
+    def run(self, starts=None, known=None) -> list[TrainedNetwork]:
+        """Train and certify; one :class:`TrainedNetwork` per gain.
+
+        ``starts``: None for a cold start (initialization and pre-training), else one
+        cached weight list per gain (warm start, no pre-training); ``known``: the cached
+        networks' V on this grid (or None per gain).
+        """
+        cfg = self.cfg
+        G = self.G
+        diag = [{"device": str(self.net.device), "warm_started": starts is not None} for _ in range(G)]
+        if starts is None:
+            params = self.net.initial(G, cfg.seed)
+            ploss = self._pretrain(params) if cfg.pretrain_steps > 0 else None
+            for g in range(G):
+                diag[g]["pretrain_loss"] = float(ploss[g]) if ploss is not None else float("nan")
+            iters = int(cfg.outer_iters)
+        else:
+            params = self.net.stack(starts)
+            iters = int(cfg.warm_iters)
+        history = [[] for _ in range(G)]
+        best: list[Iterate | None] = [None] * G
+
+        def certify_and_record(k, known=None):
+            with torch.no_grad():
+                Ws = self.net.kernels(params)
+            certs = self._certify(Ws, known)
+            for g, cert in enumerate(certs):
+                count = int(cert.inside.sum())
+                history[g].append((float(cert.level), count))
+                if cfg.keep == "last" or best[g] is None or count > best[g].count:
+                    best[g] = Iterate(iteration=k, count=count, certificate=cert,
+                                      weights=[p[g].detach().cpu().numpy().copy() for p in params],
+                                      kernels=[W[g].detach().cpu().to(torch.float64).numpy().copy()
+                                               for W in Ws])
+            return Ws, certs
+
+        Ws, certs = certify_and_record(0, known)
+        roa = np.stack([c.inside for c in certs]) | self.init_set[None, :]
+        loss = None
+        for k in range(1, iters + 1):
+            if all(self.failed):
+                break
+            loss = self._grow(params, Ws, certs, roa)
+            Ws, certs = certify_and_record(k)
+            roa |= np.stack([c.inside for c in certs])
+
+        out = []
+        for g in range(G):
+            b = best[g]
+            cert = b.certificate
+            d = diag[g]
+            d.update({"outer_iters_run": len(history[g]) - 1, "kept_iter": b.iteration,
+                      "limited_by": str(cert.limited_by), "margin": float(cert.margin),
+                      "lipschitz_v": float(cert.lipschitz_v),
+                      "final_loss": float(loss[g]) if loss is not None else float("nan"),
+                      "roa_estimate_fraction": float(roa[g].mean()),
+                      "levels": json.dumps([round(h[0], 10) for h in history[g]]),
+                      "counts": json.dumps([h[1] for h in history[g]])})
+            out.append(TrainedNetwork(failed=self.failed[g], inside=cert.inside, level=float(cert.level),
+                                      weights=b.weights, kernels=b.kernels, diagnostics=d,
+                                      values=cert.values))
+        return out
+
+
+def _sgd_step(params, per_gain, lr):
+    """One plain SGD step on every gain's network at once: the per-gain losses are
+    independent, so the gradient of their sum is each network's own gradient."""
+    grads = torch.autograd.grad(per_gain.sum(), params)
+    with torch.no_grad():
+        for p, gr in zip(params, grads):
+            p -= lr * gr
+
+
+def _balanced_weights(y):
+    """The reference's class-balanced weights for boolean labels y (G, B): the batch size
+    over the count of the point's own class, per gain (each class then weighs the same)."""
+    B = y.shape[-1]
+    n_pos = y.sum(axis=-1, keepdims=True)
+    return np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(B - n_pos, 1))
+
+
+def _growth_objective(V, Vn, y, w, c, decrease_weight, eps):
+    """Per-gain objective (G,) of the ROA-growth phase on a batch (G, B).
+
+    ``mean(w max(-s (c - V), 0) + lambda y max(Vn - V, 0) / (V + eps))`` with s = +1 for
+    states labelled inside (y = 1) and -1 outside: inside states above the level c and
+    outside states below it are pushed across, and inside states whose V does not
+    decrease along the closed loop are penalized relative to their V (not differentiated,
+    as in the reference).
+    """
+    hinge = torch.clamp(-(2 * y - 1) * (c - V), min=0.0)
+    decrease = y * torch.clamp(Vn - V, min=0.0) / (V.detach() + eps)
+    return (w * hinge + decrease_weight * decrease).mean(dim=-1)
