@@ -7,6 +7,8 @@ Small grids and shortened training keep this file fast; the 251-point figures co
 import dataclasses
 import importlib.util
 import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -53,6 +55,57 @@ def test_faithful_defaults():
     assert (p["outer_iters"], p["inner_steps"], p["lr"], p["batch_size"]) == (20, 10, 5e-3, 1000)
     assert (p["level_multiplier"], p["horizon"], p["decrease_weight"]) == (1.3, 100, 1000.0)
     assert p["classifier_level"] == 1.0
+
+
+def test_package_and_estimator_do_not_import_torch():
+    # The registry lists and constructs estimators on machines without torch; only an
+    # estimate imports the network and the trainer.
+    code = ("import sys, roacompare as rc; from roacompare.estimators.neural import NeuralEstimator; "
+            "NeuralEstimator(layers=[8, 8]); rc.estimator_class('neural'); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_config_is_frozen_and_normalized():
+    from roacompare.estimators.neural.config import NeuralConfig
+
+    est = rc.get_estimator("neural", layers=[8, 16])
+    assert est.layers == [8, 16]  # the hyperparameter is stored unchanged
+    cfg = NeuralConfig(**est.get_params())
+    assert cfg.layers == (8, 16) and cfg.certifier == "grid"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.lr = 1.0
+
+
+def test_network_cache_exact_nearest_and_lru():
+    from roacompare.estimators.neural.cache import VALUES_KEPT, NetworkCache
+
+    cache = NetworkCache(2)
+    K1, K2, K3 = np.array([[1.0, 1.0]]), np.array([[1.1, 1.0]]), np.array([[3.0, 1.0]])
+    cache.add("s", K1, ["w1"], (5, 5), "est1", np.ones(25))
+    assert cache.estimate("s", (5, 5), K1) == "est1"
+    assert cache.estimate("s", (7, 7), K1) is None and cache.estimate("t", (5, 5), K1) is None
+    near = cache.nearest("s", K2, (5, 5), radius=0.25)
+    assert near.weights == ["w1"] and near.distance == pytest.approx(0.1 / np.sqrt(2))
+    assert np.array_equal(near.values, np.ones(25))
+    assert cache.nearest("s", K2, (7, 7), radius=0.25).values is None  # V of another grid
+    assert cache.nearest("s", K3, (5, 5), radius=0.25) is None
+    assert cache.nearest("t", K2, (5, 5), radius=0.25) is None  # another system
+    # A gain retrained on another grid keeps its estimate on the first one.
+    cache.add("s", K1, ["w1b"], (7, 7), "est1b")
+    assert cache.estimate("s", (5, 5), K1) == "est1" and cache.estimate("s", (7, 7), K1) == "est1b"
+    cache.add("s", K2, ["w2"], (5, 5), "est2")
+    cache.estimate("s", (5, 5), K1)  # K1 used last: K2 is the one dropped
+    cache.add("s", K3, ["w3"], (5, 5), "est3")
+    assert len(cache) == 2 and cache.estimate("s", (5, 5), K2) is None
+    big = NetworkCache(VALUES_KEPT + 1)
+    for i in range(VALUES_KEPT + 1):
+        big.add("s", np.array([[1.0 + i, 0.0]]), [i], (5, 5), i, np.full(25, i))
+    assert big.nearest("s", np.array([[1.0, 0.0]]), (5, 5), radius=0.0).values is None
+    assert big.nearest("s", np.array([[2.0, 0.0]]), (5, 5), radius=0.0).values is not None
+    empty = NetworkCache(0)
+    empty.add("s", K1, ["w1"], (5, 5), "est1")
+    assert len(empty) == 0
 
 
 def test_larger_than_quadratic_and_inside_sampling(pendulum, reference_estimates):
