@@ -140,6 +140,8 @@ class Trainer:
                     cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
                                             gradient=V.gradient if mode == "lipschitz" else None,
                                             values=None if known is None else known[g], even=self.even)
+                except EstimationError:  # a mode this network cannot serve: the estimate fails
+                    raise
                 except ValueError:  # the front end refuses a V that is NaN on the grid
                     pass
                 if cert is None or not np.isfinite(cert.values).all():
