@@ -17,8 +17,12 @@ class QuadraticEstimator(RoaEstimator):
 
     Parameters
     ----------
-    certifier : {"grid", "lipschitz", "clipped"}
-        Mode of :func:`roacompare.certify_lyapunov`.
+    certifier : {"grid", "lipschitz", "clipped", "verified"}
+        Mode of :func:`roacompare.certify_lyapunov`. ``"verified"`` proves the decrease
+        and containment for every state of the reported set (interval enclosures of V
+        from :func:`roacompare.quadratic_form`); its diagnostics carry ``verified``,
+        ``grid_level`` (the grid mode's level of the same V), ``cells_evaluated``,
+        ``cells_split`` and ``verify_time``.
     """
 
     name = "quadratic"
@@ -34,7 +38,11 @@ class QuadraticEstimator(RoaEstimator):
         P = cost_matrix(system, loop.K)
         V = quadratic_form(P)
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient)
-        return self.make_estimate(
-            system, loop.K, grid, inside=cert.inside, level=cert.level, lyapunov=V, diagnostics={
-                "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])})
+        diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
+                       "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
+        if cert.verified is not None:
+            diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,
+                               cells_evaluated=cert.cells_evaluated, cells_split=cert.cells_split,
+                               verify_time=cert.verify_time)
+        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=cert.level, lyapunov=V,
+                                  diagnostics=diagnostics)

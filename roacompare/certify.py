@@ -53,11 +53,12 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.ndimage
 
+from .estimator import EstimationError
 from .grid import StateGrid
 
-__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES"]
+__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable"]
 
-MODES = ("grid", "lipschitz", "clipped")
+MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
 #: the rounding of any evaluation of V (1e-15), far below any real decrease per step.
 ROUNDING = 1e-12
@@ -85,6 +86,20 @@ class Certificate:
     values, next_values : array (N,) or None
         From :func:`certify_lyapunov`: V on the grid and V(Phi(x)) where it was computed
         (``inf`` where the successor was not needed).
+    verified : bool or None
+        Verified mode only (None otherwise): True when ``level > 0`` carries a proof for
+        every state of ``{V < level}`` (decrease and containment); False when nothing
+        could be proved (level 0). An unfinished proof is a smaller level, never a claim.
+    grid_level : float or None
+        Verified mode: the grid-mode level of the same V, for reference.
+    cells_evaluated, cells_split : int
+        Verified mode: boxes whose decrease bound was evaluated, and boxes split by the
+        branch and bound.
+    verify_time : float
+        Verified mode: seconds of the proof (after the grid-mode level).
+    origin_box : array (2, n) or None
+        Verified mode: the box around the origin proved by the second-order (Hessian)
+        form, where no cell bound can be conclusive; None when that proof failed.
     """
 
     level: np.ndarray
@@ -95,6 +110,12 @@ class Certificate:
     lipschitz_dv: np.ndarray
     values: np.ndarray | None = None
     next_values: np.ndarray | None = None
+    verified: bool | None = None
+    grid_level: float | None = None
+    cells_evaluated: int = 0
+    cells_split: int = 0
+    verify_time: float = float("nan")
+    origin_box: np.ndarray | None = None
 
 
 def _masked_min(values, mask):
@@ -122,6 +143,10 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
     """
     if mode not in MODES:
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
+    if mode == "verified":
+        raise ValueError("the verified mode proves the decrease between grid points: it needs V and the "
+                         "closed loop, not values on the grid; use certify_lyapunov(V, step, grid, "
+                         "mode='verified')")
     V = np.asarray(values, dtype=float)
     Vn = np.asarray(next_values, dtype=float)
     if V.shape != Vn.shape or V.shape[-1] != grid.n_points:
@@ -249,7 +274,8 @@ def _symmetric_grid(X) -> bool:
 
 
 def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=None, values=None,
-                     successors=None, even: bool = False, rtol: float = 1e-9) -> Certificate:
+                     successors=None, even: bool = False, rtol: float = 1e-9, budget: int = 400_000,
+                     max_depth: int = 12) -> Certificate:
     """The certifier front end: the certified level of one Lyapunov function V for one
     closed loop on ``grid``.
 
@@ -293,6 +319,11 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     """
     if mode not in MODES:
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
+    if mode == "verified":
+        _verification_hooks(V)
+        base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
+                                even=even, rtol=rtol)
+        return _certify_verified(V, step, grid, base, budget=budget, max_depth=max_depth)
     X = grid.points
     N = len(X)
     half = (N + 1) // 2 if even and _symmetric_grid(X) else None
@@ -368,3 +399,236 @@ def _with_values(cert: Certificate, V, Vn) -> Certificate:
     import dataclasses
 
     return dataclasses.replace(cert, values=V, next_values=Vn)
+
+
+# ======================================================================================
+# The verified mode: a proof for every state, not only the grid points
+# ======================================================================================
+
+class VerificationUnavailable(EstimationError, ValueError):
+    """The verified mode cannot run: V lacks a rigorous enclosure hook, or the closed
+    loop does not run on interval arrays. An estimator turns it into a failed estimate
+    (it is an :class:`EstimationError`); direct callers may catch it as a ValueError."""
+
+
+#: The enclosure hooks a Lyapunov function must carry for the verified mode.
+HOOKS = ("enclose", "gradient_enclose", "hessian_enclose")
+
+
+def _verification_hooks(V):
+    missing = [h for h in HOOKS if not callable(getattr(V, h, None))]
+    if missing:
+        raise VerificationUnavailable(
+            "certifier mode 'verified' needs rigorous enclosures of V over boxes (lo, hi) of shape (M, n): "
+            f"V has no {', '.join(f'V.{m}(lo, hi)' for m in missing)} (see roacompare.certify, 'verified'; "
+            "quadratic_form provides them)")
+
+
+class _Prover:
+    """Interval bounds of dV = V(Phi(x)) - V(x) over boxes, and the origin proof."""
+
+    def __init__(self, V, step, n):
+        self.V, self.step, self.n = V, step, n
+        self.eye = np.eye(n)
+        self.evaluated = 0
+
+    def run_step(self, x):
+        from .interval import Interval
+
+        try:
+            out = self.step(x)
+        except TypeError as exc:
+            raise VerificationUnavailable(f"certifier mode 'verified': the closed loop does not run on "
+                                          f"interval arrays: {exc}") from exc
+        if not isinstance(out, type(x)) or out.shape != x.shape:
+            raise VerificationUnavailable("certifier mode 'verified': the closed loop returned "
+                                          f"{type(out).__name__} {getattr(out, 'shape', '')} for interval "
+                                          f"states {x.shape}")
+        return out
+
+    def enclose(self, lo, hi):
+        vlo, vhi = self.V.enclose(lo, hi)
+        return np.asarray(vlo, float), np.asarray(vhi, float)
+
+    def decrease_bound(self, lo, hi):
+        """Upper bound of dV over each box (mean-value form), and lower bound of dV and
+        upper bound of V at its centre (a centre with dV >= 0 refutes any larger level)."""
+        from .interval import Dual, Interval, mat_vec
+
+        self.evaluated += len(lo)
+        n = self.n
+        xc = 0.5 * (lo + hi)
+        r = np.maximum(np.nextafter(hi - xc, np.inf), np.nextafter(xc - lo, np.inf))
+        # centre: dV(xc) = V(Phi(xc)) - V(xc), both enclosed at (near) points
+        pc = self.run_step(Interval(xc))
+        vp = Interval(*self.enclose(pc.lo, pc.hi))
+        vc = Interval(*self.enclose(xc, xc))
+        dvc = vp - vc
+        # box: Phi with its Jacobian J; D = J - I and Delta(x) = Phi(x) - x enclosed by
+        # the mean-value form around the centre, so the O(tau) increment is not swamped
+        # by the box width
+        box = Interval(lo, hi)
+        dual = self.run_step(Dual.variables(lo, hi))
+        D = dual.d - self.eye
+        delta = (pc - xc) + mat_vec(D, box - xc)
+        phi = _intersect(dual.v, box + delta)
+        hull = Interval(np.minimum(lo, phi.lo), np.maximum(hi, phi.hi))
+        H = Interval(*self.V.hessian_enclose(hull.lo, hull.hi))
+        gphi = Interval(*self.V.gradient_enclose(phi.lo, phi.hi))
+        Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
+        # grad dV = J^T gradV(Phi) - gradV(x) = [gradV(Phi) - gradV(x)] + D^T gradV(Phi)
+        G = mat_vec(H, delta) + mat_vec(Dt, gphi)
+        rem = G[..., 0] * Interval(-r[..., 0], r[..., 0])
+        for i in range(1, n):
+            rem = rem + G[..., i] * Interval(-r[..., i], r[..., i])
+        ub = (dvc + rem).hi
+        return np.where(np.isnan(ub), np.inf, ub), dvc.lo, vc.hi
+
+    def origin_boxes(self, radii, dom_lo, dom_hi):
+        """The largest box [-r, r] (within the domain) on which dV(x) = x^T N(x) x with
+        every N(x) in an interval matrix whose symmetric part is negative definite: there
+        dV < 0 for x != 0. Returns ``(lo, hi)`` or None."""
+        from .interval import Dual, Interval, mat_mul
+
+        n = self.n
+        z = self.run_step(Interval(np.zeros((1, n))))
+        g0lo, g0hi = self.V.gradient_enclose(np.zeros((1, n)), np.zeros((1, n)))
+        if not (np.all(z.lo == 0) and np.all(z.hi == 0) and np.all(np.asarray(g0lo) == 0)
+                and np.all(np.asarray(g0hi) == 0)):
+            return None  # the origin is not exactly an equilibrium / minimum of V
+        lo = np.maximum(-radii, dom_lo)
+        hi = np.minimum(radii, dom_hi)
+        dual = self.run_step(Dual.variables(lo, hi))
+        # Phi(x) = x + D~(x) x and grad V(x) = H~(x) x (Phi(0) = 0, grad V(0) = 0), with
+        # D~ in [D] over the box and H~ in [H_V] over the box (integral forms along the ray
+        # from 0); Taylor: dV = gradV(x) . Delta + 0.5 Delta^T H_V(xi) Delta, xi in the hull.
+        D = dual.d - self.eye
+        phi = dual.v
+        H1 = Interval(*self.V.hessian_enclose(lo, hi))
+        hull_lo, hull_hi = np.minimum(lo, phi.lo), np.maximum(hi, phi.hi)
+        H2 = Interval(*self.V.hessian_enclose(hull_lo, hull_hi))
+        Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
+        N = mat_mul(H1, D) + mat_mul(mat_mul(Dt, H2), D) * 0.5
+        S = (N + Interval(np.swapaxes(N.lo, -1, -2), np.swapaxes(N.hi, -1, -2))) * 0.5
+        C = 0.5 * (S.lo + S.hi)
+        R = np.nextafter(np.maximum(S.hi - C, C - S.lo), np.inf)
+        with np.errstate(invalid="ignore"):
+            finite = np.all(np.isfinite(S.lo) & np.isfinite(S.hi), axis=(-1, -2))
+            Cs = np.where(finite[..., None, None], C, 0.0)
+            lam = np.linalg.eigvalsh(Cs)[..., -1]
+            # Weyl: lambda_max(C + E) <= lambda_max(C) + |E|_2 <= ... + |R|_F; eigvalsh's own
+            # error is far below 1e-12 |C|_F (backward stable)
+            bound = lam + np.sqrt(np.sum(R * R, axis=(-1, -2))) * (1 + 1e-12) \
+                + 1e-12 * np.sqrt(np.sum(Cs * Cs, axis=(-1, -2)))
+        ok = finite & (bound < 0)
+        if not ok.any():
+            return None
+        k = np.flatnonzero(ok)[-1]  # radii increase
+        return lo[k], hi[k]
+
+
+def _intersect(a, b):
+    from .interval import Interval
+
+    return Interval(np.maximum(a.lo, b.lo), np.minimum(a.hi, b.hi))
+
+
+def _split(lo, hi):
+    """Each box into 2^n halves."""
+    import itertools
+
+    n = lo.shape[-1]
+    mid = 0.5 * (lo + hi)
+    los, his = [], []
+    for corner in itertools.product((0, 1), repeat=n):
+        c = np.array(corner, bool)
+        los.append(np.where(c, mid, lo))
+        his.append(np.where(c, hi, mid))
+    return np.concatenate(los), np.concatenate(his)
+
+
+def _grid_cells(grid: StateGrid):
+    lows = np.meshgrid(*[a[:-1] for a in grid.axes], indexing="ij")
+    highs = np.meshgrid(*[a[1:] for a in grid.axes], indexing="ij")
+    return (np.stack([m.ravel() for m in lows], axis=-1), np.stack([m.ravel() for m in highs], axis=-1))
+
+
+def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: int,
+                      max_depth: int) -> Certificate:
+    """The verified level (see :func:`certify_lyapunov`, mode "verified")."""
+    import time
+
+    t0 = time.perf_counter()
+    n = grid.ndim
+    prover = _Prover(V, step, n)
+    dom_lo, dom_hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
+    c_grid = float(base.level)
+    # containment: a rigorous lower bound of V on every face of the domain box
+    flo = np.repeat(dom_lo[None], 2 * n, axis=0)
+    fhi = np.repeat(dom_hi[None], 2 * n, axis=0)
+    for i in range(n):
+        fhi[2 * i, i] = dom_lo[i]
+        flo[2 * i + 1, i] = dom_hi[i]
+    c_box = float(prover.enclose(flo, fhi)[0].min())
+    level, limited = (c_box, "boundary") if c_box < c_grid else (c_grid, "decrease")
+    split = 0
+    # the origin: the largest proved box [-r, r], r = 2^k grid spacings
+    h = np.asarray(grid.spacing, float)
+    kmax = int(np.ceil(np.log2(np.max((dom_hi - dom_lo) / h)))) + 1
+    radii = h[None] * 2.0 ** np.arange(-40, kmax + 1)[:, None]
+    B0 = prover.origin_boxes(radii, dom_lo, dom_hi)
+    if B0 is None:
+        # no box around the origin is proved, and a box containing the origin (dV(0) = 0)
+        # never passes the mean-value bound: nothing can be proved
+        level, limited = 0.0, "origin"
+    lo, hi = _grid_cells(grid)
+    vmin = prover.enclose(lo, hi)[0]
+    keep = vmin < level
+    lo, hi, vmin = lo[keep], hi[keep], vmin[keep]
+    depth = 0
+    while len(lo) and level > 0:
+        if B0 is not None:
+            inside0 = np.all((lo >= B0[0]) & (hi <= B0[1]), axis=-1)
+            lo, hi, vmin = lo[~inside0], hi[~inside0], vmin[~inside0]
+            if not len(lo):
+                break
+        ub, dvc_lo, vc_hi = prover.decrease_bound(lo, hi)
+        refuted = (dvc_lo >= 0) & (vc_hi > 0)
+        if refuted.any() and vc_hi[refuted].min() < level:
+            level, limited = float(vc_hi[refuted].min()), "decrease"
+        todo = ~(ub < 0) & (vmin < level)
+        if not todo.any():
+            break
+        lo, hi, vmin = lo[todo], hi[todo], vmin[todo]
+        room = (budget - prover.evaluated) // 2 ** n
+        if depth >= max_depth or room <= 0:
+            c = float(vmin.min())
+            if c < level:
+                level = c
+                limited = "origin" if B0 is None and np.all((lo <= 0) & (hi >= 0), axis=-1)[
+                    np.argmin(vmin)] else ("budget" if depth < max_depth else "depth")
+            break
+        if len(lo) > room:
+            order = np.argsort(vmin, kind="stable")
+            rest = order[room:]
+            c = float(vmin[rest].min())
+            if c < level:
+                level, limited = c, "budget"
+            lo, hi, vmin = lo[order[:room]], hi[order[:room]], vmin[order[:room]]
+            keep = vmin < level
+            lo, hi, vmin = lo[keep], hi[keep], vmin[keep]
+        split += len(lo)
+        lo, hi = _split(lo, hi)
+        vmin = prover.enclose(lo, hi)[0]
+        keep = vmin < level
+        lo, hi, vmin = lo[keep], hi[keep], vmin[keep]
+        depth += 1
+    level = max(level, 0.0)
+    Vx = base.values
+    lev = np.asarray(level)
+    nan = np.asarray(np.nan)
+    return Certificate(level=lev, inside=Vx < level, limited_by=np.asarray(limited), margin=np.asarray(0.0),
+                       lipschitz_v=nan, lipschitz_dv=nan, values=Vx, next_values=base.next_values,
+                       verified=bool(level > 0), grid_level=c_grid, cells_evaluated=int(prover.evaluated),
+                       cells_split=int(split), verify_time=time.perf_counter() - t0,
+                       origin_box=None if B0 is None else np.stack(B0))

@@ -337,7 +337,15 @@ class RoaEstimator(abc.ABC):
 def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     """``V(x) = x^T P x`` for states ``(N, n)``, returning ``(N,)``; ``V.P`` is a read-only
     copy of P and ``V.gradient(x)`` is ``2 x P``. The Lyapunov function of every
-    quadratic estimator."""
+    quadratic estimator.
+
+    It carries the rigorous enclosures the ``verified`` certifier needs (boxes
+    ``lo, hi`` of shape ``(M, n)``): ``V.enclose(lo, hi)`` -> ``(vlo, vhi)`` ``(M,)``, the
+    exact range over each box up to rounding (:func:`roacompare.interval.quadratic_range`);
+    ``V.gradient_enclose(lo, hi)`` -> ``(M, n)`` bounds of ``2 P x``;
+    ``V.hessian_enclose(lo, hi)`` -> ``(M, n, n)`` bounds, ``2 P`` exactly."""
+    from .interval import Interval, mat_vec, quadratic_range
+
     P = np.array(P, dtype=float)
     P.setflags(write=False)
 
@@ -348,8 +356,20 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     def gradient(x):
         return 2.0 * (np.asarray(x, dtype=float) @ P)
 
+    def enclose(lo, hi):
+        return quadratic_range(P, lo, hi)
+
+    def gradient_enclose(lo, hi):
+        g = mat_vec(Interval(2.0 * P), Interval(lo, hi))
+        return g.lo, g.hi
+
+    def hessian_enclose(lo, hi):
+        H = np.broadcast_to(2.0 * P, np.shape(lo)[:-1] + P.shape)
+        return H, H
+
     V.P = P
     V.gradient = gradient
+    V.enclose, V.gradient_enclose, V.hessian_enclose = enclose, gradient_enclose, hessian_enclose
     return V
 
 
