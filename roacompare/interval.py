@@ -335,9 +335,8 @@ def _i_tan(a):
 
 def _i_sqrt(a):
     lo, hi = _bounds(a)
-    if np.any(lo < 0):
-        raise ValueError("sqrt of an interval reaching below 0")
-    rlo, rhi = np.sqrt(lo), np.sqrt(hi)
+    with np.errstate(invalid="ignore"):
+        rlo, rhi = np.sqrt(lo), np.sqrt(hi)  # NaN (undecided) where the interval reaches below 0
     return Interval(np.where(rlo == 0, 0.0, np.maximum(_dn(rlo), 0.0)), _up(rhi))
 
 

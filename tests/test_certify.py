@@ -84,3 +84,10 @@ def test_lipschitz_mode_is_inside_grid_mode_and_sound_between_points(name):
     assert not (lip.inside & ~grid_est.inside).any()
     assert lip.count > 0.5 * grid_est.count  # local constants keep it useful
     assert_sound(lip, s, n=200, steps=3000, substeps=10, invariant=True)  # sound between grid points
+
+
+def test_verified_mode_needs_the_function_and_the_loop():
+    s, g, x = _cubic()
+    assert "verified" in rc.certify.__globals__["MODES"]
+    with pytest.raises(ValueError, match="certify_lyapunov"):
+        rc.certify(x ** 2, 0.5 * x ** 2, g, mode="verified")

@@ -1,0 +1,248 @@
+"""The verified certifier: interval arithmetic, enclosures and proofs audited by simulation."""
+
+from fractions import Fraction
+
+import numpy as np
+import pytest
+
+import roacompare as rc
+from roacompare.certify import VerificationUnavailable
+from roacompare.interval import Dual, Interval, quadratic_range
+from roacompare.testing import cubic_system
+
+RNG = np.random.default_rng(12)
+
+
+def _boxes(m=4000, scale=3.0):
+    c = RNG.uniform(-scale, scale, m)
+    w = RNG.uniform(0, 1, m) * RNG.choice([0.0, 1e-9, 1e-3, 0.3, 2.0], m)
+    return c - w, c + w
+
+
+def _samples(lo, hi, k=40):
+    t = RNG.uniform(0, 1, (k,) + lo.shape)
+    t[0], t[1] = 0.0, 1.0  # the end points too
+    return np.clip(lo + t * (hi - lo), lo, hi)
+
+
+UNARY = {
+    "sin": np.sin, "cos": np.cos, "tanh": np.tanh, "exp": np.exp, "arctan": np.arctan,
+    "square": np.square, "abs": np.abs, "neg": lambda x: -x,
+    "tan": lambda x: np.tan(0.45 * x), "sqrt": lambda x: np.sqrt(np.square(x) + 1.0),
+    "cube": lambda x: x ** 3, "pow4": lambda x: x ** 4, "inverse": lambda x: 1.0 / (x * x + 0.5),
+    "poly": lambda x: 0.3 * x * x - 2.0 * x + 1.0,
+    "clip": lambda x: np.clip(2.0 * x, -1.0, 1.5), "minmax": lambda x: np.maximum(np.minimum(x, 1.0), -0.5),
+}
+
+
+@pytest.mark.parametrize("name", sorted(UNARY))
+def test_interval_functions_enclose_sampled_values(name):
+    fn = UNARY[name]
+    lo, hi = _boxes()
+    r = fn(Interval(lo, hi))
+    v = fn(_samples(lo, hi))
+    assert np.all((r.lo <= v) & (v <= r.hi)), name
+    # point inputs give tight results (a few ulps), not [-inf, inf]
+    p = fn(Interval(lo))
+    assert np.all(p.hi - p.lo <= 1e-12 * (1 + np.abs(p.lo)))
+
+
+@pytest.mark.parametrize("name", sorted(UNARY))
+def test_dual_derivatives_enclose_sampled_derivatives(name):
+    fn = UNARY[name]
+    if name in ("clip", "minmax", "abs"):
+        pytest.skip("not differentiable everywhere; clip's slope enclosure is tested on the closed loop")
+    lo, hi = _boxes(1000, 2.0)
+    d = fn(Dual.variables(lo[:, None], hi[:, None]))
+    x = _samples(lo, hi, 10)
+    e = 1e-6
+    fd = (fn(x + e) - fn(x - e)) / (2 * e)
+    slack = 1e-5 * (1 + np.abs(fd))
+    assert np.all((d.d.lo[:, 0, 0] - slack <= fd) & (fd <= d.d.hi[:, 0, 0] + slack)), name
+    assert np.all((d.v.lo <= fn(x)[..., None]) & (fn(x)[..., None] <= d.v.hi))
+
+
+def test_binary_operations_and_rounding():
+    alo, ahi = _boxes()
+    blo, bhi = _boxes()
+    A, B = Interval(alo, ahi), Interval(blo, bhi)
+    a, b = _samples(alo, ahi), _samples(blo, bhi)
+    for op in (np.add, np.subtract, np.multiply):
+        r = op(A, B)
+        assert np.all((r.lo <= op(a, b)) & (op(a, b) <= r.hi))
+    away = np.abs(blo) > 0.5
+    safe = Interval(np.where(away, blo, 0.5), np.where(away, np.maximum(bhi, blo), 1.0))
+    safe = Interval(np.minimum(safe.lo, safe.hi), np.maximum(safe.lo, safe.hi))
+    q = A / safe
+    bs = np.clip(b, safe.lo, safe.hi)
+    ok = (np.sign(safe.lo) == np.sign(safe.hi))
+    assert np.all(((q.lo <= a / bs) & (a / bs <= q.hi))[:, ok])
+    # outward rounding: 0.1 + 0.2 in floats is not the real sum of the two floats, the
+    # interval contains the real one
+    s = Interval(0.1) + Interval(0.2)
+    exact = Fraction(0.1) + Fraction(0.2)
+    assert Fraction(float(s.lo)) <= exact <= Fraction(float(s.hi)) and s.lo < s.hi
+    m = Interval(1.0 / 3.0) * 3.0
+    exact = Fraction(1.0 / 3.0) * 3
+    assert Fraction(float(m.lo)) <= exact <= Fraction(float(m.hi))
+    # the point 0 stays exactly 0 through operations that map it to 0
+    z = Interval(np.zeros(3))
+    for r in (z * 7.3, np.sin(z) + np.tan(z) * 2.0, np.arctan(z) - np.tanh(z), z / 3.0):
+        assert np.all(r.lo == 0) and np.all(r.hi == 0)
+    # undecided or unsupported operations fail loudly
+    with pytest.raises(TypeError, match="undecided"):
+        bool(A > 0)
+    with pytest.raises(TypeError, match="sinh"):
+        np.sinh(A)
+    # division by an interval containing 0 is unbounded, not wrong
+    d = Interval(1.0) / Interval(-1.0, 1.0)
+    assert d.lo == -np.inf and d.hi == np.inf
+
+
+@pytest.mark.parametrize("name", rc.benchmarks())
+def test_closed_loop_enclosures_on_the_benchmarks(name):
+    """loop.step runs unchanged on Interval and Dual states; values and Jacobians enclose
+    sampled successors and finite-difference Jacobians, saturation switches included."""
+    s = rc.benchmark(name)
+    loop = rc.ClosedLoop(s, rc.lqr_gain(s))
+    lo, hi = s.domain
+    n = s.n_states
+    xc = RNG.uniform(lo, hi, (600, n))
+    w = (hi - lo) / 100 * RNG.uniform(0, 1, (600, 1))
+    dual = loop.step(Dual.variables(xc - w, xc + w))
+    pts = xc + w * RNG.uniform(-1, 1, (20, 600, n))
+    nxt = loop.step(pts)
+    assert np.all((dual.v.lo <= nxt) & (nxt <= dual.v.hi))
+    e = 1e-7 * (hi - lo)
+    J = np.stack([(loop.step(pts[0] + e[j] * np.eye(n)[j]) - loop.step(pts[0] - e[j] * np.eye(n)[j])) / (2 * e[j])
+                  for j in range(n)], axis=-1)
+    # finite differences straddling a saturation switch are averages of the one-sided
+    # slopes, still inside the enclosure's hull
+    assert np.mean((dual.d.lo - 1e-5 <= J) & (J <= dual.d.hi + 1e-5)) == 1.0
+    z = loop.step(Interval(np.zeros((1, n))))
+    assert np.all(z.lo == 0) and np.all(z.hi == 0)  # the equilibrium, exactly
+
+
+def test_quadratic_range_is_exact_and_rigorous():
+    for n in (1, 2, 3):
+        A = RNG.normal(size=(n, n))
+        P = A @ A.T + 0.1 * np.eye(n)
+        c = RNG.uniform(-2, 2, (300, n))
+        w = RNG.uniform(0, 1, (300, n))
+        lo, hi = c - w, c + w
+        vlo, vhi = quadratic_range(P, lo, hi)
+        x = _samples(lo, hi, 400)
+        v = np.einsum("...i,ij,...j->...", x, P, x)
+        tol = 1e-13 * (1 + np.abs(v).max(0))  # the float evaluation of v rounds too
+        assert np.all((vlo <= v.min(0) + tol) & (v.max(0) - tol <= vhi))
+        # exact: the sampled extremes come close to the bounds (vertices are sampled exactly
+        # only for n = 1; the minimum over a face is approached by the samples)
+        span = vhi - vlo + 1e-12
+        assert np.median((v.min(0) - vlo) / span) < 0.05 and np.median((vhi - v.max(0)) / span) < 0.2
+        V = rc.quadratic_form(P)
+        glo, ghi = V.gradient_enclose(lo, hi)
+        gx = V.gradient(x[:50])
+        assert np.all((glo <= gx) & (gx <= ghi))
+
+
+def _quadratic(name, points=None):
+    s = rc.benchmark(name)
+    K = rc.lqr_gain(s)
+    grid = rc.StateGrid(s, points)
+    est = rc.get_estimator("quadratic", certifier="verified").estimate(s, K, grid)
+    return s, K, grid, est
+
+
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "van_der_pol"])
+def test_verified_level_is_proved_close_to_the_grid_level(name):
+    s, K, grid, est = _quadratic(name)
+    d = est.diagnostics
+    assert est.ok and d["verified"] is True
+    assert 0.9 * d["grid_level"] <= est.level <= d["grid_level"]
+    assert d["cells_evaluated"] > 0 and d["verify_time"] > 0
+    grid_est = rc.get_estimator("quadratic").estimate(s, K, grid)
+    assert not (est.inside & ~grid_est.inside).any()
+
+
+def test_aircraft_quadratic_is_refuted_at_the_origin():
+    """The LQR-cost weight of aircraft_pitch is only semidefinite: on the true RK4 loop
+    x^T (M^T P M - P) x has a positive eigenvalue (about +5e-11, along the angle of
+    attack), so no level of V decreases at every state; verified mode proves nothing and
+    says why, where grid mode reports a level its grid points happen to pass."""
+    s, K, grid, est = _quadratic("aircraft_pitch")
+    assert est.ok and est.level == 0.0 and est.count == 0
+    assert est.diagnostics["verified"] is False and est.diagnostics["limited_by"] == "origin"
+    assert est.diagnostics["grid_level"] > 0
+
+
+def _audit(system, K, V, c, n=100_000, steps=15, seed=0):
+    """States uniform in {V < c} (rejection from the domain box), simulated with RK4 at
+    tau/10, input held over tau: how many leave the set or the domain."""
+    rng = np.random.default_rng(seed)
+    lo, hi = system.domain
+    parts, total = [], 0
+    while total < n:
+        x = rng.uniform(lo, hi, (2 * n, system.n_states))
+        x = x[V(x) < c]
+        parts.append(x)
+        total += len(x)
+    x = np.concatenate(parts)[:n]
+    loop = rc.ClosedLoop(system, K, substeps=10)
+    left_set = np.zeros(n, bool)
+    left_domain = np.zeros(n, bool)
+    for _ in range(steps):
+        x = loop.step(x)
+        left_set |= ~(V(x) < c)
+        left_domain |= ~system.in_domain(x)
+    return int(left_set.sum()), int(left_domain.sum())
+
+
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "van_der_pol"])
+def test_audit_of_the_verified_set(name):
+    s, K, grid, est = _quadratic(name)
+    assert _audit(s, K, est.lyapunov, est.level) == (0, 0)
+
+
+def test_grid_mode_is_unsound_between_coarse_grid_points_and_verified_mode_is_not():
+    s, K, grid, est = _quadratic("vehicle_steering", 41)
+    c_grid = est.diagnostics["grid_level"]
+    left_set, _ = _audit(s, K, est.lyapunov, c_grid)
+    assert left_set > 0  # grid mode's set is left by states between its grid points
+    assert est.level < c_grid
+    assert _audit(s, K, est.lyapunov, est.level) == (0, 0)
+
+
+def test_user_system_and_budget():
+    """A plug-in system gets verification from its own numpy f; a small budget gives a
+    smaller proved level, never a claim."""
+    s = cubic_system()  # x' = -x + x^3 + u, K = 0: ROA (-1, 1)
+    loop = rc.ClosedLoop(s, np.zeros((1, 1)))
+    V = rc.quadratic_form(np.eye(1))
+    grid = rc.StateGrid(s)
+    cert = rc.certify_lyapunov(V, loop.step, grid, mode="verified")
+    assert cert.verified and 0.999 < float(cert.level) < 1.0
+    small = rc.certify_lyapunov(V, loop.step, grid, mode="verified", budget=40)
+    assert 0 <= float(small.level) < float(cert.level) and small.limited_by == "budget"
+    assert small.cells_evaluated <= 40 + 2 * len(grid.points)
+
+
+def test_missing_hooks_and_unsupported_dynamics_are_clear_errors():
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    loop = rc.ClosedLoop(s, K)
+    grid = rc.StateGrid(s, 21)
+    P = rc.cost_matrix(s, K)
+
+    def plain(x):
+        return np.sum((x @ P) * x, axis=-1)
+
+    with pytest.raises(VerificationUnavailable, match=r"V\.enclose\(lo, hi\)"):
+        rc.certify_lyapunov(plain, loop.step, grid, mode="verified")
+    with pytest.raises(ValueError, match="hessian_enclose"):
+        plain.enclose = plain.gradient_enclose = lambda lo, hi: None
+        rc.certify_lyapunov(plain, loop.step, grid, mode="verified")
+    odd = rc.ControlSystem("sinh", lambda x, u: np.stack([np.sinh(x[..., 0]) - 2 * x[..., 0] + u[..., 0]], -1),
+                           ([-1.0], [1.0]), [1.0], gain_range=([[0.0]], [[1.0]]))
+    V = rc.quadratic_form(np.eye(1))
+    with pytest.raises(VerificationUnavailable, match="sinh"):
+        rc.certify_lyapunov(V, rc.ClosedLoop(odd, np.zeros((1, 1))).step, rc.StateGrid(odd, 21), mode="verified")
