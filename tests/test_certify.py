@@ -88,6 +88,8 @@ def test_lipschitz_mode_is_inside_grid_mode_and_sound_between_points(name):
 
 def test_verified_mode_needs_the_function_and_the_loop():
     s, g, x = _cubic()
-    assert "verified" in rc.certify.__globals__["MODES"]
+    from roacompare.certify import MODES
+
+    assert "verified" in MODES
     with pytest.raises(ValueError, match="certify_lyapunov"):
         rc.certify(x ** 2, 0.5 * x ** 2, g, mode="verified")
