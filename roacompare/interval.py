@@ -376,12 +376,8 @@ def _sum_axis(parts):
     return acc
 
 
-def _i_sum(a, axis=None, **kw):
-    if kw:
-        raise TypeError(f"interval sum: unsupported arguments {sorted(kw)}")
-    a = a if isinstance(a, Interval) else Interval(a)
-    if axis is None:
-        a, axis = a.reshape(-1), 0
+def _sum_along(a, axis):
+    """Sum of an Interval or Dual along one axis, by rounded additions."""
     ax = axis % a.ndim
     idx = [slice(None)] * a.ndim
     parts = []
@@ -391,15 +387,30 @@ def _i_sum(a, axis=None, **kw):
     return _sum_axis(parts)
 
 
-def _i_matmul(a, b):
-    """``x @ M`` with x an Interval (..., n) and M a constant (n, m) or (n,)."""
-    if isinstance(b, Interval) or isinstance(b, Dual):
-        raise TypeError("interval matmul supports Interval @ constant matrix only")
+def _matmul_const(a, b, stack):
+    """``x @ M`` with x an Interval or Dual (..., n) and M a constant (n, m) or (n,)."""
+    if isinstance(b, (Interval, Dual)):
+        raise TypeError(f"{type(a).__name__} matmul supports {type(a).__name__} @ constant matrix only")
     M = np.asarray(b, float)
     vec = M.ndim == 1
     M2 = M[:, None] if vec else M
     cols = [_sum_axis([a[..., j] * M2[j, i] for j in range(M2.shape[0])]) for i in range(M2.shape[1])]
-    return cols[0] if vec else _i_stack(cols, axis=-1)
+    return cols[0] if vec else stack(cols, axis=-1)
+
+
+def _i_sum(a, axis=None, **kw):
+    if kw:
+        raise TypeError(f"interval sum: unsupported arguments {sorted(kw)}")
+    a = a if isinstance(a, Interval) else Interval(a)
+    if axis is None:
+        a, axis = a.reshape(-1), 0
+    return _sum_along(a, axis)
+
+
+def _i_matmul(a, b):
+    if not isinstance(a, Interval):
+        raise TypeError("interval matmul supports Interval @ constant matrix only")
+    return _matmul_const(a, b, _i_stack)
 
 
 def _i_stack(arrays, axis=0, **kw):
@@ -535,11 +546,8 @@ def _d_div(a, b):
 
 
 def _chain(fv, dfv, a):
-    return Dual(fv, dfv_times(dfv, a.d))
-
-
-def dfv_times(dfv, d):
-    return d * _col(dfv)
+    """The Dual of f(a): value ``fv``, derivatives ``f'(a) * a.d`` with ``dfv`` enclosing f'."""
+    return Dual(fv, a.d * _col(dfv))
 
 
 def _d_unary(f, df):
@@ -593,13 +601,9 @@ def _d_maximum(a, b):
 
 
 def _d_matmul(a, b):
-    if isinstance(b, (Interval, Dual)) or not isinstance(a, Dual):
+    if not isinstance(a, Dual):
         raise TypeError("Dual matmul supports Dual @ constant matrix only")
-    M = np.asarray(b, float)
-    vec = M.ndim == 1
-    M2 = M[:, None] if vec else M
-    cols = [_sum_axis([a[..., j] * M2[j, i] for j in range(M2.shape[0])]) for i in range(M2.shape[1])]
-    return cols[0] if vec else _d_stack(cols, axis=-1)
+    return _matmul_const(a, b, _d_stack)
 
 
 def _as_dual(x, k, shape=None):
@@ -645,13 +649,7 @@ def _d_broadcast_arrays(*arrays, **kw):
 def _d_sum(a, axis=None, **kw):
     if axis is None:
         raise TypeError("Dual sum needs an axis")
-    ax = axis % a.ndim
-    idx = [slice(None)] * a.ndim
-    parts = []
-    for j in range(a.shape[ax]):
-        idx[ax] = j
-        parts.append(a[tuple(idx)])
-    return _sum_axis(parts)
+    return _sum_along(a, axis)
 
 
 def _d_where(cond, a, b):
