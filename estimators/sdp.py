@@ -21,7 +21,7 @@ import scipy.linalg
 from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, quadratic_form
 from roacompare.certify import MODES
 
-__all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "solve_status"]
+__all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
 
 #: Solvers the SDP/SOS estimators accept (cvxpy names).
 SOLVERS = ("CLARABEL", "SCS")
@@ -66,13 +66,17 @@ def check_solver(name, what="solver", allow_none=False):
                          + (" or None" if allow_none else ""))
 
 
+class SolverBreakdown(EstimationError):
+    """Every solver attempt raised (none returned a status): not a property of the problem."""
+
+
 def solve_status(problem, solver, fallback):
     """Solve a cvxpy problem with ``solver``, retrying (Clarabel: once more with stronger
     regularization, then ``fallback``) on a solver error or a non-optimal status. Returns ``(status_word, message)`` with status_word one of
     ``ok`` / ``inaccurate``; raises :class:`EstimationError` when no solve succeeded."""
     import cvxpy as cp
 
-    messages = []
+    messages, solved = [], False
     attempts = [(solver, solver, _solver_options(solver))]
     if solver in _RETRY_OPTIONS:
         attempts.append((solver, f"{solver} (regularized)", {**_solver_options(solver), **_RETRY_OPTIONS[solver]}))
@@ -96,7 +100,8 @@ def solve_status(problem, solver, fallback):
         if st == cp.OPTIMAL_INACCURATE:
             return Status.INACCURATE, "; ".join(messages + [f"{label}: optimal_inaccurate"])
         messages.append(f"{label}: {st}")
-    raise EstimationError("; ".join(messages))
+        solved = True
+    raise (EstimationError if solved else SolverBreakdown)("; ".join(messages))
 
 
 def secant_ldi(system, active_scale, *, points: int = 9, entries=None, kind: str = "staircase"):
@@ -360,8 +365,9 @@ class QuadraticSdpEstimator(RoaEstimator):
         Also certify the LQR-cost ellipsoid ``P(K)`` (:func:`roacompare.cost_matrix`, the
         V of ``quadratic``) and report it when it certifies more grid points than the
         SDP's best P (diagnostic ``candidate``: ``"sdp"`` or ``"lqr"``), so the estimate
-        is never smaller than ``quadratic``'s at the same gain (where the SDP solves).
-        Costs one certification.
+        is never smaller than ``quadratic``'s at the same gain; also when the LMIs have
+        no solution at any region scale (the message says so). A solver breakdown (every
+        attempt raised) stays a failed estimate. Costs one certification.
     """
 
     name = "quadratic_sdp"
@@ -461,7 +467,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             n_c, n_ref = 1, 0
         rs = [float(r) for r in np.linspace(1.0 / n_c, 1.0, n_c)]
         tried = {}
-        errors = []
+        errors, breakdowns = [], []
 
         def evaluate(r):
             if r in tried:
@@ -470,6 +476,7 @@ class QuadraticSdpEstimator(RoaEstimator):
                 P, info = self.solve_sdp(system, loop.K, r)
             except EstimationError as exc:
                 errors.append(f"r={r:.3g}: {exc}")
+                breakdowns.append(isinstance(exc, SolverBreakdown))
                 tried[r] = None
                 return None
             cert = self._certify(system, loop, grid, P)
@@ -489,10 +496,16 @@ class QuadraticSdpEstimator(RoaEstimator):
                     evaluate(float(r))
             step *= 0.5
         ok = {r: v for r, v in tried.items() if v is not None}
-        if not ok:
-            raise EstimationError("quadratic_sdp: no region scale gave a solution: " + "; ".join(errors))
-        best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
-        count, P, info, (cert, _) = ok[best]
+        failed = "quadratic_sdp: no region scale gave a solution: " + "; ".join(errors)
+        if not ok and (not self.lqr_candidate or all(breakdowns)):
+            raise EstimationError(failed)
+        if ok:
+            best = max(ok, key=lambda r: (ok[r][0], ok[r][2]["alpha"]))
+            count, P, info, (cert, _) = ok[best]
+        else:  # the LMIs have no (nonsingular) solution at this gain: the LQR candidate only
+            best, count, P, cert = float("nan"), -1, None, None
+            info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid",
+                        alpha=float("nan"))
         candidate = "sdp"
         if self.lqr_candidate:
             # the LQR-cost ellipsoid, certified the same way: never less than `quadratic`

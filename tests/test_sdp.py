@@ -158,6 +158,7 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     (dict(fallback_solver="ECOS"), "unknown fallback_solver"), (dict(shape="round"), "unknown shape"),
     (dict(secant="chord"), "unknown secant"), (dict(certifier="exact"), "unknown certifier"),
     (dict(region_candidates=0), "region_candidates"), (dict(ldi_points=2.5), "ldi_points"),
+    (dict(lqr_candidate="yes"), "lqr_candidate"),
 ])
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
@@ -183,3 +184,34 @@ def test_lipschitz_certifier_is_stricter(pendulum, sdp_pendulum):
     system, grid, K, _ = pendulum
     est = QuadraticSdpEstimator(certifier="lipschitz").estimate(system, K, grid)
     assert est.ok and 0 < est.count <= sdp_pendulum.count
+
+
+# ----------------------------------------------------------------------------- vs quadratic
+def test_never_below_quadratic_the_lqr_ellipsoid_is_a_candidate():
+    # van_der_pol at K_LQR: the SDP's best P certifies less than the LQR cost's P
+    # (measured 399 vs 549 points on this grid), so the LQR candidate wins
+    system = rc.benchmark("van_der_pol")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    est = QuadraticSdpEstimator().estimate(system, K, grid)
+    only_sdp = QuadraticSdpEstimator(lqr_candidate=False).estimate(system, K, grid)
+    assert only_sdp.count < quad.count and only_sdp.diagnostics["candidate"] == "sdp"
+    assert est.ok and est.count == quad.count and est.diagnostics["candidate"] == "lqr"
+    assert np.array_equal(est.inside, quad.inside)
+    assert np.allclose(est.lyapunov.P, rc.cost_matrix(system, K))
+
+
+def test_no_sdp_solution_reports_the_lqr_ellipsoid():
+    # a stabilizing pendulum gain of the range where every region scale gives a
+    # singular Q: the LQR candidate is reported (status ok), not a failed estimate
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = np.array([[5.91425603, -0.90098588]])
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    est = QuadraticSdpEstimator(region_candidates=2, region_refine=0).estimate(system, K, grid)
+    assert est.ok and est.diagnostics["candidate"] == "lqr" and est.count == quad.count > 0
+    assert "reported the LQR-cost ellipsoid" in est.message
+    with pytest.raises(rc.EstimationError, match="no region scale"):
+        QuadraticSdpEstimator(region_candidates=2, region_refine=0, lqr_candidate=False)._estimate(
+            system, rc.ClosedLoop(system, K), grid)
