@@ -319,15 +319,21 @@ class Poly:
         """Evaluate at states ``x`` (..., nvars); returns (...,)."""
         x = np.asarray(x, dtype=float)
         lead = x.shape[:-1]
-        x2 = x.reshape(-1, self.nvars)
         if self.exps.shape[0] == 0:
             return np.zeros(lead)
-        maxe = int(self.exps.max())
+        return (self.terms(x.reshape(-1, self.nvars)) @ self.coefs).reshape(lead)
+
+    def terms(self, x) -> np.ndarray:
+        """Values ``(M, k)`` of the k monomials ``x^exps`` at states ``x`` (M, nvars): the
+        polynomial is ``terms(x) @ coefs``, so a caller evaluating many polynomials with
+        the same exponents at the same states can keep this matrix."""
+        x2 = np.asarray(x, dtype=float).reshape(-1, self.nvars)
+        maxe = int(self.exps.max()) if self.exps.size else 0
         terms = np.ones((x2.shape[0], self.exps.shape[0]))
         for i in range(self.nvars):
             pw = x2[:, i:i + 1] ** np.arange(maxe + 1)
             terms *= pw[:, self.exps[:, i]]
-        return (terms @ self.coefs).reshape(lead)
+        return terms
 
 
 # ------------------------------------------------------------------------------------

@@ -323,9 +323,14 @@ class _Structure:
 class _GainData:
     """Everything that depends on the gain: region models, decrease maps, S-procedure maps."""
 
-    def __init__(self, st: _Structure, system, K, taylor_order):
-        self.models = {r: closed_loop_model(system, K, r, taylor_order, discrete=st.discrete)
-                       for r in st.regions}
+    def __init__(self, st: _Structure, system, K, taylor_order, models=None):
+        """``models``: the region models of this gain when already built (they do not
+        depend on the degree of V); a dict that receives them otherwise."""
+        models = {} if models is None else models
+        for r in st.regions:
+            if r not in models:
+                models[r] = closed_loop_model(system, K, r, taylor_order, discrete=st.discrete)
+        self.models = {r: models[r] for r in st.regions}
         tau = system.tau
         self.D = {}
         for r, fr in self.models.items():
@@ -400,9 +405,11 @@ class SosEstimator(RoaEstimator):
     lo_i)(y_i - hi_i)`` SOS per axis). The previous V scaled by its level is feasible,
     so a round never loses the model level; each new V gets a new level program.
     The start is the quadratic V of ``quadratic_sdp`` (``initial="quadratic_sdp"``) or
-    of the LQR cost (``"lqr"``). Every iterate is certified on the true closed loop and
-    the one certifying the most grid points is returned (so the answer never gets worse
-    than the starting quadratic's). When the level program proves no positive level for
+    of the LQR cost (``"lqr"``). With the degree continuation (default) the alternation
+    runs at degree 2, 4, ... up to ``degree``, each degree starting from the best V so
+    far. Every iterate is certified on the true closed loop and the one certifying the
+    most grid points is returned (so the answer never gets worse than the starting
+    quadratic's, nor than a lower degree's). When the level program proves no positive level for
     the starting V (a decrease that is only semidefinite near the origin, as for many
     aircraft gains), the starting V's certificate is reported, ``sos_level`` NaN and
     the message saying so; a solver failure is a failed estimate.
@@ -439,6 +446,16 @@ class SosEstimator(RoaEstimator):
         built-in benchmarks) solve the symmetry-reduced programs (even V, block-diagonal
         Gram matrices, mirror regions dropped), which have the same optimum at about
         half the cost. ``"none"``: always the full programs. Recorded as ``symmetric``.
+    continuation : bool
+        Degree continuation: solve the alternation at degree 2, then 4, ..., up to
+        ``degree``, each degree started from the best certified V of the degrees below
+        (feasible for the higher-degree programs with zero higher coefficients), and
+        report the best certified iterate over all of them. So raising the degree never
+        shrinks the set at the same gain (degree 4 reports at least what degree 2 does),
+        at the cost of the lower-degree programs (about +25 % time at degree 4).
+        Diagnostics: ``degree_of_best`` (the degree whose program produced the reported
+        V; the V may have lower degree), ``best_so_far`` (the best count after each
+        degree, ``"2:15930 4:18209"``). False: degree ``degree`` only, from the quadratic.
     """
 
     name = "sos"
@@ -452,7 +469,7 @@ class SosEstimator(RoaEstimator):
     def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
                  iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
                  certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS",
-                 symmetry: str = "auto"):
+                 symmetry: str = "auto", continuation: bool = True):
         for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
                                 ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
@@ -479,13 +496,16 @@ class SosEstimator(RoaEstimator):
         self.certifier = certifier
         self.solver = solver
         self.fallback_solver = fallback_solver
+        if not isinstance(continuation, (bool, np.bool_)):
+            raise ValueError(f"continuation must be a bool, got {continuation!r}")
         self.symmetry = symmetry
+        self.continuation = bool(continuation)
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None
 
     # -- building blocks -------------------------------------------------------------
-    def _structure(self, system, discrete: bool) -> _Structure:
-        key = (int(self.degree), int(self.taylor_order), int(self.multiplier_degree), discrete,
+    def _structure(self, system, discrete: bool, degree: int) -> _Structure:
+        key = (int(degree), int(self.taylor_order), int(self.multiplier_degree), discrete,
                self.symmetry)
         per = self._structures.setdefault(system, {})
         if key not in per:
@@ -496,7 +516,7 @@ class SosEstimator(RoaEstimator):
             mdeg = max(p.degree for r in _regions(system.n_inputs)
                        for p in closed_loop_model(system, probe, r, int(self.taylor_order),
                                                   discrete=discrete))
-            per[key] = _Structure(system, int(self.degree), int(self.taylor_order),
+            per[key] = _Structure(system, int(degree), int(self.taylor_order),
                                   int(self.multiplier_degree), discrete, max(mdeg, 1), symmetric)
         return per[key]
 
@@ -507,7 +527,8 @@ class SosEstimator(RoaEstimator):
                                                   fallback_solver=self.fallback_solver)
             try:
                 est = self._sdp._estimate(system, loop, grid)
-                return est.lyapunov.P, "quadratic_sdp"
+                # quadratic_sdp reports the LQR-cost ellipsoid where it certifies more
+                return est.lyapunov.P, "quadratic_sdp" if est.diagnostics["candidate"] == "sdp" else "lqr"
             except EstimationError:
                 pass
         return cost_matrix(system, loop.K), "lqr"
@@ -549,7 +570,8 @@ class SosEstimator(RoaEstimator):
 
     def _certify(self, system, loop, grid, st, coefs):
         V = _PolyLyapunov(Poly.from_coefs(st.vbasis, coefs), system.scale)
-        return certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient), V
+        on_grid = _GridTerms.of(self, grid).bind(V)
+        return certify_lyapunov(on_grid, loop.step, grid, mode=self.certifier, gradient=V.gradient), V
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):
@@ -571,74 +593,109 @@ class SosEstimator(RoaEstimator):
                                   lyapunov=best["V"], status=best["status"], message=best["message"],
                                   diagnostics=diagnostics)
 
+    def _degrees(self):
+        """Degrees of V solved in turn: 2, 4, ..., degree with the continuation."""
+        d = int(self.degree)
+        return tuple(range(2, d + 1, 2)) if self.continuation else (d,)
+
     def _run(self, system, loop, grid, P, discrete):
-        st = self._structure(system, discrete)
-        t0 = time.perf_counter()
-        gd = _GainData(st, system, loop.K, int(self.taylor_order))
-        t_model = time.perf_counter() - t0
-        S = np.diag(system.scale)
-        Py = S @ P @ S  # V in scaled coordinates
-        quad = {tuple(e): 0.0 for e in st.vbasis.tolist()}
-        for i in range(st.n):
-            for j in range(st.n):
-                e = [0] * st.n
-                e[i] += 1
-                e[j] += 1
-                quad[tuple(e)] += Py[i, j]
-        coefs = np.array([quad[tuple(e)] for e in st.vbasis.tolist()])
+        """The alternation at each degree of :meth:`_degrees`, each started from the
+        best certified V so far; the best certified iterate over all of them."""
+        best, statuses, messages, errors = None, [], [], []
+        models, t_model, chains, it_done = {}, 0.0, [], 0
+        for degree in self._degrees():
+            st = self._structure(system, discrete, degree)
+            t0 = time.perf_counter()
+            gd = _GainData(st, system, loop.K, int(self.taylor_order), models)
+            t_model += time.perf_counter() - t0
+            coefs = _quadratic_coefs(st, system, P) if best is None else best["V"].poly.coefficients(st.vbasis)
+            try:
+                best, it_done = self._chain(system, loop, grid, st, gd, coefs, best, statuses, messages)
+            except EstimationError as exc:
+                if len(self._degrees()) == 1:
+                    raise
+                errors.append(f"degree {degree}: {exc}")
+                continue
+            chains.append(f"{degree}:{best['count']}")
+        if best is None:
+            raise EstimationError("; ".join(errors))
+        best = dict(best)
+        best.update(decrease="discrete" if discrete else "continuous", iterations_run=it_done,
+                    model_time=t_model, gram_size=max(len(b) for bs in st.main_blocks.values() for b in bs),
+                    symmetric=st.symmetric,
+                    program_degree=st.D, model_degree=st.dd - st.degree + 1,
+                    model_exact=bool(system.polynomial), continuation=bool(self.continuation),
+                    best_so_far=" ".join(chains),
+                    status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
+                    message="; ".join(dict.fromkeys(messages + errors)))
+        return best
+
+    def _chain(self, system, loop, grid, st, gd, coefs, start, statuses, messages):
+        """V-multiplier alternation at the degree of ``st`` from V = ``coefs``.
+
+        ``start``: the certified record of that V (the previous degree's best), or None
+        (the quadratic start). Returns the best certified record and the last iteration.
+        """
         # the level is capped at V's minimum on the domain boundary (containment)
         bnd = grid.points[grid.boundary] / system.scale
-        statuses, messages = [], []
-        best = None
+        best = start
         it_done = 0
         for it in range(int(self.iterations) + 1):
             cap = float(Poly.from_coefs(st.vbasis, coefs)(bnd).min())
             try:
                 rho, lams, status, message = self._level(st, gd, coefs, cap)
             except _NoLevel as exc:
-                if it == 0:
+                if it == 0 and start is None:
                     # The SOS conditions prove nothing for the starting V (typically a
                     # decrease that is only semidefinite near the origin): report the
                     # starting V's own certificate on the true closed loop.
                     cert, V = self._certify(system, loop, grid, st, coefs)
                     best = dict(count=int(cert.inside.sum()), cert=cert, V=V, sos_level=float("nan"),
-                                sos_level_over_cap=float("nan"), iteration=0, status=Status.OK,
-                                message="")
+                                sos_level_over_cap=float("nan"), iteration=0, degree_of_best=st.degree,
+                                status=Status.OK, message="")
                     messages.append(f"{exc}; reported the starting V's certificate")
                     statuses.append(Status.OK)
                 else:
-                    messages.append(f"iteration {it}: {exc}")
+                    messages.append(f"degree {st.degree} iteration {it}: {exc}")
                 break
             except EstimationError as exc:
-                if it == 0:
+                if it == 0 and start is None:
                     raise
-                messages.append(f"iteration {it}: {exc}")
+                messages.append(f"degree {st.degree} iteration {it}: {exc}")
                 break
             statuses.append(status)
             messages.append(message)
-            cert, V = self._certify(system, loop, grid, st, coefs)
-            count = int(cert.inside.sum())
-            if best is None or count > best["count"]:
-                best = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
-                            iteration=it, status=status, message=message)
+            if it > 0 or start is None:  # the previous degree's best is certified already
+                cert, V = self._certify(system, loop, grid, st, coefs)
+                count = int(cert.inside.sum())
+                if best is None or count > best["count"]:
+                    best = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
+                                iteration=it, degree_of_best=st.degree, status=status, message=message)
             it_done = it
             if it == int(self.iterations):
                 break
             try:
                 new, status, message = self._vstep(st, gd, lams)
             except EstimationError as exc:
-                messages.append(f"V step {it}: {exc}")
+                messages.append(f"degree {st.degree} V step {it}: {exc}")
                 break
             statuses.append(status)
             coefs = new
-        best.update(decrease="discrete" if discrete else "continuous", iterations_run=it_done,
-                    model_time=t_model, gram_size=max(len(b) for bs in st.main_blocks.values() for b in bs),
-                    symmetric=st.symmetric,
-                    program_degree=st.D, model_degree=st.dd - st.degree + 1,
-                    model_exact=bool(system.polynomial),
-                    status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
-                    message="; ".join(dict.fromkeys(messages)))
-        return best
+        return best, it_done
+
+
+def _quadratic_coefs(st, system, P):
+    """Coefficients on ``st.vbasis`` of the quadratic V = x^T P x in scaled coordinates."""
+    S = np.diag(system.scale)
+    Py = S @ P @ S
+    quad = {tuple(e): 0.0 for e in st.vbasis.tolist()}
+    for i in range(st.n):
+        for j in range(st.n):
+            e = [0] * st.n
+            e[i] += 1
+            e[j] += 1
+            quad[tuple(e)] += Py[i, j]
+    return np.array([quad[tuple(e)] for e in st.vbasis.tolist()])
 
 
 class _PolyLyapunov:
@@ -659,6 +716,42 @@ class _PolyLyapunov:
     @property
     def degree(self) -> int:
         return self.poly.degree
+
+
+class _GridTerms:
+    """The monomial values on one grid's points, kept per exponent set: every iterate of
+    the alternation (and every degree) evaluates V on the whole grid, and the iterates
+    share their monomials. Values are bit for bit those of ``Poly.__call__``."""
+
+    _KEEP = 4  # exponent sets kept (one basis per degree, a few with dropped zeros)
+
+    def __init__(self, grid):
+        self.points = grid.points
+        self.y = None
+        self.terms = {}
+
+    @classmethod
+    def of(cls, owner, grid):
+        cached = getattr(owner, "_grid_terms", None)
+        if cached is None or cached.points is not grid.points:
+            cached = cls(grid)
+            owner._grid_terms = cached
+        return cached
+
+    def bind(self, V: "_PolyLyapunov"):
+        """V as a callable that answers from the kept monomials on the grid's points."""
+        def call(x):
+            if x is not self.points or V.poly.exps.shape[0] == 0:
+                return V(x)
+            key = V.poly.exps.tobytes()
+            if key not in self.terms:
+                if self.y is None:
+                    self.y = np.asarray(self.points, float) / V.scale
+                if len(self.terms) >= self._KEEP:
+                    self.terms.pop(next(iter(self.terms)))
+                self.terms[key] = V.poly.terms(self.y)
+            return self.terms[key] @ V.poly.coefs
+        return call
 
 
 def polynomial_level(f, V, *, multiplier_degree: int = 2, solver: str = "CLARABEL"):

@@ -148,7 +148,7 @@ def test_van_der_pol_level_matches_ray_bisection(degree):
 
 
 # ----------------------------------------------------------------------------- symmetry
-def _quadratic_drift_rhs(x, u, params):
+def _quadratic_drift_f(x, u):
     return -x + x * x + u  # x' = x (x - 1) at u = 0: not odd
 
 
@@ -170,7 +170,7 @@ def _fields(system):
 
 def _quadratic_drift():
     return rc.ControlSystem(**{**_fields(cubic_system()), "name": "quadratic_drift",
-                               "rhs": _quadratic_drift_rhs})
+                               "f": _quadratic_drift_f})
 
 
 def test_asymmetric_system_gets_the_full_programs():
@@ -281,13 +281,43 @@ def test_no_positive_sos_level_reports_the_starting_certificate():
         assert "starting V" in est.message and est.count == sdp.count
 
 
+# ----------------------------------------------------------------------------- degrees
+@pytest.mark.parametrize("name, factor", [("pendulum_a", (0.8, 1.2)), ("van_der_pol", (1.0, 1.0))])
+def test_raising_the_degree_never_shrinks_the_set(name, factor):
+    # the degree continuation: degree d starts from the best V of degrees 2 .. d-2 and
+    # keeps the best certified iterate, so the counts are ordered at the same gain
+    system = rc.benchmark(name)
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system) * np.array([factor])
+    quad = rc.get_estimator("quadratic").estimate(system, K, grid)
+    sdp = rc.get_estimator("quadratic_sdp").estimate(system, K, grid)
+    est = {d: SosEstimator(degree=d, iterations=1).estimate(system, K, grid) for d in (2, 4, 6)}
+    assert all(e.ok for e in est.values()), [e.message for e in est.values()]
+    assert quad.count <= sdp.count <= est[2].count <= est[4].count <= est[6].count
+    diag = {d: e.diagnostics for d, e in est.items()}
+    assert diag[6]["continuation"] is True and diag[6]["degree_of_best"] in (2, 4, 6)
+    # the degrees below run the same programs as the lower-degree estimators
+    assert diag[6]["best_so_far"].startswith(diag[4]["best_so_far"] + " ")
+    assert diag[4]["best_so_far"].startswith(diag[2]["best_so_far"] + " ")
+    assert diag[6]["best_so_far"].endswith(f"6:{est[6].count}")
+    assert est[6].lyapunov.degree <= 6
+
+
+def test_without_continuation_only_the_asked_degree():
+    system = rc.benchmark("van_der_pol")
+    grid = rc.StateGrid(system, 21)
+    est = SosEstimator(degree=4, iterations=1, continuation=False).estimate(system, np.zeros((1, 2)), grid)
+    assert est.ok and est.diagnostics["continuation"] is False
+    assert est.diagnostics["best_so_far"] == f"4:{est.count}" and est.diagnostics["degree_of_best"] == 4
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(degree=3), "degree must be even"), (dict(degree=0), "degree must be an integer >= 2"),
     (dict(degree=4.0), "degree must be an integer"), (dict(decrease="both"), "unknown decrease"),
     (dict(initial="zero"), "unknown initial"), (dict(solver="MOSEK"), "unknown solver"),
     (dict(fallback_solver="OSQP"), "unknown fallback_solver"), (dict(iterations=-1), "iterations"),
     (dict(taylor_order=0), "taylor_order"), (dict(certifier="exact"), "unknown certifier"),
-    (dict(symmetry="even"), "unknown symmetry"),
+    (dict(symmetry="even"), "unknown symmetry"), (dict(continuation=1), "continuation must be a bool"),
 ])
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
