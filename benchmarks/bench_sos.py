@@ -1,16 +1,21 @@
 """Benchmark of the SDP/SOS estimators; writes ``results/bench_sos.csv`` (long form).
 
-Three kinds of rows (column ``kind``):
+Four kinds of rows (column ``kind``):
 
 ``per_gain``
     pendulum_a, grid 251: wall time of one estimate per gain after the first solve
     (programs compiled), for gains around K_LQR. Targets: quadratic_sdp <= 0.5 s,
-    sos degree 4 <= 3 s. Also sos degree 4 with ``symmetry="none"`` (the full
+    sos degree 4 <= 1.5 s. Also sos degree 4 with ``symmetry="none"`` (the full
     programs), for the speed-up of the symmetry reduction.
 ``fraction``
     every benchmark at K_LQR (grid 251 per axis, 41 for the 3-state aircraft):
     fraction of the grid for sampling, quadratic, quadratic_sdp, sos degree 2/4/6, with
     the time of the first and of a repeated estimate.
+``monotone``
+    every benchmark (grid 251 per axis, 41 for the aircraft) at K_LQR and at 4 seeded
+    stabilizing gains of its gain range: counts of quadratic, quadratic_sdp and sos
+    degree 2/4/6, and (``note``) whether the orderings hold that the estimators
+    guarantee: quadratic_sdp >= quadratic, sos 2 >= quadratic_sdp, 4 >= 2, 6 >= 4.
 ``drake``
     the same continuous-time polynomial level problem (fixed V, maximize rho with
     ``dV/dt < 0`` on ``{V < rho}``) solved by ``roacompare.estimators.sos.polynomial_level`` and
@@ -18,7 +23,7 @@ Three kinds of rows (column ``kind``):
     ratios. Problems: van_der_pol at K = 0 (exact) and pendulum_a's linear-region
     Taylor model at K_LQR, V the quadratic of quadratic_sdp, domain-scaled coordinates.
 
-Run: ``python benchmarks/bench_sos.py [--quick] [--out PATH]``.
+Run: ``python benchmarks/bench_sos.py [--quick] [--out PATH] [--only KIND ...]``.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ import csv
 import importlib.util
 import os
 import time
+import zlib
 
 import numpy as np
 
@@ -81,7 +87,7 @@ def per_gain(rows, quick):
 def fractions(rows, quick):
     for sname in rc.benchmarks():
         system = rc.benchmark(sname)
-        N = (21 if quick else 41) if system.n_states == 3 else (101 if quick else 251)
+        N = _grid_points(system, quick)
         grid = rc.StateGrid(system, N)
         K = rc.lqr_gain(system)
         t0 = time.perf_counter()
@@ -105,6 +111,57 @@ def fractions(rows, quick):
                              note=f"outside sampling: {outside}; " + e.message[:80]))
             print(f"{sname} {name}{degree or ''} {e.fraction:.4f} {e.status} first {t1:.2f}s "
                   f"again {t2:.2f}s outside-sampling {outside}", flush=True)
+
+
+#: (larger, smaller): the count of the first must be at least the second's
+ORDERINGS = (("quadratic_sdp", "quadratic"), ("sos2", "quadratic_sdp"), ("sos4", "sos2"), ("sos6", "sos4"))
+N_SAMPLES = 4
+
+
+def _grid_points(system, quick):
+    return (21 if quick else 41) if system.n_states == 3 else (101 if quick else 251)
+
+
+def sample_gains(system, k=N_SAMPLES):
+    """K_LQR and k stabilizing gains drawn uniformly from the gain range (seeded by name)."""
+    rng = np.random.default_rng(zlib.crc32(system.name.encode()))
+    lo, hi = system.gain_range
+    gains = [("K_LQR", rc.lqr_gain(system))]
+    for _ in range(200 * k):
+        if len(gains) > k:
+            break
+        K = lo + (hi - lo) * rng.random(lo.shape)
+        if rc.ClosedLoop(system, K).is_stable:
+            gains.append((f"sample{len(gains) - 1}", K))
+    return gains
+
+
+def monotone(rows, quick):
+    bad = []
+    for sname in rc.benchmarks():
+        system = rc.benchmark(sname)
+        N = _grid_points(system, quick)
+        grid = rc.StateGrid(system, N)
+        ests = list(_estimators())
+        for label, K in sample_gains(system, 2 if quick else N_SAMPLES):
+            counts, out = {}, []
+            for name, degree, est in ests:
+                key = f"{name}{degree or ''}"
+                t0 = time.perf_counter()
+                e = est.estimate(system, K, grid)
+                dt = time.perf_counter() - t0
+                counts[key] = e.count
+                out.append(_row(kind="monotone", system=sname, estimator=name, degree=degree or "",
+                                gain=label, points_per_dim=N, fraction=e.fraction, count=e.count,
+                                status=e.status, level=e.level, time=dt))
+            broken = [f"{a} {counts[a]} < {b} {counts[b]}" for a, b in ORDERINGS if counts[a] < counts[b]]
+            for r in out:
+                r["note"] = "; ".join(broken) or "orderings hold"
+            rows.extend(out)
+            bad += [f"{sname} {label}: {b}" for b in broken]
+            print(f"monotone {sname} {label} " + " ".join(f"{k}={v}" for k, v in counts.items())
+                  + (f"  VIOLATED: {'; '.join(broken)}" if broken else ""), flush=True)
+    print("monotone: " + ("all orderings hold" if not bad else f"{len(bad)} violations: " + " | ".join(bad)))
 
 
 def _to_drake(p: Poly, xs):
@@ -182,12 +239,13 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small grids, fewer gains")
     ap.add_argument("--out", default=os.path.join("results", "bench_sos.csv"))
-    ap.add_argument("--only", choices=("per_gain", "fraction", "drake"), action="append")
+    ap.add_argument("--only", choices=("per_gain", "fraction", "monotone", "drake"), action="append")
     args = ap.parse_args()
     rows = []
-    parts = args.only or ["drake", "per_gain", "fraction"]
+    parts = args.only or ["drake", "per_gain", "fraction", "monotone"]
     for part in parts:
-        {"per_gain": per_gain, "fraction": fractions, "drake": lambda r, q: drake(r)}[part](rows, args.quick)
+        {"per_gain": per_gain, "fraction": fractions, "monotone": monotone,
+         "drake": lambda r, q: drake(r)}[part](rows, args.quick)
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     with open(args.out, "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=FIELDS)
