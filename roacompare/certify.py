@@ -30,6 +30,51 @@ Modes (``mode=``):
     |grad V| (analytic where the estimator supplies it) and |grad dV| (finite
     differences) over the 3^n neighbourhood of each grid point: an estimate of the
     true bound, not an interval-arithmetic one.
+``"verified"``
+    A proof for every state, not only the grid points (only through
+    :func:`certify_lyapunov`): the reported level c satisfies, for the real-arithmetic
+    closed loop ``step`` (one RK4 step, saturated input held) and every x,
+    ``V(Phi(x)) - V(x) < 0`` for x != 0 in ``{V < c}``, and ``c <=`` a rigorous lower
+    bound of V on the faces of the domain box. How:
+
+    * the domain is tiled by the grid cells; a cell that cannot meet ``{V < c}`` (its
+      lower bound of V is >= c) is not needed;
+    * on a cell X with centre x_c, dV(x) <= dV(x_c) + sum_i |G_i| r_i with G an interval
+      enclosure of grad dV over X (mean-value form). ``step`` runs on
+      :class:`~roacompare.interval.Dual` states (intervals with forward-mode
+      derivatives: Phi(X) and its Jacobian J = I + D), and
+      ``grad dV = [grad V(Phi) - grad V(x)] + D^T grad V(Phi)`` with the bracket
+      ``H_V(hull) Delta(X)``, ``Delta = Phi - x`` itself enclosed by a mean-value form:
+      every term is O(tau), so the O(tau) decrease is not swamped by the dependency
+      between V(Phi(x)) and V(x). The saturation's slope enclosure is [0, 1] where it
+      may switch inside the cell;
+    * branch and bound: inconclusive cells are halved along every axis, up to
+      ``max_depth`` times and ``budget`` evaluated boxes; a centre with dV >= 0 refutes
+      every larger level. An unproved box lowers the level to its lower bound of V, so
+      an unfinished proof is a smaller level (or 0), never a claim;
+    * near the origin dV is second order and no cell bound is conclusive. There the proof
+      is a second-order form on a box B0 = [-r, r] (the largest r = 2^k grid spacings that
+      passes): with Phi(0) = 0 and grad V(0) = 0 checked exactly on intervals,
+      ``dV(x) = x^T N(x) x`` with N in ``H_V(B0) D(B0) + 0.5 D^T H_V(hull) D``; the
+      interval matrix's symmetric part is negative definite (centre's largest eigenvalue
+      plus the Frobenius norm of the radius below 0), so dV < 0 on B0 minus the origin.
+      Without that proof nothing is proved (``limited_by="origin"``);
+    * rounding: every interval operation rounds outward (see :mod:`roacompare.interval`).
+
+    V must carry three enclosure hooks, boxes ``lo, hi`` of shape (M, n):
+    ``V.enclose(lo, hi) -> (vlo, vhi)`` (M,), ``V.gradient_enclose(lo, hi)`` -> bounds
+    (M, n), ``V.hessian_enclose(lo, hi)`` -> bounds (M, n, n), all rigorous; with
+    ``grad V(0) = 0``. :func:`roacompare.quadratic_form` provides them (exact ranges for
+    x^T P x). A V without them raises :class:`VerificationUnavailable` (an
+    :class:`EstimationError` and a ValueError) naming what is missing; so does a closed
+    loop that does not run on interval arrays (a numpy function the interval types do not
+    support). For a convex V (quadratic) ``{V < c}`` is connected and inside the box; for
+    a non-convex V the proved invariant set is the connected component of ``{V < c}``
+    containing the origin. ``limited_by`` says what stopped the level: ``"boundary"``,
+    ``"decrease"`` (a refuted state, or the grid level), ``"depth"`` / ``"budget"``
+    (unproved boxes left), ``"origin"``. The certificate also carries ``verified``,
+    ``grid_level`` (grid mode on the same V), ``cells_evaluated``, ``cells_split``,
+    ``verify_time`` and ``origin_box``.
 ``"clipped"``
     The reference implementation's semantics (safe_learning): the grid mode's margin and no
     containment condition; the set is the grid points below the first failing level,
@@ -287,7 +332,7 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         The closed loop ``Phi(x)`` for states ``(M, n)`` (a :class:`ClosedLoop`'s
         ``step``); not called when ``successors`` is given.
     grid : StateGrid
-    mode : {"grid", "lipschitz", "clipped"}
+    mode : {"grid", "lipschitz", "clipped", "verified"}
     gradient : callable, optional
         ``grad V(x)`` ``(M, n)``, used by the lipschitz mode (finite differences of V on
         the grid when omitted).
@@ -303,6 +348,9 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         whose decision lies within ``rtol`` of a threshold, and the boundary, are
         re-evaluated directly before the level is final: the certificate is that of V
         evaluated point by point.
+    budget, max_depth : int
+        Verified mode: the most boxes whose decrease bound is evaluated, and the most
+        halvings of a grid cell, before an unproved box lowers the level.
 
     Returns
     -------
