@@ -156,7 +156,9 @@ class NeuralEstimator(RoaEstimator):
     supports_batch = True
     supports_device = True
     stochastic = True
-    certifier_modes = MODES
+    # "verified" needs rigorous interval enclosures of V (V.enclose and friends), which
+    # the network does not provide yet; a later change adds bound propagation.
+    certifier_modes = tuple(m for m in MODES if m != "verified")
 
     def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
                  eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
