@@ -18,6 +18,7 @@ estimator against the simulated reference ROA).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -38,7 +39,7 @@ from .synthesis import synthesize
 from .systems import benchmark
 
 __all__ = ["SpecError", "ExperimentKind", "SynthesisKind", "GridSweepKind", "TrajectoriesKind", "ComparisonKind",
-           "KINDS", "cell_seed", "per_key"]
+           "KINDS", "cell_seed", "per_key", "policies_table", "benchmarks_table", "sweep_table", "paper_values"]
 
 
 class SpecError(ValueError):
@@ -178,6 +179,11 @@ class ExperimentKind:
     def output(self, spec: dict) -> str:
         return spec.get("output", spec["name"])
 
+    def cost(self, cell: dict) -> float:
+        """Planned cost of a cell in arbitrary units (only ratios matter): the runner's
+        progress ETA weights cells by it."""
+        return 1.0
+
     def expand(self, spec: dict, estimators: list[str], seed: int, rows: Iterable[dict] = ()) -> list[dict]:
         """The cells of a resolved spec, given the rows already on disk."""
         raise NotImplementedError
@@ -217,6 +223,7 @@ _SYNTHESIS_SCHEMA = {
     "weights": _scalar(_weight_pair, "two non-negative numbers [w1, w2], not both 0"),
     "variant": _scalar(lambda v: v in ("trelea", "classic"), "'trelea' or 'classic'"),
     "runs": _POS_INT, "max_iter": _NONNEG_INT, "patience": _POS_INT, "points_per_dim": _PPD,
+    "search_grid": _PPD, "report_grid": _PPD,
 }
 
 #: Layouts of a synthesis spec's table.
@@ -234,23 +241,35 @@ class SynthesisKind(ExperimentKind):
     name = "synthesis"
     schema = {**_SYNTHESIS_SCHEMA, "sweep": _sweep,
               "table": _scalar(lambda v: v in TABLES, "one of " + ", ".join(map(repr, TABLES)))}
-    required = ("name", "kind", "benchmarks", "objectives", "particles", "runs", "max_iter", "patience",
-                "points_per_dim", "weights")
-    per_estimator = frozenset({"points_per_dim", "max_iter", "patience", "runs", "particles"})
+    required = ("name", "kind", "benchmarks", "objectives", "particles", "runs", "max_iter", "patience", "weights")
+    per_estimator = frozenset({"points_per_dim", "search_grid", "max_iter", "patience", "runs", "particles"})
 
     def table(self, spec: dict) -> str:
         return spec.get("table", "sweep" if "sweep" in spec else "benchmarks")
 
+    def cost(self, cell):
+        # estimates ~ particles x iterations (the stopping rule ends most runs early);
+        # an evaluation cell: one estimate per scorer
+        if "particles" not in cell:
+            return float(len(cell.get("evaluators", ())) or 1)
+        return float(cell["particles"] * (min(cell["max_iter"], 60) + 1))
+
     def check(self, spec, where):
+        if "search_grid" not in spec and "points_per_dim" not in spec:
+            raise SpecError(f"{where}: missing key 'search_grid' (the grid the PSO searches on; 'points_per_dim' "
+                            f"is its older name)")
         if (self.table(spec) == "sweep") != ("sweep" in spec):
             raise SpecError(f"{where}: key 'table': 'sweep' goes with a 'sweep' key and only with one "
                             f"(table {self.table(spec)!r}, sweep {'given' if 'sweep' in spec else 'missing'})")
 
     def _synthesis_cell(self, spec, s, seed, cell_id, b, est, params, objective, weights, particles, run, *,
                         sweep=None, value=None, record_front=False):
+        report = spec.get("report_grid")
         return self._cell(spec, cell_id, seed, kind="synthesis", benchmark=b, estimator=est,
                           estimator_params=params, objective=objective, weights=weights, particles=particles,
-                          run=run, points_per_dim=per_key(s["points_per_dim"], b), max_iter=s["max_iter"],
+                          run=run, points_per_dim=per_key(s.get("search_grid", s.get("points_per_dim")), b),
+                          report_points_per_dim=None if report is None else per_key(report, b),
+                          max_iter=s["max_iter"],
                           patience=s["patience"], variant=s.get("variant", "trelea"),
                           sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
                           record_front=record_front)
@@ -293,30 +312,120 @@ class SynthesisKind(ExperimentKind):
                                            + np.round(v["K"][i], 8).ravel().tolist() for i in idx])
             row.update(level="" if res.estimate.level is None else res.estimate.level,
                        certified=res.estimate.certified)
+            if cell.get("report_points_per_dim"):
+                row.update(_report_scores(cell, system, res))
         except Exception as exc:  # recorded, the run goes on
             row.update(_failed(exc))
         row["wall_time_s"] = time.perf_counter() - t0
         return [row]
 
     def pivot(self, spec, rows, context):
-        layout = {"policies": _policies_table, "benchmarks": lambda d: _benchmarks_table(_usable(d)),
-                  "sweep": lambda d: _sweep_table(d[d["status"] != Status.FAILED])}[self.table(spec)]
+        layout = {"policies": policies_table, "benchmarks": lambda d: benchmarks_table(_usable(d)),
+                  "sweep": lambda d: sweep_table(d[d["status"] != Status.FAILED])}[self.table(spec)]
         return self._per_estimator_tables(rows, self.output(spec), layout)
 
 
-def _policies_table(df):
+_LQR_SCORES: dict = {}
+
+
+def _scores(system, cell, K, grid):
+    """(own count, reference count, reference undecided) of gain K on ``grid``: the
+    estimator that synthesized (a fresh instance, so the score does not depend on what
+    the search estimated before) and the simulated reference ROA."""
+    est = get_estimator(cell["estimator"], **cell["estimator_params"]).estimate(system, K, grid)
+    ref = reference_roa(system, K, grid)
+    return (est.count if est.ok else np.nan), ref.count, ref.n_undecided, est.message if not est.ok else ""
+
+
+def _report_scores(cell, system, res) -> dict:
+    """The synthesized gain and K_LQR re-scored on the report grid (search coarse, report
+    fine): own and true (reference) ROA, and the % increases w.r.t. K_LQR. K_LQR's scores
+    are computed once per process and cell group (system and parameters, estimator,
+    grid)."""
+    grid = StateGrid(system, cell["report_points_per_dim"])
+    key = (cell["benchmark"], cell["sweep_parameter"], cell["sweep_value"], cell["estimator"],
+           json.dumps(cell["estimator_params"], sort_keys=True), grid.shape)
+    if key not in _LQR_SCORES:
+        _LQR_SCORES[key] = _scores(system, cell, lqr_gain(system), grid)
+    c0, t0, _, m0 = _LQR_SCORES[key]
+    c, t, u, m = _scores(system, cell, res.K, grid)
+
+    def pct(a, b):
+        return 100.0 * (a / b - 1.0) if b and np.isfinite(a) and np.isfinite(b) else np.nan
+
+    out = dict(search_points_per_dim=cell["points_per_dim"], points_per_dim=cell["report_points_per_dim"],
+               n_points=grid.n_points, count_search=res.count, count_lqr_search=res.count_lqr,
+               pct_roa_search=res.pct_roa, count=c, count_lqr=c0, fraction=c / grid.n_points, pct_roa=pct(c, c0),
+               count_true=t, count_lqr_true=t0, pct_true_roa=pct(t, t0), undecided_true=u)
+    if m or m0:
+        out["message"] = "; ".join(x for x in (res.to_record()["message"], f"report grid: {m or m0}") if x)
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _paper_table() -> pd.DataFrame:
+    from importlib import resources
+
+    with (resources.files("roacompare.experiments") / "paper_values.csv").open() as fh:
+        return pd.read_csv(fh)
+
+
+def paper_values() -> pd.DataFrame:
+    """The paper's own numbers (``experiments/paper_values.csv``: Tables 1-2, Figs. 2-3;
+    long form with units; the paper's estimator is ``neural``)."""
+    return _paper_table().copy()
+
+
+def _paper(table: str, **match) -> dict[str, float]:
+    """The paper's values of one table row as ``{quantity[_policy]: value}``."""
+    d = _paper_table()
+    d = d[d["table"] == table]
+    for k, v in match.items():
+        d = d[np.isclose(d[k].astype(float), float(v))] if k in ("particles", "parameter_value") else d[d[k] == v]
+    out = {}
+    for _, r in d.iterrows():
+        key = r["quantity"] if not isinstance(r["policy"], str) or table in ("table1", "fig2", "fig3") \
+            else f"{r['quantity']}_{r['policy']}"
+        out[key] = float(r["value"])
+    return out
+
+
+def _mean_std(d, col):
+    v = pd.to_numeric(d[col], errors="coerce") if col in d else pd.Series(dtype=float)
+    return (v.mean(), v.std(ddof=0)) if len(v) and v.notna().any() else (np.nan, np.nan)
+
+
+def _single(d, col):
+    vals = d[col].dropna().unique() if col in d else []
+    return vals[0] if len(vals) == 1 else None
+
+
+def policies_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 1's layout: one row per policy (K_max, K_O) of one estimator's runs.
+
+    ``pct_roa`` is the estimator's own ROA change on the report grid (the search grid
+    when the spec has none, ``pct_roa_search`` beside it), ``pct_true_roa`` the simulated
+    reference's; ``paper_*`` the paper's numbers where it has a row for this benchmark and
+    swarm size.
+    """
     rows = []
+    b, p = _single(df, "benchmark"), _single(df, "particles")
     for obj in ("K_max", "K_O"):
         every = df[df["objective"] == obj]
         d = _usable(every)
         if d.empty:
             continue
-        rows.append(dict(policy=obj, n_runs=len(d), n_failed=len(every) - len(d),
-                         pct_cost=d["pct_cost"].mean(), pct_cost_std=d["pct_cost"].std(ddof=0),
-                         pct_roa=d["pct_roa"].mean(), pct_roa_std=d["pct_roa"].std(ddof=0),
-                         J_mean=d["J"].mean(), J_lqr=d["J_lqr"].iloc[0], count_mean=d["count"].mean(),
-                         count_lqr=d["count_lqr"].iloc[0], n_points=d["n_points"].iloc[0],
-                         time_median_s=d["wall_time_s"].median()))
+        row = dict(policy=obj, n_runs=len(d), n_failed=len(every) - len(d))
+        for col in ("pct_cost", "pct_roa"):
+            row[col], row[f"{col}_std"] = _mean_std(d, col)
+        row.update(J_mean=d["J"].mean(), J_lqr=d["J_lqr"].iloc[0], count_mean=d["count"].mean(),
+                   count_lqr=d["count_lqr"].iloc[0], n_points=d["n_points"].iloc[0],
+                   time_median_s=d["wall_time_s"].median())
+        row["pct_true_roa"], row["pct_true_roa_std"] = _mean_std(d, "pct_true_roa")
+        row["pct_roa_search"], _ = _mean_std(d, "pct_roa_search")
+        paper = _paper("table1", benchmark=b, particles=p, policy=obj) if b is not None and p is not None else {}
+        row.update(paper_pct_cost=paper.get("pct_cost", np.nan), paper_pct_roa=paper.get("pct_roa", np.nan))
+        rows.append(row)
     return pd.DataFrame(rows)
 
 
@@ -328,38 +437,55 @@ def _gain_range(name):
 _BENCHMARKS_COLUMNS = [
     "benchmark", "gain_range", "particles", "pct_cost_K_O", "pct_cost_K_max", "pct_roa_K_O", "pct_roa_K_max",
     "time_min_s", "time_median_s", "time_max_s", "n_runs", "pct_cost_K_O_std", "pct_cost_K_max_std",
-    "pct_roa_K_O_std", "pct_roa_K_max_std", "n_runs_K_O", "n_runs_K_max", "n_points"]
+    "pct_roa_K_O_std", "pct_roa_K_max_std", "n_runs_K_O", "n_runs_K_max", "n_points",
+    "pct_true_roa_K_O", "pct_true_roa_K_max", "pct_true_roa_K_O_std", "pct_true_roa_K_max_std",
+    "paper_pct_cost_K_O", "paper_pct_cost_K_max", "paper_pct_roa_K_O", "paper_pct_roa_K_max",
+    "paper_time_min_s", "paper_time_max_s"]
 
 
-def _benchmarks_table(df):
+def benchmarks_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Table 2's layout: benchmark x swarm size, % changes of K_O and K_max (own on the
+    report grid, ``pct_true_roa_*`` the reference's), synthesis times, the paper's values."""
     rows = []
     for (b, p), d in df.groupby(["benchmark", "particles"], sort=False):
         row = dict(benchmark=b, gain_range=_gain_range(b), particles=int(p))
         for obj in ("K_O", "K_max"):
             o = d[d["objective"] == obj]
-            for col in ("pct_cost", "pct_roa"):
-                row[f"{col}_{obj}"] = o[col].mean() if len(o) else np.nan
-                row[f"{col}_{obj}_std"] = o[col].std(ddof=0) if len(o) else np.nan
+            for col in ("pct_cost", "pct_roa", "pct_true_roa"):
+                row[f"{col}_{obj}"], row[f"{col}_{obj}_std"] = _mean_std(o, col)
             row[f"n_runs_{obj}"] = len(o)
         row.update(time_min_s=d["wall_time_s"].min(), time_median_s=d["wall_time_s"].median(),
                    time_max_s=d["wall_time_s"].max(), n_runs=int(min(row["n_runs_K_O"], row["n_runs_K_max"])),
                    n_points=int(d["n_points"].iloc[0]))
+        row.update({f"paper_{k}": v for k, v in _paper("table2", benchmark=b, particles=p).items()})
         rows.append(row)
     return pd.DataFrame(rows, columns=_BENCHMARKS_COLUMNS)
 
 
-def _sweep_table(df):
+def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Fig. 2's layout: one row per value of the swept parameter (own and reference ROA
+    of K_O, the paper's count where it has one)."""
     # Every run counts: a sweep value where no stabilizing gain was found in the gain
     # range (a heavy pendulum at the fixed torque limit) has ROA 0, not a missing point.
     rows = []
     for v, d in df.groupby("sweep_value"):
         ok = _usable(d)
-        count = np.where(d["status"].isin(_USABLE), d["count"], 0)
-        rows.append(dict(parameter=d["sweep_parameter"].iloc[0], value=float(v), n_runs=len(d), n_stabilized=len(ok),
-                         count=count.mean(), count_std=count.std(), fraction=count.mean() / d["n_points"].iloc[0],
+        usable = d["status"].isin(_USABLE)
+        count = np.where(usable, d["count"], 0)
+        true = np.where(usable, pd.to_numeric(d.get("count_true"), errors="coerce"), 0) \
+            if "count_true" in d else np.full(len(d), np.nan)
+        b, par = d["benchmark"].iloc[0], d["sweep_parameter"].iloc[0]
+        paper = _paper("fig2", benchmark=b, parameter=par, parameter_value=v)
+        n = d["n_points"].iloc[0]
+        rows.append(dict(parameter=par, value=float(v), n_runs=len(d), n_stabilized=len(ok),
+                         count=count.mean(), count_std=count.std(), fraction=count.mean() / n,
                          count_lqr=d["count_lqr"].iloc[0], pct_roa=ok["pct_roa"].mean() if len(ok) else np.nan,
                          pct_cost=ok["pct_cost"].mean() if len(ok) else np.nan,
-                         K_first_run=d.sort_values("run")["K"].iloc[0], n_points=int(d["n_points"].iloc[0])))
+                         K_first_run=d.sort_values("run")["K"].iloc[0], n_points=int(n),
+                         count_true=np.nanmean(true) if np.isfinite(true).any() else np.nan,
+                         pct_true_roa=_mean_std(ok, "pct_true_roa")[0],
+                         paper_count=paper.get("count", np.nan),
+                         paper_fraction=paper.get("count", np.nan) / 251 ** 2))
     return pd.DataFrame(rows)
 
 
@@ -400,8 +526,14 @@ class GridSweepKind(ExperimentKind):
 
     def pivot(self, spec, rows, context):
         cols = ["benchmark", "points_per_dim", "n_points", "count", "fraction", "status", "estimate_time_s"]
+
         def table(d):
-            return d[cols].sort_values(["benchmark", "points_per_dim"]).reset_index(drop=True)
+            t = d[cols].sort_values(["benchmark", "points_per_dim"]).reset_index(drop=True)
+            paper = [_paper("fig3", benchmark=b, parameter="points_per_dim", parameter_value=n)
+                     for b, n in zip(t["benchmark"], t["points_per_dim"])]
+            t["paper_count"] = [q.get("count", np.nan) for q in paper]
+            t["paper_estimate_time_s"] = [q.get("estimate_time", np.nan) for q in paper]
+            return t
 
         return self._per_estimator_tables(rows, self.output(spec), table)
 

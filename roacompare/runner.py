@@ -49,6 +49,8 @@ ROW_FIELDS = [
     "estimates", "stop_reason", "pso_parameters", "failures", "level", "certified", "message",
     "gain_id", "gain_source", "count_sampling", "tightness", "coverage", "outside", "audit_n",
     "audit_failed", "audit_left_domain", "audit_left_set", "audit_undecided", "audit_worst", "undecided", "front",
+    "search_points_per_dim", "count_search", "count_lqr_search", "pct_roa_search", "count_true", "count_lqr_true",
+    "pct_true_roa", "undecided_true",
     "wall_time_s", "estimate_time_s",
 ]
 
@@ -347,37 +349,64 @@ def _dask(cells, jobs, scheduler):
 EXECUTORS = {"inprocess": _inprocess, "processes": _processes, "dask": _dask}
 
 
+#: Files a results directory of roacompare always has (also removed by ``--fresh`` for a
+#: manifest written before the manifest listed its files).
+_OWN_FILES = ("runs.csv", "manifest.json", "report.csv", "report.md")
+
+
 class Runner:
     """Runs cells into ``<out>/runs.csv`` with resume.
 
     Parameters
     ----------
     out : path
-        Output directory.
+        Output directory: new, empty, or a results directory of roacompare (one with
+        its ``manifest.json``). A directory that holds files but no manifest is refused,
+        so a run never mixes its files with, or deletes, files it did not write.
     profile : str
     seed : int
     fresh : bool
-        Delete previous results in ``out`` first.
+        Delete the previous results in ``out`` first: exactly the files the manifest
+        lists as written by roacompare; anything else stays.
     """
 
     def __init__(self, out, *, profile: str, seed: int, fresh: bool = False):
         self.out = Path(out)
         self.profile, self.seed = profile, seed
-        self.out.mkdir(parents=True, exist_ok=True)
         self.manifest_path = self.out / "manifest.json"
         self.runs_path = self.out / "runs.csv"
-        if fresh:
-            for p in self.out.iterdir():
-                if p.is_file() and p.suffix in (".csv", ".json", ".png"):
-                    p.unlink()
+        if self.out.exists() and not self.out.is_dir():
+            raise RunnerError(f"--out {self.out} is a file, not a directory")
+        if self.out.is_dir() and not self.manifest_path.exists():
+            foreign = sorted(p.name for p in self.out.iterdir())
+            if foreign:
+                raise RunnerError(
+                    f"--out {self.out} holds files but no roacompare manifest (manifest.json), e.g. "
+                    f"{', '.join(foreign[:3])}: it is not a results directory of roacompare, and its files are "
+                    f"not ours to mix with or delete; choose a new or empty directory for --out")
+        self.out.mkdir(parents=True, exist_ok=True)
+        if fresh and self.manifest_path.exists():
+            self._remove_own_files()
         self.manifest = self._check_manifest()
         self.runs = RunsFile(self.runs_path)
+        self.record_outputs([self.runs_path])
+
+    def _remove_own_files(self) -> None:
+        try:
+            listed = json.loads(self.manifest_path.read_text()).get("files", [])
+        except (OSError, ValueError):
+            listed = []
+        for name in dict.fromkeys(list(listed) + list(_OWN_FILES)):
+            path = self.out / name
+            if path.parent == self.out and path.is_file():
+                path.unlink()
 
     def _check_manifest(self) -> dict:
-        mine = {"code_version": code_version(), "seed": self.seed, "profile": self.profile, "experiments": {}}
+        mine = {"code_version": code_version(), "seed": self.seed, "profile": self.profile, "experiments": {},
+                "files": ["manifest.json"]}
         if not self.manifest_path.exists():
             if self.runs_path.exists():
-                raise RunnerError(f"{self.runs_path} exists without a manifest; use --fresh or another --out")
+                raise RunnerError(f"{self.runs_path} exists without a manifest; use another --out")
             return mine
         old = json.loads(self.manifest_path.read_text())
         for key in ("code_version", "seed", "profile"):
@@ -385,7 +414,21 @@ class Runner:
                 raise RunnerError(f"{self.out} holds results of another {key.replace('_', ' ')} "
                                   f"({old.get(key)!r}, now {mine[key]!r}); use --fresh or another --out")
         mine["experiments"] = dict(old.get("experiments", {}))
+        mine["files"] = list(dict.fromkeys(old.get("files", []) + mine["files"]))
         return mine
+
+    def _write_manifest(self) -> None:
+        tmp = self.manifest_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.manifest, indent=2, sort_keys=True))
+        os.replace(tmp, self.manifest_path)
+
+    def record_outputs(self, paths: Iterable) -> None:
+        """List files written into ``out`` in the manifest (``--fresh`` removes only these)."""
+        names = [Path(p).name for p in paths if Path(p).parent.resolve() == self.out.resolve()]
+        new = [n for n in names if n not in self.manifest["files"]]
+        if new or not self.manifest_path.exists():
+            self.manifest["files"] += new
+            self._write_manifest()
 
     def register(self, spec: dict) -> None:
         """Record a spec's hash, refusing a different spec of the same name."""
@@ -394,9 +437,7 @@ class Runner:
             raise RunnerError(f"{self.out} holds results of experiment {spec['name']!r} from a different spec "
                               f"(hash {old}, now {spec['spec_hash']}); use --fresh or another --out")
         self.manifest["experiments"][spec["name"]] = spec["spec_hash"]
-        tmp = self.manifest_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self.manifest, indent=2, sort_keys=True))
-        os.replace(tmp, self.manifest_path)
+        self._write_manifest()
 
     def done(self) -> dict[str, dict]:
         return {r["cell_id"]: r for r in self.runs.rows()}
@@ -415,18 +456,21 @@ class Runner:
             self.register(spec)
         seen: set[str] = set()
         computed = skipped = 0
+        stage = 0
         while True:
             rows = self.done_rows()
             cells = [c for spec in specs.values() for c in expand(spec, estimators[spec["name"]], self.seed, rows)
                      if c["cell_id"] not in seen]
             if not cells:
                 return computed, skipped
+            stage += 1
             seen.update(c["cell_id"] for c in cells)
-            c, s = self.run(cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress)
+            c, s = self.run(cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress,
+                            stage=f"stage {stage}")
             computed, skipped = computed + c, skipped + s
 
     def run(self, cells: list[dict], *, executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
-            progress: bool = True) -> tuple[int, int]:
+            progress: bool = True, stage: str = "cells") -> tuple[int, int]:
         """Run the cells not on disk yet. Returns (computed, skipped)."""
         if executor not in EXECUTORS:
             raise RunnerError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
@@ -435,30 +479,70 @@ class Runner:
         skipped = len(cells) - len(todo)
         if not todo:
             return 0, skipped
-        bar = _Progress(len(todo), enabled=progress)
+        costs = {c["cell_id"]: KINDS[c["unit"]].cost(c) for c in todo}
+        bar = Progress(todo, costs, stage=stage, enabled=progress)
         n = 0
-        for rows in EXECUTORS[executor](todo, jobs, scheduler):
-            self.runs.append(rows)
-            n += 1
-            bar.update(rows[0])
-        bar.close()
+        try:
+            for rows in EXECUTORS[executor](todo, jobs, scheduler):
+                self.runs.append(rows)
+                n += 1
+                bar.update(rows[0]["cell_id"])
+        finally:
+            bar.close()
         return n, skipped
 
 
-class _Progress:
-    def __init__(self, total, enabled):
-        self.total, self.n, self.t0 = total, 0, time.perf_counter()
-        self.enabled = enabled and sys.stderr.isatty()
+class Progress:
+    """Progress of a stage: cells done/total and an ETA from the cells' planned costs
+    (:meth:`roacompare.kinds.ExperimentKind.cost`) scaled by the time measured so far.
 
-    def update(self, row):
+    On a terminal a tqdm bar on stderr; elsewhere (a pipe, CI, nohup) one plain line at
+    most every ``every`` seconds (and at the end). Disabled: silent.
+    """
+
+    def __init__(self, cells, costs: dict[str, float], *, stage: str, enabled: bool = True, every: float = 30.0,
+                 stream=None):
+        self.stream = sys.stderr if stream is None else stream
+        self.total = len(cells)
+        self.costs = costs
+        self.total_cost = float(sum(costs.values())) or 1.0
+        self.done_cost = 0.0
+        self.n = 0
+        self.stage = stage
+        self.t0 = time.perf_counter()
+        self.last = self.t0
+        self.every = every
+        self.enabled = enabled
+        self.bar = None
+        if enabled and getattr(self.stream, "isatty", lambda: False)():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, desc=stage, unit="cell", file=self.stream, dynamic_ncols=True,
+                            bar_format="{desc}: {n_fmt}/{total_fmt} cells |{bar}| {elapsed} elapsed{postfix}")
+
+    def eta(self) -> float:
+        """Seconds left: the remaining planned cost at the measured time per unit of cost."""
+        if self.done_cost <= 0:
+            return float("nan")
+        return (time.perf_counter() - self.t0) / self.done_cost * (self.total_cost - self.done_cost)
+
+    def update(self, cell_id: str) -> None:
         self.n += 1
-        if self.enabled:
-            el = time.perf_counter() - self.t0
-            eta = el / self.n * (self.total - self.n)
-            sys.stderr.write(f"\r[{self.n}/{self.total}] {row['cell_id'][:60]:60s} {el:6.0f}s elapsed, "
-                             f"~{eta:5.0f}s left")
-            sys.stderr.flush()
+        self.done_cost += self.costs.get(cell_id, 1.0)
+        if not self.enabled:
+            return
+        eta = self.eta()
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"~{eta:.0f}s left, last {cell_id[:40]}", refresh=False)
+            self.bar.update(1)
+            return
+        now = time.perf_counter()
+        if now - self.last >= self.every or self.n == self.total:
+            self.last = now
+            self.stream.write(f"[{self.stage}] {self.n}/{self.total} cells, {now - self.t0:.0f}s elapsed, "
+                              f"~{eta:.0f}s left\n")
+            self.stream.flush()
 
-    def close(self):
-        if self.enabled:
-            sys.stderr.write("\n")
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()

@@ -1,11 +1,12 @@
-"""``python -m roacompare.tables``: the paper's tables and figures as CSV, for every estimator.
+"""python -m roacompare.tables: the paper's tables and figures as CSV, for every estimator.
 
 Runs the experiment specs (``experiments/*.toml``) on a profile, appending one row per
 finished run to ``<out>/runs.csv`` (resumable), then pivots each spec's rows into the
 tables its kind writes (``table1_<estimator>.csv``, ``table2_<estimator>.csv``,
 ``fig1_trajectories.csv``, ``fig2_mass_<estimator>.csv``, ``fig3_grid_<estimator>.csv``,
-``comparison_*.csv``, ``audit.csv``, ``pareto_<estimator>.csv``) and writes
-``report.csv``, the reproducibility report (section, key, value).
+``comparison_*.csv``, ``audit.csv``, ``pareto_<estimator>.csv``), writes ``report.csv``
+(the reproducibility report: section, key, value), the figures (PNG, when matplotlib is
+installed) and ``report.md``, and prints a compact summary of every table.
 
 Tables only pivot runs.csv: rerunning with the same options recomputes nothing. This
 module only parses arguments and prints; :mod:`roacompare.runner` runs,
@@ -16,16 +17,19 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
+import os
 import sys
 import time
 from pathlib import Path
 
 import pandas as pd
 
+from ._version import __version__
 from .estimator import Status
-from .report import write_report, write_tables
-from .runner import PROFILES, Runner, RunnerError, SpecError, available_experiments, plan
-from .systems import benchmarks
+from .registry import available_estimators, estimator_class, missing_modules
+from .report import format_summary, pivot_tables, summary_tables, write_markdown, write_report, write_tables
+from .runner import PROFILES, Runner, RunnerError, SpecError, available_experiments, load_spec, plan
+from .systems import benchmark, benchmarks
 
 __all__ = ["main", "write_tables"]
 
@@ -34,63 +38,125 @@ def _now():
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+def _paper_order(names):
+    """The paper's order (Table 1, Table 2, Fig. 1-3), then the comparison, then others."""
+    order = ["table1", "table2", "fig1", "fig2", "fig3", "comparison"]
+    return sorted(names, key=lambda n: (order.index(n) if n in order else len(order), n))
+
+
+def list_everything() -> str:
+    """One line per experiment, estimator (availability, capabilities), system, profile."""
+    lines = ["experiments:"]
+    for name in available_experiments():
+        spec = load_spec(name, "quick")
+        lines.append(f"  {name:14s} {spec['kind']:13s} {spec.get('description', '')}")
+    lines.append("estimators:")
+    usable = set(available_estimators(installed_only=True))
+    for name in available_estimators():
+        try:
+            cls = estimator_class(name)
+        except ValueError as exc:
+            lines.append(f"  {name:14s} refused: {exc}")
+            continue
+        caps = [c for c in ("certified", "supports_batch", "supports_device", "stochastic", "requires_polynomial")
+                if getattr(cls, c)]
+        if cls.certifier_modes:
+            caps.append("modes " + "/".join(cls.certifier_modes))
+        state = "available" if name in usable else f"needs {', '.join(missing_modules(cls))}"
+        lines.append(f"  {name:14s} {state:10s} {', '.join(caps)}")
+    lines.append("systems:")
+    for name in benchmarks():
+        try:
+            s = benchmark(name)
+            lines.append(f"  {name:18s} n={s.n_states} m={s.n_inputs}  {s.description.split('. ')[0][:70]}")
+        except (ValueError, TypeError) as exc:
+            lines.append(f"  {name:18s} does not build: {exc}")
+    lines.append("profiles:")
+    for p, what in (("smoke", "seconds: CI"), ("quick", "minutes: the default, every estimator"),
+                    ("paper", "the paper's protocol: 30 runs, max_iter 15000, patience 100, 251-point grids")):
+        lines.append(f"  {p:8s} {what}")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roacompare.tables", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"roacompare {__version__}")
+    parser.add_argument("--list", action="store_true",
+                        help="list experiments, estimators, systems and profiles, then exit")
     parser.add_argument("--experiment", action="append", metavar="NAME",
-                        help=f"experiment(s) to run (repeatable); default: all of {available_experiments()}")
+                        help=f"experiment(s) to run (repeatable); default: all of {', '.join(available_experiments())}")
     parser.add_argument("--estimator", action="append", metavar="NAME",
                         help="estimator(s) (repeatable); default: the installed ones each profile lists")
     parser.add_argument("--system", action="append", metavar="NAME",
-                        help=f"run on these systems (repeatable) instead of each spec's benchmarks; one of "
-                             f"{', '.join(benchmarks())}")
+                        help="run on these systems (repeatable) instead of each spec's benchmarks; see --list")
     parser.add_argument("--profile", default="quick", help=f"one of {', '.join(PROFILES)} (default quick)")
     parser.add_argument("--out", default="results", help="output directory (default results/)")
-    parser.add_argument("--jobs", type=int, default=1, help="parallel workers (processes or dask)")
+    parser.add_argument("--jobs", type=int, default=None,
+                        help="parallel worker processes (default: the number of CPUs, at most 8)")
     parser.add_argument("--executor", default=None, choices=["inprocess", "processes", "dask"],
-                        help="default: inprocess, or processes when --jobs > 1")
+                        help="default: processes when --jobs > 1, else inprocess")
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a local cluster)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fresh", action="store_true", help="discard results already in --out")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    parser.add_argument("--plots", action="store_true", help="also write the figures (PNG; needs matplotlib)")
+    parser.add_argument("--fresh", action="store_true",
+                        help="remove the results roacompare wrote in --out first (only files its manifest lists)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
+    parser.add_argument("--no-plots", action="store_true", help="do not write the figures (PNG)")
+    parser.add_argument("--plots", action="store_true", help=argparse.SUPPRESS)  # figures are the default now
     args = parser.parse_args(argv)
+    if args.list:
+        print(list_everything())
+        return 0
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    if args.jobs < 1:
+    jobs = args.jobs if args.jobs is not None else (1 if args.executor == "inprocess" else min(os.cpu_count() or 1, 8))
+    if jobs < 1:
         parser.error("--jobs must be >= 1")
-    executor = args.executor or ("processes" if args.jobs > 1 else "inprocess")
+    executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
     started = _now()
     out = Path(args.out)
     notes: list[str] = []
     try:
-        specs, estimators = plan(args.experiment or available_experiments(), args.profile,
+        specs, estimators = plan(args.experiment or _paper_order(available_experiments()), args.profile,
                                  estimators=args.estimator, systems=args.system)
         runner = Runner(out, profile=args.profile, seed=args.seed, fresh=args.fresh)
         t0 = time.perf_counter()
         try:
-            computed, skipped = runner.run_experiments(specs, estimators, executor=executor, jobs=args.jobs,
+            computed, skipped = runner.run_experiments(specs, estimators, executor=executor, jobs=jobs,
                                                        scheduler=args.scheduler, progress=not args.quiet)
         except KeyboardInterrupt:
             print(f"\ninterrupted: {len(runner.done())} finished rows kept in {runner.runs_path}; rerun the same "
                   f"command to resume", file=sys.stderr)
             return 130
-        written = write_tables(out, specs, notes)
+        tables = pivot_tables(out, specs, notes)
+        written = []
+        for fname, df in tables.items():
+            df.to_csv(out / fname, index=False)
+            written.append(out / fname)
+        runner.record_outputs(written)
         written.append(write_report(out, specs, estimators, argv_list, started, _now(), computed, skipped))
-        if args.plots:
-            from .plots import make_plots
+        figures = []
+        if not args.no_plots:
+            try:
+                from .plots import make_plots
 
-            written += make_plots(out)
+                figures = make_plots(out)
+            except ImportError as exc:
+                notes.append(f"no figures: {exc}")
+        command = " ".join(["python -m roacompare.tables"] + argv_list)
+        written += figures
+        written.append(write_markdown(out, specs, tables, figures, command, args.seed, notes))
+        runner.record_outputs(written)
     except (SpecError, RunnerError, ValueError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
+    print(format_summary(summary_tables(tables, specs)))
     n_failed = int((pd.read_csv(out / "runs.csv")["status"] == Status.FAILED).sum())
-    print(f"{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
+    print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
           f"in {time.perf_counter() - t0:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
-    for p in written:
-        print(f"  {p}")
+    print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")
     return 0
 
 

@@ -35,7 +35,8 @@ def test_user_spec_gets_its_kinds_table_whatever_its_name(tmp_path):
     assert list(mine["policy"]) == ["K_max", "K_O"]
     assert list(mine.columns) == ["policy", "n_runs", "n_failed", "pct_cost", "pct_cost_std", "pct_roa",
                                   "pct_roa_std", "J_mean", "J_lqr", "count_mean", "count_lqr", "n_points",
-                                  "time_median_s"] == list(shipped.columns)
+                                  "time_median_s", "pct_true_roa", "pct_true_roa_std", "pct_roa_search",
+                                  "paper_pct_cost", "paper_pct_roa"] == list(shipped.columns)
 
 
 def test_table_and_output_keys(tmp_path):

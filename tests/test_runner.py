@@ -235,3 +235,48 @@ def test_estimator_failure_rows_recorded(tmp_path, monkeypatch):
     [row] = runner.run_cell(cell)
     assert row["status"] == "failed" and "certifier" in row["message"]
     assert set(row) == set(runner.ROW_FIELDS)
+
+
+def test_foreign_files_are_never_touched(tmp_path, capsys):
+    # a directory with someone else's files and no roacompare manifest is refused
+    thesis = tmp_path / "thesis"
+    thesis.mkdir()
+    (thesis / "chapter.csv").write_text("a,b\n1,2\n")
+    args = ["--experiment", "fig3", "--profile", "smoke", "--quiet", "--no-plots", "--estimator", "quadratic"]
+    assert main(args + ["--out", str(thesis)]) == 2
+    assert "no roacompare manifest" in capsys.readouterr().err
+    assert main(args + ["--out", str(thesis), "--fresh"]) == 2
+    assert (thesis / "chapter.csv").read_text() == "a,b\n1,2\n" and len(list(thesis.iterdir())) == 1
+    # a results directory: a planted foreign file survives reruns and --fresh
+    out = tmp_path / "res"
+    assert main(args + ["--out", str(out)]) == 0
+    planted = out / "my_notes.csv"
+    planted.write_text("keep me\n")
+    (out / "figure.png").write_bytes(b"not ours")
+    assert main(args + ["--out", str(out)]) == 0
+    assert main(args + ["--out", str(out), "--fresh"]) == 0
+    assert planted.read_text() == "keep me\n" and (out / "figure.png").read_bytes() == b"not ours"
+    assert (out / "fig3_grid_quadratic.csv").exists()
+    import json
+
+    listed = set(json.loads((out / "manifest.json").read_text())["files"])
+    assert {"runs.csv", "report.csv", "fig3_grid_quadratic.csv"} <= listed and "my_notes.csv" not in listed
+
+
+def test_progress_in_a_pipe_is_one_line_at_most_every_interval():
+    import io
+
+    from roacompare.runner import Progress
+
+    cells = [{"cell_id": f"c{i}"} for i in range(5)]
+    buf = io.StringIO()  # not a terminal
+    bar = Progress(cells, {c["cell_id"]: 1.0 for c in cells}, stage="stage 1", every=3600.0, stream=buf)
+    for c in cells:
+        bar.update(c["cell_id"])
+    bar.close()
+    lines = buf.getvalue().splitlines()
+    assert lines == [lines[-1]] and lines[0].startswith("[stage 1] 5/5 cells")  # only the final line
+    quiet = io.StringIO()
+    bar = Progress(cells, {c["cell_id"]: 1.0 for c in cells}, stage="s", enabled=False, stream=quiet)
+    bar.update("c0")
+    assert quiet.getvalue() == ""
