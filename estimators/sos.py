@@ -723,7 +723,7 @@ class _GridTerms:
     the alternation (and every degree) evaluates V on the whole grid, and the iterates
     share their monomials. Values are bit for bit those of ``Poly.__call__``."""
 
-    _KEEP = 4  # exponent sets kept (one basis per degree, a few with dropped zeros)
+    _KEEP = 3  # exponent sets kept: one basis per degree of the continuation (2, 4, 6)
 
     def __init__(self, grid):
         self.points = grid.points
