@@ -55,6 +55,8 @@ def test_faithful_defaults():
     assert (p["outer_iters"], p["inner_steps"], p["lr"], p["batch_size"]) == (20, 10, 5e-3, 1000)
     assert (p["level_multiplier"], p["horizon"], p["decrease_weight"]) == (1.3, 100, 1000.0)
     assert p["classifier_level"] == 1.0
+    # Warm starts (the in-loop cost of a swarm) train in float32, certified in float64.
+    assert p["warm_dtype"] == "float32" and p["warm_iters"] == 3
 
 
 def test_package_and_estimator_do_not_import_torch():
@@ -231,15 +233,19 @@ def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
     assert not any(b.diagnostics["warm_started"] for b in cold)
 
 
-def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
+@pytest.mark.parametrize("warm_dtype", ["float64", "float32"])
+def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch, warm_dtype):
     # A warm start takes the cached network's V on the grid instead of evaluating it
-    # again: the same numbers, so the same estimate as with the values dropped.
+    # again: the same numbers, so the same estimate as with the values dropped. With
+    # float32 warm starts the cached values are reusable when the cached network is a
+    # float32 one (an earlier warm start), and the kept iterate is certified in float64.
     from roacompare.estimators.neural import network
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 41)
     K = rc.lqr_gain(system)
     near = K * [[1.03, 0.98]]
+    chain = [K] if warm_dtype == "float64" else [K, K * [[1.01, 0.995]]]
     half = (grid.n_points + 1) // 2
     grid_evals = []
     real = network.NetworkFunction.__call__
@@ -251,17 +257,20 @@ def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch):
     monkeypatch.setattr(network.NetworkFunction, "__call__", counting)
     runs = []
     for drop in (False, True):
-        est = rc.get_estimator("neural", **FAST)
+        est = rc.get_estimator("neural", warm_dtype=warm_dtype, **FAST)
         grid_evals.append(0)
-        est.estimate(system, K, grid)
-        (entry,) = est._cache._entries.values()
+        for Kc in chain:
+            est.estimate(system, Kc, grid)
+        entry = list(est._cache._entries.values())[-1]
         assert entry.values is not None and entry.values[0] == grid.shape
         if drop:
             entry.values = None
         grid_evals.append(0)
         runs.append(est.estimate(system, near, grid))
-    # warm estimates: one grid evaluation per growth iteration, plus the start's unless reused
-    assert grid_evals[1::2] == [FAST_WARM_ITERS, FAST_WARM_ITERS + 1]
+    # warm estimates: one grid evaluation per growth iteration, plus the start's unless
+    # reused, plus the float64 certificate of the kept float32 iterate
+    extra = warm_dtype == "float32"
+    assert grid_evals[1::2] == [FAST_WARM_ITERS + extra, FAST_WARM_ITERS + 1 + extra]
     a, b = runs
     assert a.diagnostics["warm_started"] and b.diagnostics["warm_started"]
     assert np.array_equal(a.inside, b.inside) and a.level == b.level
@@ -361,6 +370,49 @@ def test_three_states_and_float32():
     assert np.array_equal(est.contains(grid.points), est.inside)
 
 
+def test_float32_training_is_certified_in_float64():
+    # A network trained in float32 is ranked by its float32 levels, and the kept iterate is
+    # certified again in float64: the estimate is the float64 network's certificate.
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    est = rc.get_estimator("neural", dtype="float32", **FAST).estimate(system, K, grid)
+    assert est.status == "ok" and est.diagnostics["proxy_count"] > 1
+    assert all(k.dtype == np.float64 for k in est.lyapunov.kernels)
+    V = est.lyapunov(grid.points)
+    assert V.dtype == np.float64 and np.array_equal(est.inside, V < est.level)
+    Vn = est.lyapunov(rc.rk4_step(system, grid.points, K))
+    assert rc.certify(V, Vn, grid).level == est.level
+    # The float64 kernels come from the float32 free parameters (G1^T G1 + eps I in
+    # float64, so the eps the float32 sum would lose is there).
+    W = est.lyapunov.kernels[1][:64]
+    assert np.linalg.matrix_rank(W) == 64
+    f64 = rc.get_estimator("neural", **FAST).estimate(system, K, grid)
+    assert "proxy_count" not in f64.diagnostics
+
+
+def test_warm_dtype():
+    # warm_dtype changes only the warm starts: the cold estimate is the same, and a warm
+    # start in float64 trains as the cold start does (and reuses the cached V values).
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    near = K * [[1.04, 0.98]]
+    a, b = rc.get_estimator("neural", **FAST), rc.get_estimator("neural", warm_dtype="float64", **FAST)
+    ca, cb = a.estimate(system, K, grid), b.estimate(system, K, grid)
+    assert np.array_equal(ca.inside, cb.inside) and ca.level == cb.level
+    wa, wb = a.estimate(system, near, grid), b.estimate(system, near, grid)
+    assert wa.diagnostics["warm_started"] and wb.diagnostics["warm_started"]
+    assert "proxy_count" in wa.diagnostics and "proxy_count" not in wb.diagnostics
+    assert wa.status == wb.status == "ok"
+    # A second warm start from the float32 network (history: K, near): deterministic.
+    c = rc.get_estimator("neural", **FAST)
+    c.estimate(system, K, grid)
+    c.estimate(system, near, grid)
+    a2, c2 = a.estimate(system, near * 1.02, grid), c.estimate(system, near * 1.02, grid)
+    assert np.array_equal(a2.inside, c2.inside) and a2.level == c2.level
+
+
 def test_diverged_training_is_a_failed_estimate():
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 21)
@@ -374,6 +426,7 @@ def test_diverged_training_is_a_failed_estimate():
     (dict(layers="64"), "layers"),
     (dict(activation="relu"), "activation"),
     (dict(dtype="float16"), "dtype"),
+    (dict(warm_dtype="float16"), "warm_dtype"),
     (dict(level_multiplier=1.0), "level_multiplier"),
     (dict(lr=-1.0), "lr"),
     (dict(lr=float("nan")), "lr"),

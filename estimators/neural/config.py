@@ -57,6 +57,7 @@ class NeuralConfig:
     warm_start: bool
     warm_radius: float
     warm_iters: int
+    warm_dtype: str
     cache_size: int
     seed: int
     device: str
@@ -67,8 +68,9 @@ class NeuralConfig:
         object.__setattr__(self, "layers", _layers(self.layers))
         if self.activation not in ACTIVATIONS:
             raise ValueError(f"unknown activation {self.activation!r}; use one of {sorted(ACTIVATIONS)}")
-        if self.dtype not in DTYPES:
-            raise ValueError(f"unknown dtype {self.dtype!r}; use one of {sorted(DTYPES)}")
+        for name in ("dtype", "warm_dtype"):
+            if getattr(self, name) not in DTYPES:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; use one of {sorted(DTYPES)}")
         _positive("eps", self.eps)
         _positive("initial_radius", self.initial_radius)
         _count("pretrain_steps", self.pretrain_steps, minimum=0)

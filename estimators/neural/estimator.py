@@ -65,7 +65,8 @@ class NeuralEstimator(RoaEstimator):
     weights, batched matmul). Every trained network is cached by gain: an exact hit
     returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
     (relative Frobenius distance) of a cached one starts from that network, skips
-    pre-training and runs ``warm_iters`` outer iterations, which is what makes the
+    pre-training and runs ``warm_iters`` outer iterations, trained in ``warm_dtype``
+    (float32 by default; the kept iterate certified in float64), which is what makes the
     estimator usable inside a particle swarm (each particle restarts from its previous
     iterate). Within one batch, gains without a cached neighbour are split greedily (in
     batch order) into leaders, each farther than ``warm_radius`` from every earlier
@@ -99,6 +100,15 @@ class NeuralEstimator(RoaEstimator):
     eps : float
         The ``eps I`` of each layer's weight, and the ``eps`` of the decrease loss.
     dtype : {"float64", "float32"}
+        The training dtype of a cold start: pre-training, SGD and the per-iterate level
+        that drives the growth and ranks the iterates. The certificate is float64 either
+        way: with "float32" the kept iterate's layer weights are recomputed in float64
+        from its free parameters and certified again in float64 (the reported level,
+        set, ``V`` and ``limited_by`` are that network's; ``proxy_count`` in the
+        diagnostics is the float32 count that ranked it), so only the training differs.
+        "float32" is about 2.5x faster on CPU, but it is another training trajectory:
+        at K_LQR it certifies more on some benchmarks and less on others
+        (``benchmarks/bench_neural.py``), so "float64", the reference, is the default.
     initial_radius : float
         Radius of the initial safe set in domain-scaled coordinates.
     pretrain_steps, pretrain_lr, pretrain_batch : int, float, int
@@ -134,6 +144,11 @@ class NeuralEstimator(RoaEstimator):
         Largest ``|K - K'|_F / |K'|_F`` for a warm start.
     warm_iters : int
         Outer iterations after a warm start.
+    warm_dtype : {"float32", "float64"}
+        The training dtype after a warm start (see ``dtype``; certified in float64 either
+        way). Warm starts are the in-loop cost of a particle swarm, and a cold estimate
+        (every fraction at a fixed gain) does not depend on it: "float32" (the default)
+        makes them about 2.5x faster; "float64" trains them as the cold start does.
     cache_size : int
         Trained networks (and estimates) kept per instance, least recently used dropped.
     seed : int
@@ -168,7 +183,8 @@ class NeuralEstimator(RoaEstimator):
                  decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
                  boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
                  warm_start: bool = True,
-                 warm_radius: float = 0.25, warm_iters: int = 3, cache_size: int = 256,
+                 warm_radius: float = 0.25, warm_iters: int = 3, warm_dtype: str = "float32",
+                 cache_size: int = 256,
                  seed: int = 0, device: str = "cpu", threads: int | None = 1,
                  eval_chunk: int = 32768):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
@@ -215,10 +231,18 @@ class NeuralEstimator(RoaEstimator):
         cold, followers = self._leaders(loops, cold)
         device = resolve_device(self.device)
 
+        warm_config = dataclasses.replace(config, dtype=config.warm_dtype)
+
         def train(idx, starts=None):
-            res = Trainer(config, system, [loops[i] for i in idx], grid, device).run(
-                None if starts is None else [s.weights for s in starts],
-                None if starts is None else [s.values for s in starts])
+            if starts is None:
+                res = Trainer(config, system, [loops[i] for i in idx], grid, device).run()
+            else:
+                # A cached V on the grid is the warm start's first iterate only when the
+                # network is the same: cached weights of the warm training dtype.
+                dt = np.dtype(warm_config.dtype)
+                res = Trainer(warm_config, system, [loops[i] for i in idx], grid, device).run(
+                    [s.weights for s in starts],
+                    [s.values if s.weights[0].dtype == dt else None for s in starts])
             for j, (i, r) in enumerate(zip(idx, res)):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
                 out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)

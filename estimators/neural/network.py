@@ -58,13 +58,16 @@ class Parametrization:
     scale : array (n,)
         The domain scale; phi acts on ``x / scale``.
     device : torch.device
+    dtype : {"float64", "float32"}, optional
+        The dtype of the parameters and of every evaluation; the configuration's training
+        dtype when omitted (certification uses "float64").
     """
 
-    def __init__(self, config: NeuralConfig, n_states: int, scale, device):
+    def __init__(self, config: NeuralConfig, n_states: int, scale, device, dtype: str | None = None):
         self.eps = float(config.eps)
         self.dims = (n_states,) + config.layers
         self.act = _ACTIVATIONS[config.activation]
-        self.dtype = _DTYPES[config.dtype]
+        self.dtype = _DTYPES[config.dtype if dtype is None else dtype]
         self.device = device
         self.chunk = int(config.eval_chunk)
         self.inv_scale = self.tensor(1.0 / np.asarray(scale, float))
@@ -86,7 +89,8 @@ class Parametrization:
         return params
 
     def stack(self, weights: list[list[np.ndarray]]) -> list[torch.Tensor]:
-        """Free parameters from one cached weight list per gain."""
+        """Free parameters from one cached weight list per gain (converted to this
+        parametrization's dtype: float32 weights are exactly representable in float64)."""
         return [self.tensor(np.stack([w[j] for w in weights])) for j in range(len(weights[0]))]
 
     def kernels(self, params) -> list[torch.Tensor]:
@@ -149,9 +153,9 @@ class NetworkFunction:
 
 def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
     """The estimate's V of one trained network from its layer weights (numpy, d_out x
-    d_in), evaluated on the CPU in the training dtype; ``V.kernels`` are read-only copies
-    of those weights."""
-    p = Parametrization(config, len(np.atleast_1d(scale)), scale, torch.device("cpu"))
+    d_in), evaluated on the CPU in float64 whatever the training dtype (the V the
+    certificate is about); ``V.kernels`` are read-only copies of those weights."""
+    p = Parametrization(config, len(np.atleast_1d(scale)), scale, torch.device("cpu"), dtype="float64")
     frozen = [np.array(k, dtype=float) for k in kernels]
     for k in frozen:
         k.setflags(write=False)

@@ -37,7 +37,8 @@ class Iterate:
     certificate : Certificate
         The certifier front end's certificate, with V on the grid.
     weights, kernels : list of array
-        Free parameters and layer weights W (float64) of the network.
+        Free parameters and layer weights W (float64) of the network; ``kernels`` is None
+        for a float32 iterate until it is certified in float64.
     """
 
     iteration: int
@@ -98,7 +99,9 @@ class Trainer:
     index each gain's own training set), so a gain trains exactly as it would alone.
     Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
     grid's successors (one RK4 step, computed once) and V declared even for an odd
-    activation.
+    activation. In float64 every iterate's certificate is final; in float32 the
+    iterates' certificates (float32 V) drive the growth and rank the iterates, and the
+    kept one is certified again in float64 (one float64 grid evaluation per gain).
     """
 
     def __init__(self, config: NeuralConfig, system, loops, grid, device):
@@ -109,6 +112,11 @@ class Trainer:
         self.Ks = np.stack([lp.K for lp in loops])
         self.n = system.n_states
         self.net = Parametrization(config, self.n, system.scale, device)
+        # The certificate is always float64: a float32 network is trained and ranked with
+        # float32 evaluations (the training's own proxy of the certified level), and only
+        # the kept iterate is certified again in float64 (``_certify_exact``).
+        self.exact = self.net if config.dtype == "float64" else \
+            Parametrization(config, self.n, system.scale, device, dtype="float64")
         if self.net.dims[1] < self.n:
             raise EstimationError(f"the first layer ({self.net.dims[1]}) is narrower than the state "
                                   f"dimension {self.n}: phi would have a nullspace")
@@ -123,19 +131,21 @@ class Trainer:
         self.even = config.activation in EVEN
 
     # -- certification ---------------------------------------------------------------
-    def _certify(self, Ws, known=None) -> list[Certificate]:
+    def _certify(self, Ws, known=None, net=None) -> list[Certificate]:
         """The certificate (with V on the grid) of every gain's network.
 
         ``known[g]``: gain g's V on the grid, already computed (a warm start's cached
-        network), or None. A gain whose V is not finite on the grid has failed: it gets
-        the certificate of V = 0 (nothing inside) from then on.
+        network), or None. ``net``: the parametrization whose dtype evaluates V (the
+        training's by default). A gain whose V is not finite on the grid has failed: it
+        gets the certificate of V = 0 (nothing inside) from then on.
         """
         mode = self.cfg.certifier
+        net = self.net if net is None else net
         certs = []
         for g in range(self.G):
             cert = None
             if not self.failed[g]:
-                V = self.net.function(Ws, g)
+                V = net.function(Ws, g)
                 try:
                     cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
                                             gradient=V.gradient if mode == "lipschitz" else None,
@@ -282,6 +292,8 @@ class Trainer:
         history = [[] for _ in range(G)]
         best: list[Iterate | None] = [None] * G
 
+        exact = self.exact is self.net
+
         def certify_and_record(k, known=None):
             with torch.no_grad():
                 Ws = self.net.kernels(params)
@@ -292,8 +304,7 @@ class Trainer:
                 if cfg.keep == "last" or best[g] is None or count > best[g].count:
                     best[g] = Iterate(iteration=k, count=count, certificate=cert,
                                       weights=[p[g].detach().cpu().numpy().copy() for p in params],
-                                      kernels=[W[g].detach().cpu().to(torch.float64).numpy().copy()
-                                               for W in Ws])
+                                      kernels=[W[g].detach().cpu().numpy().copy() for W in Ws] if exact else None)
             return Ws, certs
 
         Ws, certs = certify_and_record(0, known)
@@ -306,11 +317,16 @@ class Trainer:
             Ws, certs = certify_and_record(k)
             roa |= np.stack([c.inside for c in certs])
 
+        proxies = [b.certificate for b in best]
+        if not exact:
+            best = self._certify_exact(best)
         out = []
         for g in range(G):
             b = best[g]
             cert = b.certificate
             d = diag[g]
+            if not exact:
+                d["proxy_count"] = int(proxies[g].inside.sum())
             d.update({"outer_iters_run": len(history[g]) - 1, "kept_iter": b.iteration,
                       "limited_by": str(cert.limited_by), "margin": float(cert.margin),
                       "lipschitz_v": float(cert.lipschitz_v),
@@ -320,8 +336,21 @@ class Trainer:
                       "counts": json.dumps([h[1] for h in history[g]])})
             out.append(TrainedNetwork(failed=self.failed[g], inside=cert.inside, level=float(cert.level),
                                       weights=b.weights, kernels=b.kernels, diagnostics=d,
-                                      values=cert.values))
+                                      values=proxies[g].values))
         return out
+
+    def _certify_exact(self, best: list[Iterate]) -> list[Iterate]:
+        """The kept iterates of a network trained in float32, certified in float64: the
+        layer weights are recomputed in float64 from the (exactly converted) free
+        parameters and V is evaluated in float64, so the certificate is that of the
+        float64 network on the true closed loop, as for a network trained in float64."""
+        params = self.exact.stack([b.weights for b in best])
+        with torch.no_grad():
+            Ws = self.exact.kernels(params)
+        certs = self._certify(Ws, net=self.exact)
+        return [dataclasses.replace(b, certificate=cert, count=int(cert.inside.sum()),
+                                    kernels=[W[g].detach().cpu().numpy().copy() for W in Ws])
+                for g, (b, cert) in enumerate(zip(best, certs))]
 
 
 def _sgd_step(params, per_gain, lr):
