@@ -104,7 +104,7 @@ def test_every_output_file(tmp_path):
     assert {"numpy", "cvxpy", "clarabel", "python", "cpu", "git_commit", "table2", "start", "end"} <= keys
     fig1 = pd.read_csv(out / "fig1_trajectories.csv")
     assert set(fig1["controller"]) == {"K_LQR", "K_O", "K_max"}
-    assert set(fig1["initial"]) == {"pi/6", "5pi/12", "pi/2"}
+    assert set(fig1["initial"]) == {"pi/6", "5pi/12", "pi/2", "0.3333pi"}
     # rerun: everything read back, nothing recomputed
     before = (out / "runs.csv").read_bytes()
     assert main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0

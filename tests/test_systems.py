@@ -181,3 +181,21 @@ def test_register_system_in_process(monkeypatch):
         rc.register_system("toy_sys", lambda **p: None)
     with pytest.raises(ValueError, match="unknown benchmark 'nope'"):
         rc.benchmark("nope")
+
+
+def test_largest_recoverable_angle_from_rest_is_where_the_torque_limit_meets_gravity():
+    # fig1's extra initial state 0.3333 pi: some gain of the range recovers from it; from
+    # 0.34 pi (m g l sin(theta0) = 0.645 N m > u_max = 0.637 N m) none does.
+    s = rc.benchmark("pendulum_a")
+    lo, hi = s.gain_range
+    rng = np.random.default_rng(1)
+    Ks = np.concatenate([[[[10.0, 5.0]], [[10.0, 1.0]], [[7.26, 2.55]]], lo + (hi - lo) * rng.random((60, 1, 2))])
+
+    def recovers(K, th):
+        tr = rc.ClosedLoop(s, K).simulate([th, 0.0], 3000)
+        return bool(np.all(np.abs(tr[:, 0]) <= 1) and np.linalg.norm(tr[-1]) < 0.02)
+
+    assert recovers(Ks[0], 0.3333)
+    assert not any(recovers(K, 0.34) for K in Ks if rc.ClosedLoop(s, K).is_stable)
+    p = s.params
+    assert p["mass"] * p["gravity"] * p["length"] * np.sin(np.pi / 3) == pytest.approx(p["u_max"])
