@@ -6,6 +6,11 @@ systems and estimators), ``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.
 ``roa_<benchmark>.png`` (the simulated reference ROA of K_LQR and of a synthesized K_O,
 with every certified estimator's set outlined; recomputed here, which takes seconds per
 estimator), and ``pareto_<estimator>.png``. Needs matplotlib (the ``plots`` extra).
+
+The figures are built with matplotlib's object-oriented API (``matplotlib.figure.Figure``,
+no pyplot state and no backend switch, so a notebook's backend is left alone). Each
+``plot_*`` function draws into the Axes it is given (or a new Figure) and returns the
+Figure, for use from Python.
 """
 
 from __future__ import annotations
@@ -24,24 +29,32 @@ from .reference import reference_roa
 from .registry import available_estimators, estimator_class, get_estimator
 from .systems import benchmark
 
-__all__ = ["make_plots", "main"]
+__all__ = ["make_plots", "main", "plot_trajectories", "plot_sweep", "plot_grid_sweep", "plot_roa", "plot_pareto"]
 
 
-def _plt():
+def _mpl():
     try:
-        import matplotlib
+        from matplotlib.figure import Figure
     except ImportError:
         raise ImportError("figures need matplotlib: pip install 'roacompare[plots]'") from None
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    return Figure
 
 
-def _save(plt, fig, path: Path, written: list) -> None:
+def _axes(ax, n=1, figsize=(5, 3.6)):
+    """The Figure and n Axes to draw into: the given Axes (a sequence of n, or one), or a
+    new Figure's."""
+    if ax is None:
+        fig = _mpl()(figsize=figsize)
+        return fig, list(np.atleast_1d(fig.subplots(1, n, squeeze=False)[0]))
+    axes = list(np.atleast_1d(ax))
+    if len(axes) != n:
+        raise ValueError(f"this figure needs {n} Axes, got {len(axes)}")
+    return axes[0].figure, axes
+
+
+def _save(fig, path: Path, written: list) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    plt.close(fig)
     written.append(path)
 
 
@@ -53,7 +66,87 @@ def _grid(ax, xlabel, ylabel, title=None):
     ax.grid(True, ls="--", alpha=0.5)
 
 
-def _fig1(out, plt):
+def plot_trajectories(d: pd.DataFrame, system, ax=None):
+    """Fig. 1: the first state against time under K_LQR, K_O and K_max, one panel per
+    initial state (rows of ``fig1_trajectories.csv`` of one system and estimator)."""
+    labels = list(dict.fromkeys(d["initial"]))
+    fig, axes = _axes(ax, len(labels), (4.2 * len(labels), 3.4))
+    for a, lab in zip(axes, labels):
+        for ctrl, color in (("K_LQR", "tab:blue"), ("K_O", "tab:red"), ("K_max", "tab:green")):
+            c = d[(d["initial"] == lab) & (d["controller"] == ctrl)]
+            if len(c):
+                a.plot(c["t"], c["x0"], color=color, label=ctrl)
+        _grid(a, "time [s]", system.state_names[0], f"from {lab}")
+    axes[0].legend()
+    return fig
+
+
+def plot_sweep(d: pd.DataFrame, estimator: str, ax=None):
+    """Fig. 2: ROA of K_O (own, with error bars over runs where there is more than one,
+    and the simulated reference's) and of K_LQR against the swept parameter."""
+    fig, (a,) = _axes(ax)
+    multi = "n_runs" in d and (d["n_runs"] > 1).any()
+    a.errorbar(d["value"], d["count"], yerr=d["count_std"] if multi else None, fmt="s-", capsize=3,
+               label=f"K_O ({estimator})")
+    a.plot(d["value"], d["count_lqr"], "o--", label="K_LQR")
+    if "count_true" in d and d["count_true"].notna().any():
+        a.plot(d["value"], d["count_true"], "^:", label="K_O, simulated ROA")
+    param = d["parameter"].iloc[0] if len(d) else "parameter"
+    _grid(a, param, f"ROA [grid points of {int(d['n_points'].iloc[0])}]", f"ROA vs {param} ({estimator})")
+    a.legend()
+    return fig
+
+
+def plot_grid_sweep(d: pd.DataFrame, estimator: str, ax=None):
+    """Fig. 3: estimate time and ROA at K_LQR against points per dimension."""
+    fig, (a1, a2) = _axes(ax, 2, (9, 3.6))
+    for b, dd in d.groupby("benchmark"):
+        a1.plot(dd["points_per_dim"], dd["estimate_time_s"], "s-", label=b)
+        a2.plot(dd["points_per_dim"], dd["count"], "s-", label=b)
+    _grid(a1, "points per dimension", "estimate time [s]")
+    _grid(a2, "points per dimension", "ROA [grid points]")
+    a1.legend()
+    fig.suptitle(f"ROA estimate at K_LQR vs grid resolution ({estimator})")
+    return fig
+
+
+def plot_roa(system, K, grid, estimators=(), ax=None, title=None):
+    """The simulated reference ROA of K (filled) with each estimator's set outlined
+    (names or instances); 2-state systems."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    fig, (a,) = _axes(ax, 1, (5.2, 4.4))
+    X = grid.points[:, 0].reshape(grid.shape)
+    Y = grid.points[:, 1].reshape(grid.shape)
+    ref = reference_roa(system, K, grid)
+    a.contourf(X, Y, grid.reshape(ref.inside.astype(float)), levels=[0.5, 1.5], colors=["#9ecae1"])
+    handles = [Patch(color="#9ecae1", label=f"simulated ({ref.fraction:.0%})")]
+    colors = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
+    for c, est in zip(colors, estimators):
+        e = get_estimator(est).estimate(system, K, grid)
+        if e.count:
+            a.contour(X, Y, grid.reshape(e.inside.astype(float)), levels=[0.5], colors=[c], linewidths=1.5)
+        handles.append(Line2D([], [], color=c, label=f"{e.estimator} ({e.fraction:.0%})"))
+    a.set_xlabel(system.state_names[0])
+    a.set_ylabel(system.state_names[1])
+    a.set_title(title or system.name)
+    a.legend(handles=handles, loc="upper right", fontsize=8)
+    return fig
+
+
+def plot_pareto(d: pd.DataFrame, benchmark_name: str, ax=None):
+    """The (J, ROA) front of the visited gains and the weight sweep of one benchmark."""
+    fig, (a,) = _axes(ax, 1, (4.2, 3.6))
+    v = d[(d["benchmark"] == benchmark_name) & (d["source"] == "visited")].sort_values("J")
+    w = d[(d["benchmark"] == benchmark_name) & (d["source"] == "weights")]
+    a.step(v["J"], v["count"], where="post", label="front of visited gains")
+    a.plot(w["J"], w["count"], "o", label="weight sweep")
+    _grid(a, "LQR cost J(K) = lambda_max(P)", "ROA [grid points]", benchmark_name)
+    return fig
+
+
+def _fig1(out):
     path = out / "fig1_trajectories.csv"
     if not path.exists():
         return []
@@ -62,51 +155,21 @@ def _fig1(out, plt):
     written = []
     for (bench, est), d in df.groupby(["benchmark", "estimator"], sort=False):
         system = benchmark(bench)
-        labels = list(dict.fromkeys(d["initial"]))
-        fig, axes = plt.subplots(1, len(labels), figsize=(4.2 * len(labels), 3.4), squeeze=False)
-        for ax, lab in zip(axes[0], labels):
-            for ctrl, color in (("K_LQR", "tab:blue"), ("K_O", "tab:red"), ("K_max", "tab:green")):
-                c = d[(d["initial"] == lab) & (d["controller"] == ctrl)]
-                if len(c):
-                    ax.plot(c["t"], c["x0"], color=color, label=ctrl)
-            _grid(ax, "time [s]", system.state_names[0], f"from {lab}")
-        axes[0][0].legend()
+        fig = plot_trajectories(d, system)
         fig.suptitle(f"{system.name}: trajectories (K_O, K_max synthesized with {est})")
         first_est = sorted(df.loc[df["benchmark"] == bench, "estimator"].unique())[0]
         stem = "fig1" + ("" if bench == first_bench else f"_{bench}") + ("" if est == first_est else f"_{est}")
-        _save(plt, fig, out / f"{stem}.png", written)
+        _save(fig, out / f"{stem}.png", written)
     return written
 
 
-def _fig2(out, plt):
+def _per_estimator_figures(out, prefix, draw):
     written = []
-    for path in sorted(out.glob("fig2_mass_*.csv")):
-        est = path.stem[len("fig2_mass_"):]
+    for path in sorted(out.glob(f"{prefix}_*.csv")):
+        est = path.stem[len(prefix) + 1:]
         d = pd.read_csv(path)
-        fig, ax = plt.subplots(figsize=(5, 3.6))
-        ax.plot(d["value"], d["count"], "s-", label=f"K_O ({est})")
-        ax.plot(d["value"], d["count_lqr"], "o--", label="K_LQR")
-        param = d["parameter"].iloc[0] if len(d) else "parameter"
-        _grid(ax, param, f"ROA [grid points of {int(d['n_points'].iloc[0])}]", f"ROA vs {param} ({est})")
-        ax.legend()
-        _save(plt, fig, out / f"fig2_mass_{est}.png", written)
-    return written
-
-
-def _fig3(out, plt):
-    written = []
-    for path in sorted(out.glob("fig3_grid_*.csv")):
-        est = path.stem[len("fig3_grid_"):]
-        d = pd.read_csv(path)
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
-        for b, dd in d.groupby("benchmark"):
-            a1.plot(dd["points_per_dim"], dd["estimate_time_s"], "s-", label=b)
-            a2.plot(dd["points_per_dim"], dd["count"], "s-", label=b)
-        _grid(a1, "points per dimension", "estimate time [s]")
-        _grid(a2, "points per dimension", "ROA [grid points]")
-        a1.legend()
-        fig.suptitle(f"ROA estimate at K_LQR vs grid resolution ({est})")
-        _save(plt, fig, out / f"fig3_grid_{est}.png", written)
+        if len(d):
+            _save(draw(d, est), out / f"{prefix}_{est}.png", written)
     return written
 
 
@@ -122,7 +185,7 @@ def _synthesized_K_O(runs, bench, certified):
     return np.array(json.loads(r["K"]), float), r["estimator"]
 
 
-def _roa_pictures(out, plt, points=None):
+def _roa_pictures(out, points=None):
     path = out / "runs.csv"
     if not path.exists():
         return []
@@ -130,7 +193,6 @@ def _roa_pictures(out, plt, points=None):
     used = [e for e in dict.fromkeys(runs["estimator"].dropna()) if e in available_estimators(installed_only=True)]
     certified = [e for e in used if estimator_class(e).certified]
     written = []
-    colors = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
     for bench in dict.fromkeys(runs["benchmark"].dropna()):
         system = benchmark(bench)
         if system.n_states != 2:
@@ -140,45 +202,21 @@ def _roa_pictures(out, plt, points=None):
         K_O, by = _synthesized_K_O(runs, bench, certified)
         if K_O is not None:
             gains.append((f"K_O ({by})", K_O))
-        fig, axes = plt.subplots(1, len(gains), figsize=(5.2 * len(gains), 4.4), squeeze=False)
-        X = grid.points[:, 0].reshape(grid.shape)
-        Y = grid.points[:, 1].reshape(grid.shape)
-        for ax, (title, K) in zip(axes[0], gains):
-            ref = reference_roa(system, K, grid)
-            ax.contourf(X, Y, grid.reshape(ref.inside.astype(float)), levels=[0.5, 1.5], colors=["#9ecae1"])
-            handles = [plt.Rectangle((0, 0), 1, 1, color="#9ecae1", label=f"simulated ({ref.fraction:.0%})")]
-            for c, name in zip(colors, certified):
-                e = get_estimator(name).estimate(system, K, grid)
-                if e.count:
-                    ax.contour(X, Y, grid.reshape(e.inside.astype(float)), levels=[0.5], colors=[c], linewidths=1.5)
-                handles.append(plt.Line2D([], [], color=c, label=f"{name} ({e.fraction:.0%})"))
-            ax.set_xlabel(system.state_names[0])
-            ax.set_ylabel(system.state_names[1])
-            ax.set_title(f"{bench}: {title}")
-            ax.legend(handles=handles, loc="upper right", fontsize=8)
-        _save(plt, fig, out / f"roa_{bench}.png", written)
+        fig, axes = _axes(None, len(gains), (5.2 * len(gains), 4.4))
+        for a, (title, K) in zip(axes, gains):
+            plot_roa(system, K, grid, certified, ax=a, title=f"{bench}: {title}")
+        _save(fig, out / f"roa_{bench}.png", written)
     return written
 
 
-def _pareto(out, plt):
-    written = []
-    for path in sorted(out.glob("pareto_*.csv")):
-        est = path.stem[len("pareto_"):]
-        d = pd.read_csv(path)
-        if not len(d):
-            continue
-        benches = list(dict.fromkeys(d["benchmark"]))
-        fig, axes = plt.subplots(1, len(benches), figsize=(4.2 * len(benches), 3.6), squeeze=False)
-        for ax, b in zip(axes[0], benches):
-            v = d[(d["benchmark"] == b) & (d["source"] == "visited")].sort_values("J")
-            w = d[(d["benchmark"] == b) & (d["source"] == "weights")]
-            ax.step(v["J"], v["count"], where="post", label="front of visited gains")
-            ax.plot(w["J"], w["count"], "o", label="weight sweep")
-            _grid(ax, "LQR cost J(K) = lambda_max(P)", "ROA [grid points]", b)
-        axes[0][0].legend(fontsize=8)
-        fig.suptitle(f"Pareto front of (J, ROA) with {est}")
-        _save(plt, fig, out / f"pareto_{est}.png", written)
-    return written
+def _pareto(d, est):
+    benches = list(dict.fromkeys(d["benchmark"]))
+    fig, axes = _axes(None, len(benches), (4.2 * len(benches), 3.6))
+    for a, b in zip(axes, benches):
+        plot_pareto(d, b, ax=a)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Pareto front of (J, ROA) with {est}")
+    return fig
 
 
 def make_plots(out, *, points: int | None = None) -> list[Path]:
@@ -186,11 +224,12 @@ def make_plots(out, *, points: int | None = None) -> list[Path]:
     out = Path(out)
     if not out.is_dir():
         raise FileNotFoundError(f"no results directory {out}")
-    plt = _plt()
-    written = []
-    for fn in (_fig1, _fig2, _fig3, _pareto):
-        written += fn(out, plt)
-    written += _roa_pictures(out, plt, points)
+    _mpl()
+    written = _fig1(out)
+    written += _per_estimator_figures(out, "fig2_mass", plot_sweep)
+    written += _per_estimator_figures(out, "fig3_grid", plot_grid_sweep)
+    written += _per_estimator_figures(out, "pareto", _pareto)
+    written += _roa_pictures(out, points)
     return written
 
 

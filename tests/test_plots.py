@@ -16,7 +16,7 @@ def _png_ok(p: pathlib.Path):
 
 def test_figures_written_and_non_empty(tmp_path):
     out = tmp_path / "res"
-    assert tables_main(["--profile", "smoke", "--quiet", "--out", str(out), "--plots"]) == 0
+    assert tables_main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0  # figures by default
     names = {p.name for p in out.glob("*.png")}
     for expected in ["fig1.png", "fig2_mass_quadratic.png", "fig3_grid_quadratic.png", "fig3_grid_sampling.png",
                      "roa_pendulum_a.png", "pareto_quadratic.png"]:
@@ -34,3 +34,22 @@ def test_figures_written_and_non_empty(tmp_path):
 
 def test_missing_directory():
     assert plots_main(["/nonexistent/results/dir"]) == 2
+
+
+def test_plot_functions_draw_into_given_axes_and_leave_the_backend_alone(tmp_path):
+    import subprocess
+    import sys
+
+    code = ("import matplotlib; before = matplotlib.get_backend(); "
+            "import roacompare as rc, roacompare.plots as P, pandas as pd; "
+            "from matplotlib.figure import Figure; "
+            "fig = Figure(); ax = fig.subplots(); "
+            "s = rc.benchmark('van_der_pol'); "
+            "out = P.plot_roa(s, rc.lqr_gain(s), rc.StateGrid(s, 21), ['quadratic'], ax=ax); "
+            "assert out is fig and len(ax.collections) >= 1; "
+            "d = pd.DataFrame(dict(parameter='mass', value=[0.1, 0.2], count=[10.0, 8.0], count_std=[1.0, 2.0], "
+            "n_runs=[3, 3], count_lqr=[9, 7], n_points=[441, 441])); "
+            "f2 = P.plot_sweep(d, 'quadratic'); assert len(f2.axes[0].containers[0].lines[2]) == 1; "
+            "assert matplotlib.get_backend() == before, (before, matplotlib.get_backend()); print('ok')")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
