@@ -35,3 +35,14 @@ from .pso import PsoResult, pso  # noqa: E402
 from .synthesis import OBJECTIVES, SynthesisResult, synthesize  # noqa: E402
 
 __all__ += ["PsoResult", "pso", "OBJECTIVES", "SynthesisResult", "synthesize"]
+
+__all__ += ["run_experiment", "load_results"]
+
+
+def __getattr__(name):
+    # the experiment runner (pandas, the kinds) loads on first use, not with the package
+    if name in ("run_experiment", "load_results"):
+        from . import report
+
+        return getattr(report, name)
+    raise AttributeError(f"module 'roacompare' has no attribute {name!r}")

@@ -22,7 +22,7 @@ from .kinds import KINDS
 from .runner import code_version
 from .systems import benchmark
 
-__all__ = ["pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
+__all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
            "summary_tables", "format_summary", "write_markdown", "trust_table", "claims_table"]
 
 
@@ -105,7 +105,7 @@ def _cpu():
     return platform.processor()
 
 
-def write_report(out: Path, specs, estimators, args, started, ended, computed, skipped) -> Path:
+def write_report(out: Path, specs, estimators, command: str, started, ended, computed, skipped) -> Path:
     """Write ``out/report.csv`` (section, key, value); returns its path."""
     out = Path(out)
     rows = []
@@ -127,7 +127,7 @@ def write_report(out: Path, specs, estimators, args, started, ended, computed, s
     prov = code_provenance()
     add("run", "git_commit", prov["git_commit"])
     add("run", "code_source", prov["source"])
-    add("run", "command", " ".join(["python -m roacompare.tables"] + list(args)))
+    add("run", "command", command)
     add("run", "start", started)
     add("run", "end", ended)
     add("run", "cells_computed", computed)
@@ -482,3 +482,99 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
                 HOLDS if all(more) else FAILS, "median coverage neural vs quadratic (grid mode): " + "; ".join(parts),
                 f"far more: at least 1.5x; on {sum(more)} of {len(more)} benchmarks")
     return pd.DataFrame(rows, columns=["claim", "estimator", "verdict", "measured", "reason"])
+
+
+
+# ----------------------------------------------------------------------------- from Python
+def execute(names, *, profile: str = "quick", estimators=None, systems=None, out="results", seed: int = 0,
+            fresh: bool = False, jobs: int = 1, executor: str | None = None, scheduler: str | None = None,
+            progress: bool = True, plots: bool = True, command: str | None = None, notes: list | None = None):
+    """Run experiments through the runner (resume included) and write every output:
+    the tables (CSV), ``report.csv``, the figures, ``report.md``.
+
+    Returns ``(tables, specs, written, computed, skipped)``; ``tables`` maps file names to
+    DataFrames. The CLI and :func:`run_experiment` both call this.
+    """
+    import datetime as _dt
+    import time as _time
+
+    from .runner import Runner, plan
+
+    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    names = [names] if isinstance(names, str) else list(names)
+    notes = [] if notes is None else notes
+    executor = executor or ("processes" if jobs > 1 else "inprocess")
+    specs, ests = plan(names, profile, estimators=estimators, systems=systems)
+    runner = Runner(out, profile=profile, seed=seed, fresh=fresh)
+    t0 = _time.perf_counter()
+    computed, skipped = runner.run_experiments(specs, ests, executor=executor, jobs=jobs, scheduler=scheduler,
+                                               progress=progress)
+    out = Path(out)
+    tables = pivot_tables(out, specs, notes)
+    written = []
+    for fname, df in tables.items():
+        df.to_csv(out / fname, index=False)
+        written.append(out / fname)
+    runner.record_outputs(written)
+    command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
+    ended = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    written.append(write_report(out, specs, ests, command, started, ended, computed, skipped))
+    figures = []
+    if plots:
+        try:
+            from .plots import make_plots
+
+            figures = make_plots(out)
+        except ImportError as exc:
+            notes.append(f"no figures: {exc}")
+    written += figures
+    written.append(write_markdown(out, specs, tables, figures, command, seed, notes))
+    runner.record_outputs(written)
+    return tables, specs, written, computed, skipped, _time.perf_counter() - t0
+
+
+def _frames(tables: dict[str, pd.DataFrame], runs: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    out = {k[:-4] if k.endswith(".csv") else k: v for k, v in tables.items()}
+    out["runs"] = with_gain_columns(runs.copy())
+    return out
+
+
+def run_experiment(name, *, profile: str = "quick", estimators=None, systems=None, out="results", seed: int = 0,
+                   fresh: bool = False, jobs: int = 1, progress: bool = False, plots: bool = False
+                   ) -> dict[str, pd.DataFrame]:
+    """Run one experiment (or a list) from Python, through the same runner as
+    ``python -m roacompare.tables`` (resume included), and return its tables.
+
+    Parameters
+    ----------
+    name : str or list of str
+        Experiment name(s) or spec path(s) (with their dependencies, e.g. fig1 -> table1).
+    profile, estimators, systems, out, seed, fresh, jobs
+        As the CLI's ``--profile``, ``--estimator``, ``--system``, ``--out``, ``--seed``,
+        ``--fresh``, ``--jobs``. Systems may be any registered name, including those
+        registered in this process with :func:`roacompare.register_system` (with
+        ``jobs=1``, or forked workers).
+    progress, plots : bool
+
+    Returns
+    -------
+    dict of str -> pandas.DataFrame
+        One entry per table (its file name without ``.csv``: ``"table1_quadratic"``,
+        ...) and ``"runs"`` (every row of runs.csv, gains also as ``K_i_j`` columns).
+    """
+    tables, *_ = execute(name, profile=profile, estimators=estimators, systems=systems, out=out, seed=seed,
+                         fresh=fresh, jobs=jobs, progress=progress, plots=plots)
+    return _frames(tables, pd.read_csv(Path(out) / "runs.csv"))
+
+
+def load_results(out="results") -> dict[str, pd.DataFrame]:
+    """Read a results directory written by roacompare back into the objects
+    :func:`run_experiment` returns (tables by name and ``"runs"``)."""
+    out = Path(out)
+    manifest = out / "manifest.json"
+    if not manifest.exists():
+        raise FileNotFoundError(f"{out} is not a results directory of roacompare (no manifest.json)")
+    listed = json.loads(manifest.read_text()).get("files", [])
+    tables = {n: with_gain_columns(pd.read_csv(out / n)) for n in listed
+              if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
+    return _frames(tables, pd.read_csv(out / "runs.csv"))

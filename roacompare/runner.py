@@ -209,8 +209,14 @@ def run_cell(cell: dict) -> list[dict]:
     """Compute one cell; returns its runs.csv rows (timing columns end in ``_s``).
 
     An estimator failure is a row with status ``failed`` and the message; only a bug
-    in the framework escapes as an exception.
+    in the framework escapes as an exception. A worker whose code differs from the
+    runner's (``cell["code_version"]``, set by :meth:`Runner.run`) refuses the cell: its
+    rows would be mixed with rows of other code.
     """
+    mine = code_version()
+    if cell.get("code_version", mine) != mine:
+        raise RunnerError(f"cell {cell['cell_id']}: this worker runs roacompare {mine}, the runner "
+                          f"{cell['code_version']}; install the same code on every worker")
     common = {k: "" for k in ROW_FIELDS}
     common.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind=cell["kind"], profile=cell["profile"],
                   spec_hash=cell["spec_hash"], code_version=code_version(), benchmark=cell["benchmark"],
@@ -479,6 +485,7 @@ class Runner:
         skipped = len(cells) - len(todo)
         if not todo:
             return 0, skipped
+        todo = [{**c, "code_version": code_version()} for c in todo]
         costs = {c["cell_id"]: KINDS[c["unit"]].cost(c) for c in todo}
         bar = Progress(todo, costs, stage=stage, enabled=progress)
         n = 0

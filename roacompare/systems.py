@@ -578,7 +578,6 @@ def _pendulum_a_rhs(x, u, p):
 def pendulum_a(**params) -> ControlSystem:
     """The ``pendulum_a`` benchmark (registered as ``pendulum_a``); ``params`` override its defaults."""
     p = _values("pendulum_a", _PENDULUM_A, params)
-    v = {k: s.default for k, s in p.items()}
     return ControlSystem(
         "pendulum_a", _pendulum_a_rhs, params=p,
         domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0], Q=np.eye(2), R=np.eye(1),

@@ -16,10 +16,8 @@ module only parses arguments and prints; :mod:`roacompare.runner` runs,
 from __future__ import annotations
 
 import argparse
-import datetime as _dt
 import os
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -27,15 +25,11 @@ import pandas as pd
 from ._version import __version__
 from .estimator import Status
 from .registry import available_estimators, estimator_class, missing_modules
-from .report import format_summary, pivot_tables, summary_tables, write_markdown, write_report, write_tables
-from .runner import PROFILES, Runner, RunnerError, SpecError, available_experiments, load_spec, plan
+from .report import execute, format_summary, summary_tables, write_tables
+from .runner import PROFILES, RunnerError, SpecError, available_experiments, load_spec
 from .systems import benchmark, benchmarks
 
 __all__ = ["main", "write_tables"]
-
-
-def _now():
-    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 def _paper_order(names):
@@ -113,40 +107,20 @@ def main(argv=None) -> int:
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
-    started = _now()
     out = Path(args.out)
     notes: list[str] = []
+    command = " ".join(["python -m roacompare.tables"] + argv_list)
     try:
-        specs, estimators = plan(args.experiment or _paper_order(available_experiments()), args.profile,
-                                 estimators=args.estimator, systems=args.system)
-        runner = Runner(out, profile=args.profile, seed=args.seed, fresh=args.fresh)
-        t0 = time.perf_counter()
-        try:
-            computed, skipped = runner.run_experiments(specs, estimators, executor=executor, jobs=jobs,
-                                                       scheduler=args.scheduler, progress=not args.quiet)
-        except KeyboardInterrupt:
-            print(f"\ninterrupted: {len(runner.done())} finished rows kept in {runner.runs_path}; rerun the same "
-                  f"command to resume", file=sys.stderr)
-            return 130
-        tables = pivot_tables(out, specs, notes)
-        written = []
-        for fname, df in tables.items():
-            df.to_csv(out / fname, index=False)
-            written.append(out / fname)
-        runner.record_outputs(written)
-        written.append(write_report(out, specs, estimators, argv_list, started, _now(), computed, skipped))
-        figures = []
-        if not args.no_plots:
-            try:
-                from .plots import make_plots
-
-                figures = make_plots(out)
-            except ImportError as exc:
-                notes.append(f"no figures: {exc}")
-        command = " ".join(["python -m roacompare.tables"] + argv_list)
-        written += figures
-        written.append(write_markdown(out, specs, tables, figures, command, args.seed, notes))
-        runner.record_outputs(written)
+        tables, specs, written, computed, skipped, wall = execute(
+            args.experiment or _paper_order(available_experiments()), profile=args.profile,
+            estimators=args.estimator, systems=args.system, out=out, seed=args.seed, fresh=args.fresh, jobs=jobs,
+            executor=executor, scheduler=args.scheduler, progress=not args.quiet, plots=not args.no_plots,
+            command=command, notes=notes)
+    except KeyboardInterrupt:
+        n = len(pd.read_csv(out / "runs.csv")) if (out / "runs.csv").exists() else 0
+        print(f"\ninterrupted: {n} finished rows kept in {out / 'runs.csv'}; rerun the same command to resume",
+              file=sys.stderr)
+        return 130
     except (SpecError, RunnerError, ValueError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -155,7 +129,7 @@ def main(argv=None) -> int:
     print(format_summary(summary_tables(tables, specs)))
     n_failed = int((pd.read_csv(out / "runs.csv")["status"] == Status.FAILED).sum())
     print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
-          f"in {time.perf_counter() - t0:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
+          f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
     print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")
     return 0
 

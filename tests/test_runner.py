@@ -1,10 +1,12 @@
 """Specs, the runner's resume and executors, and the tables CLI end to end (smoke profile)."""
 
+import json
 import signal
 import subprocess
 import sys
 import time
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -280,3 +282,26 @@ def test_progress_in_a_pipe_is_one_line_at_most_every_interval():
     bar = Progress(cells, {c["cell_id"]: 1.0 for c in cells}, stage="s", enabled=False, stream=quiet)
     bar.update("c0")
     assert quiet.getvalue() == ""
+
+
+def test_results_from_python(tmp_path):
+    import roacompare as rc
+
+    out = tmp_path / "py"
+    res = rc.run_experiment("table1", profile="smoke", estimators=["quadratic"], out=out)
+    assert set(res) >= {"table1_quadratic", "runs"}
+    t1 = res["table1_quadratic"]
+    assert list(t1["policy"]) == ["K_max", "K_O"]
+    runs = res["runs"]
+    K = np.array([json.loads(k) for k in runs["K"]])  # the JSON column and the numeric ones agree
+    assert np.allclose(runs[["K_0_0", "K_0_1"]].to_numpy(), K[:, 0, :])
+    again = rc.run_experiment("table1", profile="smoke", estimators=["quadratic"], out=out)  # resumed: same
+    pd.testing.assert_frame_equal(_strip_timing(again["table1_quadratic"]), _strip_timing(t1))
+    back = rc.load_results(out)
+    pd.testing.assert_frame_equal(_strip_timing(back["table1_quadratic"]), _strip_timing(t1), check_dtype=False)
+    from roacompare.kinds import policies_table
+
+    direct = policies_table(back["runs"][back["runs"]["estimator"] == "quadratic"])
+    assert np.allclose(direct["pct_roa"], t1["pct_roa"])
+    with pytest.raises(FileNotFoundError, match="not a results directory"):
+        rc.load_results(tmp_path)
