@@ -184,6 +184,12 @@ class ExperimentKind:
         progress ETA weights cells by it."""
         return 1.0
 
+    def planned_estimates(self, cell: dict) -> list[tuple]:
+        """The estimates a cell will make, for ``--plan``: tuples ``(estimator, params,
+        system, overrides, points_per_dim, count, warm)`` (estimator ``None`` is the
+        reference ROA; ``warm``: inside a PSO, where estimates of nearby gains follow)."""
+        return []
+
     def expand(self, spec: dict, estimators: list[str], seed: int, rows: Iterable[dict] = ()) -> list[dict]:
         """The cells of a resolved spec, given the rows already on disk."""
         raise NotImplementedError
@@ -253,6 +259,21 @@ class SynthesisKind(ExperimentKind):
         if "particles" not in cell:
             return float(len(cell.get("evaluators", ())) or 1)
         return float(cell["particles"] * (min(cell["max_iter"], 60) + 1))
+
+    def planned_estimates(self, cell):
+        if cell["kind"] == "evaluation":
+            return [(n, p, cell["benchmark"], {}, cell["points_per_dim"], 1, False) for n, p in cell["evaluators"]] \
+                + [(None, {}, cell["benchmark"], {}, cell["points_per_dim"], 1, False)]
+        ov = {cell["sweep_parameter"]: cell["sweep_value"]} if cell.get("sweep_parameter") else {}
+        # the stopping rule: about 2 x patience iterations (measured: 197 with patience 100)
+        iters = min(cell["max_iter"], 2 * cell["patience"])
+        est, par, b = cell["estimator"], cell["estimator_params"], cell["benchmark"]
+        out = [(est, par, b, ov, cell["points_per_dim"], cell["particles"], False),
+               (est, par, b, ov, cell["points_per_dim"], cell["particles"] * iters, True)]
+        if cell.get("report_points_per_dim"):
+            out += [(est, par, b, ov, cell["report_points_per_dim"], 2, False),
+                    (None, {}, b, ov, cell["report_points_per_dim"], 2, False)]
+        return out
 
     def check(self, spec, where):
         if "search_grid" not in spec and "points_per_dim" not in spec:
@@ -506,6 +527,9 @@ class GridSweepKind(ExperimentKind):
                     cells.append(self._cell(spec, f"{spec['name']}/{b}/{est}/N{n}", seed, benchmark=b, estimator=est,
                                             estimator_params=params, points_per_dim=n))
         return cells
+
+    def planned_estimates(self, cell):
+        return [(cell["estimator"], cell["estimator_params"], cell["benchmark"], {}, cell["points_per_dim"], 1, False)]
 
     def run(self, cell):
         t0 = time.perf_counter()

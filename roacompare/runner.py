@@ -34,7 +34,7 @@ from .kinds import KINDS, ExperimentKind, SpecError
 from .registry import available_estimators, estimator_class, missing_modules
 from .systems import benchmarks
 
-__all__ = ["SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
+__all__ = ["calibrate", "project", "SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
            "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
 
 PROFILES = ("smoke", "quick", "paper")
@@ -553,3 +553,106 @@ class Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+
+
+# ----------------------------------------------------------------------------- plan
+def _cache_path() -> Path:
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "roacompare" / "calibration.json"
+
+
+def calibrate(estimator, params: dict, system_name: str, overrides: dict, points_per_dim: int,
+              cache: dict | None = None) -> dict:
+    """Measured seconds of one estimate: ``cold`` (a fresh estimator at K_LQR) and ``warm``
+    (the same instance at a gain 2 % away, as inside a PSO). ``estimator`` None is the
+    reference ROA. Results are cached by code version, machine and arguments."""
+    import platform
+
+    import numpy as np
+
+    from .grid import StateGrid
+    from .lqr import lqr_gain
+    from .reference import reference_roa
+    from .registry import get_estimator
+    from .systems import benchmark
+
+    key = json.dumps([code_version(), platform.processor() or platform.machine(), os.cpu_count(), estimator,
+                      params, system_name, overrides, points_per_dim], sort_keys=True, default=str)
+    if cache is not None and key in cache:
+        return cache[key]
+    system = benchmark(system_name, **overrides)
+    grid = StateGrid(system, points_per_dim)
+    grid.points, grid.boundary
+    K = lqr_gain(system)
+    t0 = time.perf_counter()
+    if estimator is None:
+        reference_roa(system, K, grid)
+        cold = warm = time.perf_counter() - t0
+    else:
+        est = get_estimator(estimator, **params)
+        est.estimate(system, K, grid)
+        cold = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        est.estimate(system, K * np.array(1.02), grid)
+        warm = time.perf_counter() - t0
+    out = {"cold": cold, "warm": warm}
+    if cache is not None:
+        cache[key] = out
+    return out
+
+
+def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: int = 0, workers: int = 1,
+            progress=None):
+    """Plan a run without running it: cells per experiment and estimator, and the
+    projected wall time from calibrated per-estimate costs (:func:`calibrate`), on
+    ``workers`` parallel workers.
+
+    Returns a pandas DataFrame, one row per (experiment, estimator): ``cells``,
+    ``estimates``, ``cpu_s`` (summed over cells) and ``wall_s`` (``cpu_s / workers`` for
+    the group; the total projection is in the last row).
+    """
+    import pandas as pd
+
+    path = _cache_path()
+    try:
+        cache = json.loads(path.read_text())
+    except (OSError, ValueError):
+        cache = {}
+    rows = []
+    for spec in specs.values():
+        kind = KINDS[spec["kind"]]
+        cells = kind.expand(spec, estimators[spec["name"]], seed, [])
+        # stage 2 from stand-in stage-1 rows (K_LQR for every synthesized gain)
+        fake = [dict(cell_id=c["cell_id"], experiment=spec["name"], spec_hash=spec["spec_hash"], kind=c["kind"],
+                     benchmark=c["benchmark"], estimator=c.get("estimator", ""), objective=c.get("objective"),
+                     status="ok", K=_lqr_json(c["benchmark"])) for c in cells]
+        more = [c for c in kind.expand(spec, estimators[spec["name"]], seed, fake)
+                if c["cell_id"] not in {x["cell_id"] for x in cells}]
+        for c in cells + more:
+            t = n = 0.0
+            for est, par, b, ov, ppd, count, warm in kind.planned_estimates(c):
+                if progress:
+                    progress(est, b, ppd)
+                m = calibrate(est, par, b, ov, ppd, cache)
+                t += count * m["warm" if warm else "cold"]
+                n += count
+            rows.append(dict(experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1,
+                             estimates=n, cpu_s=t))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(cache))
+    except OSError:
+        pass
+    df = pd.DataFrame(rows, columns=["experiment", "estimator", "cells", "estimates", "cpu_s"])
+    df = df.groupby(["experiment", "estimator"], sort=False, as_index=False).sum()
+    df["wall_s"] = df["cpu_s"] / workers
+    total = dict(experiment="total", estimator=f"{workers} worker(s)", cells=df["cells"].sum(),
+                 estimates=df["estimates"].sum(), cpu_s=df["cpu_s"].sum(), wall_s=df["cpu_s"].sum() / workers)
+    return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
+
+
+def _lqr_json(name):
+    from .lqr import lqr_gain
+    from .systems import benchmark
+
+    return json.dumps(lqr_gain(benchmark(name)).tolist())

@@ -26,7 +26,7 @@ from ._version import __version__
 from .estimator import Status
 from .registry import available_estimators, estimator_class, missing_modules
 from .report import execute, format_summary, summary_tables, write_tables
-from .runner import PROFILES, RunnerError, SpecError, available_experiments, load_spec
+from .runner import PROFILES, RunnerError, SpecError, available_experiments, load_spec, plan, project
 from .systems import benchmark, benchmarks
 
 __all__ = ["main", "write_tables"]
@@ -77,6 +77,11 @@ def main(argv=None) -> int:
     parser.add_argument("--version", action="version", version=f"roacompare {__version__}")
     parser.add_argument("--list", action="store_true",
                         help="list experiments, estimators, systems and profiles, then exit")
+    parser.add_argument("--plan", action="store_true",
+                        help="print the cells per experiment and estimator and the projected wall time (from a "
+                             "short, cached calibration probe per estimator and system), run nothing, exit")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="with --plan: project for this many workers (default --jobs)")
     parser.add_argument("--experiment", action="append", metavar="NAME",
                         help=f"experiment(s) to run (repeatable); default: all of {', '.join(available_experiments())}")
     parser.add_argument("--estimator", action="append", metavar="NAME",
@@ -107,6 +112,26 @@ def main(argv=None) -> int:
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
+    if args.plan:
+        try:
+            specs, ests = plan(args.experiment or _paper_order(available_experiments()), args.profile,
+                               estimators=args.estimator, systems=args.system)
+            workers = args.workers or jobs
+
+            def note(est, b, ppd):
+                if not args.quiet:
+                    print(f"calibrating {est or 'reference'} on {b} ({ppd} points per axis) ...", end="\r",
+                          file=sys.stderr, flush=True)
+
+            table = project(specs, ests, seed=args.seed, workers=workers, progress=note)
+        except (SpecError, RunnerError, ValueError, ImportError) as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        print(f"plan for profile {args.profile!r} on {workers} worker(s) (nothing is run):")
+        print(table.to_string(index=False, float_format=lambda v: f"{v:.0f}"))
+        total = table["wall_s"].iloc[-1]
+        print(f"projected wall time: {total:.0f} s ({total / 3600:.2f} h)")
+        return 0
     out = Path(args.out)
     notes: list[str] = []
     command = " ".join(["python -m roacompare.tables"] + argv_list)

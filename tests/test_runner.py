@@ -305,3 +305,24 @@ def test_results_from_python(tmp_path):
     assert np.allclose(direct["pct_roa"], t1["pct_roa"])
     with pytest.raises(FileNotFoundError, match="not a results directory"):
         rc.load_results(tmp_path)
+
+
+def test_plan_runs_nothing_and_projects_from_a_cached_calibration(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    out = tmp_path / "never"
+    args = ["--plan", "--experiment", "table2", "--profile", "smoke", "--quiet", "--out", str(out), "--workers", "4"]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "projected wall time" in text and "4 worker(s)" in text
+    assert not out.exists()  # nothing ran
+    cache = tmp_path / "cache" / "roacompare" / "calibration.json"
+    assert cache.exists()
+    before = cache.read_text()
+    assert main(args) == 0  # the second plan reads the calibration back
+    assert cache.read_text() == before
+    from roacompare.runner import plan, project
+
+    specs, ests = plan(["table2"], "smoke")
+    t = project(specs, ests, workers=2)
+    n_cells = len(expand(specs["table2"], ests["table2"], 0))
+    assert t["cells"].iloc[-1] == n_cells and t["wall_s"].iloc[-1] == pytest.approx(t["cpu_s"].iloc[-1] / 2)
