@@ -47,3 +47,11 @@ def test_own_system_example_runs(monkeypatch):
 
     assert ns["r"].count >= ns["r"].count_lqr > 0
     assert rc.benchmark("my_pendulum") is ns["plant"] or rc.benchmark("my_pendulum").name == "my_pendulum"
+
+
+def test_results_from_python_example(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    ns: dict = {}
+    exec(compile("import roacompare as rc\n" + _block("rc.run_experiment("), "README-results", "exec"), ns)
+    assert list(ns["res"]["table1_quadratic"]["policy"]) == ["K_max", "K_O"]
+    assert set(ns["again"]) == set(ns["res"])
