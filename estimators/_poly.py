@@ -25,8 +25,8 @@ import numbers
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Poly", "monomials", "MonomialIndex", "gram_map", "product_map", "product_gram_map",
-           "box_moments"]
+__all__ = ["Poly", "PolyEnclosure", "monomials", "MonomialIndex", "gram_map", "product_map",
+           "product_gram_map", "box_moments"]
 
 
 def _combine(exps: np.ndarray, coefs: np.ndarray):
@@ -323,6 +323,12 @@ class Poly:
             return np.zeros(lead)
         return (self.terms(x.reshape(-1, self.nvars)) @ self.coefs).reshape(lead)
 
+    def enclose(self, Y):
+        """Rigorous enclosure of the polynomial over interval states ``Y``
+        (:class:`roacompare.interval.Interval` (..., nvars)): an Interval (...,). See
+        :class:`PolyEnclosure` (which encloses several polynomials at once)."""
+        return PolyEnclosure([self]).enclose(Y)[0]
+
     def terms(self, x) -> np.ndarray:
         """Values ``(M, k)`` of the k monomials ``x^exps`` at states ``x`` (M, nvars): the
         polynomial is ``terms(x) @ coefs``, so a caller evaluating many polynomials with
@@ -334,6 +340,128 @@ class Poly:
             pw = x2[:, i:i + 1] ** np.arange(maxe + 1)
             terms *= pw[:, self.exps[:, i]]
         return terms
+
+
+_TINY = np.finfo(float).tiny
+_U = 2.0 ** -53
+
+
+def _mm(a, b):
+    """``a @ b`` for a tall (M, K) and a small (K, P): numpy's plain loop, several times
+    faster than BLAS on these shapes."""
+    return np.einsum("mk,kp->mp", a, b, optimize=False)
+
+
+class PolyEnclosure:
+    """Rigorous enclosures of several polynomials (same variables) over interval boxes,
+    sharing the monomial values.
+
+    The natural interval extension in plain float arithmetic, widened once with an a
+    priori error bound (u = 2^-53):
+
+    * each monomial ``y^e`` over the box: the exact ranges of the powers ``Y_i^e``
+      (monotone for odd e, through 0 for even e) and of their product (min and max of
+      the endpoint products), by repeated multiplication: at most ``deg`` roundings, so
+      every computed endpoint lies within ``1.01 deg u mag`` of the exact one, ``mag``
+      the product of the factors' magnitudes (plus the smallest normal number, for
+      underflow);
+    * each polynomial ``sum_j c_j m_j``: ``lo = m_lo @ c+ + m_hi @ c-`` and ``hi``
+      likewise (a matrix product), widened by ``1.01 (K + 2) u |m| @ |c|`` (the error
+      bound of a K-term dot product in any summation order) plus the monomials' own
+      errors ``@ |c|``, then one ulp outward.
+
+    A monomial with a factor that is exactly the point 0 is exactly 0 with no error, so
+    a polynomial without constant term is exactly 0 at the point 0 (the verified
+    certifier checks ``grad V(0) = 0`` exactly). The coefficients are exact: they define
+    the polynomials.
+    """
+
+    def __init__(self, polys):
+        polys = list(polys)
+        self.nvars = polys[0].nvars
+        exps = [p.exps for p in polys if p.exps.shape[0]]
+        self.exps = np.unique(np.vstack(exps), axis=0) if exps else np.zeros((0, self.nvars), np.int64)
+        K = self.exps.shape[0]
+        C = np.zeros((K, len(polys)))
+        if K:
+            index = MonomialIndex(self.exps)
+            for j, p in enumerate(polys):
+                if p.exps.shape[0]:
+                    C[index.find(p.exps), j] = p.coefs
+        self.C = C
+        self.Cpos, self.Cneg, self.Cabs = np.maximum(C, 0.0), np.minimum(C, 0.0), np.abs(C)
+        self.degree = int(self.exps.sum(axis=1).max()) if K else 0
+
+    def _monomials(self, ylo, yhi):
+        """Computed endpoints (M, K) of the monomials' ranges and their error bounds."""
+        M, K = ylo.shape[0], self.exps.shape[0]
+        point = np.array_equal(ylo, yhi)
+        tlo = np.ones((M, K))
+        thi = tlo if point else np.ones((M, K))
+        exact0 = None
+        for i in range(self.nvars):
+            col = self.exps[:, i]
+            emax = int(col.max())
+            if emax == 0:
+                continue
+            a, b = ylo[:, i], yhi[:, i]
+            zero = (a == 0) & (b == 0)
+            if zero.any():
+                z = (col > 0)[None, :] & zero[:, None]
+                exact0 = z if exact0 is None else exact0 | z
+            if point:  # a point: plain powers and products
+                flo = np.ones((M, emax + 1))
+                for e in range(1, emax + 1):
+                    flo[:, e] = flo[:, e - 1] * a
+                tlo = tlo * flo[:, col]
+                thi = tlo
+                continue
+            amin = np.where((a <= 0) & (b >= 0), 0.0, np.minimum(np.abs(a), np.abs(b)))
+            amax = np.maximum(np.abs(a), np.abs(b))
+            flo, fhi = np.ones((M, emax + 1)), np.ones((M, emax + 1))
+            pa, pb, pmin, pmax = (np.ones(M) for _ in range(4))
+            for e in range(1, emax + 1):
+                pa, pb, pmin, pmax = pa * a, pb * b, pmin * amin, pmax * amax
+                if e % 2:  # odd: monotone
+                    flo[:, e], fhi[:, e] = pa, pb
+                else:  # even: through 0 where the interval holds 0
+                    flo[:, e], fhi[:, e] = pmin, pmax
+            Flo, Fhi = flo[:, col], fhi[:, col]
+            p1, p2, p3, p4 = tlo * Flo, tlo * Fhi, thi * Flo, thi * Fhi
+            tlo = np.minimum(np.minimum(p1, p2), np.minimum(p3, p4))
+            thi = np.maximum(np.maximum(p1, p2), np.maximum(p3, p4))
+        # |computed endpoint - exact| <= 1.01 deg u mag (module notes); the computed
+        # magnitude is within a factor 1 + deg u of mag, hence 1.02
+        mag = np.abs(tlo) if point else np.maximum(np.abs(tlo), np.abs(thi))
+        err = 1.02 * (self.degree + 1) * _U * mag + _TINY
+        if exact0 is not None:
+            err = np.where(exact0, 0.0, err)
+            tlo = np.where(exact0, 0.0, tlo)
+            thi = tlo if point else np.where(exact0, 0.0, thi)
+        return tlo, thi, err
+
+    def enclose(self, Y):
+        """The polynomials over ``Y`` (Interval (..., nvars)): a list of Intervals (...,)."""
+        from roacompare.interval import Interval
+
+        lead = Y.shape[:-1]
+        P = self.C.shape[1]
+        if self.exps.shape[0] == 0:
+            return [Interval(np.zeros(lead)) for _ in range(P)]
+        ylo = np.asarray(Y.lo, float).reshape(-1, self.nvars)
+        yhi = np.asarray(Y.hi, float).reshape(-1, self.nvars)
+        with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+            mlo, mhi, merr = self._monomials(ylo, yhi)
+            lo = _mm(mlo, self.Cpos) + _mm(mhi, self.Cneg)
+            hi = _mm(mhi, self.Cpos) + _mm(mlo, self.Cneg)
+            K = self.exps.shape[0]
+            err = _mm(1.01 * (K + 2) * _U * np.maximum(np.abs(mlo), np.abs(mhi)) + merr, self.Cabs)
+            err = err * (1.0 + 4 * _U)
+            lo = np.where(err > 0, np.nextafter(lo - err, -np.inf), lo)
+            hi = np.where(err > 0, np.nextafter(hi + err, np.inf), hi)
+            lo = np.where(np.isnan(lo), -np.inf, lo)
+            hi = np.where(np.isnan(hi), np.inf, hi)
+        return [Interval(lo[:, j].reshape(lead), hi[:, j].reshape(lead)) for j in range(P)]
 
 
 # ------------------------------------------------------------------------------------

@@ -16,8 +16,8 @@ import numpy as np
 from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, rk4_held
 from roacompare.certify import MODES
 
-from ._poly import (MonomialIndex, Poly, box_moments, gram_map, monomials, product_gram_map,
-                    product_map)
+from ._poly import (MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials,
+                    product_gram_map, product_map)
 from .sdp import QuadraticSdpEstimator, check_solver, solve_status
 
 __all__ = ["SosEstimator", "closed_loop_model", "is_odd_symmetric", "polynomial_level", "DECREASES",
@@ -523,7 +523,8 @@ class SosEstimator(RoaEstimator):
     def _initial_P(self, system, loop, grid):
         if self.initial == "quadratic_sdp":
             if self._sdp is None or self._sdp.solver != self.solver:
-                self._sdp = QuadraticSdpEstimator(certifier=self.certifier, solver=self.solver,
+                # the start only needs P: a verified start would prove a V that is not reported
+                self._sdp = QuadraticSdpEstimator(certifier=self._search_mode(), solver=self.solver,
                                                   fallback_solver=self.fallback_solver)
             try:
                 est = self._sdp._estimate(system, loop, grid)
@@ -568,10 +569,41 @@ class SosEstimator(RoaEstimator):
             raise EstimationError(f"SOS V program returned no solution ({message})")
         return np.array(c, float), status, message
 
+    def _search_mode(self):
+        """The certifier mode that ranks the iterates: the requested one, except
+        ``"verified"``, whose iterates are ranked in grid mode (see the class docstring)."""
+        return "grid" if self.certifier == "verified" else self.certifier
+
     def _certify(self, system, loop, grid, st, coefs):
         V = _PolyLyapunov(Poly.from_coefs(st.vbasis, coefs), system.scale)
         on_grid = _GridTerms.of(self, grid).bind(V)
-        return certify_lyapunov(on_grid, loop.step, grid, mode=self.certifier, gradient=V.gradient), V
+        return certify_lyapunov(on_grid, loop.step, grid, mode=self._search_mode(), gradient=V.gradient), V
+
+    #: Verified mode: the most iterates (in decreasing grid-mode count) given a proof.
+    VERIFY_CANDIDATES = 2
+
+    def _verify(self, system, loop, grid, ranked):
+        """Verified mode: prove the grid-best record; while a proof comes out smaller than
+        the next record's grid count (a proved level never exceeds the grid level of the
+        same V, so only such a record can prove more), prove that one too, up to
+        ``VERIFY_CANDIDATES`` proofs. The proved set is the connected component of
+        ``{V < c}`` holding the origin (:func:`_origin_component`). Returns the record
+        with ``cert`` the proof, ``count`` the proved component's grid count and
+        ``membership``, and the number of proofs."""
+        best, proofs = None, 0
+        for rec in ranked:
+            if proofs >= self.VERIFY_CANDIDATES or (best is not None and rec["count"] <= best["count"]):
+                break
+            V = rec["V"]
+            cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
+                                    values=rec["cert"].values)
+            # a refutation at the origin costs no cell bounds: it does not count
+            proofs += str(cert.limited_by) != "origin"
+            inside, membership = _origin_component(system, grid, V, float(cert.level), cert.inside)
+            if best is None or int(inside.sum()) > best["count"]:
+                best = dict(rec, cert=cert, count=int(inside.sum()), inside=inside, membership=membership,
+                            grid_count=rec["count"])
+        return best, proofs
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):
@@ -586,12 +618,26 @@ class SosEstimator(RoaEstimator):
         if not results:
             raise EstimationError("sos: " + "; ".join(errors))
         best = max(results, key=lambda res: res["count"])
+        extra = {}
+        if self.certifier == "verified":
+            # the grid-mode choice first, then every other certified iterate by grid count
+            pool = [best] + sorted((r for res in results for r in res["pool"] if r["V"] is not best["V"]),
+                                   key=lambda r: -r["count"])
+            proved, proofs = self._verify(system, loop, grid, pool)
+            best = dict(best, **{k: proved[k] for k in proved if k not in best or k in (
+                "cert", "V", "count", "sos_level", "sos_level_over_cap", "iteration", "degree_of_best")})
+            cert = proved["cert"]
+            extra = dict(verified=cert.verified, grid_level=cert.grid_level, cells_evaluated=cert.cells_evaluated,
+                         cells_split=cert.cells_split, verify_time=cert.verify_time, proofs=proofs,
+                         grid_count=proved["grid_count"], proved_component=int(proved["count"]),
+                         other_components=int(cert.inside.sum()) - int(proved["count"]))
         cert = best["cert"]
-        diagnostics = {k: v for k, v in best.items() if k not in ("cert", "V", "count", "status", "message")}
-        diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start)
-        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
-                                  lyapunov=best["V"], status=best["status"], message=best["message"],
-                                  diagnostics=diagnostics)
+        skip = ("cert", "V", "count", "status", "message", "pool", "inside", "membership", "grid_count")
+        diagnostics = {k: v for k, v in best.items() if k not in skip}
+        diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start, **extra)
+        return self.make_estimate(system, loop.K, grid, inside=best.get("inside", cert.inside),
+                                  level=float(cert.level), lyapunov=best["V"], membership=best.get("membership"),
+                                  status=best["status"], message=best["message"], diagnostics=diagnostics)
 
     def _degrees(self):
         """Degrees of V solved in turn: 2, 4, ..., degree with the continuation."""
@@ -603,6 +649,7 @@ class SosEstimator(RoaEstimator):
         best certified V so far; the best certified iterate over all of them."""
         best, statuses, messages, errors = None, [], [], []
         models, t_model, chains, it_done = {}, 0.0, [], 0
+        pool = []  # every certified record (the verified mode may prove a runner-up)
         for degree in self._degrees():
             st = self._structure(system, discrete, degree)
             t0 = time.perf_counter()
@@ -610,7 +657,7 @@ class SosEstimator(RoaEstimator):
             t_model += time.perf_counter() - t0
             coefs = _quadratic_coefs(st, system, P) if best is None else best["V"].poly.coefficients(st.vbasis)
             try:
-                best, it_done = self._chain(system, loop, grid, st, gd, coefs, best, statuses, messages)
+                best, it_done = self._chain(system, loop, grid, st, gd, coefs, best, statuses, messages, pool)
             except EstimationError as exc:
                 if len(self._degrees()) == 1:
                     raise
@@ -625,12 +672,12 @@ class SosEstimator(RoaEstimator):
                     symmetric=st.symmetric,
                     program_degree=st.D, model_degree=st.dd - st.degree + 1,
                     model_exact=bool(system.polynomial), continuation=bool(self.continuation),
-                    best_so_far=" ".join(chains),
+                    best_so_far=" ".join(chains), pool=pool,
                     status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
                     message="; ".join(dict.fromkeys(messages + errors)))
         return best
 
-    def _chain(self, system, loop, grid, st, gd, coefs, start, statuses, messages):
+    def _chain(self, system, loop, grid, st, gd, coefs, start, statuses, messages, pool):
         """V-multiplier alternation at the degree of ``st`` from V = ``coefs``.
 
         ``start``: the certified record of that V (the previous degree's best), or None
@@ -653,6 +700,7 @@ class SosEstimator(RoaEstimator):
                     best = dict(count=int(cert.inside.sum()), cert=cert, V=V, sos_level=float("nan"),
                                 sos_level_over_cap=float("nan"), iteration=0, degree_of_best=st.degree,
                                 status=Status.OK, message="")
+                    pool.append(best)
                     messages.append(f"{exc}; reported the starting V's certificate")
                     statuses.append(Status.OK)
                 else:
@@ -668,9 +716,11 @@ class SosEstimator(RoaEstimator):
             if it > 0 or start is None:  # the previous degree's best is certified already
                 cert, V = self._certify(system, loop, grid, st, coefs)
                 count = int(cert.inside.sum())
+                rec = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
+                           iteration=it, degree_of_best=st.degree, status=status, message=message)
+                pool.append(rec)
                 if best is None or count > best["count"]:
-                    best = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
-                                iteration=it, degree_of_best=st.degree, status=status, message=message)
+                    best = rec
             it_done = it
             if it == int(self.iterations):
                 break
@@ -682,6 +732,76 @@ class SosEstimator(RoaEstimator):
             statuses.append(status)
             coefs = new
         return best, it_done
+
+
+def _origin_component(system, grid, V, level, below):
+    """What the verified mode proves for a non-convex V: the connected component of
+    ``{V < level}`` holding the origin (:mod:`roacompare.certify`), on the grid and for
+    arbitrary states, rigorously from the inside.
+
+    Grid points: ``below`` (V < level) joined along grid edges whose segment has an
+    enclosed maximum of V below the level (so the segment lies in the set); kept are
+    those joined to the origin (or, off-grid, to a grid point whose box with the origin
+    lies in the set). A state x: V(x) < level, inside the domain, and the box spanned by
+    x and a kept corner of its grid cell lies in the set. Both may leave out states of
+    the component (a path the grid does not follow), never take in others.
+
+    Returns ``(inside, membership)``.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    X = grid.points
+    N = len(X)
+    shape = grid.shape
+    idx = np.arange(N).reshape(shape)
+    keep = np.zeros(N, bool)
+    if level > 0 and below.any():
+        rows, cols = [], []
+        for k in range(grid.ndim):
+            a = np.take(idx, range(shape[k] - 1), axis=k).ravel()
+            b = np.take(idx, range(1, shape[k]), axis=k).ravel()
+            both = below[a] & below[b]
+            a, b = a[both], b[both]
+            if len(a):
+                vhi = V.enclose(np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))[1]
+                ok = vhi < level
+                rows.append(a[ok])
+                cols.append(b[ok])
+        rows = np.concatenate(rows) if rows else np.zeros(0, int)
+        cols = np.concatenate(cols) if cols else np.zeros(0, int)
+        graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(N, N))
+        _, label = connected_components(graph, directed=False)
+        near = np.argsort(np.abs(X).max(axis=1) if grid.origin_index is None else np.abs(X).sum(axis=1))
+        near = near[:2 ** grid.ndim] if grid.origin_index is None else near[:1]
+        near = near[below[near]]
+        if len(near):
+            z = np.zeros_like(X[near])
+            vhi = V.enclose(np.minimum(X[near], z), np.maximum(X[near], z))[1]
+            seeds = near[vhi < level]
+            keep = below & np.isin(label, np.unique(label[seeds]))
+    lo, h = np.asarray(grid.lo, float), np.asarray(grid.spacing, float)
+    corners = np.array(list(itertools.product((0, 1), repeat=grid.ndim)))
+
+    def membership(x):
+        x = np.asarray(x, float)
+        ok = system.in_domain(x) & (V(x) < level)
+        if not ok.any():
+            return ok
+        xs = x[ok]
+        cell = np.clip(np.floor((xs - lo) / h).astype(int), 0, np.array(shape) - 2)
+        found = np.zeros(len(xs), bool)
+        for c in corners:
+            j = np.ravel_multi_index(tuple((cell + c).T), shape)
+            cand = np.flatnonzero(~found & keep[j])
+            if len(cand):
+                p = X[j[cand]]
+                vhi = V.enclose(np.minimum(xs[cand], p), np.maximum(xs[cand], p))[1]
+                found[cand[vhi < level]] = True
+        ok[np.flatnonzero(ok)[~found]] = False
+        return ok
+
+    return keep, membership
 
 
 def _quadratic_coefs(st, system, P):
@@ -699,12 +819,42 @@ def _quadratic_coefs(st, system, P):
 
 
 class _PolyLyapunov:
-    """V(x) = p(x / scale) for states (..., n); also its gradient."""
+    """V(x) = p(x / scale) for states (..., n); also its gradient, and the rigorous
+    enclosures over boxes the ``verified`` certifier needs (:mod:`roacompare.certify`).
+
+    Enclosures, over boxes ``[lo, hi]`` (M, n) of states, in interval arithmetic
+    (:mod:`roacompare.interval`, outward rounding): Y = [lo, hi] / scale, then the
+    polynomials in y (:meth:`Poly.enclose`) and the chain rule ``dV/dx_i = dp/dy_i /
+    s_i``, ``d2V/dx_i dx_j = d2p/dy_i dy_j / s_i / s_j`` (each division rounded
+    outward). The function proved about is the real p(x / s) with the float coefficients
+    and scales as given.
+
+    * :meth:`gradient_enclose`, :meth:`hessian_enclose`: the derivative polynomials on Y
+      (the gradient also in the centred form ``g(y_c) + H(Y) (Y - y_c)``, intersected);
+    * :meth:`enclose`: the intersection of the natural extension, the centred form
+      ``p(y_c) + grad p(Y) . (Y - y_c)`` and the second-order form ``p(y_c) + grad
+      p(y_c) . (Y - y_c) + 1/2 (Y - y_c)^T H(Y) (Y - y_c)`` (mean-value and Taylor
+      theorems on the convex box); boxes wider than ``REFINE`` (in y) along some axis
+      (the faces of the domain, for the containment bound) get a branch and bound on the
+      lower bound, to a relative gap of ``REFINE_GAP``.
+    """
+
+    #: Boxes wider than this (scaled units) get the lower-bound branch and bound.
+    REFINE = 0.125
+    #: Relative gap of that branch and bound (of the minimum's size, plus 1e-12).
+    REFINE_GAP = 1e-5
+    #: Most boxes (pieces) it evaluates per call.
+    REFINE_BUDGET = 200_000
 
     def __init__(self, p: Poly, scale):
         self.poly = p
         self.scale = np.array(scale, float)
         self._grad = p.grad()
+        n = p.nvars
+        self._pairs = [(i, j) for i in range(n) for j in range(i, n)]
+        hess = [self._grad[i].diff(j) for i, j in self._pairs]
+        self._enc_g = PolyEnclosure([p] + self._grad)
+        self._enc_h = PolyEnclosure([p] + self._grad + hess)
 
     def __call__(self, x):
         return self.poly(np.asarray(x, float) / self.scale)
@@ -716,6 +866,121 @@ class _PolyLyapunov:
     @property
     def degree(self) -> int:
         return self.poly.degree
+
+    # -- rigorous enclosures over boxes (the verified certifier's hooks) ----------------
+    def _y(self, lo, hi):
+        from roacompare.interval import Interval
+
+        return Interval(np.asarray(lo, float), np.asarray(hi, float)) / self.scale
+
+    def _parts(self, Y, hessian=True):
+        """p, grad p (Interval (M, n)) and, with ``hessian``, the Hessian of p (Interval
+        (M, n, n), symmetric) over Y, from one evaluation of the shared monomials."""
+        from roacompare.interval import Interval
+
+        n = self.poly.nvars
+        enc = self._enc_h if hessian else self._enc_g
+        parts = enc.enclose(Y)
+        val = parts[0]
+        G = Interval(np.stack([q.lo for q in parts[1:n + 1]], -1), np.stack([q.hi for q in parts[1:n + 1]], -1))
+        if not hessian:
+            return val, G, None
+        lead = Y.shape[:-1]
+        lo, hi = np.empty(lead + (n, n)), np.empty(lead + (n, n))
+        for q, (i, j) in zip(parts[n + 1:], self._pairs):
+            lo[..., i, j] = lo[..., j, i] = q.lo
+            hi[..., i, j] = hi[..., j, i] = q.hi
+        return val, G, Interval(lo, hi)
+
+    @staticmethod
+    def _mid(Y):
+        from roacompare.interval import Interval
+
+        return Interval(np.clip(0.5 * (Y.lo + Y.hi), Y.lo, Y.hi))
+
+    def _y_enclose(self, Y):
+        """Bounds (lo, hi) of p over Y: the intersection of three forms (class docstring),
+        and an upper bound of p at the centre."""
+        n = self.poly.nvars
+        yc = self._mid(Y)
+        dy = Y - yc
+        pc, gc, _ = self._parts(yc, hessian=False)
+        naive, G, H = self._parts(Y)
+        first = pc
+        second = pc
+        quad = None
+        for i in range(n):
+            first = first + G[..., i] * dy[..., i]
+            second = second + gc[..., i] * dy[..., i]
+            for j in range(i, n):
+                term = H[..., i, i] * (dy[..., i] ** 2) * 0.5 if i == j else H[..., i, j] * (dy[..., i] * dy[..., j])
+                quad = term if quad is None else quad + term
+        second = second + quad
+        lo = np.maximum(np.maximum(naive.lo, first.lo), second.lo)
+        hi = np.minimum(np.minimum(naive.hi, first.hi), second.hi)
+        return lo, hi, pc.hi
+
+    def enclose(self, lo, hi):
+        """Rigorous ``(vlo, vhi)`` (M,) of V over boxes ``[lo, hi]`` (M, n)."""
+        lo = np.asarray(lo, float)
+        hi = np.asarray(hi, float)
+        Y = self._y(lo, hi)
+        vlo, vhi, _ = self._y_enclose(Y)
+        big = np.flatnonzero(np.any(Y.hi - Y.lo > self.REFINE, axis=-1))
+        if len(big):
+            vlo = vlo.copy()
+            vlo[big] = self._refined_min(Y.lo[big], Y.hi[big])
+        return vlo, vhi
+
+    def _refined_min(self, ylo, yhi):
+        """Rigorous lower bounds of p over wide boxes (scaled coordinates) by branch and
+        bound: halve the widest axis of every piece whose lower bound is not within the
+        gap of the best value found at a centre; pieces above that value are dropped
+        (they cannot hold the minimum)."""
+        from roacompare.interval import Interval
+
+        owner = np.arange(len(ylo))
+        best = np.full(len(ylo), np.inf)  # upper bounds of the minimum (values at centres)
+        done = np.full(len(ylo), np.inf)  # lower bounds of finished pieces
+        lo, hi = ylo, yhi
+        spent = 0
+        while len(lo):
+            plo, _, cval = self._y_enclose(Interval(lo, hi))
+            spent += len(lo)
+            np.minimum.at(best, owner, cval)
+            gap = self.REFINE_GAP * np.abs(best[owner]) + 1e-12
+            alive = plo < best[owner] - gap  # the minimum may lie here and is not bounded well enough
+            settled = ~alive & (plo <= best[owner])  # within the gap: a final bound
+            np.minimum.at(done, owner[settled], plo[settled])
+            if spent + 2 * alive.sum() > self.REFINE_BUDGET or not alive.any():
+                np.minimum.at(done, owner[alive], plo[alive])
+                break
+            lo, hi, owner = lo[alive], hi[alive], owner[alive]
+            axis = np.argmax(hi - lo, axis=-1)
+            rows = np.arange(len(lo))
+            mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
+            lo2, hi1 = lo.copy(), hi.copy()
+            hi1[rows, axis] = mid
+            lo2[rows, axis] = mid
+            lo, hi = np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
+            owner = np.concatenate([owner, owner])
+        return done
+
+    def gradient_enclose(self, lo, hi):
+        """Rigorous bounds (M, n) of grad V over boxes ``[lo, hi]`` (M, n)."""
+        from roacompare.interval import Interval, mat_vec
+
+        Y = self._y(lo, hi)
+        _, G, H = self._parts(Y)
+        yc = self._mid(Y)
+        Gc = self._parts(yc, hessian=False)[1] + mat_vec(H, Y - yc)
+        G = Interval(np.maximum(G.lo, Gc.lo), np.minimum(G.hi, Gc.hi)) / self.scale
+        return G.lo, G.hi
+
+    def hessian_enclose(self, lo, hi):
+        """Rigorous bounds (M, n, n) of the Hessian of V over boxes ``[lo, hi]`` (M, n)."""
+        H = self._parts(self._y(lo, hi))[2] / self.scale / self.scale[:, None]
+        return H.lo, H.hi
 
 
 class _GridTerms:
