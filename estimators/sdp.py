@@ -457,9 +457,37 @@ class QuadraticSdpEstimator(RoaEstimator):
                                      solve_time=time.perf_counter() - t0)
 
     # -- estimation ------------------------------------------------------------------
-    def _certify(self, system, loop, grid, P):
+    #: Verified mode: the most candidates (in decreasing grid-mode count) given a proof.
+    VERIFY_CANDIDATES = 3
+
+    def _search_mode(self):
+        """The certifier mode that ranks the candidates: the requested one, except
+        ``"verified"``, whose candidates are ranked in grid mode (one proof per
+        candidate would cost 5-7 proofs)."""
+        return "grid" if self.certifier == "verified" else self.certifier
+
+    def _certify(self, system, loop, grid, P, mode=None):
         V = quadratic_form(P)
-        return certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient), None
+        mode = self._search_mode() if mode is None else mode
+        return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient), None
+
+    def _verify(self, system, loop, grid, ranked):
+        """Verified mode: prove the grid-best candidate; while a proof comes out smaller
+        than the next candidate's grid count (a proved level never exceeds the grid level
+        of the same V, so only such a candidate can prove more), prove that one too, up to
+        ``VERIFY_CANDIDATES`` proofs. ``ranked``: (grid count, P, key) in decreasing
+        count. Returns (P, certificate, key, proofs)."""
+        best = None
+        proofs = 0
+        for count, P, key in ranked:
+            if proofs >= self.VERIFY_CANDIDATES or (best is not None and count <= int(best[1].inside.sum())):
+                break
+            cert, _ = self._certify(system, loop, grid, P, mode="verified")
+            # a refutation at the origin costs no cell bounds: it does not count
+            proofs += str(cert.limited_by) != "origin"
+            if best is None or int(cert.inside.sum()) > int(best[1].inside.sum()):
+                best = (P, cert, key)
+        return best + (proofs,)
 
     def _estimate(self, system, loop, grid):
         n_c, n_ref = int(self.region_candidates), int(self.region_refine)
@@ -507,20 +535,37 @@ class QuadraticSdpEstimator(RoaEstimator):
             info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid",
                         alpha=float("nan"))
         candidate = "sdp"
+        cert_lqr = None
         if self.lqr_candidate:
             # the LQR-cost ellipsoid, certified the same way: never less than `quadratic`
             P_lqr = cost_matrix(system, loop.K)
             cert_lqr, _ = self._certify(system, loop, grid, P_lqr)
             if int(cert_lqr.inside.sum()) > count:
                 P, cert, candidate = P_lqr, cert_lqr, "lqr"
+        proofs = 0
+        if self.certifier == "verified":
+            ranked = [(v[0], v[1], r) for r, v in ok.items()]
+            if cert_lqr is not None:
+                ranked.append((int(cert_lqr.inside.sum()), P_lqr, "lqr"))
+            # the grid-mode choice first (ties as the search broke them), then by count
+            ranked.sort(key=lambda t: (t[2] != (best if candidate == "sdp" else "lqr"), -t[0]))
+            P, cert, key, proofs = self._verify(system, loop, grid, ranked)
+            candidate = "lqr" if key == "lqr" else "sdp"
+            if candidate == "sdp":
+                best, info = key, ok[key][2]
         V = quadratic_form(P)
+        diagnostics = {
+            "limited_by": str(cert.limited_by), "margin": float(cert.margin),
+            "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
+            "region_scale": float(best),
+            "level_over_sdp_level": float(cert.level),
+            "n_solves": len(tried), "n_failed_solves": len(errors),
+            "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
+        if cert.verified is not None:
+            diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,
+                               cells_evaluated=cert.cells_evaluated, cells_split=cert.cells_split,
+                               verify_time=cert.verify_time, proofs=proofs)
         return self.make_estimate(
             system, loop.K, grid, inside=cert.inside, level=float(cert.level),
             lyapunov=V, status=info["status"], message=info["message"],
-            diagnostics={
-                "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
-                "region_scale": float(best),
-                "level_over_sdp_level": float(cert.level),
-                "n_solves": len(tried), "n_failed_solves": len(errors),
-                "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])})
+            diagnostics=diagnostics)
