@@ -1,0 +1,138 @@
+"""Verified mode of quadratic_sdp and sos: proved levels against grid levels, the sos
+enclosures against sampling, and an independent audit of every proved set by simulation
+on a finer integrator."""
+
+import numpy as np
+import pytest
+
+import roacompare as rc
+
+cp = pytest.importorskip("cvxpy")
+from roacompare.estimators._poly import Poly, monomials  # noqa: E402
+from roacompare.estimators.sos import _PolyLyapunov  # noqa: E402
+
+RNG = np.random.default_rng(7)
+#: Coarser than the default 251 per axis, for test speed (15 for the 3-state aircraft).
+POINTS = {"pendulum_a": 101, "pendulum_b": 101, "vehicle_steering": 101, "aircraft_pitch": 15,
+          "van_der_pol": 101}
+_CACHE = {}
+
+
+def _estimates(estimator, name):
+    """Grid-mode and verified estimates of ``estimator`` at K_LQR (cached per module)."""
+    key = (estimator, name)
+    if key not in _CACHE:
+        s = rc.benchmark(name)
+        K = rc.lqr_gain(s)
+        grid = rc.StateGrid(s, POINTS[name])
+        grid_est = rc.get_estimator(estimator, certifier="grid").estimate(s, K, grid)
+        ver = rc.get_estimator(estimator, certifier="verified").estimate(s, K, grid)
+        _CACHE[key] = (s, K, grid, grid_est, ver)
+    return _CACHE[key]
+
+
+def test_sos_enclosures_contain_sampled_values():
+    """enclose / gradient_enclose / hessian_enclose of V(x) = p(x / scale) hold every
+    sampled value (finite differences for the Hessian) on random boxes, points and zero
+    widths included; grad V(0) is exactly 0."""
+    for n in (2, 3):
+        basis = monomials(n, 2, 4)
+        V = _PolyLyapunov(Poly.from_coefs(basis, RNG.normal(size=len(basis))), RNG.uniform(0.3, 3.0, n))
+        m = 800
+        c = RNG.uniform(-2, 2, (m, n))
+        w = RNG.uniform(0, 1, (m, n)) * RNG.choice([0.0, 1e-9, 1e-3, 0.1, 1.0], (m, 1))
+        lo, hi = c - w, c + w
+        vlo, vhi = V.enclose(lo, hi)
+        glo, ghi = V.gradient_enclose(lo, hi)
+        hlo, hhi = V.hessian_enclose(lo, hi)
+        t = RNG.uniform(0, 1, (60, m, n))
+        t[0], t[1] = 0.0, 1.0
+        x = lo + t * (hi - lo)
+        v = V(x)
+        tol = 1e-12 * (1 + np.abs(v))  # the float evaluation of the samples rounds too
+        assert np.all((vlo <= v + tol) & (v - tol <= vhi))
+        g = V.gradient(x)
+        tol = 1e-12 * (1 + np.abs(g))
+        assert np.all((glo <= g + tol) & (g - tol <= ghi))
+        e = 1e-6
+        for j in range(n):
+            ej = np.zeros(n)
+            ej[j] = e
+            fd = (V.gradient(x[:5] + ej) - V.gradient(x[:5] - ej)) / (2 * e)
+            slack = 1e-5 * (1 + np.abs(fd))
+            assert np.all((hlo[..., :, j] - slack <= fd) & (fd <= hhi[..., :, j] + slack))
+        # tight on small boxes (the centred / second-order forms): close to the sampled
+        # range, and far tighter than the natural interval extension
+        from roacompare.interval import Interval
+
+        small = (w.max(1) <= 1e-3) & (w.max(1) > 0)
+        naive = V.poly.enclose(Interval(lo, hi) / V.scale)
+        width = vhi - vlo
+        assert np.all(width <= naive.hi - naive.lo + 1e-12 * (1 + np.abs(naive.hi)))
+        assert np.median((width / (v.max(0) - v.min(0) + 1e-300))[small]) < 1.3
+        assert np.median((width / (naive.hi - naive.lo))[small]) < 0.7
+        z = np.zeros((1, n))
+        gz = V.gradient_enclose(z, z)
+        assert np.all(gz[0] == 0) and np.all(gz[1] == 0)
+
+
+@pytest.mark.parametrize("estimator", ["quadratic_sdp", "sos"])
+def test_proved_level_on_pendulum_a(estimator):
+    s, K, grid, grid_est, ver = _estimates(estimator, "pendulum_a")
+    d = ver.diagnostics
+    assert ver.ok and d["verified"] is True
+    assert d["grid_level"] == pytest.approx(grid_est.level, rel=1e-12)  # the same V was chosen
+    target = 0.9 if estimator == "quadratic_sdp" else 0.8
+    assert target * d["grid_level"] <= ver.level <= d["grid_level"]
+    assert d["proofs"] >= 1 and d["cells_evaluated"] > 0
+    assert not (ver.inside & ~grid_est.inside).any()
+
+
+def _sample(est, system, n, rng):
+    """States uniform in the estimate's set (rejection from the domain box, by contains)."""
+    lo, hi = system.domain
+    parts, total = [], 0
+    for _ in range(200):
+        x = rng.uniform(lo, hi, (4 * n, system.n_states))
+        x = x[est.contains(x)]
+        parts.append(x)
+        total += len(x)
+        if total >= n:
+            break
+    return np.concatenate(parts)[:n]
+
+
+def _audit(est, system, K, n=100_000, steps=10, seed=0):
+    """Simulate with RK4 at tau/10 (input held over tau): how many states of the proved
+    set leave it ({V < c}) or the domain, checked after every step."""
+    rng = np.random.default_rng(seed)
+    x = _sample(est, system, n, rng)
+    assert len(x) == n
+    loop = rc.ClosedLoop(system, K, substeps=10)
+    V, c = est.lyapunov, est.level
+    left_set = np.zeros(n, bool)
+    left_domain = np.zeros(n, bool)
+    for _ in range(steps):
+        x = loop.step(x)
+        left_set |= ~(V(x) < c)
+        left_domain |= ~system.in_domain(x)
+    return int(left_set.sum()), int(left_domain.sum())
+
+
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch",
+                                  "van_der_pol"])
+@pytest.mark.parametrize("estimator", ["quadratic_sdp", "sos"])
+def test_audit_of_the_proved_sets(estimator, name):
+    s, K, grid, grid_est, ver = _estimates(estimator, name)
+    d = ver.diagnostics
+    if estimator == "quadratic_sdp" and name == "aircraft_pitch":
+        # the SDP's P (non-strict LMIs on the ZOH model) and the LQR-cost P both have a
+        # decrease that is only semidefinite on the true RK4 loop: refuted at the origin
+        assert ver.ok and d["verified"] is False and d["limited_by"] == "origin" and ver.count == 0
+        return
+    assert ver.ok and d["verified"] is True and ver.level > 0, (name, d)
+    assert ver.level <= d["grid_level"]
+    assert ver.count > 0 and not (ver.inside & ~grid_est.inside).any()
+    # the mask and the membership of arbitrary states agree on the grid points
+    assert np.array_equal(ver.contains(grid.points), ver.inside)
+    assert _audit(ver, s, K) == (0, 0)
