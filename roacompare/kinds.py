@@ -108,10 +108,11 @@ _INTS_GE2 = _list_of(lambda x: _is_int(x) and x >= 2, "integers >= 2")
 _PPD = _per_benchmark(_scalar(lambda v: _is_int(v) and v >= 2, "an integer >= 2"), "an integer >= 2")
 
 #: Keys every kind accepts. ``output``: the stem of the output file names (default: the
-#: spec's name).
+#: spec's name); ``run_by_default = false``: run only when named with ``--experiment``.
 COMMON_SCHEMA: dict[str, Callable] = {
     "name": _STR, "kind": _STR, "description": _STR, "benchmarks": _STRS, "estimators": _STRS,
     "estimator_params": _estimator_params, "output": _STR,
+    "run_by_default": _scalar(lambda v: isinstance(v, bool), "true or false"),
 }
 
 
@@ -228,6 +229,7 @@ _SYNTHESIS_SCHEMA = {
     "particles": _list_of(lambda x: _is_int(x) and x >= 1, "integers >= 1"),
     "weights": _scalar(_weight_pair, "two non-negative numbers [w1, w2], not both 0"),
     "variant": _scalar(lambda v: v in ("trelea", "classic"), "'trelea' or 'classic'"),
+    "gbest_update": _scalar(lambda v: v in ("iteration", "particle"), "'iteration' or 'particle'"),
     "runs": _POS_INT, "max_iter": _NONNEG_INT, "patience": _POS_INT, "points_per_dim": _PPD,
     "search_grid": _PPD, "report_grid": _PPD,
 }
@@ -290,7 +292,7 @@ class SynthesisKind(ExperimentKind):
                           estimator_params=params, objective=objective, weights=weights, particles=particles,
                           run=run, points_per_dim=per_key(s.get("search_grid", s.get("points_per_dim")), b),
                           report_points_per_dim=None if report is None else per_key(report, b),
-                          max_iter=s["max_iter"],
+                          max_iter=s["max_iter"], gbest_update=s.get("gbest_update", "iteration"),
                           patience=s["patience"], variant=s.get("variant", "trelea"),
                           sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
                           record_front=record_front)
@@ -324,7 +326,8 @@ class SynthesisKind(ExperimentKind):
             row["n_points"] = grid.n_points
             res = synthesize(system, est, cell["weights"], objective=cell["objective"], particles=cell["particles"],
                              seed=cell["seed"], grid=grid, max_iter=cell["max_iter"], patience=cell["patience"],
-                             variant=cell["variant"], record=cell["record_front"])
+                             variant=cell["variant"], record=cell["record_front"],
+                             gbest_update=cell.get("gbest_update", "iteration"))
             row.update({k: v for k, v in res.to_record().items() if k != "seed"})
             if res.visited is not None:
                 v = res.visited

@@ -8,7 +8,12 @@ the random factors of the standard update are fixed at 1/2, so
 with (w, eta) drawn per run, with equal probability, from (0.7, 1.6) and (0.33, 2.35).
 Positions are kept in the box (a coordinate that would leave it is put on the face and
 its velocity set to zero). The classic stochastic update with Clerc's constriction
-constants is the other variant. This module knows nothing of control.
+constants is the other variant. gbest is updated once per iteration, after the whole
+swarm moved and was evaluated (one batch objective call per iteration, which is what
+makes batched estimators fast); ``gbest_update="particle"`` is the order of the paper's
+Algorithm 1, where gbest changes inside the particle loop and later particles of the same
+iteration already follow it (one objective call per particle). This module knows nothing
+of control.
 """
 
 from __future__ import annotations
@@ -76,7 +81,8 @@ class PsoResult:
 def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int = 20,
         max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
         parameters: tuple | None = None, seed: int = 0, init=None, record: bool = False,
-        callback: Callable[[int, np.ndarray, float], None] | None = None) -> PsoResult:
+        callback: Callable[[int, np.ndarray, float], None] | None = None,
+        gbest_update: str = "iteration") -> PsoResult:
     """Minimize a batch objective over the box ``[lo, hi]``.
 
     Parameters
@@ -105,6 +111,9 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
         Keep every evaluated position and fitness (for Pareto fronts).
     callback : callable, optional
         ``callback(iteration, gbest_x, gbest_fitness)`` after each iteration.
+    gbest_update : {"iteration", "particle"}
+        When gbest is updated: after each iteration (default, one batch evaluation per
+        iteration) or after each particle, as the paper's Algorithm 1 states it.
 
     Returns
     -------
@@ -119,6 +128,8 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
             raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if variant not in ("trelea", "classic"):
         raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
+    if gbest_update not in ("iteration", "particle"):
+        raise ValueError(f"unknown gbest_update {gbest_update!r}; use 'iteration' or 'particle'")
     rng = np.random.default_rng(seed)
     if variant == "trelea":
         if parameters is None:
@@ -167,24 +178,31 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
     stop = "max_iter"
     while it < max_iter:
         it += 1
-        if variant == "trelea":
-            w, eta = parameters
-            v = w * v + eta * (0.5 * (p + g) - x)
-        else:
-            w, c1, c2 = parameters
-            r1, r2 = rng.random((2, particles, d))
-            v = w * v + c1 * r1 * (p - x) + c2 * r2 * (g - x)
-        x = x + v
-        out = (x < lo) | (x > hi)
-        if out.any():
-            x = np.clip(x, lo, hi)
-            v = np.where(out, 0.0, v)
-        f = evaluate(x)
-        better = f < fp
-        p[better], fp[better] = x[better], f[better]
-        gi = int(np.argmin(fp))
-        if fp[gi] < fg:
-            g, fg = p[gi].copy(), float(fp[gi])
+        r = rng.random((2, particles, d)) if variant == "classic" else None
+        improved = False
+        for rows in ([slice(None)] if gbest_update == "iteration" else [slice(k, k + 1) for k in range(particles)]):
+            if variant == "trelea":
+                w, eta = parameters
+                v[rows] = w * v[rows] + eta * (0.5 * (p[rows] + g) - x[rows])
+            else:
+                w, c1, c2 = parameters
+                v[rows] = w * v[rows] + c1 * r[0][rows] * (p[rows] - x[rows]) + c2 * r[1][rows] * (g - x[rows])
+            xr = x[rows] + v[rows]
+            out = (xr < lo) | (xr > hi)
+            if out.any():
+                xr = np.clip(xr, lo, hi)
+                v[rows] = np.where(out, 0.0, v[rows])
+            x[rows] = xr
+            f = evaluate(x[rows])
+            better = f < fp[rows]
+            pr, fpr = p[rows], fp[rows]
+            pr[better], fpr[better] = x[rows][better], f[better]
+            p[rows], fp[rows] = pr, fpr
+            gi = int(np.argmin(fp))
+            if fp[gi] < fg:
+                g, fg = p[gi].copy(), float(fp[gi])
+                improved = True
+        if improved:
             stale = 0
         else:
             stale += 1

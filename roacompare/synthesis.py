@@ -192,7 +192,8 @@ class RoaFitness:
 def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str | None = None,
                particles: int = 20, seed: int = 0, grid: StateGrid | None = None,
                gain_range=None, max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
-               parameters=None, include_lqr: bool = True, record: bool = False) -> SynthesisResult:
+               parameters=None, include_lqr: bool = True, record: bool = False,
+               gbest_update: str = "iteration") -> SynthesisResult:
     """Synthesize a gain that minimizes w1 J(K)/J(K_LQR) - w2 |R(K)|/|R(K_LQR)|.
 
     Parameters
@@ -218,6 +219,9 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         False reproduces that).
     record : bool
         Keep every evaluated gain with J, ROA count and fitness (Pareto fronts).
+    gbest_update : {"iteration", "particle"}
+        gbest once per iteration (default; one batched estimate per iteration) or inside
+        the particle loop, as the paper's Algorithm 1 (:func:`roacompare.pso.pso`).
 
     Returns
     -------
@@ -256,7 +260,7 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         res = None
     else:
         res = pso(fit, lo.ravel(), hi.ravel(), particles=particles, max_iter=max_iter, patience=patience,
-                  variant=variant, parameters=parameters, seed=seed, record=record,
+                  variant=variant, parameters=parameters, seed=seed, record=record, gbest_update=gbest_update,
                   init=fit.K_lqr.reshape(1, -1) if include_lqr else None)
         K = as_gain(system, res.x.reshape(shape))
     final = fit.estimates(K[None])[0]

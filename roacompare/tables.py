@@ -32,9 +32,11 @@ from .systems import benchmark, benchmarks
 __all__ = ["main", "write_tables"]
 
 
-def _paper_order(names):
-    """The paper's order (Table 1, Table 2, Fig. 1-3), then the comparison, then others."""
+def _paper_order(names, profile="quick"):
+    """The experiments a plain run runs (not those with ``run_by_default = false``), in
+    the paper's order (Table 1, Table 2, Fig. 1-3), then the comparison, then others."""
     order = ["table1", "table2", "fig1", "fig2", "fig3", "comparison"]
+    names = [n for n in names if load_spec(n, profile).get("run_by_default", True)]
     return sorted(names, key=lambda n: (order.index(n) if n in order else len(order), n))
 
 
@@ -114,7 +116,7 @@ def main(argv=None) -> int:
         parser.error("--scheduler needs --executor dask")
     if args.plan:
         try:
-            specs, ests = plan(args.experiment or _paper_order(available_experiments()), args.profile,
+            specs, ests = plan(args.experiment or _paper_order(available_experiments(), args.profile), args.profile,
                                estimators=args.estimator, systems=args.system)
             workers = args.workers or jobs
 
@@ -137,7 +139,7 @@ def main(argv=None) -> int:
     command = " ".join(["python -m roacompare.tables"] + argv_list)
     try:
         tables, specs, written, computed, skipped, wall = execute(
-            args.experiment or _paper_order(available_experiments()), profile=args.profile,
+            args.experiment or _paper_order(available_experiments(), args.profile), profile=args.profile,
             estimators=args.estimator, systems=args.system, out=out, seed=args.seed, fresh=args.fresh, jobs=jobs,
             executor=executor, scheduler=args.scheduler, progress=not args.quiet, plots=not args.no_plots,
             command=command, notes=notes)

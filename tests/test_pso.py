@@ -85,3 +85,23 @@ def test_bad_box_and_objective_shape():
         pso(sphere, [1.0, 0.0], [0.0, 1.0])
     with pytest.raises(ValueError, match="shape"):
         pso(lambda X: np.zeros(1), -np.ones(2), np.ones(2), particles=3)
+
+
+def test_gbest_update_inside_the_particle_loop_as_algorithm_1():
+    from roacompare.pso import pso
+
+    calls = []
+
+    def sphere(X):
+        calls.append(len(X))
+        return np.sum((X - 0.3) ** 2, axis=1)
+
+    a = pso(sphere, [-1, -1], [1, 1], particles=6, max_iter=30, patience=30, seed=3, gbest_update="particle")
+    assert set(calls[1:]) == {1}  # one objective call per particle after the first evaluation
+    b = pso(sphere, [-1, -1], [1, 1], particles=6, max_iter=30, patience=30, seed=3, gbest_update="particle")
+    assert np.array_equal(a.x, b.x) and a.fitness == b.fitness
+    c = pso(sphere, [-1, -1], [1, 1], particles=6, max_iter=30, patience=30, seed=3)
+    assert not np.array_equal(a.history, c.history)  # a different order of updates
+    assert a.fitness < 1e-2 and np.all(np.diff(a.history) <= 0)
+    with pytest.raises(ValueError, match="gbest_update"):
+        pso(sphere, [-1], [1], gbest_update="swarm")
