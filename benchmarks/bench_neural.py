@@ -1,18 +1,21 @@
-"""Speed and size benchmark of the ``neural`` estimator (issue 5); not a timed test.
+"""Speed and size benchmark of the ``neural`` estimator (issues 5 and 11); not a timed test.
 
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
                                       [--synthesis | --only-synthesis] [--max-iter N] [--patience N]
-                                      [--threads T]
+                                      [--threads T] [--points P]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
 speed (pendulum_a, 251 points per axis, K_LQR and gains around it)
-    ``cold`` a fresh instance (target 10 s); ``cache_hit`` the same gain again;
-    ``warm`` a gain 3-5 % away from a cached one (target 2 s); ``cold_float32``;
+    ``cold`` a fresh instance (target 2 s); ``cache_hit`` the same gain again;
+    ``warm`` a gain 3-5 % away from a cached one (target 2 s); ``cold_float32``
+    (``dtype="float32"``: float32 training, float64 certificate) and ``warm_float64``
+    (``warm_dtype="float64"``, the warm start trained as the cold one);
     ``batch20_cold`` 20 gains within 10 % of K_LQR on a fresh instance and
-    ``batch20_warm`` the same 20 particles moved by up to 3 % (the next PSO iteration),
-    both with ratios to one cold estimate (target 5x) and, for the warm batch, to one
-    warm estimate.
+    ``batch20_warm`` the same 20 particles moved by up to 3 % (the next PSO iteration,
+    target 4 s), both with ratios to one cold estimate and, for the warm batch, to one
+    warm estimate; then ``batch20_cold`` and ``batch20_warm`` on a 41-point search grid
+    (target 2 s).
 sizes (every benchmark at K_LQR, its default grid)
     fraction of the grid inside ``neural`` (defaults, ``boundary_outside=True``, and
     ``horizon=1000`` for the slower closed loops),
@@ -20,8 +23,9 @@ sizes (every benchmark at K_LQR, its default grid)
     the number of neural grid points the simulation rejects (must be 0).
 
 synthesis (``--synthesis``)
-    one K_O synthesis on pendulum_a with 20 particles and the paper's stopping rule
-    (target 10 minutes), with iterations, estimator calls and the time share.
+    one K_O synthesis on pendulum_a with 20 particles and the paper's stopping rule on a
+    ``--points`` grid (default 251; target 150 s, 60 s at 41 points), with iterations,
+    estimator calls and the time share.
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -72,7 +76,7 @@ def speed(repeats):
 
     cold_t, est = _timed(lambda: rc.get_estimator("neural").estimate(system, K, grid), repeats)
     cold = statistics.median(cold_t)
-    rows.append(_row("speed", system.name, 251, "cold", cold, "s", cold_t, 10.0,
+    rows.append(_row("speed", system.name, 251, "cold", cold, "s", cold_t, 2.0,
                      f"fraction {est.fraction:.4f}"))
 
     inst = rc.get_estimator("neural")
@@ -92,25 +96,31 @@ def speed(repeats):
                         repeats)
     rows.append(_row("speed", system.name, 251, "cold_float32", statistics.median(f32_t), "s", f32_t,
                      note=f"fraction {f32.fraction:.4f} (float64: {est.fraction:.4f})"))
+    inst64 = rc.get_estimator("neural", warm_dtype="float64")
+    inst64.estimate(system, K, grid)
+    it = iter(nearby)
+    w64_t, w64 = _timed(lambda: inst64.estimate(system, next(it), grid), repeats)
+    rows.append(_row("speed", system.name, 251, "warm_float64", statistics.median(w64_t), "s", w64_t,
+                     note=f"fraction {w64.fraction:.4f} (warm_dtype float32: {west.fraction:.4f})"))
 
     Ks = K[None] * (1 + 0.1 * rng.uniform(-1, 1, (20, 1, 2)))
-    swarm = rc.get_estimator("neural")
-    t0 = time.perf_counter()
-    res = swarm.estimate_batch(system, Ks, grid)
-    tb = time.perf_counter() - t0
-    rows.append(_row("speed", system.name, 251, "batch20_cold", tb, "s", [tb], None,
-                     f"{tb / cold:.2f}x one cold estimate (target 5x); "
-                     f"{tb / 20:.2f} s per gain; mean fraction {np.mean([r.fraction for r in res]):.4f}"))
-    rows.append(_row("speed", system.name, 251, "batch20_cold_ratio", tb / cold, "x", None, 5.0))
     Ks2 = Ks * (1 + 0.03 * rng.uniform(-1, 1, (20, 1, 2)))
-    t0 = time.perf_counter()
-    res2 = swarm.estimate_batch(system, Ks2, grid)
-    tw = time.perf_counter() - t0
-    n_warm = sum(r.diagnostics["warm_started"] for r in res2)
-    rows.append(_row("speed", system.name, 251, "batch20_warm", tw, "s", [tw], None,
-                     f"{tw / cold:.2f}x one cold, {tw / warm:.2f}x one warm estimate; "
-                     f"{n_warm}/20 warm-started; mean fraction {np.mean([r.fraction for r in res2]):.4f}"))
-    rows.append(_row("speed", system.name, 251, "batch20_warm_ratio_to_cold", tw / cold, "x", None, 5.0))
+    for ppd, target in ((251, 4.0), (41, 2.0)):
+        g = grid if ppd == 251 else rc.StateGrid(system, ppd)
+        swarm = rc.get_estimator("neural")
+        t0 = time.perf_counter()
+        res = swarm.estimate_batch(system, Ks, g)
+        tb = time.perf_counter() - t0
+        rows.append(_row("speed", system.name, ppd, "batch20_cold", tb, "s", [tb], None,
+                         f"{tb / cold:.2f}x one cold estimate at 251; "
+                         f"{tb / 20:.2f} s per gain; mean fraction {np.mean([r.fraction for r in res]):.4f}"))
+        t0 = time.perf_counter()
+        res2 = swarm.estimate_batch(system, Ks2, g)
+        tw = time.perf_counter() - t0
+        n_warm = sum(r.diagnostics["warm_started"] for r in res2)
+        rows.append(_row("speed", system.name, ppd, "batch20_warm", tw, "s", [tw], target,
+                         f"{tw / cold:.2f}x one cold, {tw / warm:.2f}x one warm estimate at 251; "
+                         f"{n_warm}/20 warm-started; mean fraction {np.mean([r.fraction for r in res2]):.4f}"))
     return rows
 
 
@@ -139,10 +149,11 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience, threads=1):
-    """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 10 min)."""
+def synthesis(max_iter, patience, threads=1, points=251):
+    """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 150 s at
+    251 points per axis, 60 s at 41)."""
     s = rc.benchmark("pendulum_a")
-    g = rc.StateGrid(s, 251)
+    g = rc.StateGrid(s, points)
     t0 = time.perf_counter()
     r = rc.synthesize(s, rc.get_estimator("neural", threads=threads), objective="K_O", particles=20, seed=0,
                       grid=g, max_iter=max_iter, patience=patience)
@@ -150,8 +161,9 @@ def synthesis(max_iter, patience, threads=1):
     note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
             f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / wall:.0f} % of the "
             f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
-    return [_row("synth", s.name, 251, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall], target=600.0,
-                 note=note)]
+    target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
+    return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall],
+                 target=target, note=note)]
 
 
 def main(argv=None):
@@ -164,6 +176,7 @@ def main(argv=None):
     ap.add_argument("--patience", type=int, default=100)
     ap.add_argument("--only-synthesis", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the synthesis' estimator")
+    ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
@@ -171,7 +184,7 @@ def main(argv=None):
     if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
-        rows += synthesis(args.max_iter, args.patience, args.threads)
+        rows += synthesis(args.max_iter, args.patience, args.threads, args.points)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "bench_neural.csv", "w", newline="") as fh:
