@@ -90,7 +90,9 @@ class NeuralEstimator(RoaEstimator):
     grids; on 251 points per axis the two are indistinguishable); the input is scaled by
     ``system.scale`` (the identity on pendulum_a); ``keep="best"`` reports the best
     certified iterate instead of the last; the one-step successors Phi_K(x) come from the
-    numpy closed loop (the reference built them in its TensorFlow graph).
+    numpy closed loop (the reference built them in its TensorFlow graph); warm starts
+    train in float32 (``warm_dtype``; a cold estimate does not depend on it) and every
+    certificate is float64.
 
     Parameters
     ----------
