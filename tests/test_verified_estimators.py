@@ -12,8 +12,8 @@ from roacompare.estimators._poly import Poly, monomials  # noqa: E402
 from roacompare.estimators.sos import _PolyLyapunov  # noqa: E402
 
 RNG = np.random.default_rng(7)
-#: Coarser than the default 251 per axis, for test speed (15 for the 3-state aircraft).
-POINTS = {"pendulum_a": 101, "pendulum_b": 101, "vehicle_steering": 101, "aircraft_pitch": 15,
+#: Coarser than the default 251 per axis, for test speed (21 for the 3-state aircraft).
+POINTS = {"pendulum_a": 101, "pendulum_b": 101, "vehicle_steering": 101, "aircraft_pitch": 21,
           "van_der_pol": 101}
 _CACHE = {}
 
