@@ -32,6 +32,20 @@ from .systems import benchmark, benchmarks
 __all__ = ["main", "write_tables"]
 
 
+def default_jobs(executor=None) -> int:
+    """Workers when --jobs is not given: ``$ROACOMPARE_JOBS`` if set, else one per CPU (at
+    most 8); 1 for the in-process executor."""
+    if executor == "inprocess":
+        return 1
+    env = os.environ.get("ROACOMPARE_JOBS", "")
+    if env:
+        try:
+            return max(int(env), 1)
+        except ValueError:
+            raise SystemExit(f"error: ROACOMPARE_JOBS must be an integer, got {env!r}") from None
+    return min(os.cpu_count() or 1, 8)
+
+
 def _paper_order(names, profile="quick"):
     """The experiments a plain run runs (not those with ``run_by_default = false``), in
     the paper's order (Table 1, Table 2, Fig. 1-3), then the comparison, then others."""
@@ -93,7 +107,8 @@ def main(argv=None) -> int:
     parser.add_argument("--profile", default="quick", help=f"one of {', '.join(PROFILES)} (default quick)")
     parser.add_argument("--out", default="results", help="output directory (default results/)")
     parser.add_argument("--jobs", type=int, default=None,
-                        help="parallel worker processes (default: the number of CPUs, at most 8)")
+                        help="parallel worker processes (default: $ROACOMPARE_JOBS, else the number of CPUs, "
+                             "at most 8)")
     parser.add_argument("--executor", default=None, choices=["inprocess", "processes", "dask"],
                         help="default: processes when --jobs > 1, else inprocess")
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a local cluster)")
@@ -108,7 +123,7 @@ def main(argv=None) -> int:
         print(list_everything())
         return 0
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    jobs = args.jobs if args.jobs is not None else (1 if args.executor == "inprocess" else min(os.cpu_count() or 1, 8))
+    jobs = args.jobs if args.jobs is not None else default_jobs(args.executor)
     if jobs < 1:
         parser.error("--jobs must be >= 1")
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")

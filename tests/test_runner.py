@@ -152,8 +152,9 @@ def test_torn_last_line_is_dropped(tmp_path):
 
 
 def _cli(out, *extra):
+    # in-process cells: a SIGKILL then leaves no orphaned pool workers behind
     return [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "smoke",
-            "--quiet", "--out", str(out), *extra]
+            "--quiet", "--no-plots", "--jobs", "1", "--out", str(out), *extra]
 
 
 def _wait_rows(path, n, proc, timeout=120):
@@ -191,7 +192,7 @@ def test_ctrl_c_keeps_finished_rows(tmp_path):
     out = tmp_path / "int"
     # the quick profile's table2 runs for minutes: the interrupt always arrives mid-run
     cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick",
-           "--quiet", "--out", str(out), "--estimator", "quadratic", "--estimator", "sampling"]
+           "--quiet", "--jobs", "1", "--out", str(out), "--estimator", "quadratic", "--estimator", "sampling"]
     # A shell without job control starts background jobs with SIGINT ignored, and Python
     # then installs no KeyboardInterrupt handler: give the child a terminal's default.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
