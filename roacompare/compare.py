@@ -12,7 +12,7 @@ from .estimator import RoaEstimate
 from .reference import ReferenceRoa
 from .systems import ControlSystem
 
-__all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "pareto_front", "sample_inside"]
+__all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "invariance", "pareto_front", "sample_inside"]
 
 
 def tightness(estimate: RoaEstimate, reference) -> dict:
@@ -131,17 +131,8 @@ def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: 
     if len(x0) == 0:
         return out
     V = estimate.lyapunov if (estimate.certified and estimate.level is not None) else None
-    level = estimate.level
-    cl = ClosedLoop(system, estimate.K, substeps=substeps)
-    x = x0.copy()
-    stayed = system.in_domain(x)
-    in_set = np.ones(len(x), bool)
-    with np.errstate(all="ignore"):  # diverging trajectories are what an audit looks for
-        for _ in range(steps):
-            x = cl.step(x)
-            stayed &= system.in_domain(x)
-            if V is not None:
-                in_set &= V(x) < level
+    left_set, left_domain, x = invariance(system, estimate.K, V, estimate.level, x0, steps=steps, substeps=substeps)
+    stayed, in_set = ~left_domain, ~left_set
     final = np.linalg.norm(x / system.scale, axis=1)
     violated = ~stayed | ~in_set
     undecided = ~violated & ~(final < tol)
@@ -154,6 +145,26 @@ def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: 
     if not_conv.any():
         out["worst_unconverged"] = x0[np.flatnonzero(not_conv)[0]].tolist()
     return out
+
+
+def invariance(system: ControlSystem, K, V, level, x0, *, steps: int, substeps: int = 10):
+    """Simulate states ``x0`` (M, n) on the closed loop with RK4 at tau / substeps, the
+    input held over tau, for ``steps`` steps, checking after every step: which leave the
+    set {V < level} (never, with ``V`` None) and which leave the domain.
+
+    Returns ``(left_set, left_domain, x_final)``: two bool arrays (M,) and the end states.
+    """
+    cl = ClosedLoop(system, K, substeps=substeps)
+    x = np.array(x0, dtype=float)
+    left_domain = ~system.in_domain(x)
+    left_set = np.zeros(len(x), bool)
+    with np.errstate(all="ignore"):  # diverging trajectories are what an audit looks for
+        for _ in range(steps):
+            x = cl.step(x)
+            left_domain |= ~system.in_domain(x)
+            if V is not None:
+                left_set |= ~(V(x) < level)
+    return left_set & ~left_domain, left_domain, x
 
 
 def pareto_front(J, sizes) -> np.ndarray:

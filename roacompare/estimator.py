@@ -21,7 +21,7 @@ from typing import Any, Callable, ClassVar, Mapping, Sequence
 import numpy as np
 
 from .closedloop import ClosedLoop, as_gain, as_gains, as_states
-from .grid import StateGrid
+from .grid import GridSet, StateGrid
 from .systems import ControlSystem
 
 __all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form"]
@@ -52,7 +52,7 @@ def _freeze(a: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class RoaEstimate:
+class RoaEstimate(GridSet):
     """One ROA estimate of one closed loop on one grid.
 
     Attributes
@@ -111,20 +111,6 @@ class RoaEstimate:
     @property
     def ok(self) -> bool:
         return self.status in (Status.OK, Status.INACCURATE)
-
-    @property
-    def count(self) -> int:
-        """Number of grid points inside the estimate."""
-        return int(np.count_nonzero(self.inside))
-
-    @property
-    def n_points(self) -> int:
-        return int(self.inside.size)
-
-    @property
-    def fraction(self) -> float:
-        """``count / n_points``."""
-        return self.count / self.n_points if self.n_points else 0.0
 
     def contains(self, x) -> np.ndarray:
         """Membership of arbitrary states ``x`` (N, n) or (n,): bool ``(N,)``."""

@@ -9,7 +9,7 @@ import numpy as np
 
 from .systems import ControlSystem
 
-__all__ = ["StateGrid"]
+__all__ = ["StateGrid", "GridSet"]
 
 
 class StateGrid:
@@ -116,3 +116,24 @@ def _axis(lo, hi, n):
         a = 0.5 * (a - a[::-1])
     return a
 
+
+
+class GridSet:
+    """Counting for a set given by its ``inside`` mask over a grid's points (an estimate,
+    a reference ROA)."""
+
+    inside: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """Number of grid points inside."""
+        return int(np.count_nonzero(self.inside))
+
+    @property
+    def n_points(self) -> int:
+        return int(self.inside.size)
+
+    @property
+    def fraction(self) -> float:
+        """``count / n_points``."""
+        return self.count / self.n_points if self.n_points else 0.0

@@ -584,19 +584,21 @@ def _d_clip(a, a_min=None, a_max=None, **kw):
     return _chain(_i_clip(a.v, a_min, a_max), _clip_slope(a.v, a_min, a_max), a)
 
 
-def _d_minimum(a, b):
+def _dual_and_constant(a, b):
     if isinstance(b, Dual):
         a, b = b, a
     if isinstance(b, Dual):
         raise TypeError("Dual minimum/maximum of two Duals is not supported")
+    return a, b
+
+
+def _d_minimum(a, b):
+    a, b = _dual_and_constant(a, b)
     return _d_clip(a, None, b)
 
 
 def _d_maximum(a, b):
-    if isinstance(b, Dual):
-        a, b = b, a
-    if isinstance(b, Dual):
-        raise TypeError("Dual minimum/maximum of two Duals is not supported")
+    a, b = _dual_and_constant(a, b)
     return _d_clip(a, b, None)
 
 

@@ -25,7 +25,7 @@ import scipy.linalg
 
 from .certify import certify
 from .closedloop import ClosedLoop, as_gains, rk4_step
-from .grid import StateGrid
+from .grid import GridSet, StateGrid
 from .lqr import cost_matrix
 from .systems import ControlSystem
 
@@ -33,7 +33,7 @@ __all__ = ["ReferenceRoa", "reference_roa", "reference_roas", "simulate_membersh
 
 
 @dataclass(frozen=True, eq=False)
-class ReferenceRoa:
+class ReferenceRoa(GridSet):
     """The three-valued simulated ROA of one gain on one grid.
 
     Attributes
@@ -71,20 +71,8 @@ class ReferenceRoa:
     attractors: tuple = field(default=(), repr=False)
 
     @property
-    def count(self) -> int:
-        return int(np.count_nonzero(self.inside))
-
-    @property
     def n_undecided(self) -> int:
         return int(np.count_nonzero(self.undecided))
-
-    @property
-    def n_points(self) -> int:
-        return int(self.inside.size)
-
-    @property
-    def fraction(self) -> float:
-        return self.count / self.n_points if self.n_points else 0.0
 
 
 def reference_roa(system: ControlSystem, K, grid: StateGrid | None = None, *, horizon: int | None = None,

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare.compare import invariance
 from roacompare.certify import VerificationUnavailable
 from roacompare.interval import Dual, Interval, quadratic_range
 from roacompare.testing import cubic_system
@@ -186,14 +187,7 @@ def _audit(system, K, V, c, n=100_000, steps=15, seed=0):
         x = x[V(x) < c]
         parts.append(x)
         total += len(x)
-    x = np.concatenate(parts)[:n]
-    loop = rc.ClosedLoop(system, K, substeps=10)
-    left_set = np.zeros(n, bool)
-    left_domain = np.zeros(n, bool)
-    for _ in range(steps):
-        x = loop.step(x)
-        left_set |= ~(V(x) < c)
-        left_domain |= ~system.in_domain(x)
+    left_set, left_domain, _ = invariance(system, K, V, c, np.concatenate(parts)[:n], steps=steps, substeps=10)
     return int(left_set.sum()), int(left_domain.sum())
 
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare.compare import invariance
 
 cp = pytest.importorskip("cvxpy")
 from roacompare.estimators._poly import Poly, monomials  # noqa: E402
@@ -105,17 +106,9 @@ def _sample(est, system, n, rng):
 def _audit(est, system, K, n=100_000, steps=10, seed=0):
     """Simulate with RK4 at tau/10 (input held over tau): how many states of the proved
     set leave it ({V < c}) or the domain, checked after every step."""
-    rng = np.random.default_rng(seed)
-    x = _sample(est, system, n, rng)
+    x = _sample(est, system, n, np.random.default_rng(seed))
     assert len(x) == n
-    loop = rc.ClosedLoop(system, K, substeps=10)
-    V, c = est.lyapunov, est.level
-    left_set = np.zeros(n, bool)
-    left_domain = np.zeros(n, bool)
-    for _ in range(steps):
-        x = loop.step(x)
-        left_set |= ~(V(x) < c)
-        left_domain |= ~system.in_domain(x)
+    left_set, left_domain, _ = invariance(system, K, est.lyapunov, est.level, x, steps=steps, substeps=10)
     return int(left_set.sum()), int(left_domain.sum())
 
 
