@@ -598,7 +598,19 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
     out = {"cold": cold, "warm": warm}
     if cache is not None:
         cache[key] = out
+        _save_cache(cache)  # after every probe: an interrupted plan keeps what it measured
     return out
+
+
+def _save_cache(cache: dict) -> None:
+    path = _cache_path()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cache))
+        os.replace(tmp, path)
+    except OSError:
+        pass
 
 
 def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: int = 0, workers: int = 1,
@@ -638,11 +650,6 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
                 n += count
             rows.append(dict(experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1,
                              estimates=n, cpu_s=t))
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(cache))
-    except OSError:
-        pass
     df = pd.DataFrame(rows, columns=["experiment", "estimator", "cells", "estimates", "cpu_s"])
     df = df.groupby(["experiment", "estimator"], sort=False, as_index=False).sum()
     df["wall_s"] = df["cpu_s"] / workers
