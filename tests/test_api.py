@@ -1,6 +1,7 @@
 """Meta-tests keeping the public API honest: documented, keyword-strict."""
 
 import inspect
+import pathlib
 
 import pytest
 
@@ -56,3 +57,37 @@ def test_decoy_estimators_and_experiments_packages_in_the_working_directory(tmp_
     proc = subprocess.run(cli, capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "out" / "table1_quadratic.csv").exists()
+
+
+def test_provenance_inside_another_git_repository(tmp_path):
+    # roacompare installed into a venv that lives inside someone else's git repository:
+    # the report must not record that repository's commit as roacompare's.
+    import shutil
+    import subprocess
+    import sys
+
+    other = tmp_path / "thesis"
+    site = other / "venv" / "lib" / "site-packages"
+    site.mkdir(parents=True)
+    subprocess.run(["git", "init", "-q", str(other)], check=True)
+    (other / "notes.txt").write_text("x")
+    subprocess.run(["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "add", "notes.txt"],
+                   check=True)
+    subprocess.run(["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "x"],
+                   check=True)
+    import roacompare
+
+    shutil.copytree(pathlib.Path(roacompare.__file__).parent, site / "roacompare",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    code = "import roacompare.report as r; p = r.code_provenance(); print(repr(p['git_commit']), p['source'])"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
+                          env={**__import__("os").environ, "PYTHONPATH": str(site)}, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["''", "installed"], proc.stdout
+    # from this checkout it is the checkout's own commit
+    from roacompare.report import code_provenance
+
+    mine = code_provenance()
+    head = subprocess.run(["git", "-C", str(pathlib.Path(roacompare.__file__).parents[1]), "rev-parse", "HEAD"],
+                          capture_output=True, text=True).stdout.strip()
+    assert mine["git_commit"].startswith(head) and mine["source"].startswith("checkout")
