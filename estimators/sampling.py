@@ -51,11 +51,7 @@ class SamplingEstimator(RoaEstimator):
             raise ValueError(f"terminal_fraction must be in [0, 1), got {terminal_fraction!r}")
         if int(check_every) != check_every or check_every < 1:
             raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
-        self.horizon = horizon
-        self.max_horizon = max_horizon
-        self.radius = radius
-        self.terminal_fraction = terminal_fraction
-        self.check_every = check_every
+        self._store_params(locals())
 
     def _estimate(self, system, loop, grid):
         return self._estimate_batch(system, [loop], grid)[0]

@@ -394,17 +394,9 @@ class QuadraticSdpEstimator(RoaEstimator):
                                 ("region_refine", region_refine, 0), ("ldi_points", ldi_points, 3)):
             if isinstance(val, bool) or int(val) != val or val < least:
                 raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
-        self.certifier = certifier
-        self.solver = solver
-        self.fallback_solver = fallback_solver
-        self.shape = shape
-        self.secant = secant
-        self.region_candidates = region_candidates
-        self.region_refine = region_refine
         if not isinstance(lqr_candidate, (bool, np.bool_)):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
-        self.ldi_points = ldi_points
-        self.lqr_candidate = bool(lqr_candidate)
+        self._store_params(locals())
         self._models = weakref.WeakKeyDictionary()
 
     # -- the SDP ---------------------------------------------------------------------

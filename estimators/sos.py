@@ -487,19 +487,9 @@ class SosEstimator(RoaEstimator):
             raise ValueError(f"unknown symmetry {symmetry!r}; use one of {SYMMETRIES}")
         check_solver(solver)
         check_solver(fallback_solver, "fallback_solver", allow_none=True)
-        self.degree = degree
-        self.taylor_order = taylor_order
-        self.decrease = decrease
-        self.iterations = iterations
-        self.initial = initial
-        self.multiplier_degree = multiplier_degree
-        self.certifier = certifier
-        self.solver = solver
-        self.fallback_solver = fallback_solver
         if not isinstance(continuation, (bool, np.bool_)):
             raise ValueError(f"continuation must be a bool, got {continuation!r}")
-        self.symmetry = symmetry
-        self.continuation = bool(continuation)
+        self._store_params(locals())
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None
 

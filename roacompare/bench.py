@@ -67,12 +67,15 @@ def _row(case, variant, system, ppd, times, target="", ratio="", meets="", note=
                 target=target, ratio=ratio, meets_target=meets, note=note)
 
 
+def _setup(estimator):
+    """pendulum_a at 251 points per axis, K_LQR and the estimator."""
+    s = benchmark("pendulum_a")
+    return s, StateGrid(s, 251), lqr_gain(s), get_estimator(estimator)
+
+
 @register_case("quadratic")
 def _quadratic(repeats):
-    s = benchmark("pendulum_a")
-    g = StateGrid(s, 251)
-    K = lqr_gain(s)
-    est = get_estimator("quadratic")
+    s, g, K, est = _setup("quadratic")
     g.points, g.boundary  # build the grid outside the timing
     t = time_it(lambda: est.estimate(s, K, g), repeats)
     med = statistics.median(t)
@@ -104,10 +107,7 @@ def _plain_rk4(system, K, points, horizon):
 
 @register_case("sampling")
 def _sampling(repeats):
-    s = benchmark("pendulum_a")
-    g = StateGrid(s, 251)
-    K = lqr_gain(s)
-    est = get_estimator("sampling")
+    s, g, K, est = _setup("sampling")
     t_s, t_p = [], []
     est.estimate(s, K, g)
     for _ in range(repeats):  # interleaved, so load changes hit both alike

@@ -189,6 +189,12 @@ class RoaEstimator(abc.ABC):
             names.append(p.name)
         return names
 
+    def _store_params(self, values: Mapping[str, Any]) -> None:
+        """Store every keyword-only hyperparameter unchanged under its own name: call as
+        ``self._store_params(locals())`` at the end of ``__init__``, after validating."""
+        for name in self.param_names():
+            setattr(self, name, values[name])
+
     def get_params(self) -> dict[str, Any]:
         """The hyperparameters, read back from the attributes of the same names."""
         return {k: getattr(self, k) for k in self.param_names()}

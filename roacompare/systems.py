@@ -550,19 +550,42 @@ def _finish(system: ControlSystem, name: str, factory) -> ControlSystem:
 # The built-in benchmarks (registered through the entry-point group, like plug-ins)
 # --------------------------------------------------------------------------------------
 
+def _builtin(name, specs, rhs, *, u_max, **fields):
+    """The factory of a built-in benchmark, ``factory(**params) -> ControlSystem``
+    (registered through the entry-point group like any plug-in). ``u_max``: the input
+    limits, or the name of the parameter that holds the (single) limit."""
+
+    def factory(**params) -> ControlSystem:
+        p = _values(name, specs, params)
+        limits = [p[u_max].default] if isinstance(u_max, str) else u_max
+        return ControlSystem(name, rhs, params=p, u_max=limits, **fields)
+
+    factory.__name__ = factory.__qualname__ = name
+    factory.__doc__ = (f"The ``{name}`` benchmark (registered as ``{name}``); ``params`` override its "
+                       f"defaults: {', '.join(specs)}.")
+    return factory
+
+
 def _stack(*cols):
     return np.stack(np.broadcast_arrays(*cols), axis=-1)
 
 
-_PENDULUM_A = {
-    "mass": Param(0.15, "kg", "pendulum mass; Richards et al. (2018) safe_learning example", positive=True),
-    "length": Param(0.5, "m", "pendulum length", positive=True),
-    "friction": Param(0.1, "N m s/rad", "viscous friction coefficient b", low=0.0),
-    "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
-    "u_max": Param(0.15 * 9.81 * 0.5 * math.sin(math.pi / 3), "N m",
-                   "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed "
-                   "when the mass is overridden (paper Fig. 2)", positive=True),
-}
+def _pendulum_params(mass, length, friction, mass_doc, limit_doc):
+    """The parameters of a pendulum benchmark; the torque limit m g l sin(60 deg) at the
+    nominal values."""
+    return {
+        "mass": Param(mass, "kg", mass_doc, positive=True),
+        "length": Param(length, "m", "pendulum length", positive=True),
+        "friction": Param(friction, "N m s/rad", "viscous friction coefficient b", low=0.0),
+        "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
+        "u_max": Param(mass * 9.81 * length * math.sin(math.pi / 3), "N m", limit_doc, positive=True),
+    }
+
+
+_PENDULUM_A = _pendulum_params(
+    0.15, 0.5, 0.1, "pendulum mass; Richards et al. (2018) safe_learning example",
+    "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed when the mass is overridden "
+    "(paper Fig. 2)")
 
 
 def _pendulum_a_rhs(x, u, p):
@@ -575,30 +598,20 @@ def _pendulum_a_rhs(x, u, p):
     return _stack(omega / np.pi, acc / (2 * np.pi))
 
 
-def pendulum_a(**params) -> ControlSystem:
-    """The ``pendulum_a`` benchmark (registered as ``pendulum_a``); ``params`` override its defaults."""
-    p = _values("pendulum_a", _PENDULUM_A, params)
-    return ControlSystem(
-        "pendulum_a", _pendulum_a_rhs, params=p,
-        domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0], Q=np.eye(2), R=np.eye(1),
-        gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
-        state_names=("theta/pi", "omega/(2 pi)"), input_names=("torque/u_max",),
-        points_per_dim=251, hints={"horizon": 500, "converge_radius": 0.02},
-        description=(
-            "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
-            "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
-            "torque limit u_max = m g l sin 60deg. Domain [-1, 1]^2 as in the reference."),
-    )
+pendulum_a = _builtin(
+    "pendulum_a", _PENDULUM_A, _pendulum_a_rhs,
+    domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0], Q=np.eye(2), R=np.eye(1),
+    gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
+    state_names=("theta/pi", "omega/(2 pi)"), input_names=("torque/u_max",),
+    points_per_dim=251, hints={"horizon": 500, "converge_radius": 0.02},
+    description=(
+        "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
+        "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
+        "torque limit u_max = m g l sin 60deg. Domain [-1, 1]^2 as in the reference."))
 
 
-_PENDULUM_B = {
-    "mass": Param(1.0, "kg", "pendulum mass (paper Table 2, pendulum B)", positive=True),
-    "length": Param(1.0, "m", "pendulum length", positive=True),
-    "friction": Param(1.0, "N m s/rad", "viscous friction coefficient b", low=0.0),
-    "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
-    "u_max": Param(1.0 * 9.81 * 1.0 * math.sin(math.pi / 3), "N m",
-                   "torque limit m g l sin(60 deg) at the nominal parameters", positive=True),
-}
+_PENDULUM_B = _pendulum_params(1.0, 1.0, 1.0, "pendulum mass (paper Table 2, pendulum B)",
+                               "torque limit m g l sin(60 deg) at the nominal parameters")
 
 
 def _pendulum_b_rhs(x, u, p):
@@ -609,21 +622,16 @@ def _pendulum_b_rhs(x, u, p):
     return _stack(omega, acc)
 
 
-def pendulum_b(**params) -> ControlSystem:
-    """The ``pendulum_b`` benchmark (registered as ``pendulum_b``); ``params`` override its defaults."""
-    p = _values("pendulum_b", _PENDULUM_B, params)
-    v = {k: s.default for k, s in p.items()}
-    return ControlSystem(
-        "pendulum_b", _pendulum_b_rhs, params=p,
-        domain=([-3.0, -8.0], [3.0, 8.0]), u_max=[v["u_max"]], Q=np.eye(2), R=np.eye(1),
-        gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
-        state_names=("theta [rad]", "omega [rad/s]"), input_names=("torque [N m]",),
-        points_per_dim=251, hints={"horizon": 600, "converge_radius": 0.02},
-        description=(
-            "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
-            "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
-            "calibrated so the sampled ROA of K_LQR covers part of the box (see README)."),
-    )
+pendulum_b = _builtin(
+    "pendulum_b", _PENDULUM_B, _pendulum_b_rhs,
+    domain=([-3.0, -8.0], [3.0, 8.0]), u_max="u_max", Q=np.eye(2), R=np.eye(1),
+    gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
+    state_names=("theta [rad]", "omega [rad/s]"), input_names=("torque [N m]",),
+    points_per_dim=251, hints={"horizon": 600, "converge_radius": 0.02},
+    description=(
+        "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
+        "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
+        "calibrated so the sampled ROA of K_LQR covers part of the box (see README)."))
 
 
 _VEHICLE = {
@@ -642,23 +650,18 @@ def _vehicle_rhs(x, u, p):
     return _stack(np.sin(x[..., 1] + alpha), tan_d)
 
 
-def vehicle_steering(**params) -> ControlSystem:
-    """The ``vehicle_steering`` benchmark (registered as ``vehicle_steering``); ``params`` override its defaults."""
-    p = _values("vehicle_steering", _VEHICLE, params)
-    v = {k: s.default for k, s in p.items()}
-    return ControlSystem(
-        "vehicle_steering", _vehicle_rhs, params=p,
-        domain=([-12.0, -3.0], [12.0, 3.0]), u_max=[v["delta_max"]], Q=np.eye(2), R=np.eye(1),
-        gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
-        state_names=("y/b", "theta [rad]"), input_names=("delta [rad]",),
-        points_per_dim=251, hints={"horizon": 2500, "converge_radius": 0.02},
-        description=(
-            "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
-            "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
-            "alpha = arctan(a tan(delta)/b), normalized: x1 = y/b, x2 = theta, time v0 t/b. "
-            "Steering limited to 0.5 rad. Domain |y/b| <= 12, |theta| <= 3 rad, calibrated "
-            "(see README)."),
-    )
+vehicle_steering = _builtin(
+    "vehicle_steering", _VEHICLE, _vehicle_rhs,
+    domain=([-12.0, -3.0], [12.0, 3.0]), u_max="delta_max", Q=np.eye(2), R=np.eye(1),
+    gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
+    state_names=("y/b", "theta [rad]"), input_names=("delta [rad]",),
+    points_per_dim=251, hints={"horizon": 2500, "converge_radius": 0.02},
+    description=(
+        "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
+        "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
+        "alpha = arctan(a tan(delta)/b), normalized: x1 = y/b, x2 = theta, time v0 t/b. "
+        "Steering limited to 0.5 rad. Domain |y/b| <= 12, |theta| <= 3 rad, calibrated "
+        "(see README)."))
 
 
 _AIRCRAFT = {
@@ -674,25 +677,21 @@ def _aircraft_rhs(x, u, p):
     return x @ _AIRCRAFT_A.T + u[..., :1] * _AIRCRAFT_B
 
 
-def aircraft_pitch(**params) -> ControlSystem:
-    """The ``aircraft_pitch`` benchmark (registered as ``aircraft_pitch``); ``params`` override its defaults."""
-    p = _values("aircraft_pitch", _AIRCRAFT, params)
-    v = {k: s.default for k, s in p.items()}
-    C = np.array([[0.0, 0.0, 1.0]])
-    return ControlSystem(
-        "aircraft_pitch", _aircraft_rhs, params=p,
-        domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max=[v["elevator_max"]],
-        Q=2.0 * C.T @ C, R=np.eye(1),
-        gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
-        state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
-        input_names=("delta_e [rad]",),
-        points_per_dim=41, hints={"horizon": 3000, "converge_radius": 0.02}, polynomial=True,
-        description=(
-            "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
-            "rate, pitch angle) with a saturated elevator; the saturation is the only "
-            "nonlinearity. Q = 2 C^T C with C = [0 0 1], R = 1. Domain and elevator limit "
-            "calibrated (see README)."),
-    )
+_AIRCRAFT_C = np.array([[0.0, 0.0, 1.0]])
+
+aircraft_pitch = _builtin(
+    "aircraft_pitch", _AIRCRAFT, _aircraft_rhs,
+    domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max="elevator_max",
+    Q=2.0 * _AIRCRAFT_C.T @ _AIRCRAFT_C, R=np.eye(1),
+    gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
+    state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
+    input_names=("delta_e [rad]",),
+    points_per_dim=41, hints={"horizon": 3000, "converge_radius": 0.02}, polynomial=True,
+    description=(
+        "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
+        "rate, pitch angle) with a saturated elevator; the saturation is the only "
+        "nonlinearity. Q = 2 C^T C with C = [0 0 1], R = 1. Domain and elevator limit "
+        "calibrated (see README)."))
 
 
 _VDP = {
@@ -706,13 +705,9 @@ def _vdp_rhs(x, u, p):
     return _stack(-x2, x1 + p["mu"] * (x1 * x1 - 1.0) * x2 + u[..., 0])
 
 
-def van_der_pol(**params) -> ControlSystem:
-    """The ``van_der_pol`` benchmark (registered as ``van_der_pol``); ``params`` override its defaults."""
-    p = _values("van_der_pol", _VDP, params)
-    v = {k: s.default for k, s in p.items()}
-    return ControlSystem(
-        "van_der_pol", _vdp_rhs, params=p,
-        domain=([-3.0, -3.0], [3.0, 3.0]), u_max=[v["u_max"]], Q=np.eye(2), R=np.eye(1),
+van_der_pol = _builtin(
+    "van_der_pol", _VDP, _vdp_rhs,
+        domain=([-3.0, -3.0], [3.0, 3.0]), u_max="u_max", Q=np.eye(2), R=np.eye(1),
         gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
         state_names=("x1", "x2"), input_names=("u",),
         points_per_dim=251, hints={"horizon": 1500, "converge_radius": 0.02}, polynomial=True,
@@ -720,5 +715,4 @@ def van_der_pol(**params) -> ControlSystem:
             "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
             "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "
             "paper: the estimator-validation benchmark with polynomial dynamics. The gain "
-            "range is ours."),
-    )
+            "range is ours."))

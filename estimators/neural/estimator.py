@@ -192,7 +192,7 @@ class NeuralEstimator(RoaEstimator):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
         del params["self"]
         NeuralConfig(**params)  # validates (ValueError naming the hyperparameter)
-        vars(self).update(params)
+        self._store_params(params)
         self._cache = NetworkCache(cache_size)
 
     # -- cache --------------------------------------------------------------------------
