@@ -357,7 +357,10 @@ def _scores(system, cell, K, grid):
     estimator that synthesized (a fresh instance, so the score does not depend on what
     the search estimated before) and the simulated reference ROA."""
     est = get_estimator(cell["estimator"], **cell["estimator_params"]).estimate(system, K, grid)
-    ref = reference_roa(system, K, grid)
+    # one doubling of the horizon for undecided points (slow synthesized gains on the
+    # vehicle otherwise cost minutes at 251 points per axis); what is still undecided is
+    # counted in undecided_true, never as inside
+    ref = reference_roa(system, K, grid, max_horizon=2 * int(system.hint("horizon")))
     return (est.count if est.ok else np.nan), ref.count, ref.n_undecided, est.message if not est.ok else ""
 
 
