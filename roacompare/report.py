@@ -396,7 +396,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
         add("(a) K_O's ROA close to K_max's at a lower LQR cost", est, HOLDS if ok else FAILS,
             f"dJ K_O {co:.1f} % vs K_max {cm:.1f} %; dR K_O {ro:.1f} % vs K_max {rm:.1f} %",
             "close: within 25 % of K_max's increase" + ("" if ok else "; " + (
-                "K_O costs more than K_max" if co >= cm else "K_O's ROA is not close to K_max's")))
+                "K_O does not cost less than K_max" if co >= cm else "K_O's ROA is not close to K_max's")))
     _, t2 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "benchmarks")
     for est, d in (t2 or {}).items():
         if d["particles"].nunique() < 2:
