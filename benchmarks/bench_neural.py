@@ -33,7 +33,6 @@ This machine is shared: medians of repeats, and ratios of medians from the same 
 from __future__ import annotations
 
 import argparse
-import csv
 import platform
 import statistics
 import time
@@ -43,6 +42,7 @@ import numpy as np
 import torch
 
 import roacompare as rc
+from roacompare.bench import write_csv
 
 FIELDS = ["case", "system", "points_per_dim", "variant", "value", "unit", "repeats", "min", "max",
           "target", "meets_target", "note"]
@@ -185,13 +185,7 @@ def main(argv=None):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
         rows += synthesis(args.max_iter, args.patience, args.threads, args.points)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "bench_neural.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {out / 'bench_neural.csv'}")
+    write_csv(Path(args.out) / "bench_neural.csv", FIELDS, rows)
 
 
 if __name__ == "__main__":

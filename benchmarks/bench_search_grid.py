@@ -16,12 +16,12 @@ search found a worse gain) and of the time ratio.
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
 import time
 from pathlib import Path
 
 import roacompare as rc
+from roacompare.bench import write_csv
 from roacompare.kinds import per_key
 from roacompare.reference import reference_roa
 from roacompare.runner import load_spec
@@ -77,13 +77,7 @@ def main(argv=None):
             print(f"{est:14s} {name:17s} search {coarse:3d} vs {report}: median fitness gap "
                   f"{statistics.median(gaps):+.4f} (coarse - fine), fine search {statistics.median(ratios):.1f}x "
                   f"slower", flush=True)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with open(out / "bench_search_grid.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {out / 'bench_search_grid.csv'}")
+    write_csv(Path(args.out) / "bench_search_grid.csv", FIELDS, rows)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,6 @@ Run: ``python benchmarks/bench_sos.py [--quick] [--out PATH] [--only KIND ...]``
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib.util
 import os
 import time
@@ -38,6 +37,7 @@ import zlib
 import numpy as np
 
 import roacompare as rc
+from roacompare.bench import write_csv
 from roacompare.estimators._poly import Poly
 from roacompare.estimators.sos import closed_loop_model, polynomial_level
 
@@ -246,12 +246,7 @@ def main():
     for part in parts:
         {"per_gain": per_gain, "fraction": fractions, "monotone": monotone,
          "drake": lambda r, q: drake(r)}[part](rows, args.quick)
-    os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
-    with open(args.out, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {len(rows)} rows to {args.out}")
+    write_csv(args.out, FIELDS, rows)
 
 
 if __name__ == "__main__":

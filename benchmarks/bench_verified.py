@@ -21,13 +21,13 @@ Run: ``python benchmarks/bench_verified.py [--repeat N] [--out PATH] [--only NAM
 from __future__ import annotations
 
 import argparse
-import csv
 import os
 import time
 
 import numpy as np
 
 import roacompare as rc
+from roacompare.bench import write_csv
 
 ESTIMATORS = ("quadratic", "quadratic_sdp", "sos")
 FIELDS = ["estimator", "system", "points_per_dim", "level_verified", "level_grid", "ratio", "verified", "limited_by",
@@ -80,11 +80,7 @@ def main(argv=None):
               f"(ratio {row['ratio']:.4f}, {row['limited_by']}), {row['time_verified']:.2f} s vs "
               f"{row['time_grid']:.3f} s, cells {row['cells_evaluated']} evaluated / {row['cells_split']} split",
               flush=True)
-    with open(args.out, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {args.out}")
+    write_csv(args.out, FIELDS, rows)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ import numpy as np
 
 from . import ClosedLoop, StateGrid, benchmark, get_estimator, lqr_gain
 
-__all__ = ["register_case", "time_it", "main"]
+__all__ = ["register_case", "time_it", "write_csv", "main"]
 
 _CASES: dict[str, Callable[[int], list[dict]]] = {}
 
@@ -48,6 +48,21 @@ def register_case(name: str):
         return fn
 
     return deco
+
+
+def write_csv(path, fields, rows, *, append: bool = False) -> Path:
+    """Write benchmark rows (dicts keyed by ``fields``) as CSV, creating the folder; with
+    ``append`` add to an existing file without a second header. Prints and returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mode = "a" if append and path.exists() else "w"
+    with path.open(mode, newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        if mode == "w":
+            w.writeheader()
+        w.writerows(rows)
+    print(f"wrote {len(rows)} rows to {path}")
+    return path
 
 
 def time_it(fn: Callable[[], object], repeats: int) -> list[float]:
@@ -171,13 +186,7 @@ def main(argv=None) -> int:
                   + (f" target {row['target']}: {'met' if row['meets_target'] else 'MISSED'}"
                      if row["target"] else "")
                   + (f"\n    {row['note']}" if row.get("note") else ""))
-    mode = "a" if args.append and path.exists() else "w"
-    with path.open(mode, newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        if mode == "w":
-            w.writeheader()
-        w.writerows(rows)
-    print(f"wrote {path}")
+    write_csv(path, FIELDS, rows, append=args.append)
     return 0
 
 
