@@ -6,11 +6,13 @@ paper's claims checked, and the provenance."""
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import platform
 import subprocess
 import sys
+import time
 from importlib import metadata
 from pathlib import Path
 
@@ -19,7 +21,7 @@ import pandas as pd
 
 from ._version import __version__
 from .kinds import KINDS
-from .runner import code_version
+from .runner import Runner, code_version, plan
 from .systems import benchmark
 
 __all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
@@ -58,11 +60,14 @@ def with_gain_columns(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def write_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None) -> list[Path]:
-    """Write each spec's tables as CSV into ``out``; returns the paths written."""
+def write_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None, *,
+                 tables: dict[str, pd.DataFrame] | None = None) -> list[Path]:
+    """Write each spec's tables (pivoted now, or ``tables`` already pivoted) as CSV into
+    ``out``; returns the paths written."""
     out = Path(out)
+    tables = pivot_tables(out, specs, notes) if tables is None else tables
     written = []
-    for fname, df in pivot_tables(out, specs, notes).items():
+    for fname, df in tables.items():
         df.to_csv(out / fname, index=False)
         written.append(out / fname)
     return written
@@ -162,6 +167,25 @@ def _triple(row, obj):
     return "/".join(_num(row.get(f"{q}_{obj}")) for q in ("pct_cost", "pct_roa", "pct_true_roa"))
 
 
+def _side_by_side(per, keys, names, what, cell, paper_key, paper_name, paper_cell) -> list[dict]:
+    """Rows keyed by the columns ``keys`` (labelled ``names``), a column ``"<est> <what>"``
+    per estimator (``cell`` of its matching row) and the paper's (``paper_cell``) where
+    its ``paper_key`` has a value."""
+    index = pd.concat([d[list(keys)] for d in per.values()]).drop_duplicates()
+    rows = []
+    for _, k in index.iterrows():
+        row = {name: (int(k[key]) if key != "benchmark" else k[key]) for key, name in zip(keys, names)}
+        paper = None
+        for est, d in per.items():
+            hit = d[np.logical_and.reduce([d[key] == k[key] for key in keys])]
+            row[f"{est} {what}"] = cell(hit.iloc[0]) if len(hit) else "-"
+            paper = hit.iloc[0] if len(hit) else paper
+        if paper is not None and np.isfinite(paper.get(paper_key, np.nan)):
+            row[paper_name] = paper_cell(paper)
+        rows.append(row)
+    return rows
+
+
 def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> list[tuple[str, pd.DataFrame]]:
     """Compact tables of a run, every estimator side by side, rounded: one per spec
     (Table 1, Table 2, Fig. 2 and Fig. 3 series, the comparison's ranking).
@@ -192,18 +216,10 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> l
                         for pol, r in paper.iterrows()}})
                 out.append((title, pd.DataFrame(rows)))
             elif layout == "benchmarks":
-                keys = pd.concat([d[["benchmark", "particles"]] for d in per.values()]).drop_duplicates()
-                rows = []
-                for _, k in keys.iterrows():
-                    row = {"benchmark": k["benchmark"], "particles": int(k["particles"])}
-                    paper = None
-                    for est, d in per.items():
-                        hit = d[(d["benchmark"] == k["benchmark"]) & (d["particles"] == k["particles"])]
-                        row[f"{est} K_O"] = _triple(hit.iloc[0], "K_O") if len(hit) else "-"
-                        paper = hit.iloc[0] if len(hit) else paper
-                    if paper is not None and np.isfinite(paper.get("paper_pct_roa_K_O", np.nan)):
-                        row["paper K_O"] = f"{_num(paper['paper_pct_cost_K_O'])}/{_num(paper['paper_pct_roa_K_O'])}/-"
-                    rows.append(row)
+                rows = _side_by_side(
+                    per, ("benchmark", "particles"), ("benchmark", "particles"), "K_O",
+                    lambda r: _triple(r, "K_O"), "paper_pct_roa_K_O", "paper K_O",
+                    lambda r: f"{_num(r['paper_pct_cost_K_O'])}/{_num(r['paper_pct_roa_K_O'])}/-")
                 out.append((title + " (K_O: dJ/dR/dR_true %)", pd.DataFrame(rows)))
             else:
                 values = sorted(set().union(*[set(d["value"]) for d in per.values()]))
@@ -220,19 +236,10 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> l
                     rows.append(row)
                 out.append((title, pd.DataFrame(rows)))
         elif spec["kind"] == "grid_sweep" and per:
-            keys = pd.concat([d[["benchmark", "points_per_dim"]] for d in per.values()]).drop_duplicates()
-            rows = []
-            for _, k in keys.iterrows():
-                row = {"benchmark": k["benchmark"], "points": int(k["points_per_dim"])}
-                paper = None
-                for est, d in per.items():
-                    hit = d[(d["benchmark"] == k["benchmark"]) & (d["points_per_dim"] == k["points_per_dim"])]
-                    row[f"{est} count (s)"] = (f"{_num(hit['count'].iloc[0], 0)} ({_num(hit['estimate_time_s'].iloc[0], 2)})"
-                                               if len(hit) else "-")
-                    paper = hit.iloc[0] if len(hit) else paper
-                if paper is not None and np.isfinite(paper.get("paper_count", np.nan)):
-                    row["paper count (s)"] = f"{_num(paper['paper_count'], 0)} ({_num(paper['paper_estimate_time_s'], 0)})"
-                rows.append(row)
+            rows = _side_by_side(
+                per, ("benchmark", "points_per_dim"), ("benchmark", "points"), "count (s)",
+                lambda r: f"{_num(r['count'], 0)} ({_num(r['estimate_time_s'], 2)})", "paper_count",
+                "paper count (s)", lambda r: f"{_num(r['paper_count'], 0)} ({_num(r['paper_estimate_time_s'], 0)})")
             out.append((title + " (ROA count and estimate time at K_LQR)", pd.DataFrame(rows)))
         elif spec["kind"] == "comparison" and f"{stem}_ranking.csv" in tables:
             r = tables[f"{stem}_ranking.csv"]
@@ -495,29 +502,21 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     Returns ``(tables, specs, written, computed, skipped)``; ``tables`` maps file names to
     DataFrames. The CLI and :func:`run_experiment` both call this.
     """
-    import datetime as _dt
-    import time as _time
-
-    from .runner import Runner, plan
-
-    started = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     names = [names] if isinstance(names, str) else list(names)
     notes = [] if notes is None else notes
     executor = executor or ("processes" if jobs > 1 else "inprocess")
     specs, ests = plan(names, profile, estimators=estimators, systems=systems)
     runner = Runner(out, profile=profile, seed=seed, fresh=fresh)
-    t0 = _time.perf_counter()
+    t0 = time.perf_counter()
     computed, skipped = runner.run_experiments(specs, ests, executor=executor, jobs=jobs, scheduler=scheduler,
                                                progress=progress)
     out = Path(out)
     tables = pivot_tables(out, specs, notes)
-    written = []
-    for fname, df in tables.items():
-        df.to_csv(out / fname, index=False)
-        written.append(out / fname)
+    written = write_tables(out, specs, tables=tables)
     runner.record_outputs(written)
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
-    ended = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+    ended = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     written.append(write_report(out, specs, ests, command, started, ended, computed, skipped))
     figures = []
     if plots:
@@ -530,7 +529,7 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     written += figures
     written.append(write_markdown(out, specs, tables, figures, command, seed, notes))
     runner.record_outputs(written)
-    return tables, specs, written, computed, skipped, _time.perf_counter() - t0
+    return tables, specs, written, computed, skipped, time.perf_counter() - t0
 
 
 def _frames(tables: dict[str, pd.DataFrame], runs: pd.DataFrame) -> dict[str, pd.DataFrame]:

@@ -23,6 +23,7 @@ import hashlib
 import io
 import json
 import os
+import platform
 import sys
 import time
 import tomllib
@@ -30,9 +31,15 @@ from importlib import resources
 from pathlib import Path
 from typing import Iterable
 
+import numpy as np
+import pandas as pd
+
+from .grid import StateGrid
 from .kinds import KINDS, ExperimentKind, SpecError
-from .registry import available_estimators, estimator_class, missing_modules
-from .systems import benchmarks
+from .lqr import lqr_gain
+from .reference import reference_roa
+from .registry import available_estimators, estimator_class, get_estimator, missing_modules
+from .systems import benchmark, benchmarks
 
 __all__ = ["calibrate", "project", "SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
            "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
@@ -566,16 +573,6 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
     """Measured seconds of one estimate: ``cold`` (a fresh estimator at K_LQR) and ``warm``
     (the same instance at a gain 2 % away, as inside a PSO). ``estimator`` None is the
     reference ROA. Results are cached by code version, machine and arguments."""
-    import platform
-
-    import numpy as np
-
-    from .grid import StateGrid
-    from .lqr import lqr_gain
-    from .reference import reference_roa
-    from .registry import get_estimator
-    from .systems import benchmark
-
     key = json.dumps([code_version(), platform.processor() or platform.machine(), os.cpu_count(), estimator,
                       params, system_name, overrides, points_per_dim], sort_keys=True, default=str)
     if cache is not None and key in cache:
@@ -623,8 +620,6 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
     ``estimates``, ``cpu_s`` (summed over cells) and ``wall_s`` (``cpu_s / workers`` for
     the group; the total projection is in the last row).
     """
-    import pandas as pd
-
     path = _cache_path()
     try:
         cache = json.loads(path.read_text())
@@ -659,7 +654,4 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
 
 
 def _lqr_json(name):
-    from .lqr import lqr_gain
-    from .systems import benchmark
-
     return json.dumps(lqr_gain(benchmark(name)).tolist())
