@@ -600,10 +600,10 @@ def _pendulum_a_rhs(x, u, p):
 
 pendulum_a = _builtin(
     "pendulum_a", _PENDULUM_A, _pendulum_a_rhs,
-    domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0], Q=np.eye(2), R=np.eye(1),
+    domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0],
     gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
     state_names=("theta/pi", "omega/(2 pi)"), input_names=("torque/u_max",),
-    points_per_dim=251, hints={"horizon": 500, "converge_radius": 0.02},
+    hints={"horizon": 500},
     description=(
         "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
         "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
@@ -624,10 +624,10 @@ def _pendulum_b_rhs(x, u, p):
 
 pendulum_b = _builtin(
     "pendulum_b", _PENDULUM_B, _pendulum_b_rhs,
-    domain=([-3.0, -8.0], [3.0, 8.0]), u_max="u_max", Q=np.eye(2), R=np.eye(1),
+    domain=([-3.0, -8.0], [3.0, 8.0]), u_max="u_max",
     gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
     state_names=("theta [rad]", "omega [rad/s]"), input_names=("torque [N m]",),
-    points_per_dim=251, hints={"horizon": 600, "converge_radius": 0.02},
+    hints={"horizon": 600},
     description=(
         "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
         "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
@@ -652,10 +652,10 @@ def _vehicle_rhs(x, u, p):
 
 vehicle_steering = _builtin(
     "vehicle_steering", _VEHICLE, _vehicle_rhs,
-    domain=([-12.0, -3.0], [12.0, 3.0]), u_max="delta_max", Q=np.eye(2), R=np.eye(1),
+    domain=([-12.0, -3.0], [12.0, 3.0]), u_max="delta_max",
     gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
     state_names=("y/b", "theta [rad]"), input_names=("delta [rad]",),
-    points_per_dim=251, hints={"horizon": 2500, "converge_radius": 0.02},
+    hints={"horizon": 2500},
     description=(
         "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
         "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
@@ -682,11 +682,11 @@ _AIRCRAFT_C = np.array([[0.0, 0.0, 1.0]])
 aircraft_pitch = _builtin(
     "aircraft_pitch", _AIRCRAFT, _aircraft_rhs,
     domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max="elevator_max",
-    Q=2.0 * _AIRCRAFT_C.T @ _AIRCRAFT_C, R=np.eye(1),
+    Q=2.0 * _AIRCRAFT_C.T @ _AIRCRAFT_C,
     gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
     state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
     input_names=("delta_e [rad]",),
-    points_per_dim=41, hints={"horizon": 3000, "converge_radius": 0.02}, polynomial=True,
+    hints={"horizon": 3000}, polynomial=True,
     description=(
         "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
         "rate, pitch angle) with a saturated elevator; the saturation is the only "
@@ -707,10 +707,10 @@ def _vdp_rhs(x, u, p):
 
 van_der_pol = _builtin(
     "van_der_pol", _VDP, _vdp_rhs,
-        domain=([-3.0, -3.0], [3.0, 3.0]), u_max="u_max", Q=np.eye(2), R=np.eye(1),
+        domain=([-3.0, -3.0], [3.0, 3.0]), u_max="u_max",
         gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
         state_names=("x1", "x2"), input_names=("u",),
-        points_per_dim=251, hints={"horizon": 1500, "converge_radius": 0.02}, polynomial=True,
+        hints={"horizon": 1500}, polynomial=True,
         description=(
             "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
             "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "
