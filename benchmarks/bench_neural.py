@@ -1,7 +1,7 @@
 """Speed and size benchmark of the ``neural`` estimator (issues 5 and 11); not a timed test.
 
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
-                                      [--synthesis | --only-synthesis] [--max-iter N] [--patience N]
+                                      [--synthesis | --only-synthesis | --only-sizes] [--max-iter N] [--patience N]
                                       [--threads T] [--points P]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
@@ -17,8 +17,8 @@ speed (pendulum_a, 251 points per axis, K_LQR and gains around it)
     warm estimate; then ``batch20_cold`` and ``batch20_warm`` on a 41-point search grid
     (target 2 s).
 sizes (every benchmark at K_LQR, its default grid)
-    fraction of the grid inside ``neural`` (defaults, ``boundary_outside=True``, and
-    ``horizon=1000`` for the slower closed loops),
+    fraction of the grid inside ``neural`` and its time (defaults; ``pretrain_target="lqr"``,
+    the LQR-cost pre-training target; ``boundary_outside=True``; ``horizon=1000``),
     ``quadratic`` and ``sampling``, the share of the sampled ROA neural covers, and
     the number of neural grid points the simulation rejects (must be 0).
 
@@ -136,7 +136,8 @@ def sizes():
         rows.append(_row("size", name, ppd, "sampling", samp.fraction, "fraction"))
         rows.append(_row("size", name, ppd, "quadratic", quad.fraction, "fraction",
                          note=f"covers {quad.count / max(samp.count, 1):.3f} of sampling"))
-        for variant, kw in (("neural", {}), ("neural_boundary_outside", {"boundary_outside": True}),
+        for variant, kw in (("neural", {}), ("neural_pretrain_lqr", {"pretrain_target": "lqr"}),
+                            ("neural_boundary_outside", {"boundary_outside": True}),
                             ("neural_horizon1000", {"horizon": 1000})):
             t0 = time.perf_counter()
             est = rc.get_estimator("neural", **kw).estimate(system, K, grid)
@@ -175,12 +176,13 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=15000)
     ap.add_argument("--patience", type=int, default=100)
     ap.add_argument("--only-synthesis", action="store_true")
+    ap.add_argument("--only-sizes", action="store_true")
     ap.add_argument("--threads", type=int, default=1, help="torch threads of the synthesis' estimator")
     ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
-    rows = [] if args.only_synthesis else speed(args.repeats)
+    rows = [] if args.only_synthesis or args.only_sizes else speed(args.repeats)
     if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
     if args.synthesis or args.only_synthesis:

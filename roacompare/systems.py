@@ -686,7 +686,7 @@ aircraft_pitch = _builtin(
     gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
     state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
     input_names=("delta_e [rad]",),
-    hints={"horizon": 3000}, polynomial=True,
+    hints={"horizon": 3000, "neural_horizon": 1000}, polynomial=True,
     description=(
         "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
         "rate, pitch angle) with a saturated elevator; the saturation is the only "

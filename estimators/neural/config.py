@@ -16,11 +16,13 @@ import numpy as np
 
 from roacompare.certify import MODES
 
-__all__ = ["NeuralConfig", "ACTIVATIONS", "DTYPES"]
+__all__ = ["NeuralConfig", "ACTIVATIONS", "DTYPES", "PRETRAIN_TARGETS"]
 
 #: Activation and dtype names (network.py maps them to torch).
 ACTIVATIONS = ("tanh", "leaky_relu")
 DTYPES = ("float64", "float32")
+#: Pre-training targets (see the estimator's ``pretrain_target``).
+PRETRAIN_TARGETS = ("reference", "lqr")
 
 
 @dataclass(frozen=True)
@@ -40,6 +42,7 @@ class NeuralConfig:
     eps: float
     dtype: str
     initial_radius: float
+    pretrain_target: str
     pretrain_steps: int
     pretrain_lr: float
     pretrain_batch: int
@@ -48,7 +51,7 @@ class NeuralConfig:
     lr: float
     batch_size: int
     level_multiplier: float
-    horizon: int
+    horizon: int | None
     decrease_weight: float
     classifier_level: float | str
     boundary_outside: bool
@@ -73,6 +76,8 @@ class NeuralConfig:
                 raise ValueError(f"unknown {name} {getattr(self, name)!r}; use one of {sorted(DTYPES)}")
         _positive("eps", self.eps)
         _positive("initial_radius", self.initial_radius)
+        if self.pretrain_target not in PRETRAIN_TARGETS:
+            raise ValueError(f"unknown pretrain_target {self.pretrain_target!r}; use one of {list(PRETRAIN_TARGETS)}")
         _count("pretrain_steps", self.pretrain_steps, minimum=0)
         _positive("pretrain_lr", self.pretrain_lr)
         _count("pretrain_batch", self.pretrain_batch)
@@ -84,7 +89,8 @@ class NeuralConfig:
         if not self.level_multiplier > 1.0:
             raise ValueError(f"level_multiplier must be > 1 (the gap c_k < V <= alpha c_k is empty "
                              f"otherwise), got {self.level_multiplier!r}")
-        _count("horizon", self.horizon)
+        if self.horizon is not None:
+            _count("horizon", self.horizon)
         _positive("decrease_weight", self.decrease_weight, allow_zero=True)
         c = self.classifier_level
         if not (c == "current" or _is_real(c) and c > 0):

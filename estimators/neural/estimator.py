@@ -34,10 +34,14 @@ class NeuralEstimator(RoaEstimator):
     ``x / system.scale``: the identity on ``pendulum_a`` (the reference's normalized
     coordinates), the same normalization for the benchmarks in physical units.
 
-    **Pre-training**: V is fitted (mean squared error, plain SGD) to the quadratic
-    ``z^T P_z z / max|P_z|``, P_z the LQR-cost matrix P(K) in scaled coordinates
-    normalized as the reference normalizes its LQR P, on states drawn uniformly from the
-    initial safe set, the ball ``|x / scale| <= initial_radius``.
+    **Pre-training** (``pretrain_target="reference"``, as the reference code): V is fitted
+    by mean absolute error, plain SGD, to ``0.1 |z|^2`` in the network's input
+    coordinates ``z = x / scale``, on batches drawn with replacement from the grid points
+    of the initial safe set ``|z| <= initial_radius``. ``pretrain_target="lqr"`` (this
+    project's earlier default) fits the quadratic ``z^T P_z z / max|P_z|`` instead, P_z
+    the LQR-cost matrix P(K) in scaled coordinates normalized as the reference normalizes
+    its LQR P, by mean squared error on states drawn uniformly from the continuous ball
+    (the network then does not depend on the grid).
 
     **ROA growth**: ``outer_iters`` times: c_k is the current certified level (but at
     least the largest V over the grid points of the initial safe set, which the
@@ -84,10 +88,7 @@ class NeuralEstimator(RoaEstimator):
 
     **Deviations from the reference**, each for comparability or grid independence:
     the reported set is the shared certifier's (sublevel set contained in the domain;
-    the reference's uncontained set is ``certifier="clipped"``); pre-training states
-    are drawn from the continuous ball rather than the grid points inside it (the
-    network then does not depend on the grid, so cached networks transfer between
-    grids; on 251 points per axis the two are indistinguishable); the input is scaled by
+    the reference's uncontained set is ``certifier="clipped"``); the input is scaled by
     ``system.scale`` (the identity on pendulum_a); ``keep="best"`` reports the best
     certified iterate instead of the last; the one-step successors Phi_K(x) come from the
     numpy closed loop (the reference built them in its TensorFlow graph); warm starts
@@ -113,6 +114,9 @@ class NeuralEstimator(RoaEstimator):
         (``benchmarks/bench_neural.py``), so "float64", the reference, is the default.
     initial_radius : float
         Radius of the initial safe set in domain-scaled coordinates.
+    pretrain_target : {"reference", "lqr"}
+        What pre-training fits (see **Pre-training**): the reference code's ``0.1 |z|^2``
+        on the grid points of the initial safe set, or the gain's LQR-cost quadratic.
     pretrain_steps, pretrain_lr, pretrain_batch : int, float, int
         Pre-training SGD (0 steps skips it).
     outer_iters, inner_steps : int
@@ -121,10 +125,11 @@ class NeuralEstimator(RoaEstimator):
         SGD of the growth phase; batches drawn with replacement.
     level_multiplier : float
         alpha > 1: the gap states lie between c_k and alpha c_k.
-    horizon : int
-        Steps of tau the gap states are simulated. The reference's 100 steps (1 s) suit
-        the pendulum; on slower closed loops (aircraft_pitch) the gap states do not
-        converge that fast and the set hardly grows: use about 1000 there.
+    horizon : int or None
+        Steps of tau the gap states are simulated; None (the default) takes the system's
+        ``neural_horizon`` hint (:data:`roacompare.systems.HINTS`: the reference's 100
+        steps, 1 s, unless the system says otherwise; aircraft_pitch, whose closed loop
+        is slow, says 1000).
     decrease_weight : float
         The Lagrange multiplier lambda of the decrease loss.
     classifier_level : float or "current"
@@ -179,9 +184,9 @@ class NeuralEstimator(RoaEstimator):
 
     def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
                  eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
-                 pretrain_steps: int = 300, pretrain_lr: float = 0.1, pretrain_batch: int = 1000,
+                 pretrain_target: str = "reference", pretrain_steps: int = 300, pretrain_lr: float = 0.1, pretrain_batch: int = 1000,
                  outer_iters: int = 20, inner_steps: int = 10, lr: float = 5e-3,
-                 batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int = 100,
+                 batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int | None = None,
                  decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
                  boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
                  warm_start: bool = True,

@@ -129,6 +129,11 @@ class Trainer:
         self.have_end = np.zeros((self.G, len(self.X)), bool)
         self.failed = [""] * self.G
         self.even = config.activation in EVEN
+        # the gap states' horizon: the configuration's, else the system's hint
+        self.horizon = int(config.horizon if config.horizon is not None else system.hint("neural_horizon"))
+        # every iterate is certified in this mode; "verified" proves only the reported
+        # network (the estimator does that), its iterates are ranked in grid mode
+        self.mode = "grid" if config.certifier == "verified" else config.certifier
 
     # -- certification ---------------------------------------------------------------
     def _certify(self, Ws, known=None, net=None) -> list[Certificate]:
@@ -139,7 +144,7 @@ class Trainer:
         training's by default). A gain whose V is not finite on the grid has failed: it
         gets the certificate of V = 0 (nothing inside) from then on.
         """
-        mode = self.cfg.certifier
+        mode = self.mode
         net = self.net if net is None else net
         certs = []
         for g in range(self.G):
@@ -162,7 +167,7 @@ class Trainer:
     def _nothing(self) -> Certificate:
         N = len(self.X)
         V, Vn = np.zeros(N), np.full(N, np.inf)
-        cert = certify(V, Vn, self.grid, mode=self.cfg.certifier, gradients=np.zeros((N, self.n)))
+        cert = certify(V, Vn, self.grid, mode=self.mode, gradients=np.zeros((N, self.n)))
         return dataclasses.replace(cert, values=V, next_values=Vn)
 
     def _rollouts(self, gaps):
@@ -175,7 +180,7 @@ class Trainer:
             x = np.concatenate([self.X[t] for _, t in todo])
             K = np.concatenate([np.broadcast_to(self.Ks[g], (len(t),) + self.Ks[g].shape) for g, t in todo])
             with np.errstate(all="ignore"):
-                for _ in range(int(self.cfg.horizon)):
+                for _ in range(self.horizon):
                     x = rk4_step(self.system, x, K)
             start = 0
             for g, t in todo:
@@ -186,7 +191,12 @@ class Trainer:
 
     # -- phases -------------------------------------------------------------------------
     def _pretrain(self, params):
+        """``pretrain_steps`` SGD steps fitting V to the pre-training target (see the
+        estimator's ``pretrain_target``); returns the last loss per gain (NaN when the
+        reference target has no grid point to fit)."""
         cfg = self.cfg
+        if cfg.pretrain_target == "reference":
+            return self._pretrain_reference(params)
         n = self.n
         S = np.diag(1.0 / self.inv_scale)
         targets = []
@@ -207,6 +217,29 @@ class Trainer:
                 p.requires_grad_(True)
             V = self.net.forward(self.net.kernels(params), zt * scale)
             per_gain = ((V - target) ** 2).mean(dim=1)
+            _sgd_step(params, per_gain, cfg.pretrain_lr)
+            loss = per_gain.detach()
+        return loss
+
+    def _pretrain_reference(self, params):
+        """The reference code's pre-training: V fitted by mean absolute error to
+        ``0.1 |z|^2`` (z = x / scale, the network's input) on batches drawn with
+        replacement from the grid points of the initial safe set ``|z| <= r``. The
+        target does not depend on the gain, so every gain's network is the same."""
+        cfg = self.cfg
+        pts = self.X[self.init_set]
+        if not len(pts):
+            return None
+        Z = self.net.tensor(pts * self.inv_scale)
+        X = self.net.tensor(pts)
+        target = 0.1 * (Z * Z).sum(-1)
+        loss = None
+        for _ in range(int(cfg.pretrain_steps)):
+            it = torch.as_tensor(self.rng.integers(0, len(pts), int(cfg.pretrain_batch)), device=self.net.device)
+            for p in params:
+                p.requires_grad_(True)
+            V = self.net.forward(self.net.kernels(params), X[it])
+            per_gain = (V - target[it]).abs().mean(dim=1)
             _sgd_step(params, per_gain, cfg.pretrain_lr)
             loss = per_gain.detach()
         return loss
@@ -279,11 +312,14 @@ class Trainer:
         """
         cfg = self.cfg
         G = self.G
-        diag = [{"device": str(self.net.device), "warm_started": starts is not None} for _ in range(G)]
+        diag = [{"device": str(self.net.device), "warm_started": starts is not None, "horizon": self.horizon}
+                for _ in range(G)]
         if starts is None:
             params = self.net.initial(G, cfg.seed)
             ploss = self._pretrain(params) if cfg.pretrain_steps > 0 else None
             for g in range(G):
+                if cfg.pretrain_target == "reference":
+                    diag[g]["pretrain_points"] = int(self.init_set.sum())
                 diag[g]["pretrain_loss"] = float(ploss[g]) if ploss is not None else float("nan")
             iters = int(cfg.outer_iters)
         else:
