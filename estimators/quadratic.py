@@ -6,6 +6,7 @@ import numpy as np
 
 from roacompare import RoaEstimator, certify_lyapunov, cost_matrix, quadratic_form
 from roacompare.certify import MODES
+from roacompare.interval import is_positive_definite
 
 
 class QuadraticEstimator(RoaEstimator):
@@ -37,6 +38,7 @@ class QuadraticEstimator(RoaEstimator):
     def _estimate(self, system, loop, grid):
         P = cost_matrix(system, loop.K)
         V = quadratic_form(P)
+        V.convex = is_positive_definite(P)  # {V < c} connected: no component restriction
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient)
         diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
                        "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}

@@ -20,6 +20,7 @@ import scipy.linalg
 
 from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, quadratic_form
 from roacompare.certify import MODES
+from roacompare.interval import is_positive_definite
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
 
@@ -310,6 +311,14 @@ class _SystemModel:
         return np.where(self.active, np.minimum(self.contain, r), self.contain) ** 2
 
 
+def _convex_quadratic(P):
+    """``quadratic_form(P)`` declared convex where P is positive definite, so the verified
+    certifier reports all of ``{V < c}`` (connected) rather than a component of it."""
+    V = quadratic_form(P)
+    V.convex = is_positive_definite(P)
+    return V
+
+
 class QuadraticSdpEstimator(RoaEstimator):
     """Quadratic Lyapunov function from the discrete-time saturation LMIs of Hu, Lin & Chen.
 
@@ -459,7 +468,7 @@ class QuadraticSdpEstimator(RoaEstimator):
         return "grid" if self.certifier == "verified" else self.certifier
 
     def _certify(self, system, loop, grid, P, mode=None):
-        V = quadratic_form(P)
+        V = _convex_quadratic(P)
         mode = self._search_mode() if mode is None else mode
         return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient), None
 
@@ -545,7 +554,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             candidate = "lqr" if key == "lqr" else "sdp"
             if candidate == "sdp":
                 best, info = key, ok[key][2]
-        V = quadratic_form(P)
+        V = _convex_quadratic(P)
         diagnostics = {
             "limited_by": str(cert.limited_by), "margin": float(cert.margin),
             "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],

@@ -577,9 +577,10 @@ class SosEstimator(RoaEstimator):
         the next record's grid count (a proved level never exceeds the grid level of the
         same V, so only such a record can prove more), prove that one too, up to
         ``VERIFY_CANDIDATES`` proofs. The proved set is the connected component of
-        ``{V < c}`` holding the origin (:func:`_origin_component`). Returns the record
-        with ``cert`` the proof, ``count`` the proved component's grid count and
-        ``membership``, and the number of proofs."""
+        ``{V < c}`` holding the origin, which the certifier front end reports for a V
+        that is not declared convex (``cert.inside`` and ``cert.membership``, see
+        :mod:`roacompare.certify`). Returns the record with ``cert`` the proof and
+        ``count`` the proved component's grid count, and the number of proofs."""
         best, proofs = None, 0
         for rec in ranked:
             if proofs >= self.VERIFY_CANDIDATES or (best is not None and rec["count"] <= best["count"]):
@@ -589,10 +590,9 @@ class SosEstimator(RoaEstimator):
                                     values=rec["cert"].values)
             # a refutation at the origin costs no cell bounds: it does not count
             proofs += str(cert.limited_by) != "origin"
-            inside, membership = _origin_component(system, grid, V, float(cert.level), cert.inside)
-            if best is None or int(inside.sum()) > best["count"]:
-                best = dict(rec, cert=cert, count=int(inside.sum()), inside=inside, membership=membership,
-                            grid_count=rec["count"])
+            count = int(cert.inside.sum())
+            if best is None or count > best["count"]:
+                best = dict(rec, cert=cert, count=count, grid_count=rec["count"])
         return best, proofs
 
     # -- estimation ------------------------------------------------------------------
@@ -617,17 +617,19 @@ class SosEstimator(RoaEstimator):
             best = dict(best, **{k: proved[k] for k in proved if k not in best or k in (
                 "cert", "V", "count", "sos_level", "sos_level_over_cap", "iteration", "degree_of_best")})
             cert = proved["cert"]
+            # grid points below the proved level that are not in the origin's component
+            below = int(np.count_nonzero(cert.values < cert.level))
             extra = dict(verified=cert.verified, grid_level=cert.grid_level, cells_evaluated=cert.cells_evaluated,
                          cells_split=cert.cells_split, verify_time=cert.verify_time, proofs=proofs,
                          grid_count=proved["grid_count"], proved_component=int(proved["count"]),
-                         other_components=int(cert.inside.sum()) - int(proved["count"]))
+                         other_components=below - int(proved["count"]))
         cert = best["cert"]
-        skip = ("cert", "V", "count", "status", "message", "pool", "inside", "membership", "grid_count")
+        skip = ("cert", "V", "count", "status", "message", "pool", "grid_count")
         diagnostics = {k: v for k, v in best.items() if k not in skip}
         diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start, **extra)
-        return self.make_estimate(system, loop.K, grid, inside=best.get("inside", cert.inside),
-                                  level=float(cert.level), lyapunov=best["V"], membership=best.get("membership"),
-                                  status=best["status"], message=best["message"], diagnostics=diagnostics)
+        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
+                                  lyapunov=best["V"], membership=cert.membership, status=best["status"],
+                                  message=best["message"], diagnostics=diagnostics)
 
     def _degrees(self):
         """Degrees of V solved in turn: 2, 4, ..., degree with the continuation."""
@@ -724,76 +726,6 @@ class SosEstimator(RoaEstimator):
         return best, it_done
 
 
-def _origin_component(system, grid, V, level, below):
-    """What the verified mode proves for a non-convex V: the connected component of
-    ``{V < level}`` holding the origin (:mod:`roacompare.certify`), on the grid and for
-    arbitrary states, rigorously from the inside.
-
-    Grid points: ``below`` (V < level) joined along grid edges whose segment has an
-    enclosed maximum of V below the level (so the segment lies in the set); kept are
-    those joined to the origin (or, off-grid, to a grid point whose box with the origin
-    lies in the set). A state x: V(x) < level, inside the domain, and the box spanned by
-    x and a kept corner of its grid cell lies in the set. Both may leave out states of
-    the component (a path the grid does not follow), never take in others.
-
-    Returns ``(inside, membership)``.
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    X = grid.points
-    N = len(X)
-    shape = grid.shape
-    idx = np.arange(N).reshape(shape)
-    keep = np.zeros(N, bool)
-    if level > 0 and below.any():
-        rows, cols = [], []
-        for k in range(grid.ndim):
-            a = np.take(idx, range(shape[k] - 1), axis=k).ravel()
-            b = np.take(idx, range(1, shape[k]), axis=k).ravel()
-            both = below[a] & below[b]
-            a, b = a[both], b[both]
-            if len(a):
-                vhi = V.enclose(np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))[1]
-                ok = vhi < level
-                rows.append(a[ok])
-                cols.append(b[ok])
-        rows = np.concatenate(rows) if rows else np.zeros(0, int)
-        cols = np.concatenate(cols) if cols else np.zeros(0, int)
-        graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(N, N))
-        _, label = connected_components(graph, directed=False)
-        near = np.argsort(np.abs(X).max(axis=1) if grid.origin_index is None else np.abs(X).sum(axis=1))
-        near = near[:2 ** grid.ndim] if grid.origin_index is None else near[:1]
-        near = near[below[near]]
-        if len(near):
-            z = np.zeros_like(X[near])
-            vhi = V.enclose(np.minimum(X[near], z), np.maximum(X[near], z))[1]
-            seeds = near[vhi < level]
-            keep = below & np.isin(label, np.unique(label[seeds]))
-    lo, h = np.asarray(grid.lo, float), np.asarray(grid.spacing, float)
-    corners = np.array(list(itertools.product((0, 1), repeat=grid.ndim)))
-
-    def membership(x):
-        x = np.asarray(x, float)
-        ok = system.in_domain(x) & (V(x) < level)
-        if not ok.any():
-            return ok
-        xs = x[ok]
-        cell = np.clip(np.floor((xs - lo) / h).astype(int), 0, np.array(shape) - 2)
-        found = np.zeros(len(xs), bool)
-        for c in corners:
-            j = np.ravel_multi_index(tuple((cell + c).T), shape)
-            cand = np.flatnonzero(~found & keep[j])
-            if len(cand):
-                p = X[j[cand]]
-                vhi = V.enclose(np.minimum(xs[cand], p), np.maximum(xs[cand], p))[1]
-                found[cand[vhi < level]] = True
-        ok[np.flatnonzero(ok)[~found]] = False
-        return ok
-
-    return keep, membership
-
-
 def _quadratic_coefs(st, system, P):
     """Coefficients on ``st.vbasis`` of the quadratic V = x^T P x in scaled coordinates."""
     S = np.diag(system.scale)
@@ -811,6 +743,8 @@ def _quadratic_coefs(st, system, P):
 class _PolyLyapunov:
     """V(x) = p(x / scale) for states (..., n); also its gradient, and the rigorous
     enclosures over boxes the ``verified`` certifier needs (:mod:`roacompare.certify`).
+    ``convex`` is True only for a positive definite quadratic form (see
+    :func:`roacompare.certify.declares_convex`).
 
     Enclosures, over boxes ``[lo, hi]`` (M, n) of states, in interval arithmetic
     (:mod:`roacompare.interval`, outward rounding): Y = [lo, hi] / scale, then the
@@ -845,6 +779,26 @@ class _PolyLyapunov:
         hess = [self._grad[i].diff(j) for i, j in self._pairs]
         self._enc_g = PolyEnclosure([p] + self._grad)
         self._enc_h = PolyEnclosure([p] + self._grad + hess)
+        self.convex = self._convex_quadratic()
+
+    def _convex_quadratic(self) -> bool:
+        """A quadratic form y^T H y / 2 with H positive definite is convex (the verified
+        certifier then reports all of {V < c}); any other p is not declared convex."""
+        from roacompare.interval import is_positive_definite
+
+        p = self.poly
+        if p.exps.shape[0] == 0 or np.any(p.exps.sum(axis=1) != 2):
+            return False
+        n = p.nvars
+        H = np.zeros((n, n))
+        for e, c in zip(p.exps, p.coefs):
+            i = np.flatnonzero(e)
+            if len(i) == 1:
+                H[i[0], i[0]] += 2.0 * c
+            else:
+                H[i[0], i[1]] += c
+                H[i[1], i[0]] += c
+        return is_positive_definite(H)
 
     def __call__(self, x):
         return self.poly(np.asarray(x, float) / self.scale)

@@ -68,9 +68,30 @@ Modes (``mode=``):
     x^T P x). A V without them raises :class:`VerificationUnavailable` (an
     :class:`EstimationError` and a ValueError) naming what is missing; so does a closed
     loop that does not run on interval arrays (a numpy function the interval types do not
-    support). For a convex V (quadratic) ``{V < c}`` is connected and inside the box; for
-    a non-convex V the proved invariant set is the connected component of ``{V < c}``
-    containing the origin. ``limited_by`` says what stopped the level: ``"boundary"``,
+    support).
+
+    The proved set. For a V that declares itself convex (an attribute ``V.convex`` that
+    is True: V is a convex function on all of R^n, as ``x^T P x`` with P positive
+    semidefinite; :func:`roacompare.quadratic_form` sets it when P is positive definite)
+    ``{V < c}`` is convex, hence connected, and inside the box: the certificate's
+    ``inside`` is ``V < c`` on the grid and ``membership`` is None (``V(x) < c`` decides
+    for any state). For every other V, ``{V < c}`` may have several components, and only
+    the one holding the origin, C, is proved invariant: Phi is continuous with
+    Phi(0) = 0 and V(Phi(x)) < V(x) on C, so Phi(C) is connected, holds 0 and lies in
+    ``{V < c}``, hence in C; C meets no face of the box (V >= c there), so it lies inside
+    the domain. Another component may well be left by its states. The certificate then
+    reports, rigorously from the inside (it may leave out states of C, never take in
+    others):
+
+    * ``inside``: the grid points with ``V < c`` joined to the origin by grid edges whose
+      segment lies in ``{V < c}`` (enclosed maximum of V on the segment below c), the
+      origin's own grid point, or, off the grid, a point whose box with the origin lies in
+      ``{V < c}``, as seed;
+    * ``membership(x)`` for states (M, n): x in the domain box and the box spanned by x
+      and a corner of x's grid cell that is in ``inside`` lies in ``{V < c}`` (enclosed
+      maximum below c).
+
+    ``limited_by`` says what stopped the level: ``"boundary"``,
     ``"decrease"`` (a refuted state, or the grid level), ``"depth"`` / ``"budget"``
     (unproved boxes left), ``"origin"``. The certificate also carries ``verified``,
     ``grid_level`` (grid mode on the same V), ``cells_evaluated``, ``cells_split``,
@@ -101,7 +122,7 @@ import scipy.ndimage
 from .estimator import EstimationError
 from .grid import StateGrid
 
-__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable"]
+__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex"]
 
 MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -145,6 +166,12 @@ class Certificate:
     origin_box : array (2, n) or None
         Verified mode: the box around the origin proved by the second-order (Hessian)
         form, where no cell bound can be conclusive; None when that proof failed.
+    membership : callable or None
+        Verified mode, for a V that does not declare itself convex: ``membership(x)``
+        (states (M, n) -> bool (M,)) is True only for states of the proved set, the
+        connected component of ``{V < level}`` holding the origin (see the verified mode
+        in the module docstring); ``inside`` is the same set on the grid. None where
+        ``V(x) < level`` (inside the domain) is the proved set.
     """
 
     level: np.ndarray
@@ -161,6 +188,7 @@ class Certificate:
     cells_split: int = 0
     verify_time: float = float("nan")
     origin_box: np.ndarray | None = None
+    membership: object = None
 
 
 def _masked_min(values, mask):
@@ -673,10 +701,101 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
         depth += 1
     level = max(level, 0.0)
     Vx = base.values
+    inside, membership = Vx < level, None
+    if not declares_convex(V):
+        inside, membership = _origin_component(V, grid, level, inside)
     lev = np.asarray(level)
     nan = np.asarray(np.nan)
-    return Certificate(level=lev, inside=Vx < level, limited_by=np.asarray(limited), margin=np.asarray(0.0),
+    return Certificate(level=lev, inside=inside, limited_by=np.asarray(limited), margin=np.asarray(0.0),
                        lipschitz_v=nan, lipschitz_dv=nan, values=Vx, next_values=base.next_values,
                        verified=bool(level > 0), grid_level=c_grid, cells_evaluated=int(prover.evaluated),
                        cells_split=int(split), verify_time=time.perf_counter() - t0,
-                       origin_box=None if B0 is None else np.stack(B0))
+                       origin_box=None if B0 is None else np.stack(B0), membership=membership)
+
+
+def declares_convex(V) -> bool:
+    """Whether V declares itself a convex function (attribute ``V.convex`` is True):
+    then every sublevel set is convex, so connected, and the verified mode reports
+    ``{V < c}`` itself; otherwise only its component holding the origin."""
+    return getattr(V, "convex", False) is True
+
+
+def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
+    """The connected component of ``{V < level}`` holding the origin, on the grid and
+    for arbitrary states, rigorously from the inside (see the verified mode in the
+    module docstring).
+
+    ``below``: the grid points with V < level (float values, a superset). Grid points
+    are joined along grid edges whose segment has an enclosed maximum of V below the
+    level (so the whole segment, both ends included, lies in the set); kept are those
+    joined to a seed: the origin's grid point, or, when the origin is not a grid point,
+    one of the 2^n grid points nearest to it whose box with the origin lies in the set.
+    Returns ``(inside, membership)``.
+    """
+    import itertools
+
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    X = grid.points
+    N = len(X)
+    shape = tuple(grid.shape)
+    n = grid.ndim
+    keep = np.zeros(N, bool)
+    if level > 0 and below.any():
+        idx = np.arange(N).reshape(shape)
+        rows, cols = [], []
+        for k in range(n):
+            a = np.take(idx, range(shape[k] - 1), axis=k).ravel()
+            b = np.take(idx, range(1, shape[k]), axis=k).ravel()
+            both = below[a] & below[b]
+            a, b = a[both], b[both]
+            if len(a):
+                vhi = np.asarray(V.enclose(np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))[1], float)
+                ok = vhi < level
+                rows.append(a[ok])
+                cols.append(b[ok])
+        rows = np.concatenate(rows) if rows else np.zeros(0, int)
+        cols = np.concatenate(cols) if cols else np.zeros(0, int)
+        graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(N, N))
+        _, label = connected_components(graph, directed=False)
+        if grid.origin_index is not None:
+            near = np.array([grid.origin_index])
+        else:
+            near = np.argsort(np.abs(X).max(axis=1), kind="stable")[:2 ** n]
+        near = near[below[near]]
+        if len(near):
+            z = np.zeros_like(X[near])
+            vhi = np.asarray(V.enclose(np.minimum(X[near], z), np.maximum(X[near], z))[1], float)
+            seeds = near[vhi < level]
+            keep = below & np.isin(label, np.unique(label[seeds]))
+    keep.setflags(write=False)
+    lo, hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
+    h = np.asarray(grid.spacing, float)
+    corners = np.array(list(itertools.product((0, 1), repeat=n)))
+    top = np.array(shape) - 2
+
+    def membership(x):
+        """True for states (M, n) proved to lie in the origin's component."""
+        x = np.asarray(x, float).reshape(-1, n)
+        ok = np.all((x >= lo) & (x <= hi), axis=-1)
+        if ok.any():
+            with np.errstate(invalid="ignore", over="ignore"):
+                ok[ok] = np.asarray(V(x[ok]), float) < level  # a prefilter; the proof follows
+        if not ok.any() or not keep.any():
+            return ok & keep.any()
+        rows = np.flatnonzero(ok)
+        xs = x[rows]
+        cell = np.clip(np.floor((xs - lo) / h).astype(int), 0, top)
+        found = np.zeros(len(xs), bool)
+        for c in corners:
+            j = np.ravel_multi_index(tuple((cell + c).T), shape)
+            cand = np.flatnonzero(~found & keep[j])
+            if len(cand):
+                p = X[j[cand]]
+                vhi = np.asarray(V.enclose(np.minimum(xs[cand], p), np.maximum(xs[cand], p))[1], float)
+                found[cand[vhi < level]] = True
+        ok[rows[~found]] = False
+        return ok
+
+    return keep, membership

@@ -39,7 +39,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "quadratic_range"]
+__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "quadratic_range", "is_positive_definite"]
 
 #: Relative outward widening of transcendental results (16 ulps).
 REL = 2.0 ** -48
@@ -769,6 +769,14 @@ def _quad_point(P, x) -> Interval:
     X = Interval(x)
     PX = mat_vec(Interval(P), X)
     return _sum_axis([X[..., i] * PX[..., i] for i in range(P.shape[0])])
+
+
+def is_positive_definite(P) -> bool:
+    """True only when the real matrix P (as stored) is symmetric and positive definite:
+    its smallest computed eigenvalue exceeds ``1e-12`` of the largest, a margin far above
+    the backward error of the eigenvalue solver (a few ``n u |P|``). Then ``x^T P x`` is
+    convex (the verified certifier's ``V.convex``)."""
+    return _is_pd(np.asarray(P, float))
 
 
 def _is_pd(P) -> bool:

@@ -240,3 +240,103 @@ def test_missing_hooks_and_unsupported_dynamics_are_clear_errors():
     V = rc.quadratic_form(np.eye(1))
     with pytest.raises(VerificationUnavailable, match="sinh"):
         rc.certify_lyapunov(V, rc.ClosedLoop(odd, np.zeros((1, 1))).step, rc.StateGrid(odd, 21), mode="verified")
+
+
+class _TwoWells:
+    """A non-convex V on the line: V' = x (x^2 - 1.5^2) (x^2 - 2.5^2), so V rises to a
+    barrier at |x| = 1.5 (V = 6.96), falls into wells at |x| = 2.5 (V = 1.64) and rises
+    again (V = 4.8 at the faces +-2.8 of the box): {V < c} for c in (1.64, 6.96) has
+    three components, the origin's and the two wells. Enclosures by natural interval
+    extension (rigorous, loose), the value also by the mean-value form."""
+
+    A, B = 8.5, 14.0625  # 1.5^2 + 2.5^2, 1.5^2 * 2.5^2
+
+    def _v(self, x):
+        return x ** 6 * (1 / 6) - x ** 4 * (self.A / 4) + x ** 2 * (self.B / 2)
+
+    def _g(self, x):
+        return x ** 5 - x ** 3 * self.A + x * self.B
+
+    def __call__(self, x):
+        return self._v(np.asarray(x, float)[..., 0])
+
+    def enclose(self, lo, hi):
+        X = Interval(lo, hi)[..., 0]
+        c = 0.5 * (X.lo + X.hi)
+        naive = self._v(X)
+        mv = self._v(Interval(c)) + self._g(X) * (X - c)
+        return np.maximum(naive.lo, mv.lo), np.minimum(naive.hi, mv.hi)
+
+    def gradient_enclose(self, lo, hi):
+        g = self._g(Interval(lo, hi))
+        return g.lo, g.hi
+
+    def hessian_enclose(self, lo, hi):
+        X = Interval(lo, hi)
+        h = X ** 4 * 5.0 - X ** 2 * (3 * self.A) + self.B
+        return h.lo[..., None], h.hi[..., None]
+
+
+def _toy_line():
+    return rc.ControlSystem("toy_line", lambda x, u: -x + u, ([-2.8], [2.8]), [1.0],
+                            gain_range=([[0.0]], [[1.0]]))
+
+
+@pytest.mark.parametrize("points", [251, 250])  # the origin on the grid, and between two points
+def test_verified_front_end_keeps_only_the_origins_component(points):
+    """A V that does not declare itself convex: the front end proves the level on all of
+    {V < c} in the box, but reports (grid mask and membership of arbitrary states) only
+    the component holding the origin, not the two wells at |x| = 2.5."""
+    s = _toy_line()
+    grid = rc.StateGrid(s, points)
+    V = _TwoWells()
+
+    def step(x):  # a contraction that jumps: it decreases V on the wells too
+        return x * 0.1
+
+    cert = rc.certify_lyapunov(V, step, grid, mode="verified")
+    c = float(cert.level)
+    assert cert.verified and 1.64 < c < 6.96 and cert.limited_by == "boundary"
+    x = grid.points[:, 0]
+    below = cert.values < c
+    wells = below & (np.abs(x) > 1.5)
+    origin = below & (np.abs(x) < 1.5)
+    assert wells.sum() > 20 and origin.sum() > 20
+    assert not (cert.inside & ~origin).any()  # no well point claimed
+    assert cert.inside.sum() >= origin.sum() - 4  # loose enclosures lose a point or two per end
+    assert cert.membership is not None
+    # arbitrary states: in the origin's component only
+    xs = RNG.uniform(-3.0, 3.0, (20_000, 1))
+    m = cert.membership(xs)
+    v = V(xs)
+    assert not (m & ~((v < c) & (np.abs(xs[:, 0]) < 1.5))).any()
+    assert m[(v < 0.9 * c) & (np.abs(xs[:, 0]) < 1.5)].all()
+    assert not m[np.abs(xs[:, 0]) > 2.8].any()  # outside the domain
+    assert np.array_equal(cert.membership(grid.points), cert.inside)
+    # declared convex, the same V would be reported as all of {V < c}: the attribute is
+    # what decides (a wrong declaration over-claims; the wells are not the origin's)
+    V.convex = True
+    lying = rc.certify_lyapunov(V, step, grid, mode="verified")
+    assert lying.membership is None and np.array_equal(lying.inside, below)
+
+
+def test_convex_quadratic_is_reported_whole_and_others_restricted():
+    """quadratic's and quadratic_sdp's V declare convexity (P positive definite): the
+    certificate's membership is None; a quadratic_form V without the declaration gets
+    the component restriction, which for a convex set loses at most the grid points
+    that edges cannot join (none here)."""
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    grid = rc.StateGrid(s, 61)
+    est = rc.get_estimator("quadratic", certifier="verified").estimate(s, K, grid)
+    assert est.lyapunov.convex is True
+    cert = rc.certify_lyapunov(est.lyapunov, rc.ClosedLoop(s, K).step, grid, mode="verified")
+    assert cert.membership is None and np.array_equal(cert.inside, cert.values < cert.level)
+    plain = rc.quadratic_form(est.lyapunov.P)  # no declaration
+    cert2 = rc.certify_lyapunov(plain, rc.ClosedLoop(s, K).step, grid, mode="verified")
+    assert float(cert2.level) == float(cert.level) and cert2.membership is not None
+    assert np.array_equal(cert2.inside, cert.inside)
+    xs = RNG.uniform(s.domain[0], s.domain[1], (5000, 2))
+    inner = plain(xs) < 0.999 * float(cert.level)
+    assert np.array_equal(cert2.membership(xs)[inner], inner[inner])
+    assert not cert2.membership(xs)[plain(xs) >= float(cert.level)].any()
