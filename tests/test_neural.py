@@ -53,10 +53,51 @@ def test_faithful_defaults():
     assert p["dtype"] == "float64" and p["initial_radius"] == 0.1
     assert (p["pretrain_steps"], p["pretrain_lr"], p["pretrain_batch"]) == (300, 0.1, 1000)
     assert (p["outer_iters"], p["inner_steps"], p["lr"], p["batch_size"]) == (20, 10, 5e-3, 1000)
-    assert (p["level_multiplier"], p["horizon"], p["decrease_weight"]) == (1.3, 100, 1000.0)
-    assert p["classifier_level"] == 1.0
+    # the gap horizon comes from the system's neural_horizon hint (the reference's 100
+    # unless the system says otherwise)
+    assert (p["level_multiplier"], p["horizon"], p["decrease_weight"]) == (1.3, None, 1000.0)
+    assert p["classifier_level"] == 1.0 and p["pretrain_target"] == "reference"
     # Warm starts (the in-loop cost of a swarm) train in float32, certified in float64.
     assert p["warm_dtype"] == "float32" and p["warm_iters"] == 3
+
+
+def _pretrain_mae(system, grid, K, **kw):
+    """Mean absolute error of the pre-trained V against the reference target 0.1 |z|^2
+    on the grid points of the initial safe set, and the estimate's diagnostics."""
+    est = rc.get_estimator("neural", outer_iters=0, **kw).estimate(system, K, grid)
+    z = grid.points * (1.0 / system.scale)  # the estimator's own scaling, bit for bit
+    ball = np.linalg.norm(z, axis=1) <= 0.1
+    return float(np.mean(np.abs(est.lyapunov(grid.points[ball]) - 0.1 * np.sum(z[ball] ** 2, axis=1)))), est
+
+
+def test_reference_pretraining_fits_its_target():
+    s = rc.benchmark("pendulum_b")  # physical units: the target lives in z = x / scale
+    grid = rc.StateGrid(s, 41)
+    K = rc.lqr_gain(s)
+    before, _ = _pretrain_mae(s, grid, K, pretrain_steps=0)
+    after, est = _pretrain_mae(s, grid, K)
+    lqr, est_lqr = _pretrain_mae(s, grid, K, pretrain_target="lqr")
+    assert after < 0.2 * before and after < lqr
+    d = est.diagnostics
+    assert d["pretrain_points"] == int(np.sum(np.linalg.norm(grid.points * (1.0 / s.scale), axis=1) <= 0.1)) > 1
+    assert abs(d["pretrain_loss"] - after) < 0.5 * after + 1e-6  # the loss is this MAE (on batches)
+    assert "pretrain_points" not in est_lqr.diagnostics
+    # the reference target does not depend on the gain: another gain, the same network
+    _, other = _pretrain_mae(s, grid, 1.1 * K)
+    x = grid.points[::7]
+    assert np.array_equal(other.lyapunov(x), est.lyapunov(x))
+
+
+def test_gap_horizon_from_the_system_hint():
+    for name, horizon in (("pendulum_a", 100), ("aircraft_pitch", 1000)):
+        s = rc.benchmark(name)
+        assert s.hint("neural_horizon") == horizon
+        grid = rc.StateGrid(s, 9 if s.n_states == 3 else 21)
+        kw = dict(outer_iters=1, pretrain_steps=5, layers=(8, 8))
+        est = rc.get_estimator("neural", **kw).estimate(s, rc.lqr_gain(s), grid)
+        assert est.diagnostics["horizon"] == horizon
+        est = rc.get_estimator("neural", horizon=7, **kw).estimate(s, rc.lqr_gain(s), grid)
+        assert est.diagnostics["horizon"] == 7
 
 
 def test_package_and_estimator_do_not_import_torch():
