@@ -350,32 +350,43 @@ class SynthesisKind(ExperimentKind):
 
 
 _LQR_SCORES: dict = {}
+_LQR_TRUE: dict = {}
 
 
-def _scores(system, cell, K, grid):
-    """(own count, reference count, reference undecided) of gain K on ``grid``: the
-    estimator that synthesized (a fresh instance, so the score does not depend on what
-    the search estimated before) and the simulated reference ROA."""
+def _own_score(system, cell, K, grid):
+    """(count, message) of gain K on ``grid`` by the estimator that synthesized it (a
+    fresh instance, so the score does not depend on what the search estimated before)."""
     est = get_estimator(cell["estimator"], **cell["estimator_params"]).estimate(system, K, grid)
+    return (est.count if est.ok else np.nan), est.message if not est.ok else ""
+
+
+def _true_score(system, K, grid):
+    """(count, undecided) of gain K on ``grid`` by the simulated reference ROA."""
     # one doubling of the horizon for undecided points (slow synthesized gains on the
     # vehicle otherwise cost minutes at 251 points per axis); what is still undecided is
     # counted in undecided_true, never as inside
     ref = reference_roa(system, K, grid, max_horizon=2 * int(system.hint("horizon")))
-    return (est.count if est.ok else np.nan), ref.count, ref.n_undecided, est.message if not est.ok else ""
+    return ref.count, ref.n_undecided
 
 
 def _report_scores(cell, system, res) -> dict:
     """The synthesized gain and K_LQR re-scored on the report grid (search coarse, report
-    fine): own and true (reference) ROA, and the % increases w.r.t. K_LQR. K_LQR's scores
-    are computed once per process and cell group (system and parameters, estimator,
-    grid)."""
+    fine): own and true (reference) ROA, and the % increases w.r.t. K_LQR. K_LQR's own
+    score is computed once per process and cell group (system and parameters, estimator,
+    grid), its reference ROA once per process, system and grid (every estimator's
+    cells share it)."""
     grid = StateGrid(system, cell["report_points_per_dim"])
-    key = (cell["benchmark"], cell["sweep_parameter"], cell["sweep_value"], cell["estimator"],
-           json.dumps(cell["estimator_params"], sort_keys=True), grid.shape)
+    system_key = (cell["benchmark"], cell["sweep_parameter"], cell["sweep_value"], grid.shape)
+    key = system_key + (cell["estimator"], json.dumps(cell["estimator_params"], sort_keys=True))
+    K_lqr = lqr_gain(system)
     if key not in _LQR_SCORES:
-        _LQR_SCORES[key] = _scores(system, cell, lqr_gain(system), grid)
-    c0, t0, _, m0 = _LQR_SCORES[key]
-    c, t, u, m = _scores(system, cell, res.K, grid)
+        _LQR_SCORES[key] = _own_score(system, cell, K_lqr, grid)
+    if system_key not in _LQR_TRUE:
+        _LQR_TRUE[system_key] = _true_score(system, K_lqr, grid)
+    c0, m0 = _LQR_SCORES[key]
+    t0, _ = _LQR_TRUE[system_key]
+    c, m = _own_score(system, cell, res.K, grid)
+    t, u = _true_score(system, res.K, grid)
 
     def pct(a, b):
         return 100.0 * (a / b - 1.0) if b and np.isfinite(a) and np.isfinite(b) else np.nan
