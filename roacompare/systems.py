@@ -674,7 +674,13 @@ _AIRCRAFT_B = np.array([0.232, 0.0203, 0.0])
 
 
 def _aircraft_rhs(x, u, p):
-    return x @ _AIRCRAFT_A.T + u[..., :1] * _AIRCRAFT_B
+    # x A^T + u B written out by columns: numpy's matmul with an inner dimension of 3 is
+    # about 4x slower on the reference's (N, 3) state arrays, and the columns run on
+    # interval and Taylor-model arrays alike
+    (a11, a12, _), (a21, a22, _), (_, a32, _) = _AIRCRAFT_A.tolist()
+    b1, b2, _ = _AIRCRAFT_B.tolist()
+    alpha, q, d = x[..., 0], x[..., 1], u[..., 0]
+    return _stack(a11 * alpha + a12 * q + b1 * d, a21 * alpha + a22 * q + b2 * d, a32 * q)
 
 
 _AIRCRAFT_C = np.array([[0.0, 0.0, 1.0]])
