@@ -569,14 +569,18 @@ def _cache_path() -> Path:
 
 
 def calibrate(estimator, params: dict, system_name: str, overrides: dict, points_per_dim: int,
-              cache: dict | None = None) -> dict:
+              cache: dict | None = None, progress=None) -> dict:
     """Measured seconds of one estimate: ``cold`` (a fresh estimator at K_LQR) and ``warm``
     (the same instance at a gain 2 % away, as inside a PSO). ``estimator`` None is the
-    reference ROA. Results are cached by code version, machine and arguments."""
+    reference ROA. Results are cached by code version, machine and arguments;
+    ``progress(estimator, system_name, points_per_dim)`` is called before a probe runs
+    (not for a cached one)."""
     key = json.dumps([code_version(), platform.processor() or platform.machine(), os.cpu_count(), estimator,
                       params, system_name, overrides, points_per_dim], sort_keys=True, default=str)
     if cache is not None and key in cache:
         return cache[key]
+    if progress:
+        progress(estimator, system_name, points_per_dim)
     system = benchmark(system_name, **overrides)
     grid = StateGrid(system, points_per_dim)
     grid.points, grid.boundary
@@ -638,9 +642,7 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
         for c in cells + more:
             t = n = 0.0
             for est, par, b, ov, ppd, count, warm in kind.planned_estimates(c):
-                if progress:
-                    progress(est, b, ppd)
-                m = calibrate(est, par, b, ov, ppd, cache)
+                m = calibrate(est, par, b, ov, ppd, cache, progress)
                 t += count * m["warm" if warm else "cold"]
                 n += count
             rows.append(dict(experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1,

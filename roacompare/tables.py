@@ -137,7 +137,7 @@ def main(argv=None) -> int:
 
             def note(est, b, ppd):
                 if not args.quiet:
-                    print(f"calibrating {est or 'reference'} on {b} ({ppd} points per axis) ...", end="\r",
+                    print(f"calibrating {est or 'reference'} on {b} ({ppd} points per axis) ...",
                           file=sys.stderr, flush=True)
 
             table = project(specs, ests, seed=args.seed, workers=workers, progress=note)
