@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import RoaEstimator, certify_lyapunov, cost_matrix, quadratic_form
+from roacompare import RoaEstimator, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES
 from roacompare.interval import is_positive_definite
+from roacompare.lqr import strict_cost_matrix
 
 
 class QuadraticEstimator(RoaEstimator):
@@ -16,6 +17,17 @@ class QuadraticEstimator(RoaEstimator):
     linearization, so V decreases near the origin for every Schur-stable K; the level is
     the shared certifier's on the true (nonlinear, saturated) closed loop.
 
+    Deviation where ``W = Q + K^T R K`` is singular (aircraft_pitch, at every gain: Q
+    weighs only the pitch angle and there is one input): the LQR cost's decrease is then
+    only semidefinite, zero along null(W) for the ZOH model and of the sign of the
+    ZOH-RK4 difference on the true loop (positive for the aircraft: x^T (M^T P M - P) x
+    reaches +5e-11 |x|^2), so no level set of it can be proved. V is then
+    :func:`roacompare.lqr.strict_cost_matrix`: the Lyapunov equation of the RK4 closed
+    loop's Jacobian M at the origin with the right-hand side ``W + regularize *
+    lambda_max(S W S) S^-2`` (S the domain scale), positive definite; diagnostic
+    ``regularized``. For a nonsingular W (the other built-in benchmarks) V is the LQR
+    cost exactly.
+
     Parameters
     ----------
     certifier : {"grid", "lipschitz", "clipped", "verified"}
@@ -24,24 +36,31 @@ class QuadraticEstimator(RoaEstimator):
         from :func:`roacompare.quadratic_form`); its diagnostics carry ``verified``,
         ``grid_level`` (the grid mode's level of the same V), ``cells_evaluated``,
         ``cells_split`` and ``verify_time``.
+    regularize : float
+        Relative weight of the positive definite term added to a singular ``W`` (see
+        above; 1e-2: on aircraft_pitch at K_LQR it proves 5011 of 41^3 grid points where
+        1e-3 proves 4753 and 1e-4 next to nothing within the budget, the decrease along
+        null(W) being too small for the cell bounds). 0: always the LQR cost.
     """
 
     name = "quadratic"
     certified = True
     certifier_modes = MODES
 
-    def __init__(self, *, certifier: str = "grid"):
+    def __init__(self, *, certifier: str = "grid", regularize: float = 1e-2):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
-        self.certifier = certifier
+        if isinstance(regularize, bool) or not float(regularize) >= 0:
+            raise ValueError(f"regularize must be a number >= 0, got {regularize!r}")
+        self._store_params(locals())
 
     def _estimate(self, system, loop, grid):
-        P = cost_matrix(system, loop.K)
+        P, regularized = strict_cost_matrix(system, loop.K, float(self.regularize))
         V = quadratic_form(P)
         V.convex = is_positive_definite(P)  # {V < c} connected: no component restriction
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient)
         diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                       "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
+                       "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]), "regularized": regularized}
         if cert.verified is not None:
             diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,
                                cells_evaluated=cert.cells_evaluated, cells_split=cert.cells_split,

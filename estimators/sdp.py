@@ -18,9 +18,10 @@ import weakref
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, quadratic_form
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES
 from roacompare.interval import is_positive_definite
+from roacompare.lqr import strict_cost_matrix
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
 
@@ -227,7 +228,7 @@ def _zoh(A, B, tau):
 class _SdpProgram:
     """The DPP-parametrized Hu-Lin-Chen SDP for one system and one setting (built once)."""
 
-    def __init__(self, system, n_vertices, shape):
+    def __init__(self, system, n_vertices, shape, strict=False):
         import cvxpy as cp
 
         n, m = system.n_states, system.n_inputs
@@ -237,10 +238,14 @@ class _SdpProgram:
         self.Acl = [cp.Parameter((n, n)) for _ in range(n_vertices)]
         self.N = [cp.Parameter((n, m)) for _ in range(n_vertices)]
         self.bound = cp.Parameter(n, nonneg=True)
+        # strict: a decrease margin delta, (1 - delta) P - M^T P M >= 0 for every vertex
+        # M (congruence with P = Q^-1 of the Schur complement of the block below)
+        self.margin = cp.Parameter(nonneg=True) if strict else None
         cons = []
         for A, N in zip(self.Acl, self.N):
             M = A @ Q + N @ Z
-            cons.append(cp.bmat([[Q, M.T], [M, Q]]) >> 0)
+            top = (1.0 - self.margin) * Q if strict else Q
+            cons.append(cp.bmat([[top, M.T], [M, Q]]) >> 0)
         for j in range(m):  # E(P) inside L(H) = {|h_j x| <= 1} (inputs normalized)
             zj = Z[j:j + 1, :]
             cons.append(cp.bmat([[np.ones((1, 1)), zj], [zj.T, Q]]) >> 0)
@@ -290,7 +295,17 @@ class _SystemModel:
         # The varying entries (so the vertex count) are those of the full domain; smaller
         # boxes give narrower, possibly degenerate, intervals on the same entries.
         self.varying = secant_ldi(system, np.ones(system.n_states), points=ldi_points, kind=secant)[1]
-        self.program = _SdpProgram(system, 2 ** (len(self.varying) + system.n_inputs), shape)
+        self.n_vertices = 2 ** (len(self.varying) + system.n_inputs)
+        self.shape = shape
+        self.program = _SdpProgram(system, self.n_vertices, shape)
+        self._strict = None
+
+    @property
+    def strict_program(self) -> _SdpProgram:
+        """The same SDP with a decrease-margin parameter (built on first use)."""
+        if self._strict is None:
+            self._strict = _SdpProgram(self.system, self.n_vertices, self.shape, strict=True)
+        return self._strict
 
     def ldi(self, r):
         r = float(r)
@@ -371,12 +386,27 @@ class QuadraticSdpEstimator(RoaEstimator):
     ldi_points : int
         Samples per axis for the secant bounds.
     lqr_candidate : bool
-        Also certify the LQR-cost ellipsoid ``P(K)`` (:func:`roacompare.cost_matrix`, the
-        V of ``quadratic``) and report it when it certifies more grid points than the
+        Also certify the LQR-cost ellipsoid ``P(K)`` (the V of ``quadratic``:
+        :func:`roacompare.lqr.strict_cost_matrix` with its default regularization, which
+        is :func:`roacompare.cost_matrix` unless ``Q + K^T R K`` is singular) and report it when it certifies more grid points than the
         SDP's best P (diagnostic ``candidate``: ``"sdp"`` or ``"lqr"``), so the estimate
         is never smaller than ``quadratic``'s at the same gain; also when the LMIs have
         no solution at any region scale (the message says so). A solver breakdown (every
         attempt raised) stays a failed estimate. Costs one certification.
+    decrease_margin : float in [0, 1)
+        One more candidate, the strict SDP at the best region scale: the LMIs with
+        ``(1 - delta) Q`` in the upper left block, i.e. ``A_k^T P A_k <= (1 - delta) P``
+        at every vertex, ``delta = decrease_margin (1 - rho^2)`` with rho the spectral
+        radius of the ZOH closed loop (:meth:`margin_of`). The non-strict LMIs'
+        optimum lies on their boundary, where the decrease of some vertex is only
+        semidefinite; when the LDI is exact at the origin (aircraft_pitch: linear but
+        for saturation) the true RK4 loop's decrease then has an uncontrolled sign there
+        and the verified mode refutes V at the origin. The strict candidate's decrease
+        is ``-delta V`` for the model, which dominates the O(tau^5) ZOH-RK4 difference.
+        It is reported when it certifies more grid points (``candidate="strict"``,
+        diagnostic ``decrease_margin``), or in verified mode when its proof is the
+        largest; so no count is lower than without it. 0: no strict candidate.
+        Costs one solve and one certification.
     """
 
     name = "quadratic_sdp"
@@ -390,7 +420,7 @@ class QuadraticSdpEstimator(RoaEstimator):
     def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
                  fallback_solver: str | None = "SCS", shape: str = "volume",
                  secant: str = "staircase", region_candidates: int = 5, region_refine: int = 2,
-                 ldi_points: int = 9, lqr_candidate: bool = True):
+                 ldi_points: int = 9, lqr_candidate: bool = True, decrease_margin: float = 0.05):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         check_solver(solver)
@@ -405,6 +435,8 @@ class QuadraticSdpEstimator(RoaEstimator):
                 raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
         if not isinstance(lqr_candidate, (bool, np.bool_)):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
+        if isinstance(decrease_margin, bool) or not (0.0 <= float(decrease_margin) < 1.0):
+            raise ValueError(f"decrease_margin must be in [0, 1), got {decrease_margin!r}")
         self._store_params(locals())
         self._models = weakref.WeakKeyDictionary()
 
@@ -416,8 +448,10 @@ class QuadraticSdpEstimator(RoaEstimator):
             per[key] = _SystemModel(system, *key)
         return per[key]
 
-    def solve_sdp(self, system, K, r):
+    def solve_sdp(self, system, K, r, margin: float = 0.0):
         """P (original coordinates) of the SDP at region scale r, with its size and status.
+
+        ``margin`` > 0: the strict form, ``A_k^T P A_k <= (1 - margin) P`` at every vertex.
 
         Returns
         -------
@@ -432,7 +466,9 @@ class QuadraticSdpEstimator(RoaEstimator):
             Infeasible or failed solve.
         """
         model = self._model(system)
-        prog = model.program
+        prog = model.strict_program if margin > 0 else model.program
+        if margin > 0:
+            prog.margin.value = float(margin)
         m = system.n_inputs
         F = -np.linalg.solve(model.U, np.asarray(K, float)) @ model.S  # scaled, normalized
         Ds = [np.diag(d) for d in itertools.product((0.0, 1.0), repeat=m)]
@@ -456,6 +492,15 @@ class QuadraticSdpEstimator(RoaEstimator):
         P = model.Sinv @ Py @ model.Sinv
         return 0.5 * (P + P.T), dict(status=status, message=message, alpha=prog.size(),
                                      solve_time=time.perf_counter() - t0)
+
+    def margin_of(self, system, K) -> float:
+        """The strict candidate's decrease margin at gain K: ``decrease_margin`` times
+        ``1 - rho^2``, rho the spectral radius of the ZOH closed loop ``A - B K`` (the
+        largest margin any quadratic V could have for the linearization itself is below
+        ``1 - rho^2``), so the margin scales with the loop's own contraction per step."""
+        Ad, Bd = system.discretization
+        rho = float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ np.asarray(K, float)))))
+        return float(self.decrease_margin) * max(1.0 - rho * rho, 0.0)
 
     # -- estimation ------------------------------------------------------------------
     #: Verified mode: the most candidates (in decreasing grid-mode count) given a proof.
@@ -536,31 +581,49 @@ class QuadraticSdpEstimator(RoaEstimator):
             info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid",
                         alpha=float("nan"))
         candidate = "sdp"
+        strict, delta = None, 0.0
+        if self.decrease_margin > 0 and ok:
+            # the strict SDP at the best region scale: one more candidate, certified the same way
+            delta = self.margin_of(system, loop.K)
+            try:
+                P_s, info_s = self.solve_sdp(system, loop.K, best, margin=delta)
+                cert_s = self._certify(system, loop, grid, P_s)
+                strict = (int(cert_s[0].inside.sum()), P_s, info_s, cert_s)
+            except EstimationError as exc:
+                info = dict(info, message=f"{info['message']}; strict (margin {delta:.3g}): {exc}")
+            if strict is not None and strict[0] > count:
+                count, P, info, (cert, _) = strict
+                candidate = "strict"
         cert_lqr = None
         if self.lqr_candidate:
             # the LQR-cost ellipsoid, certified the same way: never less than `quadratic`
-            P_lqr = cost_matrix(system, loop.K)
+            P_lqr = strict_cost_matrix(system, loop.K)[0]
             cert_lqr, _ = self._certify(system, loop, grid, P_lqr)
             if int(cert_lqr.inside.sum()) > count:
                 P, cert, candidate = P_lqr, cert_lqr, "lqr"
         proofs = 0
         if self.certifier == "verified":
             ranked = [(v[0], v[1], r) for r, v in ok.items()]
+            if strict is not None:
+                ranked.append((strict[0], strict[1], "strict"))
             if cert_lqr is not None:
                 ranked.append((int(cert_lqr.inside.sum()), P_lqr, "lqr"))
             # the grid-mode choice first (ties as the search broke them), then by count
-            ranked.sort(key=lambda t: (t[2] != (best if candidate == "sdp" else "lqr"), -t[0]))
+            ranked.sort(key=lambda t: (t[2] != (best if candidate == "sdp" else candidate), -t[0]))
             P, cert, key, proofs = self._verify(system, loop, grid, ranked)
-            candidate = "lqr" if key == "lqr" else "sdp"
+            candidate = key if key in ("lqr", "strict") else "sdp"
             if candidate == "sdp":
                 best, info = key, ok[key][2]
+            elif candidate == "strict":
+                info = strict[2]
         V = _convex_quadratic(P)
         diagnostics = {
             "limited_by": str(cert.limited_by), "margin": float(cert.margin),
             "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
             "region_scale": float(best),
             "level_over_sdp_level": float(cert.level),
-            "n_solves": len(tried), "n_failed_solves": len(errors),
+            "n_solves": len(tried) + (strict is not None), "n_failed_solves": len(errors),
+            "decrease_margin": float(delta) if candidate == "strict" else 0.0,
             "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
         if cert.verified is not None:
             diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,

@@ -13,8 +13,9 @@ import weakref
 
 import numpy as np
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, cost_matrix, rk4_held
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, rk4_held
 from roacompare.certify import MODES
+from roacompare.lqr import strict_cost_matrix
 
 from ._poly import (MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials,
                     product_gram_map, product_map)
@@ -522,7 +523,7 @@ class SosEstimator(RoaEstimator):
                 return est.lyapunov.P, "quadratic_sdp" if est.diagnostics["candidate"] == "sdp" else "lqr"
             except EstimationError:
                 pass
-        return cost_matrix(system, loop.K), "lqr"
+        return strict_cost_matrix(system, loop.K)[0], "lqr"
 
     def _level(self, st, gd, coefs, cap):
         """Level program for V = coefs on st.vbasis, rho <= cap.

@@ -13,7 +13,11 @@ import scipy.linalg
 from .closedloop import as_gain, as_gains
 from .systems import ControlSystem
 
-__all__ = ["lqr_gain", "lqr_cost", "lqr_costs", "cost_matrix"]
+__all__ = ["lqr_gain", "lqr_cost", "lqr_costs", "cost_matrix", "strict_cost_matrix", "SINGULAR"]
+
+#: The decrease weight Q + K^T R K counts as singular when its smallest eigenvalue (in
+#: domain-scaled coordinates) is below this fraction of its largest.
+SINGULAR = 1e-9
 
 
 def lqr_gain(system: ControlSystem) -> np.ndarray:
@@ -36,6 +40,48 @@ def _cost_matrix(system: ControlSystem, K: np.ndarray) -> np.ndarray | None:
         return None
     P = scipy.linalg.solve_discrete_lyapunov(A_cl.T, system.Q + K.T @ system.R @ K)
     return 0.5 * (P + P.T)
+
+
+def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
+    """P of a quadratic Lyapunov function whose decrease is strict at the origin.
+
+    ``cost_matrix(system, K)`` when the decrease weight ``W = Q + K^T R K`` is positive
+    definite. When W is singular (smallest eigenvalue of ``S W S`` below ``SINGULAR``
+    of its largest, S = diag(domain scale); e.g. aircraft_pitch, whose Q weighs only the
+    pitch angle and m = 1 < n - 1) the LQR cost's decrease ``-x^T W x`` vanishes along
+    null(W) for the ZOH model, so on the project's closed loop (RK4) its sign there is
+    the O(tau^5) difference between the two, and no level set of it may decrease at
+    every state. Then P solves the Lyapunov equation of the closed loop's own Jacobian
+    at the origin, ``M^T P M - P = -(W + regularize * lambda_max(S W S) * S^-2)``, with
+    M one RK4 step of the linearization ``xdot = A x - B K x``, input held over tau
+    (the Jacobian of the RK4 closed loop at the origin, where the saturation is
+    inactive): the right-hand side is positive definite, so the decrease of V is strict
+    near the origin on the true closed loop up to terms of third order.
+
+    Returns ``(P, regularized)``: P (``None`` when the loop is not Schur stable) and
+    whether the regularized equation was used.
+    """
+    from .closedloop import rk4_held
+
+    K = as_gain(system, K)
+    P = _cost_matrix(system, K)
+    if P is None or not regularize > 0:
+        return P, False
+    S = np.diag(system.scale)
+    W = system.Q + K.T @ system.R @ K
+    w = np.linalg.eigvalsh(S @ W @ S)
+    if w[0] > SINGULAR * w[-1]:
+        return P, False
+    A, B = system.linearization
+    n = system.n_states
+    X = np.eye(n)
+    M = rk4_held(lambda x, u: x @ A.T + u @ B.T, X, -X @ K.T, system.tau).T  # row i: image of e_i
+    if np.max(np.abs(np.linalg.eigvals(M))) >= 1.0:
+        return None, True
+    Sinv = np.diag(1.0 / system.scale)
+    Wr = W + float(regularize) * float(w[-1]) * (Sinv @ Sinv)
+    P = scipy.linalg.solve_discrete_lyapunov(M.T, Wr)
+    return 0.5 * (P + P.T), True
 
 
 def lqr_cost(system: ControlSystem, K) -> float:

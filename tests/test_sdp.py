@@ -158,7 +158,8 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     (dict(fallback_solver="ECOS"), "unknown fallback_solver"), (dict(shape="round"), "unknown shape"),
     (dict(secant="chord"), "unknown secant"), (dict(certifier="exact"), "unknown certifier"),
     (dict(region_candidates=0), "region_candidates"), (dict(ldi_points=2.5), "ldi_points"),
-    (dict(lqr_candidate="yes"), "lqr_candidate"),
+    (dict(lqr_candidate="yes"), "lqr_candidate"), (dict(decrease_margin=1.0), "decrease_margin"),
+    (dict(decrease_margin=-0.1), "decrease_margin"),
 ])
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
@@ -196,7 +197,8 @@ def test_never_below_quadratic_the_lqr_ellipsoid_is_a_candidate():
     quad = rc.get_estimator("quadratic").estimate(system, K, grid)
     est = QuadraticSdpEstimator().estimate(system, K, grid)
     only_sdp = QuadraticSdpEstimator(lqr_candidate=False).estimate(system, K, grid)
-    assert only_sdp.count < quad.count and only_sdp.diagnostics["candidate"] == "sdp"
+    # (the strict SDP candidate, 403 points, beats the non-strict one here)
+    assert only_sdp.count < quad.count and only_sdp.diagnostics["candidate"] in ("sdp", "strict")
     assert est.ok and est.count == quad.count and est.diagnostics["candidate"] == "lqr"
     assert np.array_equal(est.inside, quad.inside)
     assert np.allclose(est.lyapunov.P, rc.cost_matrix(system, K))

@@ -165,15 +165,57 @@ def test_verified_level_is_proved_close_to_the_grid_level(name):
     assert not (est.inside & ~grid_est.inside).any()
 
 
-def test_aircraft_quadratic_is_refuted_at_the_origin():
+def test_aircraft_lqr_cost_is_refuted_and_the_regularized_v_is_proved():
     """The LQR-cost weight of aircraft_pitch is only semidefinite: on the true RK4 loop
     x^T (M^T P M - P) x has a positive eigenvalue (about +5e-11, along the angle of
-    attack), so no level of V decreases at every state; verified mode proves nothing and
-    says why, where grid mode reports a level its grid points happen to pass."""
-    s, K, grid, est = _quadratic("aircraft_pitch")
-    assert est.ok and est.level == 0.0 and est.count == 0
-    assert est.diagnostics["verified"] is False and est.diagnostics["limited_by"] == "origin"
-    assert est.diagnostics["grid_level"] > 0
+    attack), so no level of the LQR cost decreases at every state; verified mode proves
+    nothing for it (regularize=0) and says why, where grid mode reports a level its grid
+    points happen to pass. The default V (strict_cost_matrix: the RK4 Jacobian's
+    Lyapunov equation with a positive definite right-hand side) is proved close to its
+    grid level."""
+    s = rc.benchmark("aircraft_pitch")
+    K = rc.lqr_gain(s)
+    grid = rc.StateGrid(s)
+    lqr = rc.get_estimator("quadratic", certifier="verified", regularize=0.0).estimate(s, K, grid)
+    assert lqr.ok and lqr.level == 0.0 and lqr.count == 0
+    assert lqr.diagnostics["verified"] is False and lqr.diagnostics["limited_by"] == "origin"
+    assert lqr.diagnostics["grid_level"] > 0 and lqr.diagnostics["regularized"] is False
+    est = rc.get_estimator("quadratic", certifier="verified").estimate(s, K, grid)
+    d = est.diagnostics
+    assert est.ok and d["verified"] is True and d["regularized"] is True
+    assert 0.9 * d["grid_level"] <= est.level <= d["grid_level"] and est.count > 0
+    assert _audit(s, K, est.lyapunov, est.level) == (0, 0)
+
+
+def test_strict_cost_matrix():
+    """Nonsingular Q + K^T R K: the LQR cost itself. Singular (the aircraft): the Lyapunov
+    equation of the RK4 closed loop's Jacobian M at the origin with the documented
+    positive definite right-hand side, so M^T P M - P is negative definite, where the
+    LQR cost's is not."""
+    from roacompare.lqr import strict_cost_matrix
+
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    P, reg = strict_cost_matrix(s, K)
+    assert not reg and np.array_equal(P, rc.cost_matrix(s, K))
+    s = rc.benchmark("aircraft_pitch")
+    K = rc.lqr_gain(s)
+    n = s.n_states
+    loop = rc.ClosedLoop(s, K)
+    M = loop.step(Dual.variables(np.zeros((1, n)), np.zeros((1, n)))).d  # the true step's Jacobian at 0
+    M = 0.5 * (M.lo + M.hi)[0]
+    P0 = rc.cost_matrix(s, K)
+    assert np.linalg.eigvalsh(M.T @ P0 @ M - P0)[-1] > 0  # the LQR cost does not decrease strictly
+    P, reg = strict_cost_matrix(s, K, 1e-2)
+    assert reg
+    S = np.diag(s.scale)
+    W = s.Q + K.T @ s.R @ K
+    lam = np.linalg.eigvalsh(S @ W @ S)[-1]
+    rhs = W + 1e-2 * lam * np.diag(1 / s.scale ** 2)
+    assert np.allclose(M.T @ P @ M - P, -rhs, rtol=0, atol=1e-9 * np.abs(P).max())
+    assert np.linalg.eigvalsh(S @ (M.T @ P @ M - P) @ S)[-1] < -0.5e-2 * lam
+    P_off, reg = strict_cost_matrix(s, K, 0.0)
+    assert not reg and np.array_equal(P_off, P0)
 
 
 def _audit(system, K, V, c, n=100_000, steps=15, seed=0):
@@ -192,7 +234,7 @@ def _audit(system, K, V, c, n=100_000, steps=15, seed=0):
 
 
 @pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "van_der_pol"])
-def test_audit_of_the_verified_set(name):
+def test_audit_of_the_verified_set(name):  # aircraft_pitch: in the test above
     s, K, grid, est = _quadratic(name)
     assert _audit(s, K, est.lyapunov, est.level) == (0, 0)
 

@@ -119,13 +119,55 @@ def test_audit_of_the_proved_sets(estimator, name):
     s, K, grid, grid_est, ver = _estimates(estimator, name)
     d = ver.diagnostics
     if estimator == "quadratic_sdp" and name == "aircraft_pitch":
-        # the SDP's P (non-strict LMIs on the ZOH model) and the LQR-cost P both have a
-        # decrease that is only semidefinite on the true RK4 loop: refuted at the origin
-        assert ver.ok and d["verified"] is False and d["limited_by"] == "origin" and ver.count == 0
-        return
+        # the non-strict SDP's P has a decrease that is only semidefinite on the true RK4
+        # loop (refuted at the origin); the strict candidate, or the regularized LQR
+        # ellipsoid, is proved
+        assert d["candidate"] in ("strict", "lqr")
     assert ver.ok and d["verified"] is True and ver.level > 0, (name, d)
     assert ver.level <= d["grid_level"]
     assert ver.count > 0 and not (ver.inside & ~grid_est.inside).any()
     # the mask and the membership of arbitrary states agree on the grid points
     assert np.array_equal(ver.contains(grid.points), ver.inside)
     assert _audit(ver, s, K) == (0, 0)
+
+
+def test_strict_sdp_candidate_satisfies_its_margin():
+    """decrease_margin: the strict SDP's P satisfies A_k^T P A_k <= (1 - delta) P at every
+    LDI vertex (scaled coordinates, up to the solver's tolerance) where the non-strict
+    optimum is only semidefinite somewhere; on aircraft_pitch in verified mode the
+    non-strict P is refuted at the origin and a strict candidate is proved."""
+    import itertools
+
+    from roacompare.estimators.sdp import QuadraticSdpEstimator
+
+    s = rc.benchmark("aircraft_pitch")
+    K = rc.lqr_gain(s)
+    est = QuadraticSdpEstimator()
+    delta = est.margin_of(s, K)
+    Ad, Bd = s.discretization
+    rho = np.abs(np.linalg.eigvals(Ad - Bd @ K)).max()
+    assert delta == pytest.approx(0.05 * (1 - rho ** 2)) and delta > 0
+    model = est._model(s)
+    S = np.diag(s.scale)
+    F = -np.linalg.solve(model.U, K) @ S
+
+    def worst(P, margin):
+        Py = S @ P @ S
+        L = np.linalg.cholesky(Py)
+        out = -np.inf
+        for Ay, By in model.ldi(1.0):
+            for d in itertools.product((0.0, 1.0), repeat=s.n_inputs):
+                if not any(d):
+                    continue  # the saturated vertices bound the auxiliary feedback, not -K x
+                A = Ay + By @ np.diag(d) @ F
+                G = np.linalg.solve(L, np.linalg.solve(L, (A.T @ Py @ A - (1 - margin) * Py).T).T)
+                out = max(out, np.linalg.eigvalsh(0.5 * (G + G.T))[-1])
+        return out
+
+    P_s, _ = est.solve_sdp(s, K, 1.0, margin=delta)
+    assert worst(P_s, delta) < 1e-6
+    P0, _ = est.solve_sdp(s, K, 1.0)
+    assert worst(P0, 0.0) > -delta / 10  # the non-strict optimum: some vertex nearly without decrease
+    s, K, grid, grid_est, ver = _estimates("quadratic_sdp", "aircraft_pitch")
+    assert ver.diagnostics["verified"] is True and ver.diagnostics["candidate"] == "strict"
+    assert ver.diagnostics["decrease_margin"] == pytest.approx(delta)
