@@ -104,8 +104,11 @@ class Trainer:
     kept one is certified again in float64 (one float64 grid evaluation per gain).
     """
 
-    def __init__(self, config: NeuralConfig, system, loops, grid, device):
+    def __init__(self, config: NeuralConfig, system, loops, grid, device, pretrained: dict | None = None):
         self.cfg = config
+        # pre-trained networks of the gain-independent reference target, by initial safe
+        # set (the caller's store, reused across Trainers of one estimator instance)
+        self.pretrained = pretrained
         self.system = system
         self.grid = grid
         self.G = len(loops)
@@ -224,25 +227,47 @@ class Trainer:
     def _pretrain_reference(self, params):
         """The reference code's pre-training: V fitted by mean absolute error to
         ``0.1 |z|^2`` (z = x / scale, the network's input) on batches drawn with
-        replacement from the grid points of the initial safe set ``|z| <= r``. The
-        target does not depend on the gain, so every gain's network is the same."""
+        replacement from the grid points of the initial safe set ``|z| <= r``.
+
+        The target does not depend on the gain and every gain starts from the same
+        initial network, so one network is pre-trained and copied to every gain (the
+        gains of a batch get exactly what one gain alone gets). With a ``pretrained``
+        store the result (parameters, loss and the random generator's state after it)
+        is kept by the initial safe set's points and reused: a later cold start on the
+        same grid continues exactly as if it had pre-trained itself.
+        """
         cfg = self.cfg
         pts = self.X[self.init_set]
         if not len(pts):
             return None
-        Z = self.net.tensor(pts * self.inv_scale)
-        X = self.net.tensor(pts)
-        target = 0.1 * (Z * Z).sum(-1)
-        loss = None
-        for _ in range(int(cfg.pretrain_steps)):
-            it = torch.as_tensor(self.rng.integers(0, len(pts), int(cfg.pretrain_batch)), device=self.net.device)
-            for p in params:
-                p.requires_grad_(True)
-            V = self.net.forward(self.net.kernels(params), X[it])
-            per_gain = (V - target[it]).abs().mean(dim=1)
-            _sgd_step(params, per_gain, cfg.pretrain_lr)
-            loss = per_gain.detach()
-        return loss
+        key = (str(self.net.dtype), str(self.net.device), pts.shape, pts.tobytes(), self.inv_scale.tobytes(),
+               cfg.layers, cfg.activation, cfg.eps, cfg.initial_radius, cfg.pretrain_steps, cfg.pretrain_lr,
+               cfg.pretrain_batch, cfg.seed)
+        hit = None if self.pretrained is None else self.pretrained.get(key)
+        if hit is None:
+            one = [p[:1].clone() for p in params]
+            Z = self.net.tensor(pts * self.inv_scale)
+            X = self.net.tensor(pts)
+            target = 0.1 * (Z * Z).sum(-1)
+            loss = None
+            for _ in range(int(cfg.pretrain_steps)):
+                it = torch.as_tensor(self.rng.integers(0, len(pts), int(cfg.pretrain_batch)), device=self.net.device)
+                for p in one:
+                    p.requires_grad_(True)
+                V = self.net.forward(self.net.kernels(one), X[it])
+                per_gain = (V - target[it]).abs().mean(dim=1)
+                _sgd_step(one, per_gain, cfg.pretrain_lr)
+                loss = per_gain.detach()
+            hit = ([p.detach() for p in one], loss, self.rng.bit_generator.state)
+            if self.pretrained is not None:
+                self.pretrained[key] = hit
+        else:
+            self.rng.bit_generator.state = hit[2]
+        one, loss, _ = hit
+        with torch.no_grad():
+            for p, q in zip(params, one):
+                p.copy_(q.expand_as(p))
+        return loss.expand(self.G)
 
     def _sgd(self, params, sets, labels, c_train):
         """``inner_steps`` steps of the growth objective; sets[g] indexes the grid."""
