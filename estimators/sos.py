@@ -764,6 +764,8 @@ class _PolyLyapunov:
       lower bound, to a relative gap of ``REFINE_GAP``.
     """
 
+    #: Boxes at most this wide (scaled units) get the natural extension only.
+    NARROW = 1e-9
     #: Boxes wider than this (scaled units) get the lower-bound branch and bound.
     REFINE = 0.125
     #: Relative gap of that branch and bound (of the minimum's size, plus 1e-12).
@@ -778,6 +780,7 @@ class _PolyLyapunov:
         n = p.nvars
         self._pairs = [(i, j) for i in range(n) for j in range(i, n)]
         hess = [self._grad[i].diff(j) for i, j in self._pairs]
+        self._enc_v = PolyEnclosure([p])
         self._enc_g = PolyEnclosure([p] + self._grad)
         self._enc_h = PolyEnclosure([p] + self._grad + hess)
         self.convex = self._convex_quadratic()
@@ -866,10 +869,28 @@ class _PolyLyapunov:
         return lo, hi, pc.hi
 
     def enclose(self, lo, hi):
-        """Rigorous ``(vlo, vhi)`` (M,) of V over boxes ``[lo, hi]`` (M, n)."""
+        """Rigorous ``(vlo, vhi)`` (M,) of V over boxes ``[lo, hi]`` (M, n).
+
+        Boxes narrower than ``NARROW`` (scaled units) along every axis, points among
+        them (the certifier's centres and their images), get the natural extension
+        alone: there it is as tight as the forms, at a fraction of their cost."""
+        from roacompare.interval import Interval
+
         lo = np.asarray(lo, float)
         hi = np.asarray(hi, float)
         Y = self._y(lo, hi)
+        narrow = np.all(Y.hi - Y.lo <= self.NARROW, axis=-1)
+        if narrow.all():
+            v = self._enc_v.enclose(Y)[0]
+            return v.lo, v.hi
+        if narrow.any():
+            vlo, vhi = np.empty(narrow.shape), np.empty(narrow.shape)
+            v = self._enc_v.enclose(Interval(Y.lo[narrow], Y.hi[narrow]))[0]
+            vlo[narrow], vhi[narrow] = v.lo, v.hi
+            wide = ~narrow
+            wlo, whi = self.enclose(lo[wide], hi[wide])
+            vlo[wide], vhi[wide] = wlo, whi
+            return vlo, vhi
         vlo, vhi, _ = self._y_enclose(Y)
         big = np.flatnonzero(np.any(Y.hi - Y.lo > self.REFINE, axis=-1))
         if len(big):
