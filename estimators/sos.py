@@ -520,7 +520,8 @@ class SosEstimator(RoaEstimator):
             try:
                 est = self._sdp._estimate(system, loop, grid)
                 # quadratic_sdp reports the LQR-cost ellipsoid where it certifies more
-                return est.lyapunov.P, "quadratic_sdp" if est.diagnostics["candidate"] == "sdp" else "lqr"
+                # ("sdp" or its strict candidate: an SDP solution either way)
+                return est.lyapunov.P, "lqr" if est.diagnostics["candidate"] == "lqr" else "quadratic_sdp"
             except EstimationError:
                 pass
         return strict_cost_matrix(system, loop.K)[0], "lqr"

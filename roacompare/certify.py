@@ -139,7 +139,8 @@ class Certificate:
     level : array (...,)
         Certified level c (0 when nothing but the origin could be certified).
     inside : bool array (..., N)
-        Grid points with ``V < c``.
+        Grid points with ``V < c``; in verified mode, for a V not declared convex, only
+        those proved to lie in the component of ``{V < c}`` holding the origin.
     limited_by : array of str (...,)
         ``"decrease"`` (a point failed the decrease condition), ``"boundary"`` (the
         sublevel set reached the domain boundary) or ``"none"``.

@@ -379,6 +379,9 @@ def test_convex_quadratic_is_reported_whole_and_others_restricted():
     assert float(cert2.level) == float(cert.level) and cert2.membership is not None
     assert np.array_equal(cert2.inside, cert.inside)
     xs = RNG.uniform(s.domain[0], s.domain[1], (5000, 2))
-    inner = plain(xs) < 0.999 * float(cert.level)
-    assert np.array_equal(cert2.membership(xs)[inner], inner[inner])
-    assert not cert2.membership(xs)[plain(xs) >= float(cert.level)].any()
+    inner = plain(xs) < 0.9 * float(cert.level)
+    m = cert2.membership(xs)
+    # from the inside: never a state outside {V < c}, and nearly all well inside it (a
+    # box from a state to its cell's corner may poke out of the ellipse)
+    assert not m[plain(xs) >= float(cert.level)].any()
+    assert m[inner].mean() > 0.99

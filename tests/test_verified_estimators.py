@@ -125,7 +125,10 @@ def test_audit_of_the_proved_sets(estimator, name):
         assert d["candidate"] in ("strict", "lqr")
     assert ver.ok and d["verified"] is True and ver.level > 0, (name, d)
     assert ver.level <= d["grid_level"]
-    assert ver.count > 0 and not (ver.inside & ~grid_est.inside).any()
+    # within the grid-mode set of the same V (the verified mode may prove a runner-up
+    # candidate, whose set is not the grid-mode estimate's)
+    same_v_grid = ver.lyapunov(grid.points) < d["grid_level"]
+    assert ver.count > 0 and not (ver.inside & ~same_v_grid).any()
     # the mask and the membership of arbitrary states agree on the grid points
     assert np.array_equal(ver.contains(grid.points), ver.inside)
     assert _audit(ver, s, K) == (0, 0)
