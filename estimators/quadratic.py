@@ -6,7 +6,6 @@ import numpy as np
 
 from roacompare import RoaEstimator, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES
-from roacompare.interval import is_positive_definite
 from roacompare.lqr import strict_cost_matrix
 
 
@@ -56,8 +55,7 @@ class QuadraticEstimator(RoaEstimator):
 
     def _estimate(self, system, loop, grid):
         P, regularized = strict_cost_matrix(system, loop.K, float(self.regularize))
-        V = quadratic_form(P)
-        V.convex = is_positive_definite(P)  # {V < c} connected: no component restriction
+        V = quadratic_form(P)  # convex where P is positive definite: {V < c} connected
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient)
         diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
                        "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]), "regularized": regularized}

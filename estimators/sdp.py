@@ -20,7 +20,6 @@ import scipy.linalg
 
 from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES
-from roacompare.interval import is_positive_definite
 from roacompare.lqr import strict_cost_matrix
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
@@ -326,14 +325,6 @@ class _SystemModel:
         return np.where(self.active, np.minimum(self.contain, r), self.contain) ** 2
 
 
-def _convex_quadratic(P):
-    """``quadratic_form(P)`` declared convex where P is positive definite, so the verified
-    certifier reports all of ``{V < c}`` (connected) rather than a component of it."""
-    V = quadratic_form(P)
-    V.convex = is_positive_definite(P)
-    return V
-
-
 class QuadraticSdpEstimator(RoaEstimator):
     """Quadratic Lyapunov function from the discrete-time saturation LMIs of Hu, Lin & Chen.
 
@@ -513,7 +504,7 @@ class QuadraticSdpEstimator(RoaEstimator):
         return "grid" if self.certifier == "verified" else self.certifier
 
     def _certify(self, system, loop, grid, P, mode=None):
-        V = _convex_quadratic(P)
+        V = quadratic_form(P)
         mode = self._search_mode() if mode is None else mode
         return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient), None
 
@@ -616,7 +607,7 @@ class QuadraticSdpEstimator(RoaEstimator):
                 best, info = key, ok[key][2]
             elif candidate == "strict":
                 info = strict[2]
-        V = _convex_quadratic(P)
+        V = quadratic_form(P)
         diagnostics = {
             "limited_by": str(cert.limited_by), "margin": float(cert.margin),
             "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],

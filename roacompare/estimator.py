@@ -335,8 +335,10 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     ``lo, hi`` of shape ``(M, n)``): ``V.enclose(lo, hi)`` -> ``(vlo, vhi)`` ``(M,)``, the
     exact range over each box up to rounding (:func:`roacompare.interval.quadratic_range`);
     ``V.gradient_enclose(lo, hi)`` -> ``(M, n)`` bounds of ``2 P x``;
-    ``V.hessian_enclose(lo, hi)`` -> ``(M, n, n)`` bounds, ``2 P`` exactly."""
-    from .interval import Interval, mat_vec, quadratic_range
+    ``V.hessian_enclose(lo, hi)`` -> ``(M, n, n)`` bounds, ``2 P`` exactly. ``V.convex``
+    is True when P is positive definite (checked rigorously): ``{V < c}`` is then
+    connected and the verified certifier reports all of it."""
+    from .interval import Interval, is_positive_definite, mat_vec, quadratic_range
 
     P = np.array(P, dtype=float)
     P.setflags(write=False)
@@ -362,6 +364,7 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     V.P = P
     V.gradient = gradient
     V.enclose, V.gradient_enclose, V.hessian_enclose = enclose, gradient_enclose, hessian_enclose
+    V.convex = is_positive_definite(P)
     return V
 
 

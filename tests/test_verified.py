@@ -363,8 +363,8 @@ def test_verified_front_end_keeps_only_the_origins_component(points):
 
 
 def test_convex_quadratic_is_reported_whole_and_others_restricted():
-    """quadratic's and quadratic_sdp's V declare convexity (P positive definite): the
-    certificate's membership is None; a quadratic_form V without the declaration gets
+    """quadratic_form declares convexity (P positive definite): the certificate's
+    membership is None; the same V without the declaration gets
     the component restriction, which for a convex set loses at most the grid points
     that edges cannot join (none here)."""
     s = rc.benchmark("pendulum_a")
@@ -374,7 +374,10 @@ def test_convex_quadratic_is_reported_whole_and_others_restricted():
     assert est.lyapunov.convex is True
     cert = rc.certify_lyapunov(est.lyapunov, rc.ClosedLoop(s, K).step, grid, mode="verified")
     assert cert.membership is None and np.array_equal(cert.inside, cert.values < cert.level)
-    plain = rc.quadratic_form(est.lyapunov.P)  # no declaration
+    plain = rc.quadratic_form(est.lyapunov.P)
+    assert plain.convex is True  # quadratic_form declares it for a positive definite P
+    assert rc.quadratic_form(np.diag([1.0, 0.0])).convex is False
+    plain.convex = False  # the same V, undeclared
     cert2 = rc.certify_lyapunov(plain, rc.ClosedLoop(s, K).step, grid, mode="verified")
     assert float(cert2.level) == float(cert.level) and cert2.membership is not None
     assert np.array_equal(cert2.inside, cert.inside)
