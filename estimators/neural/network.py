@@ -8,15 +8,20 @@ as the estimate's ``lyapunov``. This module knows neither the training nor the c
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
 import torch
 
+from roacompare.certify import VerificationUnavailable
+from roacompare.interval import REL as _REL
+
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
 __all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN"]
 
+_TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 assert set(_ACTIVATIONS) == set(ACTIVATIONS) and set(_DTYPES) == set(DTYPES)
@@ -125,6 +130,7 @@ class NetworkFunction:
         self.inv_scale = inv_scale
         self.act = act
         self.chunk = chunk
+        self._enclosure = None
 
     def _evaluate(self, x, grad):
         x = np.asarray(x, float)
@@ -150,6 +156,30 @@ class NetworkFunction:
         """grad V at states (..., n), same shape."""
         return self._evaluate(x, grad=True)
 
+    # -- rigorous enclosures over boxes (the verified certifier's hooks) ----------------
+    def _enclosures(self) -> "_Enclosure":
+        if self._enclosure is None:
+            if self.act is not torch.tanh:
+                raise VerificationUnavailable(
+                    "certifier mode 'verified' needs the Hessian of V enclosed over boxes, which the "
+                    "network provides for activation 'tanh' only (leaky_relu has kinks: no Hessian)")
+            self._enclosure = _Enclosure([w.detach().cpu().numpy() for w in self.weights],
+                                         self.inv_scale.detach().cpu().numpy())
+        return self._enclosure
+
+    def enclose(self, lo, hi):
+        """Rigorous ``(vlo, vhi)`` (M,) of V over the boxes ``[lo, hi]`` (M, n) (see
+        :class:`_Enclosure`): every real V(x), x in a box, lies in its bounds."""
+        return self._enclosures().enclose(lo, hi)
+
+    def gradient_enclose(self, lo, hi):
+        """Rigorous bounds (M, n) of grad V over the boxes; exactly 0 at the point 0."""
+        return self._enclosures().gradient_enclose(lo, hi)
+
+    def hessian_enclose(self, lo, hi):
+        """Rigorous bounds (M, n, n) of the Hessian of V over the boxes."""
+        return self._enclosures().hessian_enclose(lo, hi)
+
 
 def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
     """The estimate's V of one trained network from its layer weights (numpy, d_out x
@@ -162,3 +192,486 @@ def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
     V = NetworkFunction([p.tensor(k) for k in frozen], p.inv_scale, p.act, p.chunk)
     V.kernels = frozen
     return V
+
+
+
+
+# ======================================================================================
+# Rigorous enclosures over boxes: the hooks of the ``verified`` certifier
+# ======================================================================================
+#
+# Centre-radius arithmetic. A quantity over a box is a pair of float arrays (c, r), r >= 0,
+# standing for the real interval [c - r, c + r] (c and r exact as stored). Each layer
+# computes its centres in round-to-nearest and widens every output radius once for what
+# the rounding can have moved (:func:`_widen`): an output is a sum of k terms t (k at most
+# the widest layer, or at most 15 Faa di Bruno / 8 Leibniz terms), each a product of at
+# most five stored numbers, so its centre is off by at most (k + 8) u sum |t| (u = 2**-53;
+# Higham's bound, any summation order, FMA or not), plus a share of the same relative
+# order of the radius for the rounded centres a radius formula takes as exact, and its
+# computed radius (sums and products of non-negative numbers) is at least the exact one
+# times 1 - (k + 8) u. The radius becomes ``(r + d m) (1 + d) + eta``, m the computed sum of
+# |t|: with d = ``delta`` >= 64 (k + 16) u (2**-40 up to widths of 100) that covers the
+# centre's error and the radius's rounding, and eta = 2**-960 every underflow. The product
+# with the constant W is of the same form (k = the layer's input width). tanh is numpy's
+# (glibc / SVML: < 4 ulps), widened as :mod:`roacompare.interval` widens it (``REL`` = 16
+# ulps relative plus the smallest normal); its derivatives tanh^(j), polynomials in
+# y = tanh (``_SIGMA``), are ranged from the enclosure of y exactly (ends and interior
+# critical points) and widened by 2**-40 absolute (their float evaluation errs by less
+# than 200 u for |y| <= 1). Conversions between bounds and centre-radius step outward by
+# 2**-51 relative (two ulps) plus eta (:func:`_lower`, :func:`_upper`, :func:`_to_cr`).
+
+_ETA = 2.0 ** -960          # absolute floor of every widening: above any underflow error
+_ABS = 2.0 ** -40           # absolute widening of tanh^(j)(a) ranged from y = tanh(a)
+_ULP = 2.0 ** -51           # relative outward step of _lower / _upper (two ulps)
+_U = 2.0 ** -53
+
+
+def _widen(r, m, delta):
+    """The radius r of a computed centre-radius result widened for rounding (see above):
+    ``m`` is the computed sum of the absolute values of the centre's terms."""
+    out = r + delta * m
+    out *= 1.0 + delta
+    out += _ETA
+    return out
+
+
+def _lower(x):
+    """A number at or below every real whose round-to-nearest is x (x - 2**-51 |x| - eta:
+    cheaper than ``np.nextafter`` and at least one ulp below)."""
+    return x - (np.abs(x) * _ULP + _ETA)
+
+
+def _upper(x):
+    """A number at or above every real whose round-to-nearest is x."""
+    return x + (np.abs(x) * _ULP + _ETA)
+
+
+def _to_cr(lo, hi):
+    """Centre-radius pair enclosing [lo, hi] (the midpoint, the radius rounded up)."""
+    c = 0.5 * (lo + hi)
+    r = np.maximum(hi - c, c - lo)
+    r *= 1.0 + _ULP
+    r += _ETA
+    return c, r
+
+
+def _to_bounds(c, r):
+    """[lo, hi] enclosing the centre-radius pair."""
+    return _lower(c - r), _upper(c + r)
+
+
+def _pmul(ac, ar, bc, br):
+    """Product of centre-radius pairs, before widening: ``ac bc +- (|ac| br + ar (|bc| + br))``."""
+    r = np.abs(bc)
+    r += br
+    r *= ar
+    r += np.abs(ac) * br
+    return ac * bc, r
+
+
+def _set_partitions(elems):
+    """Every partition of the list ``elems`` into non-empty blocks."""
+    if not elems:
+        yield []
+        return
+    first, rest = elems[0], elems[1:]
+    for p in _set_partitions(rest):
+        yield [[first]] + p
+        for i in range(len(p)):
+            yield p[:i] + [[first] + p[i]] + p[i + 1:]
+
+
+def _multi_indices(n, order):
+    """The derivative rows: (), (i,), (i, j) i <= j, (i, j, k) i <= j <= k, ... by degree."""
+    rows = [()]
+    for deg in range(1, order + 1):
+        rows += list(itertools.combinations_with_replacement(range(n), deg))
+    return rows
+
+
+def _real_roots(coefs):
+    r = np.roots(coefs)
+    return [float(x.real) for x in r if abs(x.imag) < 1e-9 and -1.0 <= x.real <= 1.0]
+
+
+#: tanh^(j)(a), j = 1..4, as polynomials in y = tanh(a) (numpy order, highest power
+#: first): tanh' = 1 - y^2 and d/da p(y) = p'(y) (1 - y^2).
+_SIGMA = [np.array([-1.0, 0.0, 1.0])]
+for _ in range(3):
+    _SIGMA.append(np.polymul(np.polyder(_SIGMA[-1]), _SIGMA[0]))
+#: their critical points in [-1, 1]
+_SIGMA_CRIT = [_real_roots(np.polyder(c)) for c in _SIGMA]
+MAX_ORDER = 4
+
+
+def _sigma_range(j, ylo, yhi):
+    """Enclosure [lo, hi] of tanh^(j)(a) over the a whose tanh lies in [ylo, yhi]: the
+    polynomial's values at the ends and at its critical points inside (one near an end is
+    taken in too: a larger range is still a range), widened by _ABS."""
+    c = _SIGMA[j - 1]
+    a, b = np.polyval(c, ylo), np.polyval(c, yhi)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    for y in _SIGMA_CRIT[j - 1]:
+        near = (ylo <= y + 1e-9) & (yhi >= y - 1e-9)
+        if near.any():
+            v = float(np.polyval(c, y))
+            lo = np.where(near, np.minimum(lo, v), lo)
+            hi = np.where(near, np.maximum(hi, v), hi)
+    return lo - _ABS, hi + _ABS
+
+
+class _Enclosure:
+    """Forward-mode centre-radius propagation of phi and its derivatives up to order 4
+    (with respect to z = x * inv_scale) through the tanh layers, V = |phi|^2 assembled
+    from them, and the enclosure hooks of the verified certifier built on those (see the
+    comment above for the rounding). Boxes are processed in chunks so that memory stays
+    bounded.
+
+    Layout: the unit axis last, the derivative rows (:func:`_multi_indices`) before it, so
+    that each layer is one matrix product per chunk: (M, q, d), q the number of rows up
+    to the order. A layer ``h' = tanh(W h)`` maps the rows by Faa di Bruno's formula: with
+    a = W h, y_t = sum over the set partitions pi of t's positions of
+    ``tanh^(|pi|)(a) prod_{B in pi} a_B`` (y_i = s1 a_i, y_ij = s1 a_ij + s2 a_i a_j, ...),
+    the tanh derivatives enclosed over a's interval; V = sum phi^2 by Leibniz's rule,
+    V_t = 2 sum over the subsets S of t's positions holding the first of phi_S phi_(t-S).
+    """
+
+    #: Largest box width (in z) that :meth:`enclose` evaluates directly; wider boxes are
+    #: cut into pieces and their lower bound refined by bisection (the containment bound
+    #: of the certifier is V's minimum over whole faces of the domain).
+    MAX_WIDTH = 1.0 / 16
+    #: Pieces of the bisection of wide boxes (at most), and its rounds.
+    MAX_PIECES = 1 << 15
+    ROUNDS = 24
+    #: Boxes narrower than this (relative) are enclosed by the natural extension alone.
+    POINT = 2.0 ** -40
+
+    def __init__(self, weights, inv_scale):
+        self.Wt = [np.ascontiguousarray(np.array(w, dtype=np.float64).T) for w in weights]
+        self.absWt = [np.abs(w) for w in self.Wt]
+        self.s = np.array(inv_scale, dtype=np.float64).reshape(-1)
+        self.n = n = self.Wt[0].shape[0]
+        if self.s.shape != (n,) or not np.all(self.s > 0) or not np.all(np.isfinite(self.s)):
+            raise ValueError("the enclosures need a positive, finite input scaling per state")
+        dmax = max(max(w.shape) for w in self.Wt)
+        self.delta = max(2.0 ** -40, 2.0 ** math.ceil(math.log2(64 * (dmax + 16) * _U)))
+        self.rows = rows = _multi_indices(n, MAX_ORDER)
+        self.row = row = {t: k for k, t in enumerate(rows)}
+        self.q = [sum(1 for t in rows if len(t) <= o) for o in range(MAX_ORDER + 1)]
+        by = {g: [t for t in rows if len(t) == g] for g in range(1, MAX_ORDER + 1)}
+        # Faa di Bruno: per degree g >= 2 and block count b >= 2, the factor rows of every
+        # term, (R_g * count, b), grouped by target row (count terms each)
+        self.faa = {}
+        for g in range(2, MAX_ORDER + 1):
+            parts = [p for p in _set_partitions(list(range(g))) if len(p) >= 2]
+            for b in sorted({len(p) for p in parts}):
+                pb = [p for p in parts if len(p) == b]
+                F = [[row[tuple(sorted(t[x] for x in block))] for block in p] for t in by[g] for p in pb]
+                self.faa[g, b] = (np.array(F), len(pb))
+        # Leibniz: per degree g, the (A, B) row pairs of every row of V, (R_g, 2^(g-1))
+        self.leibniz = {}
+        for g in range(1, MAX_ORDER + 1):
+            A, B = [], []
+            for t in by[g]:
+                a_, b_ = [], []
+                for size in range(g):
+                    for rest in itertools.combinations(range(1, g), size):
+                        S = (0,) + rest
+                        a_.append(row[tuple(t[x] for x in S)])
+                        b_.append(row[tuple(t[x] for x in range(g) if x not in S)])
+                A.append(a_)
+                B.append(b_)
+            self.leibniz[g] = (np.array(A), np.array(B))
+        # d/dz_k of row t: row of sorted(t + (k,)), as derivative-array columns (row - 1)
+        self.up = {g: np.array([[row[tuple(sorted(t + (k,)))] - 1 for k in range(n)] for t in by[g]])
+                   for g in range(1, MAX_ORDER)}
+        self.budget = 1 << 18  # float64 elements per array of a chunk
+
+    # -- inputs -------------------------------------------------------------------------
+    def boxes(self, lo, hi):
+        lo = np.asarray(lo, dtype=np.float64)
+        hi = np.asarray(hi, dtype=np.float64)
+        lo, hi = np.broadcast_arrays(lo, hi)
+        if lo.shape[-1:] != (self.n,):
+            raise ValueError(f"boxes must have shape (M, {self.n}), got {lo.shape}")
+        shape = lo.shape[:-1]
+        lo, hi = lo.reshape(-1, self.n), hi.reshape(-1, self.n)
+        if np.any(~(lo <= hi)):
+            raise ValueError("every box needs lo <= hi (and no NaN)")
+        return lo, hi, shape
+
+    def z_cr(self, lo, hi):
+        """The boxes in z = x * inv_scale (products rounded outward) as centre-radius, and
+        as bounds; exact (radius 0) along a coordinate where the box is the point 0."""
+        zlo, zhi = lo * self.s, hi * self.s
+        exact = (zlo == zhi) & (zlo == 0)
+        zlo = np.where(exact, zlo, _lower(zlo))
+        zhi = np.where(exact, zhi, _upper(zhi))
+        zc, zr = _to_cr(zlo, zhi)
+        return np.where(exact, 0.0, zc), np.where(exact, 0.0, zr), zlo, zhi
+
+    # -- propagation --------------------------------------------------------------------
+    def _layer(self, l, S_c, S_r, order):
+        """One layer on the stacked rows: (M, q, d_in) -> (M, q, d_out)."""
+        d = self.delta
+        M, q, _ = S_c.shape
+        Bc = (S_c.reshape(M * q, -1) @ self.Wt[l]).reshape(M, q, -1)
+        tmp = np.abs(S_c)
+        tmp *= d
+        tmp += S_r
+        Br = (tmp.reshape(M * q, -1) @ self.absWt[l]).reshape(M, q, -1)
+        Br *= 1.0 + d
+        Br += _ETA
+        bc, br = Bc[:, 0], Br[:, 0]
+        ylo, yhi = np.tanh(_lower(bc - br)), np.tanh(_upper(bc + br))
+        ylo -= np.abs(ylo) * _REL + _TINY
+        yhi += np.abs(yhi) * _REL + _TINY
+        np.maximum(ylo, -1.0, out=ylo)
+        np.minimum(yhi, 1.0, out=yhi)
+        yc, yr = _to_cr(ylo, yhi)
+        if order == 0:
+            return yc[:, None], yr[:, None]
+        sig = [None] + [tuple(a[:, None] for a in _to_cr(*_sigma_range(j, ylo, yhi)))
+                        for j in range(1, order + 1)]
+        n1 = 1 + self.n
+        # the Faa di Bruno terms with two or more blocks, from the pre-activation rows
+        # (before they are scaled in place below): centre, radius, sum of |terms|
+        if order >= 2:
+            Ec = np.zeros((M, q - n1, Bc.shape[2]))
+            Er, Em = np.zeros_like(Ec), np.zeros_like(Ec)
+            for g in range(2, order + 1):
+                rows = slice(self.q[g - 1] - n1, self.q[g] - n1)
+                R = rows.stop - rows.start
+                for b in range(2, g + 1):
+                    F, count = self.faa[g, b]
+                    pc, pr = Bc[:, F[:, 0]], Br[:, F[:, 0]]
+                    for f in range(1, b):
+                        pc, pr = _pmul(pc, pr, Bc[:, F[:, f]], Br[:, F[:, f]])
+                    tc, tr = _pmul(sig[b][0], sig[b][1], pc, pr)
+                    shape = (M, R, count, -1)
+                    Ec[:, rows] += tc.reshape(shape).sum(axis=2)
+                    Er[:, rows] += tr.reshape(shape).sum(axis=2)
+                    Em[:, rows] += np.abs(tc).reshape(shape).sum(axis=2)
+        # every derivative row times s1, in place: centre c1 D, radius |c1| Dr + r1 (|D| + Dr)
+        c1, r1 = sig[1]
+        Dc, Dr = Bc[:, 1:], Br[:, 1:]
+        tmp = np.abs(Dc)
+        tmp += Dr
+        tmp *= r1
+        Dr *= c1
+        Dr += tmp
+        Dc *= c1
+        np.abs(Dc, out=tmp)  # m: the sum of |terms| of each centre
+        if order >= 2:
+            tmp[:, n1 - 1:] += Em
+            Dc[:, n1 - 1:] += Ec
+            Dr[:, n1 - 1:] += Er
+        tmp *= d
+        Dr += tmp
+        Dr *= 1.0 + d
+        Dr += _ETA
+        Bc[:, 0], Br[:, 0] = yc, yr
+        return Bc, Br
+
+    def _phi(self, zc, zr, order):
+        """phi and its derivative rows up to ``order`` over the z boxes (zc, zr)."""
+        M, n = zc.shape
+        S_c = np.zeros((M, self.q[order], n))
+        S_r = np.zeros_like(S_c)
+        S_c[:, 0], S_r[:, 0] = zc, zr
+        if order >= 1:
+            S_c[:, 1:1 + n] = np.eye(n)
+        for l in range(len(self.Wt)):
+            S_c, S_r = self._layer(l, S_c, S_r, order)
+        return S_c, S_r
+
+    def _chunks(self, M, order):
+        dmax = max(w.shape[1] for w in self.Wt)
+        size = max(32, self.budget // (self.q[order] * dmax))
+        return [slice(s, min(s + size, M)) for s in range(0, M, size)]
+
+    def _square_sum(self, pc, pr):
+        a = np.maximum(np.abs(pc) - pr, 0.0)
+        b = np.abs(pc) + pr
+        lo = np.sum(a * a, axis=-1) * (1.0 - self.delta) - _ETA
+        hi = np.sum(b * b, axis=-1) * (1.0 + self.delta) + _ETA
+        return np.maximum(lo, 0.0), hi
+
+    def derivatives(self, zc, zr, order):
+        """Over the z boxes (M, n): V's bounds (natural extension) and V's derivative rows
+        1 .. q-1 (:func:`_multi_indices`, degree <= ``order``) as centre-radius (M, q - 1)."""
+        M = len(zc)
+        vlo, vhi = np.empty(M), np.empty(M)
+        q = self.q[order]
+        dc, dr = np.empty((M, q - 1)), np.empty((M, q - 1))
+        for sl in self._chunks(M, order):
+            S_c, S_r = self._phi(zc[sl], zr[sl], order)
+            m_ = len(S_c)
+            vlo[sl], vhi[sl] = self._square_sum(S_c[:, 0], S_r[:, 0])
+            for g in range(1, order + 1):
+                A, B = self.leibniz[g]
+                R = A.shape[0]
+                pc, pr = _pmul(S_c[:, A.ravel()], S_r[:, A.ravel()], S_c[:, B.ravel()], S_r[:, B.ravel()])
+                m = np.abs(pc).reshape(m_, R, -1).sum(axis=-1)
+                cols = slice(self.q[g - 1] - 1, self.q[g] - 1)
+                dc[sl, cols] = 2.0 * pc.reshape(m_, R, -1).sum(axis=-1)
+                dr[sl, cols] = 2.0 * _widen(pr.reshape(m_, R, -1).sum(axis=-1), m, self.delta)
+        return vlo, vhi, dc, dr
+
+    def _value(self, zc, zr):
+        vlo, vhi = np.empty(len(zc)), np.empty(len(zc))
+        for sl in self._chunks(len(zc), 0):
+            S_c, S_r = self._phi(zc[sl], zr[sl], 0)
+            vlo[sl], vhi[sl] = self._square_sum(S_c[:, 0], S_r[:, 0])
+        return vlo, vhi
+
+    def _point(self, zc, zr):
+        return np.all(zr <= self.POINT * np.maximum(np.abs(zc), 1.0), axis=-1)
+
+    def _centred(self, zc, zr, g, second=None):
+        """Degree-``g`` derivative rows of V over the z boxes as centre-radius: the natural
+        extension intersected with a Taylor form about the centre z_c with w = Z - z_c,
+        first order ``D(z_c) + sum_k D_k(Z) w_k`` or, for the boxes in ``second``,
+        second order ``D(z_c) + sum_k D_k(z_c) w_k + 1/2 sum_kl D_kl(Z) w_k w_l`` (its
+        excess of third order in the width; about the origin, where the odd derivatives
+        of the even V vanish, the first-order term is nearly 0 too)."""
+        M, n = zc.shape
+        cols = slice(self.q[g - 1] - 1, self.q[g] - 1)
+        R = cols.stop - cols.start
+        out_c, out_r = np.empty((M, R)), np.empty((M, R))
+        point = self._point(zc, zr)
+        if point.any():
+            _, _, dc, dr = self.derivatives(zc[point], zr[point], g)
+            out_c[point], out_r[point] = dc[:, cols], dr[:, cols]
+        second = np.zeros(M, bool) if second is None else second & ~point
+        for kind in (1, 2):
+            sel = ~point & (second if kind == 2 else ~second)
+            if not sel.any():
+                continue
+            bc, br = zc[sel], zr[sel]
+            _, _, dc, dr = self.derivatives(bc, br, g + kind)          # over the box
+            _, _, cc, cr = self.derivatives(bc, np.zeros_like(bc), g + kind - 1)  # at z_c
+            mag = lambda c_, r_, idx: np.abs(c_[:, idx]) + r_[:, idx]  # noqa: E731
+            up = self.up[g]                                            # (R, n)
+            if kind == 1:
+                spread = np.sum(mag(dc, dr, up) * br[:, None, :], axis=-1)
+            else:
+                spread = np.sum(mag(cc, cr, up) * br[:, None, :], axis=-1)
+                up2 = self.up[g + 1][up - (self.q[g] - 1)]            # (R, n, n)
+                quad = np.sum(mag(dc, dr, up2) * br[:, None, :, None] * br[:, None, None, :], axis=(-1, -2))
+                spread += 0.5 * quad
+            spread *= 1.0 + self.delta
+            spread += _ETA
+            rad = cr[:, cols] + spread
+            rad *= 1.0 + _ULP  # the sum's rounding
+            nc, nr = dc[:, cols], dr[:, cols]
+            lo = np.maximum(_lower(cc[:, cols] - rad), _lower(nc - nr))
+            hi = np.minimum(_upper(cc[:, cols] + rad), _upper(nc + nr))
+            out_c[sel], out_r[sel] = _to_cr(lo, hi)
+        return out_c, out_r
+
+    # -- the hooks ------------------------------------------------------------------------
+    def _small(self, zc, zr):
+        """(vlo, vhi, v_centre_hi) of V over boxes: the natural extension intersected with
+        the mean-value form V(z_c) + grad V(Z) . (Z - z_c)."""
+        M = len(zc)
+        vlo, vhi, ctr_hi = np.empty(M), np.empty(M), np.empty(M)
+        point = self._point(zc, zr)
+        if point.any():
+            vlo[point], vhi[point] = self._value(zc[point], zr[point])
+            ctr_hi[point] = vhi[point]
+        box = ~point
+        if box.any():
+            bc, br = zc[box], zr[box]
+            nlo, nhi, gc, gr = self.derivatives(bc, br, 1)
+            clo, chi = self._value(bc, np.zeros_like(bc))
+            spread = np.sum((np.abs(gc) + gr) * br, axis=-1) * (1.0 + self.delta) + _ETA
+            vlo[box] = np.maximum(np.maximum(nlo, _lower(clo - spread)), 0.0)
+            vhi[box] = np.minimum(nhi, _upper(chi + spread))
+            ctr_hi[box] = chi
+        return vlo, vhi, ctr_hi
+
+    def enclose(self, lo, hi):
+        lo, hi, shape = self.boxes(lo, hi)
+        zc, zr, zlo, zhi = self.z_cr(lo, hi)
+        vlo, vhi = np.empty(len(lo)), np.empty(len(lo))
+        wide = np.max(zhi - zlo, axis=-1) > self.MAX_WIDTH if len(lo) else np.zeros(0, bool)
+        if (~wide).any():
+            vlo[~wide], vhi[~wide], _ = self._small(zc[~wide], zr[~wide])
+        if wide.any():
+            vlo[wide], vhi[wide] = self._wide(zlo[wide], zhi[wide])
+        origin = np.all((lo == 0) & (hi == 0), axis=-1)
+        vlo[origin], vhi[origin] = 0.0, 0.0  # V(0) = |phi(0)|^2 = 0 exactly (phi odd)
+        return vlo.reshape(shape), vhi.reshape(shape)
+
+    def _wide(self, zlo, zhi):
+        """Wide z boxes: cut into pieces of width <= MAX_WIDTH (the upper bound: the
+        largest piece bound), then the lower bound refined by bisecting the pieces that
+        could hold a value below the least centre value found (branch and bound)."""
+        B, n = zlo.shape
+        vlo, vhi = np.full(B, np.inf), np.full(B, -np.inf)
+        owner, plo, phi = [], [], []
+        for b in range(B):
+            k = np.maximum(np.ceil((zhi[b] - zlo[b]) / self.MAX_WIDTH), 1).astype(int)
+            edges = [np.concatenate([[zlo[b, i]], zlo[b, i] + (zhi[b, i] - zlo[b, i]) * np.arange(1, k[i]) / k[i],
+                                     [zhi[b, i]]]) for i in range(n)]
+            idx = np.stack(np.meshgrid(*[np.arange(ki) for ki in k], indexing="ij"), -1).reshape(-1, n)
+            plo.append(np.stack([edges[i][idx[:, i]] for i in range(n)], -1))
+            phi.append(np.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1))
+            owner.append(np.full(len(idx), b))
+        owner, plo, phi = np.concatenate(owner), np.concatenate(plo), np.concatenate(phi)
+        lo_p, hi_p, ctr = self._small(*_to_cr(plo, phi))
+        np.maximum.at(vhi, owner, hi_p)
+        best = np.full(B, np.inf)
+        np.minimum.at(best, owner, ctr)
+        for _ in range(self.ROUNDS):
+            live = lo_p < (best - 1e-6 * np.abs(best))[owner]
+            np.minimum.at(vlo, owner[~live], lo_p[~live])
+            owner, plo, phi, lo_p = owner[live], plo[live], phi[live], lo_p[live]
+            if not len(owner) or 2 * len(owner) > self.MAX_PIECES:
+                break
+            # bisect each live piece along its widest axis
+            ax = np.argmax(phi - plo, axis=-1)
+            rows = np.arange(len(owner))
+            mid = 0.5 * (plo[rows, ax] + phi[rows, ax])
+            hi2, lo3 = phi.copy(), plo.copy()
+            hi2[rows, ax] = mid
+            lo3[rows, ax] = mid
+            owner = np.concatenate([owner, owner])
+            plo, phi = np.concatenate([plo, lo3]), np.concatenate([hi2, phi])
+            lo_p, _, ctr = self._small(*_to_cr(plo, phi))
+            np.minimum.at(best, owner, ctr)
+        np.minimum.at(vlo, owner, lo_p)
+        return vlo, vhi
+
+    def gradient_enclose(self, lo, hi):
+        lo, hi, shape = self.boxes(lo, hi)
+        zc, zr, _, _ = self.z_cr(lo, hi)
+        gc, gr = self._centred(zc, zr, 1)
+        # grad_x V = inv_scale * grad_z V
+        c = gc * self.s
+        glo, ghi = _to_bounds(c, _widen(gr * self.s, np.abs(c), self.delta))
+        origin = np.all((lo == 0) & (hi == 0), axis=-1)
+        glo[origin], ghi[origin] = 0.0, 0.0  # grad V(0) = 2 J(0)^T phi(0) = 0 exactly
+        return glo.reshape(shape + (self.n,)), ghi.reshape(shape + (self.n,))
+
+    def hessian_enclose(self, lo, hi):
+        lo, hi, shape = self.boxes(lo, hi)
+        zc, zr, _, _ = self.z_cr(lo, hi)
+        # the second-order form where the box holds the origin (the certifier's proof
+        # there rests on it), the first-order one elsewhere
+        hc, hr = self._centred(zc, zr, 2, second=np.all((lo <= 0) & (hi >= 0), axis=-1))
+        # Hess_x V = diag(s) Hess_z V diag(s): two rounded scalings
+        pairs = self.rows[self.q[1]:self.q[2]]
+        si = self.s[[i for i, _ in pairs]]
+        sj = self.s[[j for _, j in pairs]]
+        c = hc * si
+        r = _widen(hr * si, np.abs(c), self.delta)
+        c2 = c * sj
+        plo, phi = _to_bounds(c2, _widen(r * sj, np.abs(c2), self.delta))
+        n = self.n
+        Hlo, Hhi = np.empty((len(lo), n, n)), np.empty((len(lo), n, n))
+        for p, (i, j) in enumerate(pairs):
+            Hlo[:, i, j] = Hlo[:, j, i] = plo[:, p]
+            Hhi[:, i, j] = Hhi[:, j, i] = phi[:, p]
+        return Hlo.reshape(shape + (n, n)), Hhi.reshape(shape + (n, n))
