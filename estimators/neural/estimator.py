@@ -62,8 +62,10 @@ class NeuralEstimator(RoaEstimator):
 
     **Certificate**: the estimate is ``{x : V(x) < c}`` with c the shared certifier's
     level of the trained V on the true closed loop (``certifier`` mode; in the
-    ``"lipschitz"`` mode with the autograd gradients of V at the grid points).
-    ``contains(x)`` evaluates the network at arbitrary states.
+    ``"lipschitz"`` mode with the autograd gradients of V at the grid points; in the
+    ``"verified"`` mode a proof for every state, of the kept network only, and the set is
+    the origin's connected component of ``{V < c}``). ``contains(x)`` evaluates the
+    network at arbitrary states.
 
     **Speed**: ``estimate_batch`` trains the networks of all gains at once (stacked
     weights, batched matmul). Every trained network is cached by gain: an exact hit
@@ -140,8 +142,23 @@ class NeuralEstimator(RoaEstimator):
         lets them in, but the reference (whose safe set was not contained in the domain)
         is blind to it: once the set is limited by the boundary and every gap state
         converges, its loss is zero and training stalls. False is the reference.
-    certifier : {"grid", "lipschitz", "clipped"}
-        Mode of :func:`roacompare.certify`, used in every outer iteration.
+    certifier : {"grid", "lipschitz", "clipped", "verified"}
+        Mode of :func:`roacompare.certify_lyapunov`, used in every outer iteration.
+        ``"verified"`` (activation "tanh" only) trains and ranks the iterates in grid
+        mode and then proves the kept network alone: its reported level c carries a
+        proof, valid for every state, that ``{V < c}`` lies in the domain and that V
+        decreases along the true closed loop in it (rigorous interval enclosures of V,
+        grad V and the Hessian of V over boxes from
+        :class:`~roacompare.estimators.neural.network.NetworkFunction`: forward-mode
+        centre-radius propagation through the tanh layers, rounding accounted for). V is
+        not convex, so the reported set is the connected component of ``{V < c}`` holding
+        the origin (``inside`` and ``contains`` are that component's). The diagnostics
+        add ``verified``, ``grid_level`` (the grid mode's level of the same V),
+        ``cells_evaluated``, ``cells_split``, ``verify_time`` (seconds of the proof),
+        ``grid_count`` (the grid mode's count), ``proved_component`` and
+        ``other_components`` (grid points below c outside the origin's component), and
+        ``limited_by`` is the proof's. A proof takes seconds at 251 points per axis (a
+        minute for the 3-state aircraft), once per estimate.
     keep : {"best", "last"}
         Report the iterate with the largest certified set (every iterate is certified by
         the same certifier, so this is as sound) or the last one (the reference).
@@ -178,9 +195,7 @@ class NeuralEstimator(RoaEstimator):
     supports_batch = True
     supports_device = True
     stochastic = True
-    # "verified" needs rigorous interval enclosures of V (V.enclose and friends), which
-    # the network does not provide yet; a later change adds bound propagation.
-    certifier_modes = tuple(m for m in MODES if m != "verified")
+    certifier_modes = MODES
 
     def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
                  eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
@@ -197,6 +212,10 @@ class NeuralEstimator(RoaEstimator):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
         del params["self"]
         NeuralConfig(**params)  # validates (ValueError naming the hyperparameter)
+        if certifier == "verified" and activation != "tanh":
+            raise ValueError(f"certifier='verified' needs activation='tanh': the proof encloses the Hessian "
+                             f"of V over boxes, and {activation!r} has kinks (no Hessian); use "
+                             f"certifier='grid' or 'lipschitz' with it")
         self._store_params(params)
         self._cache = NetworkCache(cache_size)
 
@@ -241,6 +260,8 @@ class NeuralEstimator(RoaEstimator):
         warm_config = dataclasses.replace(config, dtype=config.warm_dtype)
 
         def train(idx, starts=None):
+            # the training's V on the grid is the float64 V only when it trained in float64
+            exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
                 res = Trainer(config, system, [loops[i] for i in idx], grid, device).run()
             else:
@@ -252,7 +273,7 @@ class NeuralEstimator(RoaEstimator):
                     [s.values if s.weights[0].dtype == dt else None for s in starts])
             for j, (i, r) in enumerate(zip(idx, res)):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
-                out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)
+                out[i] = self._finish(system, loops[i], grid, skey, config, r, extra, exact)
 
         with torch_threads(self.threads):
             # Cold and warm gains are trained as separate batches (stacking does not
@@ -291,18 +312,44 @@ class NeuralEstimator(RoaEstimator):
                 leaders.append(i)
         return leaders, followers
 
-    def _finish(self, system, loop, grid, skey, config, r, extra):
+    def _finish(self, system, loop, grid, skey, config, r, extra, exact_values):
         from .network import lyapunov_function
 
         diagnostics = {**r.diagnostics, **extra}
         if r.failed:
             return self.make_estimate(system, loop.K, grid, inside=np.zeros(grid.n_points, bool),
                                       status=Status.FAILED, message=r.failed, diagnostics=diagnostics)
-        est = self.make_estimate(system, loop.K, grid, inside=r.inside, level=r.level,
-                                 lyapunov=lyapunov_function(r.kernels, config, system.scale),
-                                 diagnostics=diagnostics)
+        V = lyapunov_function(r.kernels, config, system.scale)
+        if self.certifier == "verified":
+            est = self._verified(system, loop, grid, config, r, V, diagnostics, exact_values)
+        else:
+            est = self.make_estimate(system, loop.K, grid, inside=r.inside, level=r.level, lyapunov=V,
+                                     diagnostics=diagnostics)
         self._cache.add(skey, loop.K, r.weights, grid.shape, est, r.values)
         return est
+
+    def _verified(self, system, loop, grid, config, r, V, diagnostics, exact_values):
+        """The verified estimate of the kept network: its level proved for every state
+        by :func:`roacompare.certify_lyapunov` (mode "verified", V's enclosures from
+        :class:`~roacompare.estimators.neural.network.NetworkFunction`) on the true closed
+        loop. V is not convex, so the proved set is the connected component of
+        ``{V < c}`` holding the origin: ``cert.inside`` on the grid and ``cert.membership``
+        for arbitrary states."""
+        from roacompare import certify_lyapunov
+
+        from .network import EVEN
+
+        cert = certify_lyapunov(V, loop.step, grid, mode="verified", even=config.activation in EVEN,
+                                values=r.values if exact_values else None)
+        below = int(np.count_nonzero(cert.values < cert.level))
+        count = int(cert.inside.sum())
+        diagnostics = {**diagnostics, "limited_by": str(cert.limited_by), "margin": float(cert.margin),
+                       "verified": cert.verified, "grid_level": cert.grid_level,
+                       "cells_evaluated": cert.cells_evaluated, "cells_split": cert.cells_split,
+                       "verify_time": cert.verify_time, "grid_count": int(np.count_nonzero(r.inside)),
+                       "proved_component": count, "other_components": below - count}
+        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level), lyapunov=V,
+                                  membership=getattr(cert, "membership", None), diagnostics=diagnostics)
 
 
 def _system_key(system):
