@@ -28,18 +28,15 @@ CASES = {"pendulum_a": (61, FAST), "pendulum_b": (61, FAST), "vehicle_steering":
 _CACHE = {}
 
 
-def _estimates(name):
-    """Grid-mode and verified estimates at K_LQR (cached per module; the same training)."""
+def _verified(name):
+    """The verified estimate at K_LQR and its estimator (cached per module)."""
     if name not in _CACHE:
         s = rc.benchmark(name)
         K = rc.lqr_gain(s)
         points, kw = CASES[name]
         grid = rc.StateGrid(s, points)
         est = rc.get_estimator("neural", certifier="verified", **kw)
-        ver = est.estimate(s, K, grid)
-        est.certifier = "grid"  # the same instance: its cache must not answer this request
-        grid_est = est.estimate(s, K, grid)
-        _CACHE[name] = (s, K, grid, grid_est, ver)
+        _CACHE[name] = (s, K, grid, est, est.estimate(s, K, grid))
     return _CACHE[name]
 
 
@@ -124,7 +121,7 @@ def test_enclosures_of_a_random_network(n):
 
 
 def test_enclosures_of_a_trained_network():
-    s, _, _, _, ver = _estimates("pendulum_a")
+    s, _, _, _, ver = _verified("pendulum_a")
     _check_enclosures(ver.lyapunov, np.asarray(s.scale, float), np.random.default_rng(5))
 
 
@@ -175,7 +172,11 @@ def test_declares_the_verified_mode():
 # -- the proof ----------------------------------------------------------------------------
 
 def test_proved_level_on_pendulum_a():
-    s, K, grid, grid_est, ver = _estimates("pendulum_a")
+    s, K, grid, est, ver = _verified("pendulum_a")
+    est.certifier = "grid"  # the same instance: its cache must not answer this request
+    grid_est = est.estimate(s, K, grid)
+    est.certifier = "verified"
+    assert est.estimate(s, K, grid).diagnostics.get("cached") is True  # and this one it does
     d = ver.diagnostics
     assert ver.ok and d["verified"] is True and d["cells_evaluated"] > 0
     # the same network: the verified mode trains and ranks in grid mode, then proves it
@@ -208,7 +209,7 @@ def _sample(est, system, n, rng, tries=60):
 def test_audit_of_the_proved_sets(name):
     """1e5 states uniform in the proved set, simulated with RK4 at tau/10 (input held over
     tau): none leaves the set {V < c} or the domain."""
-    s, K, grid, grid_est, ver = _estimates(name)
+    s, K, grid, _, ver = _verified(name)
     d = ver.diagnostics
     assert ver.ok and d["verified"] is True and ver.level > 0, (name, d)
     assert ver.level <= d["grid_level"] and ver.count > 0

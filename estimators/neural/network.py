@@ -447,13 +447,24 @@ class _Enclosure:
                     pc, pr = Bc[:, F[:, 0]], Br[:, F[:, 0]]
                     for f in range(1, b):
                         pc, pr = _pmul(pc, pr, Bc[:, F[:, f]], Br[:, F[:, f]])
-                    tc, tr = _pmul(sig[b][0], sig[b][1], pc, pr)
+                    # tanh^(b) times the sum of the row's products (count of them): its
+                    # rounding is within |tanh^(b)| times the sum of |products|
                     shape = (M, R, count, -1)
-                    Ec[:, rows] += tc.reshape(shape).sum(axis=2)
-                    Er[:, rows] += tr.reshape(shape).sum(axis=2)
-                    Em[:, rows] += np.abs(tc).reshape(shape).sum(axis=2)
+                    sc, sr = sig[b]
+                    if count > 1:
+                        pm = np.abs(pc).reshape(shape).sum(axis=2)
+                        pc, pr = pc.reshape(shape).sum(axis=2), pr.reshape(shape).sum(axis=2)
+                    else:
+                        pc, pr = pc.reshape(M, R, -1), pr.reshape(M, R, -1)
+                        pm = np.abs(pc)
+                    tc, tr = _pmul(sc, sr, pc, pr)
+                    Ec[:, rows] += tc
+                    Er[:, rows] += tr
+                    pm *= np.abs(sc) + sr
+                    Em[:, rows] += pm
         # every derivative row times s1, in place: centre c1 D, radius |c1| Dr + r1 (|D| + Dr)
         c1, r1 = sig[1]
+        c1 = np.abs(c1)  # (c1 >= 0 already: tanh' >= 0 up to _ABS)
         Dc, Dr = Bc[:, 1:], Br[:, 1:]
         tmp = np.abs(Dc)
         tmp += Dr
