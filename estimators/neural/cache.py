@@ -61,15 +61,26 @@ class NetworkCache:
         Networks kept; 0 keeps none.
     """
 
+    #: Pre-trained networks kept (see :attr:`pretrained`).
+    PRETRAINED = 16
+
     def __init__(self, size: int):
         self.size = int(size)
         self._entries: OrderedDict = OrderedDict()   # (system key, K bytes) -> _Entry
+        self._pretrained = _Bounded(self.PRETRAINED)
 
     def __len__(self) -> int:
         return len(self._entries)
 
+    @property
+    def pretrained(self):
+        """The trainer's store of gain-independent pre-trained networks (a mapping, at
+        most ``PRETRAINED`` entries, oldest dropped), or None when the cache keeps nothing."""
+        return self._pretrained if self.size > 0 else None
+
     def clear(self) -> None:
         self._entries.clear()
+        self._pretrained.clear()
 
     def estimate(self, skey, grid_shape, K):
         """The cached estimate of gain K on a grid of this shape, or None."""
@@ -110,3 +121,16 @@ class NetworkCache:
             self._entries.popitem(last=False)
         for key in list(self._entries)[:-VALUES_KEPT]:
             self._entries[key].values = None
+
+
+class _Bounded(OrderedDict):
+    """A dict that keeps its ``limit`` most recently stored entries."""
+
+    def __init__(self, limit: int):
+        super().__init__()
+        self.limit = int(limit)
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        while len(self) > self.limit:
+            self.popitem(last=False)

@@ -68,7 +68,10 @@ class NeuralEstimator(RoaEstimator):
     network at arbitrary states.
 
     **Speed**: ``estimate_batch`` trains the networks of all gains at once (stacked
-    weights, batched matmul). Every trained network is cached by gain: an exact hit
+    weights, batched matmul). The reference pre-training does not depend on the gain:
+    the instance keeps its pre-trained network per grid (cleared with the cache), and a
+    later cold start on that grid begins from it, exactly as if it had pre-trained itself
+    (parameters and random stream are those it would have computed). Every trained network is cached by gain: an exact hit
     returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
     (relative Frobenius distance) of a cached one starts from that network, skips
     pre-training and runs ``warm_iters`` outer iterations, trained in ``warm_dtype``
@@ -263,7 +266,8 @@ class NeuralEstimator(RoaEstimator):
             # the training's V on the grid is the float64 V only when it trained in float64
             exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
-                res = Trainer(config, system, [loops[i] for i in idx], grid, device).run()
+                res = Trainer(config, system, [loops[i] for i in idx], grid, device,
+                              pretrained=self._cache.pretrained).run()
             else:
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.

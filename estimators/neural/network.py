@@ -121,9 +121,20 @@ class Parametrization:
         return NetworkFunction([W[g].detach() for W in Ws], self.inv_scale, self.act, self.chunk)
 
 
+def _np_leaky_relu(z, out):
+    # torch's leaky_relu, negative slope 0.01: z for z > 0, else 0.01 z
+    return np.multiply(z, np.where(z > 0, 1.0, 0.01).astype(z.dtype), out=out)
+
+
+_NP_ACTIVATIONS = {torch.tanh: lambda z, out: np.tanh(z, out=out),
+                   torch.nn.functional.leaky_relu: _np_leaky_relu}
+
+
 class NetworkFunction:
     """numpy ``V(x)`` (..., n) -> (...) of one network, evaluated in chunks of ``chunk``
-    states on the weights' device and dtype; :meth:`gradient` by autograd."""
+    states in the weights' dtype: on the CPU by numpy (its vectorized tanh is about 4x
+    faster than torch's in float64, and V on the grid is the certifier's main cost), on
+    another device by torch there; :meth:`gradient` by autograd."""
 
     def __init__(self, weights, inv_scale, act, chunk):
         self.weights = weights
@@ -131,12 +142,28 @@ class NetworkFunction:
         self.act = act
         self.chunk = chunk
         self._enclosure = None
+        self._numpy = None
+
+    def _numpy_weights(self):
+        if self._numpy is None:
+            self._numpy = ([w.detach().numpy().T for w in self.weights], self.inv_scale.detach().numpy())
+        return self._numpy
 
     def _evaluate(self, x, grad):
         x = np.asarray(x, float)
         shape = x.shape
         x2 = x.reshape(-1, shape[-1])
         out = np.empty(x2.shape if grad else len(x2))
+        if not grad and self.inv_scale.device.type == "cpu":
+            WT, inv_scale = self._numpy_weights()
+            act = _NP_ACTIVATIONS[self.act]
+            for s in range(0, len(x2), self.chunk):
+                z = x2[s:s + self.chunk].astype(inv_scale.dtype) * inv_scale
+                for W in WT:
+                    z = z @ W
+                    act(z, z)
+                out[s:s + self.chunk] = np.einsum("ij,ij->i", z, z)
+            return out.reshape(shape[:-1])
         for s in range(0, len(x2), self.chunk):
             xt = torch.tensor(x2[s:s + self.chunk], dtype=self.inv_scale.dtype, device=self.inv_scale.device)
             if grad:
