@@ -126,7 +126,7 @@ class NetworkCache:
 class _Bounded(OrderedDict):
     """A dict that keeps its ``limit`` most recently stored entries."""
 
-    def __init__(self, limit: int):
+    def __init__(self, limit: int = 16):
         super().__init__()
         self.limit = int(limit)
 
