@@ -542,3 +542,28 @@ if parametrize_with_checks is not None:
     @parametrize_with_checks([NeuralEstimator(**CONFORMANCE)])
     def test_conformance(estimator, check):
         check(estimator)
+
+
+def test_cold_training_is_shared_by_grid_and_verified_instances(monkeypatch):
+    # The trainer ranks iterates in grid mode for "verified" too: a verified scorer after
+    # a grid-mode one on the same gain (the comparison's order) reuses its training, and
+    # the result is what training again gives.
+    from roacompare.estimators.neural import estimator as module
+    from roacompare.estimators.neural.trainer import Trainer
+
+    calls = []
+    run = Trainer.run
+    monkeypatch.setattr(Trainer, "run", lambda self, *a, **k: calls.append(1) or run(self, *a, **k))
+    monkeypatch.setattr(module, "_COLD", module.BoundedDict(8))
+    s = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(s, 21)
+    K = rc.lqr_gain(s)
+    a = rc.get_estimator("neural", **FAST).estimate(s, K, grid)
+    b = rc.get_estimator("neural", certifier="verified", **FAST).estimate(s, K, grid)
+    assert len(calls) == 1 and b.diagnostics["grid_level"] == a.level
+    c = rc.get_estimator("neural", **{**FAST, "seed": 1}).estimate(s, K, grid)  # another training
+    assert len(calls) == 2
+    module._COLD.clear()
+    again = rc.get_estimator("neural", **FAST).estimate(s, K, grid)
+    assert len(calls) == 3 and again.level == a.level and np.array_equal(again.inside, a.inside)
+    assert c.params["seed"] == 1

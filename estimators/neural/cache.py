@@ -67,7 +67,7 @@ class NetworkCache:
     def __init__(self, size: int):
         self.size = int(size)
         self._entries: OrderedDict = OrderedDict()   # (system key, K bytes) -> _Entry
-        self._pretrained = _Bounded(self.PRETRAINED)
+        self._pretrained = BoundedDict(self.PRETRAINED)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -123,7 +123,7 @@ class NetworkCache:
             self._entries[key].values = None
 
 
-class _Bounded(OrderedDict):
+class BoundedDict(OrderedDict):
     """A dict that keeps its ``limit`` most recently stored entries."""
 
     def __init__(self, limit: int = 16):

@@ -17,7 +17,7 @@ import numpy as np
 from roacompare import RoaEstimator, Status
 from roacompare.certify import MODES
 
-from .cache import NetworkCache, relative_distance
+from .cache import NetworkCache, BoundedDict, relative_distance
 from .config import NeuralConfig
 
 __all__ = ["NeuralEstimator"]
@@ -262,12 +262,30 @@ class NeuralEstimator(RoaEstimator):
 
         warm_config = dataclasses.replace(config, dtype=config.warm_dtype)
 
+        def cold_key(idx):
+            # A cold training is a function of the system, the grid, the gain and the
+            # training's hyperparameters (the trainer ranks iterates in grid mode for
+            # "verified" too, and cache sizes do not enter it): the process-wide memo of
+            # single cold trainings serves another instance exactly what it would compute,
+            # e.g. the verified scorer after the grid-mode one on the same gain.
+            if len(idx) != 1 or device.type != "cpu":
+                return None
+            train_params = {**self.get_params(), "cache_size": None,
+                            "certifier": "grid" if self.certifier == "verified" else self.certifier}
+            return (skey[0], json.dumps(train_params, sort_keys=True, default=str), str(device),
+                    grid.shape, np.asarray(grid.lo, float).tobytes(), np.asarray(grid.hi, float).tobytes(),
+                    np.asarray(loops[idx[0]].K, float).tobytes())
+
         def train(idx, starts=None):
             # the training's V on the grid is the float64 V only when it trained in float64
             exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
-                res = Trainer(config, system, [loops[i] for i in idx], grid, device,
-                              pretrained=self._cache.pretrained).run()
+                res = _COLD.get(cold_key(idx))
+                if res is None:
+                    res = Trainer(config, system, [loops[i] for i in idx], grid, device,
+                                  pretrained=self._cache.pretrained).run()
+                    if len(idx) == 1:
+                        _COLD[cold_key(idx)] = res
             else:
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.
@@ -354,6 +372,10 @@ class NeuralEstimator(RoaEstimator):
                        "proved_component": count, "other_components": below - count}
         return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level), lyapunov=V,
                                   membership=getattr(cert, "membership", None), diagnostics=diagnostics)
+
+
+#: Single cold trainings of this process (see ``cold_key`` in ``_estimate_batch``).
+_COLD = BoundedDict(8)
 
 
 def _system_key(system):
