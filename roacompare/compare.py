@@ -88,14 +88,15 @@ def ranking_agreement(sizes, reference_sizes) -> dict:
 
 
 def sample_inside(estimate: RoaEstimate, system: ControlSystem, n: int = 200, seed: int = 0,
-                  tries: int = 50) -> np.ndarray:
+                  tries: int = 50, oversample: int = 20) -> np.ndarray:
     """Up to ``n`` states drawn uniformly from the domain box and kept when inside the
-    estimate (rejection sampling on ``estimate.contains``): not grid points."""
+    estimate (rejection sampling on ``estimate.contains``, ``oversample * n`` draws per
+    try, at most ``tries`` tries): not grid points."""
     rng = np.random.default_rng(seed)
     lo, hi = system.domain
     kept, total = [], 0
     for _ in range(tries):
-        x = lo + (hi - lo) * rng.random((20 * n, system.n_states))
+        x = lo + (hi - lo) * rng.random((int(oversample) * n, system.n_states))
         x = x[estimate.contains(x)]
         kept.append(x)
         total += len(x)

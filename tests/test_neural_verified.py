@@ -15,7 +15,7 @@ pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
                                 reason="the neural estimator needs torch")
 
 import roacompare as rc  # noqa: E402
-from roacompare.compare import invariance  # noqa: E402
+from roacompare.compare import invariance, sample_inside  # noqa: E402
 
 # Shortened training (as tests/test_neural.py's FAST).
 FAST = dict(pretrain_steps=60, outer_iters=4, inner_steps=5, batch_size=300, pretrain_batch=300)
@@ -191,20 +191,6 @@ def test_proved_level_on_pendulum_a():
     assert np.array_equal(ver.contains(grid.points), ver.inside)
 
 
-def _sample(est, system, n, rng, tries=60):
-    """States uniform in the estimate's set (rejection from the domain box by contains)."""
-    lo, hi = system.domain
-    parts, total = [], 0
-    for _ in range(tries):
-        x = rng.uniform(lo, hi, (2 * n, system.n_states))
-        x = x[est.contains(x)]
-        parts.append(x)
-        total += len(x)
-        if total >= n:
-            break
-    return np.concatenate(parts)[:n]
-
-
 @pytest.mark.parametrize("name", list(CASES))
 def test_audit_of_the_proved_sets(name):
     """1e5 states uniform in the proved set, simulated with RK4 at tau/10 (input held over
@@ -213,7 +199,21 @@ def test_audit_of_the_proved_sets(name):
     d = ver.diagnostics
     assert ver.ok and d["verified"] is True and ver.level > 0, (name, d)
     assert ver.level <= d["grid_level"] and ver.count > 0
-    x = _sample(ver, s, 100_000, np.random.default_rng(0))
+    x = sample_inside(ver, s, 100_000, seed=0, tries=60, oversample=2)
     assert len(x) == 100_000
     left_set, left_domain, _ = invariance(s, K, ver.lyapunov, ver.level, x, steps=5, substeps=10)
     assert int(left_set.sum()) == 0 and int(left_domain.sum()) == 0
+
+
+def test_verify_budget_lowers_the_level_never_claims_more():
+    s, K, grid, _, ver = _verified("pendulum_a")
+    small = rc.get_estimator("neural", certifier="verified", verify_budget=50, **FAST).estimate(s, K, grid)
+    d = small.diagnostics
+    # the same network (the memo of cold trainings or a new training: identical) and a proof
+    # that stopped at its budget: a smaller level, every proved grid point proved before
+    assert d["grid_level"] == ver.diagnostics["grid_level"]
+    # (the budget bounds the splitting: the first pass over the grid's cells always runs)
+    assert d["cells_evaluated"] < ver.diagnostics["cells_evaluated"] and d["limited_by"] == "budget"
+    assert small.level < ver.level and not (small.inside & ~ver.inside).any()
+    with pytest.raises(ValueError, match="verify_budget"):
+        rc.get_estimator("neural", verify_budget=0)

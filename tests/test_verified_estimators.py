@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
-from roacompare.compare import invariance
+from roacompare.compare import invariance, sample_inside
 
 cp = pytest.importorskip("cvxpy")
 from roacompare.estimators._poly import Poly, monomials  # noqa: E402
@@ -89,24 +89,10 @@ def test_proved_level_on_pendulum_a(estimator):
     assert not (ver.inside & ~grid_est.inside).any()
 
 
-def _sample(est, system, n, rng):
-    """States uniform in the estimate's set (rejection from the domain box, by contains)."""
-    lo, hi = system.domain
-    parts, total = [], 0
-    for _ in range(200):
-        x = rng.uniform(lo, hi, (4 * n, system.n_states))
-        x = x[est.contains(x)]
-        parts.append(x)
-        total += len(x)
-        if total >= n:
-            break
-    return np.concatenate(parts)[:n]
-
-
 def _audit(est, system, K, n=100_000, steps=10, seed=0):
     """Simulate with RK4 at tau/10 (input held over tau): how many states of the proved
     set leave it ({V < c}) or the domain, checked after every step."""
-    x = _sample(est, system, n, np.random.default_rng(seed))
+    x = sample_inside(est, system, n, seed=seed, tries=200, oversample=4)
     assert len(x) == n
     left_set, left_domain, _ = invariance(system, K, est.lyapunov, est.level, x, steps=steps, substeps=10)
     return int(left_set.sum()), int(left_domain.sum())
