@@ -904,7 +904,7 @@ class _PolyLyapunov:
         bound: halve the widest axis of every piece whose lower bound is not within the
         gap of the best value found at a centre; pieces above that value are dropped
         (they cannot hold the minimum)."""
-        from roacompare.interval import Interval
+        from roacompare.interval import Interval, bisect_widest
 
         owner = np.arange(len(ylo))
         best = np.full(len(ylo), np.inf)  # upper bounds of the minimum (values at centres)
@@ -922,15 +922,8 @@ class _PolyLyapunov:
             if spent + 2 * alive.sum() > self.REFINE_BUDGET or not alive.any():
                 np.minimum.at(done, owner[alive], plo[alive])
                 break
-            lo, hi, owner = lo[alive], hi[alive], owner[alive]
-            axis = np.argmax(hi - lo, axis=-1)
-            rows = np.arange(len(lo))
-            mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
-            lo2, hi1 = lo.copy(), hi.copy()
-            hi1[rows, axis] = mid
-            lo2[rows, axis] = mid
-            lo, hi = np.concatenate([lo, lo2]), np.concatenate([hi1, hi])
-            owner = np.concatenate([owner, owner])
+            lo, hi = bisect_widest(lo[alive], hi[alive])
+            owner = np.concatenate([owner[alive], owner[alive]])
         return done
 
     def gradient_enclose(self, lo, hi):

@@ -39,7 +39,8 @@ import numbers
 
 import numpy as np
 
-__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "quadratic_range", "is_positive_definite"]
+__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "quadratic_range", "is_positive_definite",
+           "bisect_widest"]
 
 #: Relative outward widening of transcendental results (16 ulps).
 REL = 2.0 ** -48
@@ -699,6 +700,20 @@ def mat_mul(A: Interval, B: Interval) -> Interval:
 # ======================================================================================
 # Quadratic forms: exact ranges over boxes
 # ======================================================================================
+
+def bisect_widest(lo, hi):
+    """Each box ``[lo, hi]`` (M, n) halved along its widest axis: returns ``(lo, hi)`` of
+    shape (2M, n), the M lower halves first, then the M upper halves (box i's halves are
+    rows i and M + i; the midpoint is shared, so the halves cover the box)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    axis = np.argmax(hi - lo, axis=-1)
+    rows = np.arange(len(lo))
+    mid = 0.5 * (lo[rows, axis] + hi[rows, axis])
+    upper_lo, lower_hi = lo.copy(), hi.copy()
+    lower_hi[rows, axis] = mid
+    upper_lo[rows, axis] = mid
+    return np.concatenate([lo, upper_lo]), np.concatenate([lower_hi, hi])
+
 
 def _faces(n):
     """Every face type of an n-box: per axis 0 (free), -1 (at lo) or +1 (at hi)."""

@@ -16,6 +16,7 @@ import torch
 
 from roacompare.certify import VerificationUnavailable
 from roacompare.interval import REL as _REL
+from roacompare.interval import bisect_widest
 
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
@@ -669,14 +670,8 @@ class _Enclosure:
             if not len(owner) or 2 * len(owner) > self.MAX_PIECES:
                 break
             # bisect each live piece along its widest axis
-            ax = np.argmax(phi - plo, axis=-1)
-            rows = np.arange(len(owner))
-            mid = 0.5 * (plo[rows, ax] + phi[rows, ax])
-            hi2, lo3 = phi.copy(), plo.copy()
-            hi2[rows, ax] = mid
-            lo3[rows, ax] = mid
             owner = np.concatenate([owner, owner])
-            plo, phi = np.concatenate([plo, lo3]), np.concatenate([hi2, phi])
+            plo, phi = bisect_widest(plo, phi)
             lo_p, _, ctr = self._small(*_to_cr(plo, phi))
             np.minimum.at(best, owner, ctr)
         np.minimum.at(vlo, owner, lo_p)
