@@ -66,6 +66,7 @@ class NeuralConfig:
     device: str
     threads: int | None
     eval_chunk: int
+    verify_budget: int
 
     def __post_init__(self):
         object.__setattr__(self, "layers", _layers(self.layers))
@@ -110,6 +111,7 @@ class NeuralConfig:
         if self.threads is not None:
             _count("threads", self.threads)
         _count("eval_chunk", self.eval_chunk)
+        _count("verify_budget", self.verify_budget)
 
 
 def _layers(layers) -> tuple[int, ...]:

@@ -190,6 +190,11 @@ class NeuralEstimator(RoaEstimator):
         and parallel runners do not oversubscribe.
     eval_chunk : int
         Grid points per network evaluation call.
+    verify_budget : int
+        ``certifier="verified"``: the most boxes whose decrease bound the proof evaluates
+        (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
+        the level. A box of the network costs about a millisecond for 3 states; on coarse
+        grids (large cells, deep branch and bound) a smaller budget trades level for time.
     """
 
     name = "neural"
@@ -202,7 +207,8 @@ class NeuralEstimator(RoaEstimator):
 
     def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
                  eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
-                 pretrain_target: str = "reference", pretrain_steps: int = 300, pretrain_lr: float = 0.1, pretrain_batch: int = 1000,
+                 pretrain_target: str = "reference", pretrain_steps: int = 300, pretrain_lr: float = 0.1,
+                 pretrain_batch: int = 1000,
                  outer_iters: int = 20, inner_steps: int = 10, lr: float = 5e-3,
                  batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int | None = None,
                  decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
@@ -211,7 +217,7 @@ class NeuralEstimator(RoaEstimator):
                  warm_radius: float = 0.25, warm_iters: int = 3, warm_dtype: str = "float32",
                  cache_size: int = 256,
                  seed: int = 0, device: str = "cpu", threads: int | None = 1,
-                 eval_chunk: int = 32768):
+                 eval_chunk: int = 32768, verify_budget: int = 400_000):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
         del params["self"]
         NeuralConfig(**params)  # validates (ValueError naming the hyperparameter)
@@ -362,7 +368,7 @@ class NeuralEstimator(RoaEstimator):
         from .network import EVEN
 
         cert = certify_lyapunov(V, loop.step, grid, mode="verified", even=config.activation in EVEN,
-                                values=r.values if exact_values else None)
+                                values=r.values if exact_values else None, budget=config.verify_budget)
         below = int(np.count_nonzero(cert.values < cert.level))
         count = int(cert.inside.sum())
         diagnostics = {**diagnostics, "limited_by": str(cert.limited_by), "margin": float(cert.margin),
