@@ -67,6 +67,14 @@ def _row(case, system, ppd, variant, value, unit, times=None, target=None, note=
     return row
 
 
+def _fresh(**params):
+    """A new neural estimator with nothing cached, not even the process-wide memo of cold
+    trainings: its first estimate of a gain is a real training."""
+    est = rc.get_estimator("neural", **params)
+    est.clear_cache()
+    return est
+
+
 def speed(repeats):
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 251)
@@ -74,12 +82,12 @@ def speed(repeats):
     rows = []
     rng = np.random.default_rng(0)
 
-    cold_t, est = _timed(lambda: rc.get_estimator("neural").estimate(system, K, grid), repeats)
+    cold_t, est = _timed(lambda: _fresh().estimate(system, K, grid), repeats)
     cold = statistics.median(cold_t)
     rows.append(_row("speed", system.name, 251, "cold", cold, "s", cold_t, 2.0,
                      f"fraction {est.fraction:.4f}"))
 
-    inst = rc.get_estimator("neural")
+    inst = _fresh()
     inst.estimate(system, K, grid)
     hit_t, _ = _timed(lambda: inst.estimate(system, K, grid), repeats)
     rows.append(_row("speed", system.name, 251, "cache_hit", statistics.median(hit_t), "s", hit_t))
@@ -92,11 +100,10 @@ def speed(repeats):
     rows.append(_row("speed", system.name, 251, "warm", warm, "s", warm_t, 2.0,
                      f"warm_started {west.diagnostics['warm_started']}, fraction {west.fraction:.4f}"))
 
-    f32_t, f32 = _timed(lambda: rc.get_estimator("neural", dtype="float32").estimate(system, K, grid),
-                        repeats)
+    f32_t, f32 = _timed(lambda: _fresh(dtype="float32").estimate(system, K, grid), repeats)
     rows.append(_row("speed", system.name, 251, "cold_float32", statistics.median(f32_t), "s", f32_t,
                      note=f"fraction {f32.fraction:.4f} (float64: {est.fraction:.4f})"))
-    inst64 = rc.get_estimator("neural", warm_dtype="float64")
+    inst64 = _fresh(warm_dtype="float64")
     inst64.estimate(system, K, grid)
     it = iter(nearby)
     w64_t, w64 = _timed(lambda: inst64.estimate(system, next(it), grid), repeats)
@@ -107,7 +114,7 @@ def speed(repeats):
     Ks2 = Ks * (1 + 0.03 * rng.uniform(-1, 1, (20, 1, 2)))
     for ppd, target in ((251, 4.0), (41, 2.0)):
         g = grid if ppd == 251 else rc.StateGrid(system, ppd)
-        swarm = rc.get_estimator("neural")
+        swarm = _fresh()
         t0 = time.perf_counter()
         res = swarm.estimate_batch(system, Ks, g)
         tb = time.perf_counter() - t0
@@ -140,7 +147,7 @@ def sizes():
                             ("neural_boundary_outside", {"boundary_outside": True}),
                             ("neural_horizon1000", {"horizon": 1000})):
             t0 = time.perf_counter()
-            est = rc.get_estimator("neural", **kw).estimate(system, K, grid)
+            est = _fresh(**kw).estimate(system, K, grid)
             dt = time.perf_counter() - t0
             bad = int((est.inside & ~samp.inside).sum())
             rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", [dt],
@@ -156,7 +163,7 @@ def synthesis(max_iter, patience, threads=1, points=251):
     s = rc.benchmark("pendulum_a")
     g = rc.StateGrid(s, points)
     t0 = time.perf_counter()
-    r = rc.synthesize(s, rc.get_estimator("neural", threads=threads), objective="K_O", particles=20, seed=0,
+    r = rc.synthesize(s, _fresh(threads=threads), objective="K_O", particles=20, seed=0,
                       grid=g, max_iter=max_iter, patience=patience)
     wall = time.perf_counter() - t0
     note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "

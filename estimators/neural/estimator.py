@@ -230,8 +230,11 @@ class NeuralEstimator(RoaEstimator):
 
     # -- cache --------------------------------------------------------------------------
     def clear_cache(self) -> None:
-        """Forget every cached estimate and network (the next estimates start cold)."""
+        """Forget every cached estimate and network (the next estimates start cold), and
+        the process-wide memo of cold trainings (which never changes a result: it only
+        saves repeating a training, so a timing of cold estimates clears it first)."""
         self._cache.clear()
+        _COLD.clear()
 
     def __getstate__(self):
         # Ship the hyperparameters only: cached estimates hold closures, and a worker
