@@ -561,10 +561,12 @@ def test_cold_training_is_shared_by_grid_and_verified_instances(monkeypatch):
     a = rc.get_estimator("neural", **FAST).estimate(s, K, grid)
     b = rc.get_estimator("neural", certifier="verified", **FAST).estimate(s, K, grid)
     assert len(calls) == 1 and b.diagnostics["grid_level"] == a.level
-    c = rc.get_estimator("neural", **{**FAST, "seed": 1}).estimate(s, K, grid)  # another training
-    assert len(calls) == 2
-    fresh = rc.get_estimator("neural", **FAST)
-    fresh.clear_cache()  # also forgets the process-wide memo
-    again = fresh.estimate(s, K, grid)
-    assert len(calls) == 3 and again.level == a.level and np.array_equal(again.inside, a.inside)
-    assert c.params["seed"] == 1
+    # the same mode again trains again (so repeated-estimate checks stay checks)
+    again = rc.get_estimator("neural", **FAST).estimate(s, K, grid)
+    assert len(calls) == 2 and again.level == a.level and np.array_equal(again.inside, a.inside)
+    rc.get_estimator("neural", **{**FAST, "seed": 1}).estimate(s, K, grid)  # another training
+    assert len(calls) == 3
+    fresh = rc.get_estimator("neural", certifier="verified", **FAST)
+    fresh.clear_cache()  # also forgets the process-wide memo: the verified estimate trains
+    fresh.estimate(s, K, grid)
+    assert len(calls) == 4

@@ -273,14 +273,15 @@ class NeuralEstimator(RoaEstimator):
 
         def cold_key(idx):
             # A cold training is a function of the system, the grid, the gain and the
-            # training's hyperparameters (the trainer ranks iterates in grid mode for
-            # "verified" too, and cache sizes do not enter it): the process-wide memo of
-            # single cold trainings serves another instance exactly what it would compute,
-            # e.g. the verified scorer after the grid-mode one on the same gain.
-            if len(idx) != 1 or device.type != "cpu":
+            # training's hyperparameters, and the trainer ranks iterates in grid mode for
+            # "verified" too: the process-wide memo of single cold trainings hands a
+            # grid-mode training to a verified-mode instance and vice versa (the
+            # comparison's verified scorer after the grid-mode one on the same gain),
+            # exactly what it would compute. Never to the mode that stored it: a repeated
+            # estimate in one mode trains again, so determinism checks stay checks.
+            if len(idx) != 1 or device.type != "cpu" or self.certifier not in ("grid", "verified"):
                 return None
-            train_params = {**self.get_params(), "cache_size": None,
-                            "certifier": "grid" if self.certifier == "verified" else self.certifier}
+            train_params = {**self.get_params(), "cache_size": None, "certifier": None}
             return (skey[0], json.dumps(train_params, sort_keys=True, default=str), str(device),
                     grid.shape, np.asarray(grid.lo, float).tobytes(), np.asarray(grid.hi, float).tobytes(),
                     np.asarray(loops[idx[0]].K, float).tobytes())
@@ -289,12 +290,15 @@ class NeuralEstimator(RoaEstimator):
             # the training's V on the grid is the float64 V only when it trained in float64
             exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
-                res = _COLD.get(cold_key(idx))
-                if res is None:
+                key = cold_key(idx)
+                stored = _COLD.get(key) if key is not None else None
+                if stored is not None and stored[1] != self.certifier:
+                    res = stored[0]
+                else:
                     res = Trainer(config, system, [loops[i] for i in idx], grid, device,
                                   pretrained=self._cache.pretrained).run()
-                    if len(idx) == 1:
-                        _COLD[cold_key(idx)] = res
+                    if key is not None:
+                        _COLD[key] = (res, self.certifier)
             else:
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.
@@ -383,7 +387,8 @@ class NeuralEstimator(RoaEstimator):
                                   membership=getattr(cert, "membership", None), diagnostics=diagnostics)
 
 
-#: Single cold trainings of this process (see ``cold_key`` in ``_estimate_batch``).
+#: Single cold trainings of this process with the certifier mode that stored them (see
+#: ``cold_key`` in ``_estimate_batch``).
 _COLD = BoundedDict(8)
 
 
