@@ -482,6 +482,10 @@ def test_diverged_training_is_a_failed_estimate():
     (dict(threads=0), "threads"),
     (dict(warm_start="yes"), "warm_start"),
     (dict(boundary_outside=1), "boundary_outside"),
+    (dict(pretrain_target="quadratic"), "pretrain_target"),
+    (dict(horizon=0), "horizon"),
+    (dict(horizon=2.5), "horizon"),
+    (dict(verify_budget=0), "verify_budget"),
 ])
 def test_bad_hyperparameters(kw, word):
     with pytest.raises(ValueError, match=word):
