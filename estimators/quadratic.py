@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from roacompare import RoaEstimator, certify_lyapunov, quadratic_form
-from roacompare.certify import MODES
+from roacompare.certify import MODES, check_budget
 from roacompare.lqr import strict_cost_matrix
 
 
@@ -40,23 +40,30 @@ class QuadraticEstimator(RoaEstimator):
         above; 1e-2: on aircraft_pitch at K_LQR it proves 5011 of 41^3 grid points where
         1e-3 proves 4753 and 1e-4 next to nothing within the budget, the decrease along
         null(W) being too small for the cell bounds). 0: always the LQR cost.
+    verify_budget : int
+        Verified mode: the most boxes whose decrease bound is evaluated per proof
+        (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
+        the level (an unfinished proof is a smaller level, never a claim). Coarse grids
+        of 3-state systems need the most; a smaller budget trades level for time.
     """
 
     name = "quadratic"
     certified = True
     certifier_modes = MODES
 
-    def __init__(self, *, certifier: str = "grid", regularize: float = 1e-2):
+    def __init__(self, *, certifier: str = "grid", regularize: float = 1e-2, verify_budget: int = 400_000):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         if isinstance(regularize, bool) or not float(regularize) >= 0:
             raise ValueError(f"regularize must be a number >= 0, got {regularize!r}")
+        check_budget(verify_budget)
         self._store_params(locals())
 
     def _estimate(self, system, loop, grid):
         P, regularized = strict_cost_matrix(system, loop.K, float(self.regularize))
         V = quadratic_form(P)  # convex where P is positive definite: {V < c} connected
-        cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient)
+        cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient,
+                                budget=self.verify_budget)
         diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
                        "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]), "regularized": regularized}
         if cert.verified is not None:

@@ -19,7 +19,7 @@ import numpy as np
 import scipy.linalg
 
 from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
-from roacompare.certify import MODES
+from roacompare.certify import MODES, check_budget
 from roacompare.lqr import strict_cost_matrix
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
@@ -398,6 +398,11 @@ class QuadraticSdpEstimator(RoaEstimator):
         diagnostic ``decrease_margin``), or in verified mode when its proof is the
         largest; so no count is lower than without it. 0: no strict candidate.
         Costs one solve and one certification.
+    verify_budget : int
+        Verified mode: the most boxes whose decrease bound is evaluated per proof
+        (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
+        the level (an unfinished proof is a smaller level, never a claim). Coarse grids
+        of 3-state systems need the most; a smaller budget trades level for time.
     """
 
     name = "quadratic_sdp"
@@ -411,7 +416,8 @@ class QuadraticSdpEstimator(RoaEstimator):
     def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
                  fallback_solver: str | None = "SCS", shape: str = "volume",
                  secant: str = "staircase", region_candidates: int = 5, region_refine: int = 2,
-                 ldi_points: int = 9, lqr_candidate: bool = True, decrease_margin: float = 0.05):
+                 ldi_points: int = 9, lqr_candidate: bool = True, decrease_margin: float = 0.05,
+                 verify_budget: int = 400_000):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         check_solver(solver)
@@ -428,6 +434,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
         if isinstance(decrease_margin, bool) or not (0.0 <= float(decrease_margin) < 1.0):
             raise ValueError(f"decrease_margin must be in [0, 1), got {decrease_margin!r}")
+        check_budget(verify_budget)
         self._store_params(locals())
         self._models = weakref.WeakKeyDictionary()
 
@@ -506,7 +513,8 @@ class QuadraticSdpEstimator(RoaEstimator):
     def _certify(self, system, loop, grid, P, mode=None):
         V = quadratic_form(P)
         mode = self._search_mode() if mode is None else mode
-        return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient), None
+        return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient,
+                                budget=self.verify_budget), None
 
     def _verify(self, system, loop, grid, ranked):
         """Verified mode: prove the grid-best candidate; while a proof comes out smaller

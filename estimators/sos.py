@@ -13,8 +13,8 @@ import weakref
 
 import numpy as np
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, rk4_held
-from roacompare.certify import MODES
+from roacompare import EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, rk4_held
+from roacompare.certify import MODES, check_budget
 from roacompare.lqr import strict_cost_matrix
 
 from ._poly import (MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials,
@@ -457,6 +457,11 @@ class SosEstimator(RoaEstimator):
         Diagnostics: ``degree_of_best`` (the degree whose program produced the reported
         V; the V may have lower degree), ``best_so_far`` (the best count after each
         degree, ``"2:15930 4:18209"``). False: degree ``degree`` only, from the quadratic.
+    verify_budget : int
+        Verified mode: the most boxes whose decrease bound is evaluated per proof
+        (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
+        the level (an unfinished proof is a smaller level, never a claim). Coarse grids
+        of 3-state systems need the most; a smaller budget trades level for time.
     """
 
     name = "sos"
@@ -470,7 +475,8 @@ class SosEstimator(RoaEstimator):
     def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
                  iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
                  certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS",
-                 symmetry: str = "auto", continuation: bool = True):
+                 symmetry: str = "auto", continuation: bool = True,
+                 verify_budget: int = 400_000):
         for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
                                 ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
@@ -490,6 +496,7 @@ class SosEstimator(RoaEstimator):
         check_solver(fallback_solver, "fallback_solver", allow_none=True)
         if not isinstance(continuation, (bool, np.bool_)):
             raise ValueError(f"continuation must be a bool, got {continuation!r}")
+        check_budget(verify_budget)
         self._store_params(locals())
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None
@@ -589,7 +596,7 @@ class SosEstimator(RoaEstimator):
                 break
             V = rec["V"]
             cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
-                                    values=rec["cert"].values)
+                                    values=rec["cert"].values, budget=self.verify_budget)
             # a refutation at the origin costs no cell bounds: it does not count
             proofs += str(cert.limited_by) != "origin"
             count = int(cert.inside.sum())
@@ -599,16 +606,13 @@ class SosEstimator(RoaEstimator):
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):
-        modes = {"continuous": (False,), "discrete": (True,), "best": (False, True)}[self.decrease]
-        P, start = self._initial_P(system, loop, grid)
-        results, errors = [], []
-        for discrete in modes:
-            try:
-                results.append(self._run(system, loop, grid, P, discrete))
-            except EstimationError as exc:
-                errors.append(f"{'discrete' if discrete else 'continuous'}: {exc}")
-        if not results:
-            raise EstimationError("sos: " + "; ".join(errors))
+        # the verified mode searches as the grid mode does: one search per gain between them
+        key = ModeHandoff.key(self, system, loop.K, grid)
+        found = _SEARCHES.get(key, self.certifier)
+        if found is None:
+            found = self._search(system, loop, grid)
+            _SEARCHES.put(key, self.certifier, found)
+        results, start = found
         best = max(results, key=lambda res: res["count"])
         extra = {}
         if self.certifier == "verified":
@@ -632,6 +636,20 @@ class SosEstimator(RoaEstimator):
         return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
                                   lyapunov=best["V"], membership=cert.membership, status=best["status"],
                                   message=best["message"], diagnostics=diagnostics)
+
+    def _search(self, system, loop, grid):
+        """The certified records of every decrease condition tried, and the start's name."""
+        modes = {"continuous": (False,), "discrete": (True,), "best": (False, True)}[self.decrease]
+        P, start = self._initial_P(system, loop, grid)
+        results, errors = [], []
+        for discrete in modes:
+            try:
+                results.append(self._run(system, loop, grid, P, discrete))
+            except EstimationError as exc:
+                errors.append(f"{'discrete' if discrete else 'continuous'}: {exc}")
+        if not results:
+            raise EstimationError("sos: " + "; ".join(errors))
+        return results, start
 
     def _degrees(self):
         """Degrees of V solved in turn: 2, 4, ..., degree with the continuation."""
@@ -726,6 +744,10 @@ class SosEstimator(RoaEstimator):
             statuses.append(status)
             coefs = new
         return best, it_done
+
+
+#: The searches of this process, handed between the grid and verified modes.
+_SEARCHES = ModeHandoff()
 
 
 def _quadratic_coefs(st, system, P):

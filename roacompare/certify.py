@@ -122,7 +122,8 @@ import scipy.ndimage
 from .estimator import EstimationError
 from .grid import StateGrid
 
-__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex"]
+__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex",
+           "check_budget"]
 
 MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -397,6 +398,7 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     if mode not in MODES:
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
     if mode == "verified":
+        check_budget(budget, "budget")
         _verification_hooks(V)
         base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
                                 even=even, rtol=rtol)
@@ -712,6 +714,15 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
                        verified=bool(level > 0), grid_level=c_grid, cells_evaluated=int(prover.evaluated),
                        cells_split=int(split), verify_time=time.perf_counter() - t0,
                        origin_box=None if B0 is None else np.stack(B0), membership=membership)
+
+
+def check_budget(budget, name: str = "verify_budget") -> int:
+    """The verified mode's budget (the most boxes whose decrease bound is evaluated),
+    validated for an estimator's hyperparameter of that name: an integer >= 1."""
+    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
+        raise ValueError(f"{name} must be an integer >= 1 (the most boxes the verified certifier "
+                         f"evaluates), got {budget!r}")
+    return int(budget)
 
 
 def declares_convex(V) -> bool:

@@ -24,7 +24,7 @@ from .closedloop import ClosedLoop, as_gain, as_gains, as_states
 from .grid import GridSet, StateGrid
 from .systems import ControlSystem
 
-__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form"]
+__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff"]
 
 
 class Status:
@@ -324,6 +324,65 @@ class RoaEstimator(abc.ABC):
     def _check_system(self, system: ControlSystem) -> None:
         if self.requires_polynomial and not system.polynomial:
             raise ValueError(f"estimator {self.name!r} needs polynomial dynamics; {system.name!r} is not polynomial")
+
+
+class ModeHandoff:
+    """A process-wide store that hands an estimator's search for one gain from its grid
+    mode to its verified mode and back.
+
+    For an estimator whose verified mode searches exactly as its grid mode does and then
+    proves the kept V (``neural``, ``sos``), a comparison that scores one gain in both
+    modes would run the same deterministic search twice. The mode that searches first
+    :meth:`put` s the search's result under a key of everything it depends on (system,
+    gain, grid, the hyperparameters but the certifier's); the other mode :meth:`get` s it:
+    exactly what it would have computed. Never the mode that stored it: a repeated
+    estimate in one mode searches again, so a determinism check stays a check. Only the
+    ``limit`` most recent entries are kept; :meth:`clear` forgets them all.
+    """
+
+    MODES = ("grid", "verified")
+
+    def __init__(self, limit: int = 8):
+        from collections import OrderedDict
+
+        self._store: "OrderedDict[tuple, tuple]" = OrderedDict()
+        self.limit = int(limit)
+
+    @staticmethod
+    def key(estimator: "RoaEstimator", system: ControlSystem, K, grid: StateGrid, *,
+            ignore: Sequence[str] = ("certifier", "verify_budget")) -> tuple:
+        """The key of one search: the estimator's name and hyperparameters but ``ignore``,
+        the system (name, parameters, domain, input limit, tau), the gain and the grid."""
+        params = {k: v for k, v in estimator.get_params().items() if k not in ignore}
+        lo, hi = system.domain
+        return (estimator.name, json.dumps(params, sort_keys=True, default=str), system.name,
+                tuple(sorted((k, float(v)) for k, v in system.params.items())),
+                np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
+                np.ravel(system.u_max).astype(float).tobytes(), float(system.tau),
+                np.asarray(K, float).tobytes(), tuple(grid.shape))
+
+    def get(self, key: tuple, mode: str):
+        """The stored search for ``key`` when another of :attr:`MODES` stored it, else None."""
+        if mode not in self.MODES or key not in self._store:
+            return None
+        value, stored_by = self._store[key]
+        return value if stored_by != mode else None
+
+    def put(self, key: tuple, mode: str, value) -> None:
+        """Store ``value`` (the search for ``key``) as computed by ``mode`` (ignored
+        outside :attr:`MODES`)."""
+        if mode not in self.MODES:
+            return
+        self._store[key] = (value, mode)
+        self._store.move_to_end(key)
+        while len(self._store) > self.limit:
+            self._store.popitem(last=False)
+
+    def clear(self) -> None:
+        self._store.clear()
+
+    def __len__(self) -> int:
+        return len(self._store)
 
 
 def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:

@@ -349,8 +349,13 @@ class SynthesisKind(ExperimentKind):
         return self._per_estimator_tables(rows, self.output(spec), layout)
 
 
-_LQR_SCORES: dict = {}
-_LQR_TRUE: dict = {}
+#: Report-grid scores per process: (system key, grid, estimator, parameters, gain) ->
+#: own score, (system key, grid, gain) -> true score. Exact: both are functions of those
+#: (a fresh estimator instance, the simulated reference), so a gain met again -- K_LQR in
+#: every cell group, a K_O equal to K_LQR, the same gain found by two swarms -- is scored
+#: once per process.
+_OWN_SCORES: dict = {}
+_TRUE_SCORES: dict = {}
 
 
 def _own_score(system, cell, K, grid):
@@ -369,24 +374,34 @@ def _true_score(system, K, grid):
     return ref.count, ref.n_undecided
 
 
+def _memo(store, key, compute):
+    if key not in store:
+        store[key] = compute()
+    return store[key]
+
+
 def _report_scores(cell, system, res) -> dict:
     """The synthesized gain and K_LQR re-scored on the report grid (search coarse, report
-    fine): own and true (reference) ROA, and the % increases w.r.t. K_LQR. K_LQR's own
-    score is computed once per process and cell group (system and parameters, estimator,
-    grid), its reference ROA once per process, system and grid (every estimator's
-    cells share it)."""
+    fine): own and true (reference) ROA, and the % increases w.r.t. K_LQR. Each score is
+    computed once per process and gain (see ``_OWN_SCORES``): K_LQR's own score once per
+    cell group (system and parameters, estimator, grid), its reference ROA once per
+    system and grid (every estimator's cells share it)."""
     grid = StateGrid(system, cell["report_points_per_dim"])
     system_key = (cell["benchmark"], cell["sweep_parameter"], cell["sweep_value"], grid.shape)
     key = system_key + (cell["estimator"], json.dumps(cell["estimator_params"], sort_keys=True))
     K_lqr = lqr_gain(system)
-    if key not in _LQR_SCORES:
-        _LQR_SCORES[key] = _own_score(system, cell, K_lqr, grid)
-    if system_key not in _LQR_TRUE:
-        _LQR_TRUE[system_key] = _true_score(system, K_lqr, grid)
-    c0, m0 = _LQR_SCORES[key]
-    t0, _ = _LQR_TRUE[system_key]
-    c, m = _own_score(system, cell, res.K, grid)
-    t, u = _true_score(system, res.K, grid)
+    K = np.asarray(res.K, float)
+
+    def own(G):
+        return _memo(_OWN_SCORES, key + (G.tobytes(),), lambda: _own_score(system, cell, G, grid))
+
+    def true(G):
+        return _memo(_TRUE_SCORES, system_key + (G.tobytes(),), lambda: _true_score(system, G, grid))
+
+    c0, m0 = own(K_lqr)
+    t0, _ = true(K_lqr)
+    c, m = own(K)
+    t, u = true(K)
 
     def pct(a, b):
         return 100.0 * (a / b - 1.0) if b and np.isfinite(a) and np.isfinite(b) else np.nan

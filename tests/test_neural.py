@@ -558,7 +558,7 @@ def test_cold_training_is_shared_by_grid_and_verified_instances(monkeypatch):
     calls = []
     run = Trainer.run
     monkeypatch.setattr(Trainer, "run", lambda self, *a, **k: calls.append(1) or run(self, *a, **k))
-    monkeypatch.setattr(module, "_COLD", module.BoundedDict(8))
+    monkeypatch.setattr(module, "_COLD", rc.ModeHandoff())
     s = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(s, 21)
     K = rc.lqr_gain(s)

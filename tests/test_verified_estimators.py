@@ -160,3 +160,71 @@ def test_strict_sdp_candidate_satisfies_its_margin():
     s, K, grid, grid_est, ver = _estimates("quadratic_sdp", "aircraft_pitch")
     assert ver.diagnostics["verified"] is True and ver.diagnostics["candidate"] == "strict"
     assert ver.diagnostics["decrease_margin"] == pytest.approx(delta)
+
+
+@pytest.mark.parametrize("estimator", ["quadratic", "quadratic_sdp", "sos"])
+def test_verify_budget_bounds_the_proof(estimator):
+    """verify_budget: a bad value is refused naming it; a small budget evaluates at most
+    that many boxes beyond the grid's own cells and proves a smaller level (limited by the
+    budget), never a larger one."""
+    with pytest.raises(ValueError, match="verify_budget"):
+        rc.get_estimator(estimator, verify_budget=0)
+    with pytest.raises(ValueError, match="verify_budget"):
+        rc.get_estimator(estimator, verify_budget=2.5)
+    s = rc.benchmark("aircraft_pitch")
+    K = rc.lqr_gain(s)
+    grid = rc.StateGrid(s, 13)
+    full = rc.get_estimator(estimator, certifier="verified").estimate(s, K, grid)
+    small = rc.get_estimator(estimator, certifier="verified", verify_budget=2000).estimate(s, K, grid)
+    assert full.diagnostics["verified"] and full.diagnostics["cells_evaluated"] > 2000
+    assert small.diagnostics["cells_evaluated"] <= 2000 + 12 ** 3
+    assert small.diagnostics["limited_by"] == "budget"
+    assert small.level < full.level and not (small.inside & ~full.inside).any()
+
+
+def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
+    """The verified mode searches as the grid mode does: a verified estimate after a
+    grid-mode one on the same gain reuses its search (rc.ModeHandoff), with the same
+    result as searching again; the same mode again searches again."""
+    from roacompare.estimators import sos as module
+
+    calls = []
+    search = module.SosEstimator._search
+    monkeypatch.setattr(module.SosEstimator, "_search",
+                        lambda self, *a: calls.append(self.certifier) or search(self, *a))
+    monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    grid = rc.StateGrid(s, 41)
+    a = rc.get_estimator("sos", iterations=0).estimate(s, K, grid)
+    b = rc.get_estimator("sos", iterations=0, certifier="verified").estimate(s, K, grid)
+    assert calls == ["grid"] and b.diagnostics["grid_level"] == a.level
+    again = rc.get_estimator("sos", iterations=0).estimate(s, K, grid)
+    assert calls == ["grid", "grid"] and np.array_equal(again.inside, a.inside)
+    # another hyperparameter is another search; the budget is not part of the search
+    rc.get_estimator("sos", iterations=0, degree=2, certifier="verified").estimate(s, K, grid)
+    assert calls == ["grid", "grid", "verified"]
+    monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
+    searched = rc.get_estimator("sos", iterations=0, certifier="verified", verify_budget=5000).estimate(s, K, grid)
+    assert calls[-1] == "verified" and searched.diagnostics["grid_level"] == a.level
+
+
+def test_mode_handoff():
+    h = rc.ModeHandoff(limit=2)
+    s = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(s, 11)
+    est = rc.get_estimator("quadratic")
+    k1 = h.key(est, s, rc.lqr_gain(s), grid)
+    assert k1 == h.key(rc.get_estimator("quadratic", certifier="verified"), s, rc.lqr_gain(s), grid)
+    assert k1 != h.key(est, s, 2 * rc.lqr_gain(s), grid)
+    assert k1 != h.key(est, rc.benchmark("pendulum_a", mass=0.2), rc.lqr_gain(s), grid)
+    assert k1 != h.key(rc.get_estimator("quadratic", regularize=0.0), s, rc.lqr_gain(s), grid)
+    h.put(k1, "grid", "search")
+    assert h.get(k1, "verified") == "search" and h.get(k1, "grid") is None and h.get(k1, "lipschitz") is None
+    h.put(("other",), "lipschitz", 1)  # outside the two modes: not stored
+    assert len(h) == 1
+    h.put(("a",), "grid", 1)
+    h.put(("b",), "grid", 2)
+    assert len(h) == 2 and h.get(k1, "verified") is None
+    h.clear()
+    assert len(h) == 0

@@ -14,10 +14,10 @@ from typing import Sequence
 
 import numpy as np
 
-from roacompare import RoaEstimator, Status
+from roacompare import ModeHandoff, RoaEstimator, Status
 from roacompare.certify import MODES
 
-from .cache import NetworkCache, BoundedDict, relative_distance
+from .cache import NetworkCache, relative_distance
 from .config import NeuralConfig
 
 __all__ = ["NeuralEstimator"]
@@ -281,24 +281,20 @@ class NeuralEstimator(RoaEstimator):
             # estimate in one mode trains again, so determinism checks stay checks.
             if len(idx) != 1 or device.type != "cpu" or self.certifier not in ("grid", "verified"):
                 return None
-            train_params = {**self.get_params(), "cache_size": None, "certifier": None}
-            return (skey[0], json.dumps(train_params, sort_keys=True, default=str), str(device),
-                    grid.shape, np.asarray(grid.lo, float).tobytes(), np.asarray(grid.hi, float).tobytes(),
-                    np.asarray(loops[idx[0]].K, float).tobytes())
+            return ModeHandoff.key(self, system, loops[idx[0]].K, grid,
+                                   ignore=("certifier", "verify_budget", "cache_size")) + (str(device),)
 
         def train(idx, starts=None):
             # the training's V on the grid is the float64 V only when it trained in float64
             exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
                 key = cold_key(idx)
-                stored = _COLD.get(key) if key is not None else None
-                if stored is not None and stored[1] != self.certifier:
-                    res = stored[0]
-                else:
+                res = _COLD.get(key, self.certifier) if key is not None else None
+                if res is None:
                     res = Trainer(config, system, [loops[i] for i in idx], grid, device,
                                   pretrained=self._cache.pretrained).run()
                     if key is not None:
-                        _COLD[key] = (res, self.certifier)
+                        _COLD.put(key, self.certifier, res)
             else:
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.
@@ -387,9 +383,9 @@ class NeuralEstimator(RoaEstimator):
                                   membership=getattr(cert, "membership", None), diagnostics=diagnostics)
 
 
-#: Single cold trainings of this process with the certifier mode that stored them (see
-#: ``cold_key`` in ``_estimate_batch``).
-_COLD = BoundedDict(8)
+#: Single cold trainings of this process, handed between the grid and verified modes
+#: (see ``cold_key`` in ``_estimate_batch``).
+_COLD = ModeHandoff()
 
 
 def _system_key(system):
