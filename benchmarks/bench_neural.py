@@ -7,7 +7,10 @@
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
 speed (pendulum_a, 251 points per axis, K_LQR and gains around it)
-    ``cold`` a fresh instance (target 2 s); ``cache_hit`` the same gain again;
+    ``cold`` a fresh instance in a process with nothing kept (target 2 s);
+    ``cold_pretrained`` a fresh instance once the process has pre-trained the (gain-
+    independent) network, as every cold estimate of a synthesis or comparison but the
+    first; ``cache_hit`` the same gain again;
     ``warm`` a gain 3-5 % away from a cached one (target 2 s); ``cold_float32``
     (``dtype="float32"``: float32 training, float64 certificate) and ``warm_float64``
     (``warm_dtype="float64"``, the warm start trained as the cold one);
@@ -68,8 +71,8 @@ def _row(case, system, ppd, variant, value, unit, times=None, target=None, note=
 
 
 def _fresh(**params):
-    """A new neural estimator with nothing cached, not even the process-wide memo of cold
-    trainings: its first estimate of a gain is a real training."""
+    """A new neural estimator with nothing cached, not even the process-wide stores of cold
+    trainings and pre-trained networks: its first estimate of a gain trains from scratch."""
     est = rc.get_estimator("neural", **params)
     est.clear_cache()
     return est
@@ -86,6 +89,13 @@ def speed(repeats):
     cold = statistics.median(cold_t)
     rows.append(_row("speed", system.name, 251, "cold", cold, "s", cold_t, 2.0,
                      f"fraction {est.fraction:.4f}"))
+
+    # the pre-training is gain-independent and kept per process: a fresh instance's cold
+    # estimate once the process has pre-trained (every cold estimate of a synthesis but
+    # its first, every scorer of a comparison but the first)
+    pre_t, pre = _timed(lambda: rc.get_estimator("neural").estimate(system, K, grid), repeats)
+    rows.append(_row("speed", system.name, 251, "cold_pretrained", statistics.median(pre_t), "s", pre_t, 2.0,
+                     f"fraction {pre.fraction:.4f}"))
 
     inst = _fresh()
     inst.estimate(system, K, grid)

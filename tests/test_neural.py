@@ -574,3 +574,29 @@ def test_cold_training_is_shared_by_grid_and_verified_instances(monkeypatch):
     fresh.clear_cache()  # also forgets the process-wide memo: the verified estimate trains
     fresh.estimate(s, K, grid)
     assert len(calls) == 4
+
+
+def test_pretraining_is_kept_per_process(monkeypatch):
+    # The reference pre-training does not depend on the gain or the instance: a fresh
+    # instance's cold estimate reuses the process's pre-trained network (no pre-training
+    # step) and gets exactly what pre-training itself gives; clear_cache forgets it.
+    from roacompare.estimators.neural import trainer as module
+
+    steps = []
+    sgd = module._sgd_step
+    monkeypatch.setattr(module, "_sgd_step", lambda *a, **k: steps.append(1) or sgd(*a, **k))
+    s = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(s, 21)
+    K = rc.lqr_gain(s)
+    first = rc.get_estimator("neural", **FAST)
+    first.clear_cache()
+    a = first.estimate(s, K, grid)
+    trained = len(steps)
+    b = rc.get_estimator("neural", **FAST).estimate(s, 1.05 * K, grid)
+    assert len(steps) - trained == trained - FAST["pretrain_steps"]  # only the gain's own training
+    fresh = rc.get_estimator("neural", **FAST)
+    fresh.clear_cache()
+    c = fresh.estimate(s, 1.05 * K, grid)
+    assert len(steps) - trained == 2 * trained - FAST["pretrain_steps"]  # pre-trained again
+    assert b.level == c.level and np.array_equal(b.inside, c.inside)
+    assert b.diagnostics["pretrain_loss"] == c.diagnostics["pretrain_loss"] == a.diagnostics["pretrain_loss"]

@@ -18,6 +18,8 @@ __all__ = ["NetworkCache", "WarmStart", "relative_distance"]
 
 #: Cached networks that also keep their V on the last grid (0.5 MB each at 251^2 points).
 VALUES_KEPT = 64
+#: Pre-trained networks kept per process (see :attr:`NetworkCache.pretrained`).
+PRETRAINED = 16
 
 
 def relative_distance(K, K_ref) -> float:
@@ -61,21 +63,22 @@ class NetworkCache:
         Networks kept; 0 keeps none.
     """
 
-    #: Pre-trained networks kept (see :attr:`pretrained`).
-    PRETRAINED = 16
-
     def __init__(self, size: int):
         self.size = int(size)
         self._entries: OrderedDict = OrderedDict()   # (system key, K bytes) -> _Entry
-        self._pretrained = BoundedDict(self.PRETRAINED)
+        self._pretrained = _PRETRAINED
 
     def __len__(self) -> int:
         return len(self._entries)
 
     @property
     def pretrained(self):
-        """The trainer's store of gain-independent pre-trained networks (a mapping, at
-        most ``PRETRAINED`` entries, oldest dropped), or None when the cache keeps nothing."""
+        """The trainer's store of gain-independent pre-trained networks, or None when
+        the cache keeps nothing. One store for the process (at most ``PRETRAINED``
+        entries, oldest dropped): the pre-training is a function of its key (the initial
+        safe set's points, the network and its hyperparameters, the seed), so every
+        instance with those gets the same network, and a fresh instance's first cold
+        estimate need not pre-train again (:meth:`clear` forgets them)."""
         return self._pretrained if self.size > 0 else None
 
     def clear(self) -> None:
@@ -134,3 +137,6 @@ class BoundedDict(OrderedDict):
         super().__setitem__(key, value)
         while len(self) > self.limit:
             self.popitem(last=False)
+
+
+_PRETRAINED = BoundedDict(PRETRAINED)

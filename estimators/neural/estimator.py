@@ -231,8 +231,9 @@ class NeuralEstimator(RoaEstimator):
     # -- cache --------------------------------------------------------------------------
     def clear_cache(self) -> None:
         """Forget every cached estimate and network (the next estimates start cold), and
-        the process-wide memo of cold trainings (which never changes a result: it only
-        saves repeating a training, so a timing of cold estimates clears it first)."""
+        the process-wide stores of cold trainings and pre-trained networks (which never
+        change a result: they only save repeating a training, so a timing of cold
+        estimates that should include them clears them first)."""
         self._cache.clear()
         _COLD.clear()
 
