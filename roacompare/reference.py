@@ -18,6 +18,8 @@ This module knows systems, closed loops, grids and the certifier; no estimator.
 
 from __future__ import annotations
 
+import copy
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -132,11 +134,21 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
     if not todo:
         return out  # type: ignore[return-value]
     sub = Ks[todo]
-    sets = [_attractors(system, K, grid, terminal_fraction) if terminal_fraction > 0 else [] for K in sub]
-    inside, work, open_, ends = _simulate(system, sub, grid.points, sets, horizon, radius, check_every)
-    longest = np.full(len(sub), horizon)
+    # one gain: continue from this process's latest simulation of it that stopped at most
+    # max_horizon steps in (see _PHASES), else simulate from the grid
+    phases = _phases_of(system, sub[0], grid, horizon, radius, terminal_fraction, check_every) \
+        if len(sub) == 1 else None
+    start = max((t for t in phases if t <= max_horizon), default=None) if phases else None
+    if start is not None:
+        sets, inside, work, open_, ends, longest = (copy.deepcopy(v) for v in phases[start])
+        totals = [start]
+    else:
+        sets = [_attractors(system, K, grid, terminal_fraction) if terminal_fraction > 0 else [] for K in sub]
+        inside, work, open_, ends = _simulate(system, sub, grid.points, sets, horizon, radius, check_every)
+        longest = np.full(len(sub), horizon)
+        totals = [horizon] * len(sub)
     for j in range(len(sub)):
-        total = horizon
+        total = totals[j]
         while open_[j].any() and total < max_horizon:
             extra = min(total, max_horizon - total)  # doubling: simulate as long again
             idx = np.flatnonzero(open_[j])
@@ -147,6 +159,9 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
             work[j] += w[0]
             total += extra
             longest[j] = total
+        totals[j] = total
+    if phases is not None:
+        phases[totals[0]] = copy.deepcopy((sets, inside, work, open_, ends, longest))
     for j, g in enumerate(todo):
         sg = sets[j]
         outside = ~inside[j] & ~open_[j]
@@ -154,6 +169,34 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
             Ks[g], inside[j], outside, open_[j].copy(), horizon, int(longest[j]), int(work[j]),
             sg[0][2] if sg and sg[0][3] else 0.0, sum(not t[3] for t in sg), attractors=tuple(sg))
     return out  # type: ignore[return-value]
+
+
+#: The latest simulations of single gains in this process: key -> {total steps: state
+#: after them}. A simulation is a function of the system, the gain, the grid and the
+#: options, and the doubling re-simulation continues from the state it stopped at, so a
+#: later call with a larger ``max_horizon`` (the report's true ROA after the ``sampling``
+#: estimate of the same gain) goes on from there and gets exactly what simulating anew
+#: gives. Two gains kept.
+_PHASES: "OrderedDict[tuple, dict]" = OrderedDict()
+_PHASES_KEPT = 2
+
+
+def _phases_of(system, K, grid, horizon, radius, terminal_fraction, check_every) -> dict:
+    """The stored states of one gain's simulation (an empty dict, stored, when none)."""
+    lo, hi = system.domain
+    key = (system.name, system._model, tuple(sorted((k, float(v)) for k, v in system.params.items())),
+           np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
+           np.ravel(system.u_max).astype(float).tobytes(), float(system.tau), np.asarray(K, float).tobytes(),
+           grid.shape, horizon, radius, terminal_fraction, check_every)
+    try:
+        hash(key)
+    except TypeError:  # an unhashable user model: nothing kept
+        return {}
+    phases = _PHASES.pop(key, {})
+    _PHASES[key] = phases
+    while len(_PHASES) > _PHASES_KEPT:
+        _PHASES.popitem(last=False)
+    return phases
 
 
 def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, horizon: int | None = None,
@@ -236,6 +279,18 @@ def _stable_equilibria(system, K, per_axis=9, iters=40):
     return stable
 
 
+def _in_box(x, lo, hi):
+    """Rows of ``x`` (N, n) inside the box [lo, hi], column by column: the same mask as
+    ``np.all((x >= lo) & (x <= hi), axis=1)`` at a tenth of its cost (numpy reduces
+    along a short last axis slowly; this runs every simulated step)."""
+    ok = x[:, 0] >= lo[0]
+    ok &= x[:, 0] <= hi[0]
+    for i in range(1, x.shape[1]):
+        ok &= x[:, i] >= lo[i]
+        ok &= x[:, i] <= hi[i]
+    return ok
+
+
 def _simulate(system, Ks, X0, sets, horizon, radius, check_every):
     """Simulate every state of ``X0`` (N, n) under every gain of ``Ks`` (G, m, n).
 
@@ -255,14 +310,14 @@ def _simulate(system, Ks, X0, sets, horizon, radius, check_every):
     si = np.tile(np.arange(N), G)
     x = np.tile(np.asarray(X0, dtype=float), (G, 1))
     K_rows = Ks[0] if G == 1 else Ks[gi]
-    ok = np.all((x >= lo) & (x <= hi), axis=1)
+    ok = _in_box(x, lo, hi)
     work = np.zeros(G, dtype=np.int64)
     undecided = np.zeros((G, N), dtype=bool)
     ends = np.full((G, N, system.n_states), np.nan)
     with np.errstate(all="ignore"):
         for r in range(1, horizon + 1):
             x = rk4_step(system, x, K_rows)
-            ok &= np.all((x >= lo) & (x <= hi), axis=1)
+            ok &= _in_box(x, lo, hi)
             if r % check_every == 0 or r == horizon:
                 bounds = np.searchsorted(gi, np.arange(G + 1))
                 work += (r - (r - 1) // check_every * check_every) * np.diff(bounds)

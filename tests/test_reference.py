@@ -59,3 +59,33 @@ def test_reference_agrees_with_the_sampling_estimator(name):
     ref = reference_roa(s, K, grid, max_horizon=s.hint("horizon"))
     est = rc.get_estimator("sampling").estimate(s, K, grid)
     assert np.array_equal(ref.inside, est.inside)
+
+
+def test_a_longer_horizon_continues_the_latest_simulation_exactly(monkeypatch):
+    """A simulation of one gain continues from where this process's latest one of it
+    stopped (the report's true ROA after the sampling estimate of the same gain): the
+    same three-valued ROA, steps and horizons as simulating anew, with fewer point-steps
+    simulated; a returned mask is the caller's own (changing it changes nothing kept)."""
+    from roacompare import reference as module
+
+    s = rc.benchmark("vehicle_steering")
+    grid = rc.StateGrid(s, 41)
+    K = np.array([[0.05, 2.0]])  # slow: points still undecided after one horizon
+    calls = []
+    sim = module._simulate
+    monkeypatch.setattr(module, "_simulate", lambda *a: calls.append(len(a[2])) or sim(*a))
+    monkeypatch.setattr(module, "_PHASES", module.OrderedDict())
+    short = reference_roa(s, K, grid, horizon=200, max_horizon=200)
+    assert short.n_undecided > 0
+    short.inside[:] = True  # the caller's copy
+    n_short = len(calls)
+    long = reference_roa(s, K, grid, horizon=200, max_horizon=800)
+    assert calls[n_short] < grid.n_points  # went on with the undecided points only
+    module._PHASES.clear()
+    fresh = reference_roa(s, K, grid, horizon=200, max_horizon=800)
+    for f in ("inside", "outside", "undecided"):
+        assert np.array_equal(getattr(long, f), getattr(fresh, f)), f
+    assert (long.steps, long.max_horizon) == (fresh.steps, fresh.max_horizon)
+    # a shorter horizon than the latest is simulated anew from the grid
+    again = reference_roa(s, K, grid, horizon=200, max_horizon=200)
+    assert calls[-1] == grid.n_points and again.n_undecided == short.n_undecided
