@@ -320,10 +320,22 @@ def _inprocess(cells, jobs, scheduler):
         yield run_cell(c)
 
 
+def _worker_threads(threads: int) -> None:
+    """A worker process's initializer: its BLAS / OpenMP pools get ``threads`` threads
+    (threadpoolctl), so ``jobs`` workers share the CPUs instead of each spinning one
+    thread per CPU (measured: two workers with OpenBLAS's default 2 threads each on this
+    2-core machine took 2.0x as long for the neural verified proofs as with 1 each)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=threads)
+
+
 def _processes(cells, jobs, scheduler):
+    import os
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
+    threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
+    with ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(threads,)) as pool:
         futures = [pool.submit(run_cell, c) for c in cells]
         try:
             for f in as_completed(futures):

@@ -327,3 +327,12 @@ def test_plan_runs_nothing_and_projects_from_a_cached_calibration(tmp_path, caps
     t = project(specs, ests, workers=2)
     n_cells = len(expand(specs["table2"], ests["table2"], 0))
     assert t["cells"].iloc[-1] == n_cells and t["wall_s"].iloc[-1] == pytest.approx(t["cpu_s"].iloc[-1] / 2)
+
+
+def test_worker_processes_share_the_cpus():
+    # each worker process's BLAS gets cpu_count // jobs threads (two workers with a thread
+    # per CPU each ran the neural proofs at half speed on 2 cores)
+    code = ("import numpy; from threadpoolctl import threadpool_info; from roacompare.runner import _worker_threads; "
+            "_worker_threads(1); print(sorted({i['num_threads'] for i in threadpool_info()}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[1]"
