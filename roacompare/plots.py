@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -110,24 +111,36 @@ def plot_grid_sweep(d: pd.DataFrame, estimator: str, ax=None):
     return fig
 
 
-def plot_roa(system, K, grid, estimators=(), ax=None, title=None):
+def roa_sets(system, K, grid, estimators=()):
+    """What :func:`plot_roa` draws: ``(reference, [(name, inside, fraction), ...])``, the
+    simulated reference ROA of K and each estimator's set on ``grid`` (names or
+    instances)."""
+    ref = reference_roa(system, K, grid)
+    sets = []
+    for est in estimators:
+        e = get_estimator(est).estimate(system, K, grid)
+        sets.append((e.estimator, e.inside, e.fraction))
+    return ref, sets
+
+
+def plot_roa(system, K, grid, estimators=(), ax=None, title=None, sets=None):
     """The simulated reference ROA of K (filled) with each estimator's set outlined
-    (names or instances); 2-state systems."""
+    (names or instances); 2-state systems. ``sets``: :func:`roa_sets`' result when
+    computed already (``estimators`` is then not used)."""
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
 
     fig, (a,) = _axes(ax, 1, (5.2, 4.4))
     X = grid.points[:, 0].reshape(grid.shape)
     Y = grid.points[:, 1].reshape(grid.shape)
-    ref = reference_roa(system, K, grid)
+    ref, outlined = roa_sets(system, K, grid, estimators) if sets is None else sets
     a.contourf(X, Y, grid.reshape(ref.inside.astype(float)), levels=[0.5, 1.5], colors=["#9ecae1"])
     handles = [Patch(color="#9ecae1", label=f"simulated ({ref.fraction:.0%})")]
     colors = ["tab:red", "tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:olive"]
-    for c, est in zip(colors, estimators):
-        e = get_estimator(est).estimate(system, K, grid)
-        if e.count:
-            a.contour(X, Y, grid.reshape(e.inside.astype(float)), levels=[0.5], colors=[c], linewidths=1.5)
-        handles.append(Line2D([], [], color=c, label=f"{e.estimator} ({e.fraction:.0%})"))
+    for c, (name, inside, fraction) in zip(colors, outlined):
+        if inside.any():
+            a.contour(X, Y, grid.reshape(inside.astype(float)), levels=[0.5], colors=[c], linewidths=1.5)
+        handles.append(Line2D([], [], color=c, label=f"{name} ({fraction:.0%})"))
     a.set_xlabel(system.state_names[0])
     a.set_ylabel(system.state_names[1])
     a.set_title(title or system.name)
@@ -185,26 +198,51 @@ def _synthesized_K_O(runs, bench, certified):
     return np.array(json.loads(r["K"]), float), r["estimator"]
 
 
-def _roa_pictures(out, points=None):
+def _roa_task(bench, K, points, estimators):
+    """One ROA picture's sets (a worker's task: by benchmark name, so it pickles)."""
+    system = benchmark(bench)
+    return roa_sets(system, K, StateGrid(system, points), estimators)
+
+
+def _roa_pictures(out, points=None, jobs=1):
     path = out / "runs.csv"
     if not path.exists():
         return []
     runs = pd.read_csv(path)
     used = [e for e in dict.fromkeys(runs["estimator"].dropna()) if e in available_estimators(installed_only=True)]
     certified = [e for e in used if estimator_class(e).certified]
-    written = []
+    pictures = []
     for bench in dict.fromkeys(runs["benchmark"].dropna()):
         system = benchmark(bench)
         if system.n_states != 2:
             continue
-        grid = StateGrid(system, points or min(system.default_points_per_dim, 151))
+        ppd = points or min(system.default_points_per_dim, 151)
         gains = [("K_LQR", lqr_gain(system))]
         K_O, by = _synthesized_K_O(runs, bench, certified)
         if K_O is not None:
             gains.append((f"K_O ({by})", K_O))
+        pictures.append((bench, ppd, gains))
+    tasks = [(bench, K, ppd, certified) for bench, ppd, gains in pictures for _, K in gains]
+    if jobs > 1 and len(tasks) > 1:
+        # the estimates are most of the figures' time: in worker processes, as the cells
+        from concurrent.futures import ProcessPoolExecutor
+
+        from .runner import _worker_threads
+
+        threads = max(1, (os.cpu_count() or 1) // jobs)
+        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), initializer=_worker_threads,
+                                 initargs=(threads,)) as pool:
+            results = list(pool.map(_roa_task, *zip(*tasks)))
+    else:
+        results = [_roa_task(*t) for t in tasks]
+    results = iter(results)
+    written = []
+    for bench, ppd, gains in pictures:
+        system = benchmark(bench)
+        grid = StateGrid(system, ppd)
         fig, axes = _axes(None, len(gains), (5.2 * len(gains), 4.4))
         for a, (title, K) in zip(axes, gains):
-            plot_roa(system, K, grid, certified, ax=a, title=f"{bench}: {title}")
+            plot_roa(system, K, grid, ax=a, title=f"{bench}: {title}", sets=next(results))
         _save(fig, out / f"roa_{bench}.png", written)
     return written
 
@@ -219,8 +257,9 @@ def _pareto(d, est):
     return fig
 
 
-def make_plots(out, *, points: int | None = None) -> list[Path]:
-    """Write every figure for the results in ``out``; returns the paths written."""
+def make_plots(out, *, points: int | None = None, jobs: int = 1) -> list[Path]:
+    """Write every figure for the results in ``out``; returns the paths written. ``jobs``
+    worker processes compute the ROA pictures' estimates (1: in this process)."""
     out = Path(out)
     if not out.is_dir():
         raise FileNotFoundError(f"no results directory {out}")
@@ -229,7 +268,7 @@ def make_plots(out, *, points: int | None = None) -> list[Path]:
     written += _per_estimator_figures(out, "fig2_mass", plot_sweep)
     written += _per_estimator_figures(out, "fig3_grid", plot_grid_sweep)
     written += _per_estimator_figures(out, "pareto", _pareto)
-    written += _roa_pictures(out, points)
+    written += _roa_pictures(out, points, jobs)
     return written
 
 
@@ -237,9 +276,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roacompare.plots", description=__doc__.splitlines()[0])
     parser.add_argument("out", nargs="?", default="results", help="results directory (default results/)")
     parser.add_argument("--points", type=int, default=None, help="grid points per axis of the ROA pictures")
+    parser.add_argument("--jobs", type=int, default=1, help="worker processes for the ROA pictures' estimates")
     args = parser.parse_args(argv)
     try:
-        for p in make_plots(args.out, points=args.points):
+        for p in make_plots(args.out, points=args.points, jobs=args.jobs):
             print(f"  {p}")
     except (FileNotFoundError, ImportError) as exc:
         print(f"error: {exc}")

@@ -523,7 +523,7 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
         try:
             from .plots import make_plots
 
-            figures = make_plots(out)
+            figures = make_plots(out, jobs=jobs if executor == "processes" else 1)
         except ImportError as exc:
             notes.append(f"no figures: {exc}")
     written += figures

@@ -32,6 +32,32 @@ def test_figures_written_and_non_empty(tmp_path):
     assert {p.name for p in other.glob("*.png")} == names
 
 
+def test_roa_pictures_in_worker_processes_match_in_process(tmp_path):
+    # --jobs N computes the pictures' estimates in N worker processes: the same sets
+    import numpy as np
+
+    import roacompare as rc
+    from roacompare import plots
+
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    tasks = [("pendulum_a", K, 21, ["quadratic", "sampling"]), ("pendulum_a", 1.2 * K, 21, ["quadratic"])]
+    serial = [plots._roa_task(*t) for t in tasks]
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2) as pool:
+        pooled = list(pool.map(plots._roa_task, *zip(*tasks)))
+    for (r1, s1), (r2, s2) in zip(serial, pooled):
+        assert np.array_equal(r1.inside, r2.inside) and len(s1) == len(s2)
+        for (n1, i1, f1), (n2, i2, f2) in zip(s1, s2):
+            assert n1 == n2 and np.array_equal(i1, i2) and f1 == f2
+    out = tmp_path / "res"
+    assert tables_main(["--profile", "smoke", "--quiet", "--no-plots", "--experiment", "table1",
+                        "--out", str(out)]) == 0
+    assert plots_main([str(out), "--jobs", "2", "--points", "21"]) == 0
+    assert _png_ok(out / "roa_pendulum_a.png")
+
+
 def test_missing_directory():
     assert plots_main(["/nonexistent/results/dir"]) == 2
 
