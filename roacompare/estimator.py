@@ -352,13 +352,9 @@ class ModeHandoff:
     def key(estimator: "RoaEstimator", system: ControlSystem, K, grid: StateGrid, *,
             ignore: Sequence[str] = ("certifier", "verify_budget")) -> tuple:
         """The key of one search: the estimator's name and hyperparameters but ``ignore``,
-        the system (name, parameters, domain, input limit, tau), the gain and the grid."""
+        the system (:meth:`ControlSystem.key`), the gain and the grid."""
         params = {k: v for k, v in estimator.get_params().items() if k not in ignore}
-        lo, hi = system.domain
-        return (estimator.name, json.dumps(params, sort_keys=True, default=str), system.name,
-                tuple(sorted((k, float(v)) for k, v in system.params.items())),
-                np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
-                np.ravel(system.u_max).astype(float).tobytes(), float(system.tau),
+        return (estimator.name, json.dumps(params, sort_keys=True, default=str), system.key(),
                 np.asarray(K, float).tobytes(), tuple(grid.shape))
 
     def get(self, key: tuple, mode: str):

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -225,13 +224,9 @@ def _roa_pictures(out, points=None, jobs=1):
     tasks = [(bench, K, ppd, certified) for bench, ppd, gains in pictures for _, K in gains]
     if jobs > 1 and len(tasks) > 1:
         # the estimates are most of the figures' time: in worker processes, as the cells
-        from concurrent.futures import ProcessPoolExecutor
+        from .runner import process_pool
 
-        from .runner import _worker_threads
-
-        threads = max(1, (os.cpu_count() or 1) // jobs)
-        with ProcessPoolExecutor(max_workers=min(jobs, len(tasks)), initializer=_worker_threads,
-                                 initargs=(threads,)) as pool:
+        with process_pool(min(jobs, len(tasks))) as pool:
             results = list(pool.map(_roa_task, *zip(*tasks)))
     else:
         results = [_roa_task(*t) for t in tasks]

@@ -183,15 +183,8 @@ _PHASES_KEPT = 2
 
 def _phases_of(system, K, grid, horizon, radius, terminal_fraction, check_every) -> dict:
     """The stored states of one gain's simulation (an empty dict, stored, when none)."""
-    lo, hi = system.domain
-    key = (system.name, system._model, tuple(sorted((k, float(v)) for k, v in system.params.items())),
-           np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
-           np.ravel(system.u_max).astype(float).tobytes(), float(system.tau), np.asarray(K, float).tobytes(),
-           grid.shape, horizon, radius, terminal_fraction, check_every)
-    try:
-        hash(key)
-    except TypeError:  # an unhashable user model: nothing kept
-        return {}
+    key = (system.key(), np.asarray(K, float).tobytes(), grid.shape, horizon, radius, terminal_fraction,
+           check_every)
     phases = _PHASES.pop(key, {})
     _PHASES[key] = phases
     while len(_PHASES) > _PHASES_KEPT:

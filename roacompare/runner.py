@@ -330,12 +330,20 @@ def _worker_threads(threads: int) -> None:
     threadpool_limits(limits=threads)
 
 
-def _processes(cells, jobs, scheduler):
+def process_pool(jobs: int):
+    """A pool of ``jobs`` worker processes that share the CPUs: each worker's BLAS gets
+    ``cpu_count // jobs`` threads (see ``_worker_threads``)."""
     import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures import ProcessPoolExecutor
 
     threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
-    with ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(threads,)) as pool:
+    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(threads,))
+
+
+def _processes(cells, jobs, scheduler):
+    from concurrent.futures import as_completed
+
+    with process_pool(jobs) as pool:
         futures = [pool.submit(run_cell, c) for c in cells]
         try:
             for f in as_completed(futures):

@@ -264,6 +264,21 @@ class ControlSystem:
         """``name -> "unit; meaning and source"`` of each parameter."""
         return MappingProxyType({k: f"{p.unit}; {p.doc}" for k, p in self.param_specs.items()})
 
+    def key(self) -> tuple:
+        """A hashable identity of the system for in-process caches of results about it:
+        name, the dynamics function, parameter values, domain, input limit, LQR weights
+        and tau (two systems with equal keys have the same closed loops and costs)."""
+        model = self._model
+        try:
+            hash(model)
+        except TypeError:  # an unhashable callable: its identity
+            model = id(model)
+        lo, hi = self.domain
+        return (self.name, model, tuple(sorted((k, float(v)) for k, v in self.params.items())),
+                np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
+                np.ravel(self.u_max).astype(float).tobytes(), np.asarray(self.Q, float).tobytes(),
+                np.asarray(self.R, float).tobytes(), float(self.tau))
+
     def hint(self, key: str, default=None):
         """The system's value of a hint (:data:`HINTS`), else its documented fallback
         (else ``default`` for a hint :data:`HINTS` does not know)."""

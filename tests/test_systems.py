@@ -199,3 +199,16 @@ def test_largest_recoverable_angle_from_rest_is_where_the_torque_limit_meets_gra
     assert not any(recovers(K, 0.34) for K in Ks if rc.ClosedLoop(s, K).is_stable)
     p = s.params
     assert p["mass"] * p["gravity"] * p["length"] * np.sin(np.pi / 3) == pytest.approx(p["u_max"])
+
+
+def test_system_key_identifies_the_closed_loop_data():
+    # the key of in-process caches (reference simulations, estimator searches): equal for
+    # equal systems, different where the dynamics, a parameter or a weight differs
+    a, b = rc.benchmark("pendulum_a"), rc.benchmark("pendulum_a")
+    assert a.key() == b.key() and hash(a.key()) == hash(b.key())
+    assert a.key() != rc.benchmark("pendulum_a", mass=0.2).key()
+    assert a.key() != rc.benchmark("pendulum_b").key()
+    lo, hi = a.domain
+    same = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max)
+    heavier_q = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max, Q=2 * np.eye(2))
+    assert same.key() != heavier_q.key()

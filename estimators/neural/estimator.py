@@ -254,7 +254,7 @@ class NeuralEstimator(RoaEstimator):
         from .trainer import Trainer, torch_threads
 
         config = NeuralConfig(**self.get_params())
-        skey = (_system_key(system), json.dumps(self.get_params(), sort_keys=True, default=str))
+        skey = (system.key(), json.dumps(self.get_params(), sort_keys=True, default=str))
         out: list = [None] * len(loops)
         cold, warm = [], []
         for i, loop in enumerate(loops):
@@ -273,14 +273,10 @@ class NeuralEstimator(RoaEstimator):
         warm_config = dataclasses.replace(config, dtype=config.warm_dtype)
 
         def cold_key(idx):
-            # A cold training is a function of the system, the grid, the gain and the
-            # training's hyperparameters, and the trainer ranks iterates in grid mode for
-            # "verified" too: the process-wide memo of single cold trainings hands a
-            # grid-mode training to a verified-mode instance and vice versa (the
-            # comparison's verified scorer after the grid-mode one on the same gain),
-            # exactly what it would compute. Never to the mode that stored it: a repeated
-            # estimate in one mode trains again, so determinism checks stay checks.
-            if len(idx) != 1 or device.type != "cpu" or self.certifier not in ("grid", "verified"):
+            # The trainer ranks iterates in grid mode for "verified" too, so a single cold
+            # training is handed between the two modes (rc.ModeHandoff; the comparison's
+            # verified scorer after the grid-mode one on the same gain).
+            if len(idx) != 1 or device.type != "cpu":
                 return None
             return ModeHandoff.key(self, system, loops[idx[0]].K, grid,
                                    ignore=("certifier", "verify_budget", "cache_size")) + (str(device),)
@@ -388,9 +384,3 @@ class NeuralEstimator(RoaEstimator):
 #: (see ``cold_key`` in ``_estimate_batch``).
 _COLD = ModeHandoff()
 
-
-def _system_key(system):
-    lo, hi = system.domain
-    return (system.name, tuple(sorted((k, float(v)) for k, v in system.params.items())),
-            tuple(lo.tolist()), tuple(hi.tolist()), tuple(np.ravel(system.u_max).tolist()),
-            float(system.tau))
