@@ -204,7 +204,7 @@ def test_growth_objective_by_hand():
     V = torch.tensor([[0.5, 2.0, 0.8, 0.25]], dtype=torch.float64, requires_grad=True)
     Vn = torch.tensor([[0.4, 2.2, 0.7, 1.0]], dtype=torch.float64)
     obj = _growth_objective(V, Vn, torch.tensor(y, dtype=torch.float64), torch.tensor(w), 1.0,
-                            10.0, 1e-8)
+                            10.0, 1e-8, torch.ones(1, 4, dtype=torch.float64), 4)
     # hinge: inside 0.5 and 0.8 below c fine, inside 2.0 above c by 1, outside 0.25
     # below c by 0.75; decrease: inside 2.0 -> 2.2 grows by 0.2 (relative 0.1).
     expected = (4 / 3 * 1.0 + 4.0 * 0.75 + 10.0 * 0.2 / (2.0 + 1e-8)) / 4
@@ -213,6 +213,72 @@ def test_growth_objective_by_hand():
     # d/dV: inside above c pushed down (+w/4), outside below c pushed up (-w/4); the
     # decrease term's denominator is not differentiated: -lambda / (V + eps) / 4.
     assert np.allclose(g.numpy(), [[0.0, (4 / 3 - 10.0 / 2.0) / 4, 0.0, -1.0]])
+
+
+def test_sgd_step_equals_the_mean_over_the_draws():
+    # The trainer evaluates a step's draws at their distinct points weighted by their
+    # draws; one step must move every gain's network as plain SGD on the mean over the B
+    # draws does (the reference's step), gains of different padded lengths included.
+    import dataclasses
+
+    import torch
+
+    from roacompare.estimators.neural.config import NeuralConfig
+    from roacompare.estimators.neural.trainer import Trainer, _balanced_weights, _pad
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 31)
+    K = rc.lqr_gain(system)
+    loops = [rc.ClosedLoop(system, K * f) for f in (1.0, 1.2, 0.9)]
+    est = rc.get_estimator("neural", **FAST)
+    cfg = dataclasses.replace(NeuralConfig(**est.get_params()), inner_steps=1, batch_size=400,
+                              classifier_level="current")  # the levels below are used
+    tr = Trainer(cfg, system, loops, grid, torch.device("cpu"))
+    params = tr.net.initial(3, 0)
+    with torch.no_grad():  # distinct networks per gain
+        for j, p in enumerate(params):
+            p += 0.05 * torch.as_tensor(np.random.default_rng(j).standard_normal(p.shape))
+    start = [p.detach().clone() for p in params]
+    rng = np.random.default_rng(5)
+    N = grid.n_points
+    sets = [np.sort(rng.choice(N, m, replace=False)) for m in (30, 150, 600)]  # 64, 192, 400 padded
+    labels = [rng.random(len(t)) < 0.6 for t in sets]
+    c = np.array([0.05, 0.2, 0.5])
+    state = tr.rng.bit_generator.state
+    tr._sgd(params, sets, labels, c)
+    # the reference: mean over the draws, every term differentiated
+    tr.rng.bit_generator.state = state
+    B = cfg.batch_size
+    u = tr.rng.random(B)
+    naive = [q.clone().requires_grad_(True) for q in start]
+    Ws = tr.net.kernels(naive)
+    total = 0
+    for g, (t, lab) in enumerate(zip(sets, labels)):
+        pick = np.minimum((u * len(t)).astype(np.int64), len(t) - 1)
+        x = torch.as_tensor(tr.X[t[pick]])
+        xn = torch.as_tensor(tr.Xn[g][t[pick]])
+        yb = lab[pick]
+        Wg = [W[g:g + 1] for W in Ws]
+        V, Vn = tr.net.forward(Wg, x[None])[0], tr.net.forward(Wg, xn[None])[0]
+        yt = torch.as_tensor(yb, dtype=torch.float64)
+        hinge = torch.clamp(-(2 * yt - 1) * (c[g] - V), min=0.0)
+        dec = yt * torch.clamp(Vn - V, min=0.0) / (V.detach() + cfg.eps)
+        total = total + (torch.as_tensor(_balanced_weights(yb[None])[0]) * hinge + cfg.decrease_weight * dec).mean()
+    grads = torch.autograd.grad(total, naive)
+    for p, q, gr in zip(params, start, grads):
+        assert torch.allclose(p.detach(), q - cfg.lr * gr, rtol=1e-10, atol=1e-13)
+    assert not all(torch.equal(p.detach(), q) for p, q in zip(params, start))  # it moved
+    # and bit for bit what each gain's step alone gives (its arithmetic is its own)
+    for g in range(3):
+        alone = Trainer(cfg, system, loops[g:g + 1], grid, torch.device("cpu"))
+        alone.rng.bit_generator.state = state
+        mine = [q[g:g + 1].clone() for q in start]
+        alone._sgd(mine, sets[g:g + 1], labels[g:g + 1], c[g:g + 1])
+        assert all(torch.equal(p[g:g + 1].detach(), q.detach()) for p, q in zip(params, mine)), g
+    # padding: the first entry repeated with no draws, to a multiple of 64 within B
+    pts, cnt = _pad(np.array([4, 7, 9]), np.array([2, 1, 5]), batch=100)
+    assert len(pts) == 64 and pts[3:].tolist() == [4] * 61 and cnt.sum() == 8 and not cnt[3:].any()
+    assert len(_pad(np.arange(100), np.ones(100, int), batch=100)[0]) == 100
 
 
 def test_same_seed_same_network_and_estimate():

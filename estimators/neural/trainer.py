@@ -250,12 +250,15 @@ class Trainer:
             X = self.net.tensor(pts)
             target = 0.1 * (Z * Z).sum(-1)
             loss = None
+            B = int(cfg.pretrain_batch)
             for _ in range(int(cfg.pretrain_steps)):
-                it = torch.as_tensor(self.rng.integers(0, len(pts), int(cfg.pretrain_batch)), device=self.net.device)
+                # the batch's distinct points, weighted by how often they were drawn
+                u, cnt = _pad(*np.unique(self.rng.integers(0, len(pts), B), return_counts=True), batch=B)
+                it = torch.as_tensor(u, device=self.net.device)
                 for p in one:
                     p.requires_grad_(True)
-                V = self.net.forward(self.net.kernels(one), X[it])
-                per_gain = (V - target[it]).abs().mean(dim=1)
+                V = self.net.forward(self.net.kernels(one), X[it][None])
+                per_gain = (self.net.tensor(cnt[None]) * (V - target[it][None]).abs()).sum(dim=1) / B
                 _sgd_step(one, per_gain, cfg.pretrain_lr)
                 loss = per_gain.detach()
             hit = ([p.detach() for p in one], loss, self.rng.bit_generator.state)
@@ -270,31 +273,51 @@ class Trainer:
         return loss.expand(self.G)
 
     def _sgd(self, params, sets, labels, c_train):
-        """``inner_steps`` steps of the growth objective; sets[g] indexes the grid."""
+        """``inner_steps`` steps of the growth objective; sets[g] indexes the grid.
+
+        A step's B draws (with replacement) are evaluated at their distinct points, each
+        weighted by how often it was drawn: the objective and gradient of the mean over
+        the draws, at a fraction of the cost when a gain's training set is small (early
+        growth iterations, coarse search grids). Every padded length is a function of one
+        gain's own draws (:func:`_pad`) and gains are stacked by padded length, each
+        group's layer weights computed from its own copy of the parameters (through a
+        slice of every gain's weights, the weights' gradient would reach the backward of
+        ``A^T A`` in another memory layout, whose products round differently): a gain's
+        arithmetic does not depend on which gains share the batch.
+        """
         cfg = self.cfg
         B = int(cfg.batch_size)
         sizes = np.array([len(s) for s in sets])
         Xt = self.net.tensor(self.X)
         Xnt = self.net.tensor(self.Xn)
-        gi = torch.arange(self.G, device=self.net.device)[:, None]
-        if cfg.classifier_level == "current":
-            c = self.net.tensor(c_train)[:, None]
-        else:
-            c = float(cfg.classifier_level)
+        dev = self.net.device
+        c_all = self.net.tensor(c_train)[:, None] if cfg.classifier_level == "current" else float(cfg.classifier_level)
         last = None
         for _ in range(int(cfg.inner_steps)):
             u = self.rng.random(B)
             pick = np.minimum((u[None, :] * sizes[:, None]).astype(np.int64), sizes[:, None] - 1)
-            idx = np.stack([sets[g][pick[g]] for g in range(self.G)])           # (G, B)
-            y = np.stack([labels[g][pick[g]] for g in range(self.G)])           # (G, B) bool
-            it = torch.as_tensor(idx, device=self.net.device)
-            x, xn = Xt[it], Xnt[gi, it]
+            rows = []
+            for g in range(self.G):
+                idx = sets[g][pick[g]]
+                y = labels[g][pick[g]]
+                pts, first, cnt = np.unique(idx, return_index=True, return_counts=True)
+                rows.append(_pad(pts, cnt, y[first], _balanced_weights(y[None])[0][first], batch=B))
+            lengths = np.array([len(r[0]) for r in rows])
             for p in params:
                 p.requires_grad_(True)
-            Ws = self.net.kernels(params)
-            per_gain = _growth_objective(self.net.forward(Ws, x), self.net.forward(Ws, xn),
-                                         self.net.tensor(y), self.net.tensor(_balanced_weights(y)), c,
-                                         cfg.decrease_weight, cfg.eps)
+            parts, order = [], []
+            for L in np.unique(lengths):
+                gains = np.flatnonzero(lengths == L)
+                pts, cnt, y, w = (np.stack([rows[g][j] for g in gains]) for j in range(4))
+                gt = torch.as_tensor(gains, device=dev)
+                Ws = self.net.kernels(params if len(gains) == self.G else [p[gt] for p in params])
+                it = torch.as_tensor(pts, device=dev)
+                c = c_all[gt] if isinstance(c_all, torch.Tensor) else c_all
+                parts.append(_growth_objective(self.net.forward(Ws, Xt[it]), self.net.forward(Ws, Xnt[gt[:, None], it]),
+                                               self.net.tensor(y), self.net.tensor(w), c, cfg.decrease_weight,
+                                               cfg.eps, self.net.tensor(cnt), B))
+                order.append(gains)
+            per_gain = torch.cat(parts)[torch.as_tensor(np.argsort(np.concatenate(order)), device=dev)]
             _sgd_step(params, per_gain, cfg.lr)
             last = per_gain.detach()
         return last
@@ -431,15 +454,28 @@ def _balanced_weights(y):
     return np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(B - n_pos, 1))
 
 
-def _growth_objective(V, Vn, y, w, c, decrease_weight, eps):
-    """Per-gain objective (G,) of the ROA-growth phase on a batch (G, B).
+def _pad(*columns, batch):
+    """A batch's distinct points, as columns (the first: the points, the second: their
+    draws), padded by repeating the first entry with 0 draws to ``min(batch, 64
+    ceil(m / 64))`` entries (m distinct points): the padded length, and with it every
+    reduction over the entries, is a function of these columns alone."""
+    m = len(columns[0])
+    pad = min(int(batch), -(-m // 64) * 64) - m
+    out = [np.concatenate([col, np.repeat(col[:1], pad)]) for col in columns]
+    out[1][m:] = 0
+    return tuple(out)
 
-    ``mean(w max(-s (c - V), 0) + lambda y max(Vn - V, 0) / (V + eps))`` with s = +1 for
-    states labelled inside (y = 1) and -1 outside: inside states above the level c and
-    outside states below it are pushed across, and inside states whose V does not
-    decrease along the closed loop are penalized relative to their V (not differentiated,
-    as in the reference).
+
+def _growth_objective(V, Vn, y, w, c, decrease_weight, eps, counts, batch):
+    """Per-gain objective (G,) of the ROA-growth phase on a batch of ``batch`` draws,
+    given at its distinct points (G, U), point u drawn ``counts[u]`` times.
+
+    ``mean(w max(-s (c - V), 0) + lambda y max(Vn - V, 0) / (V + eps))`` over the draws,
+    with s = +1 for states labelled inside (y = 1) and -1 outside: inside states above the
+    level c and outside states below it are pushed across, and inside states whose V does
+    not decrease along the closed loop are penalized relative to their V (not
+    differentiated, as in the reference).
     """
     hinge = torch.clamp(-(2 * y - 1) * (c - V), min=0.0)
     decrease = y * torch.clamp(Vn - V, min=0.0) / (V.detach() + eps)
-    return (w * hinge + decrease_weight * decrease).mean(dim=-1)
+    return (counts * (w * hinge + decrease_weight * decrease)).sum(dim=-1) / batch
