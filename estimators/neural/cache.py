@@ -22,9 +22,12 @@ VALUES_KEPT = 64
 PRETRAINED = 16
 
 
-def relative_distance(K, K_ref) -> float:
-    """``|K - K_ref|_F / |K_ref|_F``: how far a gain is from a cached (or leading) one."""
-    return float(np.linalg.norm(K - K_ref) / max(np.linalg.norm(K_ref), 1e-12))
+def relative_distance(K, K_ref):
+    """``|K - K_ref|_F / |K_ref|_F``: how far a gain is from a cached (or leading) one;
+    ``K_ref`` (m, p) gives a float, a stack (M, m, p) an array (M,), by one formula."""
+    K_ref = np.asarray(K_ref, float)
+    d = np.sqrt(np.square(K - K_ref).sum(axis=(-2, -1))) / np.maximum(np.sqrt(np.square(K_ref).sum(axis=(-2, -1))), 1e-12)
+    return float(d) if d.ndim == 0 else d
 
 
 @dataclass(frozen=True)
@@ -96,14 +99,13 @@ class NetworkCache:
 
     def nearest(self, skey, K, grid_shape, radius) -> WarmStart | None:
         """The network of the nearest cached gain within relative distance ``radius``."""
-        best, best_d = None, np.inf
-        for (sk, _), entry in self._entries.items():
-            if sk != skey:
-                continue
-            d = relative_distance(K, entry.K)
-            if d < best_d:
-                best, best_d = entry, d
-        if best is None or best_d > radius:
+        entries = [e for (sk, _), e in self._entries.items() if sk == skey]
+        if not entries:
+            return None
+        d = relative_distance(K, np.stack([e.K for e in entries]))
+        i = int(np.argmin(d))   # the first of equally near ones, in cache order
+        best, best_d = entries[i], float(d[i])
+        if best_d > radius:
             return None
         values = best.values[1] if best.values is not None and best.values[0] == grid_shape else None
         return WarmStart(weights=best.weights, distance=best_d, values=values)

@@ -280,10 +280,11 @@ class Trainer:
         the draws, at a fraction of the cost when a gain's training set is small (early
         growth iterations, coarse search grids). Every padded length is a function of one
         gain's own draws (:func:`_pad`) and gains are stacked by padded length, each
-        group's layer weights computed from its own copy of the parameters (through a
-        slice of every gain's weights, the weights' gradient would reach the backward of
-        ``A^T A`` in another memory layout, whose products round differently): a gain's
-        arithmetic does not depend on which gains share the batch.
+        group's layer weights computed from its own copy of the parameters, also when the
+        group is every gain (through a slice of every gain's weights, or straight from
+        them, the weights' gradient reaches the backward of ``A^T A`` in another memory
+        layout, whose products round differently): a gain's arithmetic does not depend on
+        which gains share the batch.
         """
         cfg = self.cfg
         B = int(cfg.batch_size)
@@ -310,17 +311,49 @@ class Trainer:
                 gains = np.flatnonzero(lengths == L)
                 pts, cnt, y, w = (np.stack([rows[g][j] for g in gains]) for j in range(4))
                 gt = torch.as_tensor(gains, device=dev)
-                Ws = self.net.kernels(params if len(gains) == self.G else [p[gt] for p in params])
+                Ws = self.net.kernels([p[gt] for p in params])
                 it = torch.as_tensor(pts, device=dev)
                 c = c_all[gt] if isinstance(c_all, torch.Tensor) else c_all
-                parts.append(_growth_objective(self.net.forward(Ws, Xt[it]), self.net.forward(Ws, Xnt[gt[:, None], it]),
-                                               self.net.tensor(y), self.net.tensor(w), c, cfg.decrease_weight,
+                V = self.net.forward(Ws, Xt[it])
+                yt = self.net.tensor(y)
+                Vn = self._successor_values(params, gains, Ws, Xnt[gt[:, None], it], V, yt, cnt)
+                parts.append(_growth_objective(V, Vn, yt, self.net.tensor(w), c, cfg.decrease_weight,
                                                cfg.eps, self.net.tensor(cnt), B))
                 order.append(gains)
             per_gain = torch.cat(parts)[torch.as_tensor(np.argsort(np.concatenate(order)), device=dev)]
             _sgd_step(params, per_gain, cfg.lr)
             last = per_gain.detach()
         return last
+
+    def _successor_values(self, params, gains, Ws, xn, V, y, counts):
+        """V at the successors ``xn`` (g, U, n) of a group's distinct points, differentiable
+        only where the decrease term is active (labelled inside, V not decreasing; about
+        one point in a hundred): elsewhere the term is zero with zero gradient, so V there
+        is evaluated without the graph (a third of the cost), and the active points again,
+        with it, per gain padded to 16 ``ceil(d / 16)`` (d active) and stacked by that
+        length, as the groups are (``Ws``: the group's layer weights)."""
+        dev = self.net.device
+        with torch.no_grad():
+            Vn = self.net.forward([W.detach() for W in Ws], xn)
+            act = ((y > 0) & (Vn - V >= 0)).cpu().numpy() & (counts > 0)
+        U = xn.shape[1]
+        where = [np.flatnonzero(a) for a in act]
+        lengths = np.array([min(U, -(-len(d) // 16) * 16) for d in where])
+        if not lengths.any():
+            return Vn
+        Vn = torch.cat([Vn, Vn.new_zeros(len(gains), 1)], dim=1)   # column U: the pads' sink
+        for L in np.unique(lengths[lengths > 0]):
+            sub = np.flatnonzero(lengths == L)
+            pos = np.full((len(sub), L), U)
+            for j, k in enumerate(sub):
+                pos[j, :len(where[k])] = where[k]
+            take = np.minimum(pos, U - 1)                             # the pads evaluate some state
+            st = torch.as_tensor(sub, device=dev)
+            Ws = self.net.kernels([p[torch.as_tensor(gains[sub], device=dev)] for p in params])
+            rows = st[:, None].expand(-1, L)
+            Vd = self.net.forward(Ws, xn[rows, torch.as_tensor(take, device=dev)])
+            Vn = Vn.index_put((rows, torch.as_tensor(pos, device=dev)), Vd)
+        return Vn[:, :U]
 
     def _grow(self, params, Ws, certs, roa):
         """One ROA-growth iteration's training data, then its SGD steps (``params`` in
