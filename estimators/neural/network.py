@@ -97,6 +97,7 @@ class Parametrization:
         self.device = device
         self.chunk = int(config.eval_chunk)
         self.inv_scale = self.tensor(1.0 / np.asarray(scale, float))
+        self._eye = {}   # d -> eps I (d, d)
 
     def tensor(self, a) -> torch.Tensor:
         return torch.as_tensor(np.array(a, dtype=float), dtype=self.dtype, device=self.device)
@@ -119,6 +120,11 @@ class Parametrization:
         parametrization's dtype: float32 weights are exactly representable in float64)."""
         return [self.tensor(np.stack([w[j] for w in weights])) for j in range(len(weights[0]))]
 
+    def _eps_eye(self, d):
+        if d not in self._eye:
+            self._eye[d] = self.eps * torch.eye(d, dtype=self.dtype, device=self.device)
+        return self._eye[d]
+
     def kernels(self, params) -> list[torch.Tensor]:
         """Layer weights W (G, d_out, d_in) from the free parameters: ``G1^T G1 + eps I``
         has full rank, so phi has a trivial nullspace and V is positive definite."""
@@ -126,7 +132,7 @@ class Parametrization:
         for d_in, d_out in zip(self.dims[:-1], self.dims[1:]):
             A = params[j]
             j += 1
-            W = A.transpose(-1, -2) @ A + self.eps * torch.eye(d_in, dtype=self.dtype, device=self.device)
+            W = A.transpose(-1, -2) @ A + self._eps_eye(d_in)
             if d_out > d_in:
                 W = torch.cat([W, params[j]], dim=-2)
                 j += 1

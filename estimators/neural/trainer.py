@@ -297,12 +297,19 @@ class Trainer:
         for _ in range(int(cfg.inner_steps)):
             u = self.rng.random(B)
             pick = np.minimum((u[None, :] * sizes[:, None]).astype(np.int64), sizes[:, None] - 1)
+            # each gain's distinct draws (positions in its set, whose points are distinct)
+            # and their counts, all rows sorted at once
+            srt = np.sort(pick, axis=1)
+            new = np.ones((self.G, B), bool)
+            np.not_equal(srt[:, 1:], srt[:, :-1], out=new[:, 1:])
             rows = []
             for g in range(self.G):
-                idx = sets[g][pick[g]]
-                y = labels[g][pick[g]]
-                pts, first, cnt = np.unique(idx, return_index=True, return_counts=True)
-                rows.append(_pad(pts, cnt, y[first], _balanced_weights(y[None])[0][first], batch=B))
+                starts = np.flatnonzero(new[g])
+                at = srt[g, starts]
+                cnt = np.diff(starts, append=B)
+                y = labels[g][at]
+                w = _class_weights(y, int(cnt[y].sum()), B)
+                rows.append(_pad(sets[g][at], cnt, y, w, batch=B))
             lengths = np.array([len(r[0]) for r in rows])
             for p in params:
                 p.requires_grad_(True)
@@ -482,8 +489,12 @@ def _sgd_step(params, per_gain, lr):
 def _balanced_weights(y):
     """The reference's class-balanced weights for boolean labels y (G, B): the batch size
     over the count of the point's own class, per gain (each class then weighs the same)."""
-    B = y.shape[-1]
-    n_pos = y.sum(axis=-1, keepdims=True)
+    return _class_weights(y, y.sum(axis=-1, keepdims=True), y.shape[-1])
+
+
+def _class_weights(y, n_pos, B):
+    """:func:`_balanced_weights` of labels ``y`` from a batch of B draws, n_pos of them
+    labelled inside."""
     return np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(B - n_pos, 1))
 
 
