@@ -138,6 +138,9 @@ def test_network_cache_exact_nearest_and_lru():
     cache.add("s", K1, ["w1b"], (7, 7), "est1b")
     assert cache.estimate("s", (5, 5), K1) == "est1" and cache.estimate("s", (7, 7), K1) == "est1b"
     cache.add("s", K2, ["w2"], (5, 5), "est2")
+    # the nearest of several, whichever was cached first
+    assert cache.nearest("s", np.array([[1.09, 1.0]]), (5, 5), radius=0.25).weights == ["w2"]
+    assert cache.nearest("s", np.array([[1.01, 1.0]]), (5, 5), radius=0.25).weights == ["w1b"]
     cache.estimate("s", (5, 5), K1)  # K1 used last: K2 is the one dropped
     cache.add("s", K3, ["w3"], (5, 5), "est3")
     assert len(cache) == 2 and cache.estimate("s", (5, 5), K2) is None
