@@ -126,6 +126,7 @@ class Trainer:
         self.inv_scale = 1.0 / np.asarray(system.scale, float)
         self.X = np.asarray(grid.points, float)
         self.Xn = rk4_step(system, self.X[None], self.Ks[:, None])          # (G, N, n)
+        self._tensors = None                       # X and Xn as tensors, at the first growth step
         self.rng = np.random.default_rng(config.seed)
         self.init_set = np.linalg.norm(self.X * self.inv_scale, axis=1) <= config.initial_radius
         self.end = np.full((self.G,) + self.X.shape, np.nan)               # gap rollouts
@@ -253,7 +254,8 @@ class Trainer:
             B = int(cfg.pretrain_batch)
             for _ in range(int(cfg.pretrain_steps)):
                 # the batch's distinct points, weighted by how often they were drawn
-                u, cnt = _pad(*np.unique(self.rng.integers(0, len(pts), B), return_counts=True), batch=B)
+                ((u, cnt),) = _distinct(self.rng.integers(0, len(pts), B)[None])
+                u, cnt = _pad(u, cnt, batch=B)
                 it = torch.as_tensor(u, device=self.net.device)
                 for p in one:
                     p.requires_grad_(True)
@@ -289,27 +291,18 @@ class Trainer:
         cfg = self.cfg
         B = int(cfg.batch_size)
         sizes = np.array([len(s) for s in sets])
-        Xt = self.net.tensor(self.X)
-        Xnt = self.net.tensor(self.Xn)
+        Xt, Xnt = self._grid_tensors()
         dev = self.net.device
         c_all = self.net.tensor(c_train)[:, None] if cfg.classifier_level == "current" else float(cfg.classifier_level)
         last = None
         for _ in range(int(cfg.inner_steps)):
             u = self.rng.random(B)
             pick = np.minimum((u[None, :] * sizes[:, None]).astype(np.int64), sizes[:, None] - 1)
-            # each gain's distinct draws (positions in its set, whose points are distinct)
-            # and their counts, all rows sorted at once
-            srt = np.sort(pick, axis=1)
-            new = np.ones((self.G, B), bool)
-            np.not_equal(srt[:, 1:], srt[:, :-1], out=new[:, 1:])
+            # each gain's distinct draws: positions in its set, whose points are distinct
             rows = []
-            for g in range(self.G):
-                starts = np.flatnonzero(new[g])
-                at = srt[g, starts]
-                cnt = np.diff(starts, append=B)
+            for g, (at, cnt) in enumerate(_distinct(pick)):
                 y = labels[g][at]
-                w = _class_weights(y, int(cnt[y].sum()), B)
-                rows.append(_pad(sets[g][at], cnt, y, w, batch=B))
+                rows.append(_pad(sets[g][at], cnt, y, _balanced_weights(y, cnt), batch=B))
             lengths = np.array([len(r[0]) for r in rows])
             for p in params:
                 p.requires_grad_(True)
@@ -332,6 +325,12 @@ class Trainer:
             last = per_gain.detach()
         return last
 
+    def _grid_tensors(self):
+        """The grid points and their successors as tensors (built once per trainer)."""
+        if self._tensors is None:
+            self._tensors = (self.net.tensor(self.X), self.net.tensor(self.Xn))
+        return self._tensors
+
     def _successor_values(self, params, gains, Ws, xn, V, y, counts):
         """V at the successors ``xn`` (g, U, n) of a group's distinct points, differentiable
         only where the decrease term is active (labelled inside, V not decreasing; about
@@ -345,7 +344,7 @@ class Trainer:
             act = ((y > 0) & (Vn - V >= 0)).cpu().numpy() & (counts > 0)
         U = xn.shape[1]
         where = [np.flatnonzero(a) for a in act]
-        lengths = np.array([min(U, -(-len(d) // 16) * 16) for d in where])
+        lengths = np.array([_padded_length(len(d), 16, U) if len(d) else 0 for d in where])
         if not lengths.any():
             return Vn
         Vn = torch.cat([Vn, Vn.new_zeros(len(gains), 1)], dim=1)   # column U: the pads' sink
@@ -486,16 +485,32 @@ def _sgd_step(params, per_gain, lr):
             p -= lr * gr
 
 
-def _balanced_weights(y):
+def _balanced_weights(y, counts=None):
     """The reference's class-balanced weights for boolean labels y (G, B): the batch size
-    over the count of the point's own class, per gain (each class then weighs the same)."""
-    return _class_weights(y, y.sum(axis=-1, keepdims=True), y.shape[-1])
-
-
-def _class_weights(y, n_pos, B):
-    """:func:`_balanced_weights` of labels ``y`` from a batch of B draws, n_pos of them
-    labelled inside."""
+    over the count of the point's own class, per gain (each class then weighs the same).
+    With ``counts`` (same shape), entry u stands for ``counts[u]`` draws of one point."""
+    counts = np.ones(y.shape, np.int64) if counts is None else counts
+    B = counts.sum(axis=-1, keepdims=True)
+    n_pos = np.where(y, counts, 0).sum(axis=-1, keepdims=True)
     return np.where(y, B / np.maximum(n_pos, 1), B / np.maximum(B - n_pos, 1))
+
+
+def _distinct(draws):
+    """Every row's distinct values (sorted) and how often each was drawn, all rows of
+    ``draws`` (R, B) sorted at once: one ``(values, counts)`` per row."""
+    srt = np.sort(draws, axis=1)
+    new = np.ones(srt.shape, bool)
+    np.not_equal(srt[:, 1:], srt[:, :-1], out=new[:, 1:])
+    out = []
+    for row, first in zip(srt, new):
+        starts = np.flatnonzero(first)
+        out.append((row[starts], np.diff(starts, append=srt.shape[1])))
+    return out
+
+
+def _padded_length(m, step, cap):
+    """``min(cap, step ceil(m / step))``: the length m entries are padded to."""
+    return min(int(cap), -(-m // step) * step)
 
 
 def _pad(*columns, batch):
@@ -504,7 +519,7 @@ def _pad(*columns, batch):
     ceil(m / 64))`` entries (m distinct points): the padded length, and with it every
     reduction over the entries, is a function of these columns alone."""
     m = len(columns[0])
-    pad = min(int(batch), -(-m // 64) * 64) - m
+    pad = _padded_length(m, 64, batch) - m
     out = [np.concatenate([col, np.repeat(col[:1], pad)]) for col in columns]
     out[1][m:] = 0
     return tuple(out)
