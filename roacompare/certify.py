@@ -343,14 +343,9 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
                        lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1))
 
 
-def _symmetric_grid(X) -> bool:
-    """Point N-1-i is exactly -x_i (a StateGrid over a box symmetric about 0)."""
-    return bool(np.array_equal(X[::-1], -X))
-
-
 def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=None, values=None,
-                     successors=None, even: bool = False, rtol: float = 1e-9, budget: int = 400_000,
-                     max_depth: int = 12) -> Certificate:
+                     successors=None, even: bool = False, odd: bool | None = None, rtol: float = 1e-9,
+                     budget: int = 400_000, max_depth: int = 12) -> Certificate:
     """The certifier front end: the certified level of one Lyapunov function V for one
     closed loop on ``grid``.
 
@@ -378,6 +373,11 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         whose decision lies within ``rtol`` of a threshold, and the boundary, are
         re-evaluated directly before the level is final: the certificate is that of V
         evaluated point by point.
+    odd : bool, optional
+        With ``even`` on a symmetric grid: whether ``successors`` is odd bit for bit,
+        ``successors[N-1-i] == -successors[i]`` (NaN equal to NaN); tested here when
+        omitted. A caller certifying many V with the same successors tests once and
+        passes the answer (a wrong True would mirror values that are not V's).
     budget, max_depth : int
         Verified mode: the most boxes whose decrease bound is evaluated, and the most
         halvings of a grid cell, before an unproved box lowers the level.
@@ -401,11 +401,11 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         check_budget(budget, "budget")
         _verification_hooks(V)
         base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
-                                even=even, rtol=rtol)
+                                even=even, odd=odd, rtol=rtol)
         return _certify_verified(V, step, grid, base, budget=budget, max_depth=max_depth)
     X = grid.points
     N = len(X)
-    half = (N + 1) // 2 if even and _symmetric_grid(X) else None
+    half = (N + 1) // 2 if even and grid.symmetric else None
     fold = None if half is None else np.minimum(np.arange(N), N - 1 - np.arange(N))
     if values is not None:
         Vx = np.array(values, dtype=float)
@@ -429,8 +429,10 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         cert = certify(Vx, Vn, grid, mode="lipschitz", gradients=grads)
         return _with_values(cert, Vx, Vn)
 
-    odd = fold is not None and successors is not None and np.array_equal(
-        successors[::-1], -successors, equal_nan=True)
+    if fold is None or successors is None:
+        odd = False
+    elif odd is None:
+        odd = np.array_equal(successors[::-1], -successors, equal_nan=True)
     Vn = np.full(N, np.inf)
     cand = np.flatnonzero(Vx < Vx[grid.boundary].min()) if mode == "grid" else np.arange(N)
     if odd:

@@ -33,6 +33,8 @@ class StateGrid:
         All grid points, C order over ``shape`` (last axis fastest).
     boundary : bool array (N^n,)
         Points on a face of the box.
+    symmetric : bool
+        Point ``N-1-i`` is exactly ``-x_i``.
     """
 
     def __init__(self, system: ControlSystem, points_per_dim=None):
@@ -75,6 +77,11 @@ class StateGrid:
         pts = np.stack([m.ravel() for m in mesh], axis=-1)
         pts.setflags(write=False)
         return pts
+
+    @cached_property
+    def symmetric(self) -> bool:
+        """Point ``N-1-i`` is exactly ``-x_i`` (the box is symmetric about the origin)."""
+        return bool(np.array_equal(self.points[::-1], -self.points))
 
     @cached_property
     def boundary(self) -> np.ndarray:

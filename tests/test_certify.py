@@ -93,3 +93,29 @@ def test_verified_mode_needs_the_function_and_the_loop():
     assert "verified" in MODES
     with pytest.raises(ValueError, match="certify_lyapunov"):
         rc.certify(x ** 2, 0.5 * x ** 2, g, mode="verified")
+
+
+def test_even_v_with_odd_successors_declared_or_tested():
+    # An even V on a symmetric grid is evaluated on half of it; with successors that are
+    # odd bit for bit V(Phi(x)) is mirrored too. ``odd`` declares what would be tested:
+    # declared True, False or left to the test, the certificate is the same (False
+    # evaluates V at every successor), and V is called on fewer states when mirroring.
+    s, g, x = _cubic(61)
+    K = np.array([[2.0]])
+    succ = rc.rk4_step(s, g.points, K)
+    assert np.array_equal(succ[::-1], -succ)
+    calls = []
+
+    def V(z):
+        calls.append(len(z))
+        return z[:, 0] ** 2
+
+    certs, evaluated = {}, {}
+    for odd in (None, True, False):
+        calls.clear()
+        certs[odd] = rc.certify_lyapunov(V, None, g, successors=succ, even=True, odd=odd)
+        evaluated[odd] = sum(calls)
+    for odd in (True, False):
+        assert certs[odd].level == certs[None].level
+        assert np.array_equal(certs[odd].inside, certs[None].inside)
+    assert evaluated[True] == evaluated[None] < evaluated[False]

@@ -27,3 +27,12 @@ def test_default_and_per_axis_resolution():
 def test_bad_resolution(bad):
     with pytest.raises(ValueError, match="points"):
         rc.StateGrid(rc.benchmark("pendulum_a"), bad)
+
+
+def test_symmetric_means_point_n_minus_1_minus_i_is_minus_x_i():
+    s = rc.benchmark("pendulum_a")
+    for n in (5, 6, 251):
+        g = rc.StateGrid(s, n)
+        assert g.symmetric and np.array_equal(g.points[::-1], -g.points)
+    shifted = rc.ControlSystem("shifted", s.f, ([-1.0, -1.0], [1.0, 0.5]), [1.0])
+    assert not rc.StateGrid(shifted, 5).symmetric

@@ -324,6 +324,66 @@ def test_batch_matches_single_and_warm_start():
     assert not c1.diagnostics["warm_started"] and np.array_equal(c1.inside, c2.inside)
 
 
+@pytest.mark.parametrize("part_min", [None, 64])
+def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min):
+    # An estimate's threads (torch's, and the row-parallel V on the grid and gap
+    # rollouts) change no result: a grid whose half has more than 2 x ROW_PART_MIN points,
+    # so the certificate's V is split, and batches whose tensors exceed torch's grain
+    # size, so its kernels run on 2 threads; with parts of 64 rows the gap rollouts (a
+    # few hundred states here) and the lazy successors are split too.
+    from roacompare.estimators.neural import network
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 141)
+    assert (grid.n_points + 1) // 2 >= 2 * network.ROW_PART_MIN
+    if part_min is not None:
+        monkeypatch.setattr(network, "ROW_PART_MIN", part_min)
+    K = rc.lqr_gain(system)
+    Ks = np.stack([K, K * [[1.2, 0.9]]])
+    cfg = dict(FAST, batch_size=1000, pretrain_batch=1000)
+    runs = []
+    for threads in (1, 2):
+        est = rc.get_estimator("neural", threads=threads, **cfg)
+        cold = est.estimate_batch(system, Ks, grid)
+        warm = est.estimate_batch(system, Ks * [[1.03, 0.98]], grid)
+        assert all(w.diagnostics["warm_started"] for w in warm)
+        runs.append(cold + warm)
+    for a, b in zip(*runs):
+        assert a.level == b.level and np.array_equal(a.inside, b.inside)
+        assert all(np.array_equal(u, v) for u, v in zip(a.lyapunov.kernels, b.lyapunov.kernels))
+
+
+def test_row_parallel_splits_rows_and_restores_threads():
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from roacompare.estimators.neural import network
+
+    def blas():
+        return sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+    n = 2 * network.ROW_PART_MIN + 3
+    before, torch_before = blas(), torch.get_num_threads()
+    seen = []
+    with network.cpu_threads(2):
+        assert torch.get_num_threads() == 2
+        assert set(blas()) == {1}          # BLAS on one thread while the estimate runs
+        network.row_parallel(lambda a, b: seen.append((a, b)), n)
+        network.row_parallel(lambda a, b: seen.append((a, b)), n - 10)   # too few for two parts
+    assert sorted(seen) == sorted([(0, n - 10), (0, n // 2), (n // 2, n)])
+    assert blas() == before and torch.get_num_threads() == torch_before
+    # V by rows on two threads is V on one, bit for bit
+    system = rc.benchmark("pendulum_a")
+    V = rc.get_estimator("neural", **FAST).estimate(system, rc.lqr_gain(system), rc.StateGrid(system, 31)).lyapunov
+    x = np.random.default_rng(0).uniform(-1, 1, (n, 2))
+    one = V(x)
+    with network.cpu_threads(2):
+        two = V(x)
+    assert np.array_equal(one, two)
+    with network.cpu_threads("auto"):
+        assert torch.get_num_threads() == max(1, max(before))
+
+
 def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
     # Within a batch, gains near an earlier cold-started ("leader") gain start from its
     # network: the batch gives exactly what one-after-another estimates give.
@@ -549,6 +609,7 @@ def test_diverged_training_is_a_failed_estimate():
     (dict(seed=1.5), "seed"),
     (dict(device="gpu"), "device"),
     (dict(threads=0), "threads"),
+    (dict(threads="all"), "threads"),
     (dict(warm_start="yes"), "warm_start"),
     (dict(boundary_outside=1), "boundary_outside"),
     (dict(pretrain_target="quadratic"), "pretrain_target"),

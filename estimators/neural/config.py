@@ -64,7 +64,7 @@ class NeuralConfig:
     cache_size: int
     seed: int
     device: str
-    threads: int | None
+    threads: int | str | None
     eval_chunk: int
     verify_budget: int
 
@@ -108,7 +108,9 @@ class NeuralConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
         _check_device_name(self.device)
-        if self.threads is not None:
+        if self.threads is not None and self.threads != "auto":
+            if isinstance(self.threads, str):
+                raise ValueError(f"threads must be a positive integer, 'auto' or None, got {self.threads!r}")
             _count("threads", self.threads)
         _count("eval_chunk", self.eval_chunk)
         _count("verify_budget", self.verify_budget)

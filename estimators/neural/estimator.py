@@ -184,10 +184,15 @@ class NeuralEstimator(RoaEstimator):
     device : {"cpu", "cuda", "cuda:N", "auto"}
         Where the network is trained and evaluated ("auto": cuda when available). The
         dynamics and the certifier stay in numpy.
-    threads : int or None
-        torch CPU threads during an estimate (restored afterwards); None keeps torch's
-        setting. 1 by default: results then do not depend on the machine's core count,
-        and parallel runners do not oversubscribe.
+    threads : int, "auto" or None
+        CPU threads of an estimate (restored afterwards): torch's, and the threads that
+        share V on the grid and the gap rollouts by rows; numpy's BLAS gets one thread
+        meanwhile when there are several (``network.cpu_threads``). "auto" (the default):
+        the process's share of the CPUs, read from numpy's BLAS threads (every CPU in a
+        plain process, ``cpu_count // jobs`` in a runner's worker, so parallel runners do
+        not oversubscribe); None keeps torch's setting and evaluates on one thread.
+        Results do not depend on it (bit for bit: matrix products split their outputs
+        between threads, not their sums, and rows are evaluated independently).
     eval_chunk : int
         Grid points per network evaluation call.
     verify_budget : int
@@ -216,7 +221,7 @@ class NeuralEstimator(RoaEstimator):
                  warm_start: bool = True,
                  warm_radius: float = 0.25, warm_iters: int = 3, warm_dtype: str = "float32",
                  cache_size: int = 256,
-                 seed: int = 0, device: str = "cpu", threads: int | None = 1,
+                 seed: int = 0, device: str = "cpu", threads: int | str | None = "auto",
                  eval_chunk: int = 32768, verify_budget: int = 400_000):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
         del params["self"]
@@ -250,8 +255,8 @@ class NeuralEstimator(RoaEstimator):
         return self._estimate_batch(system, [loop], grid)[0]
 
     def _estimate_batch(self, system, loops, grid):
-        from .network import resolve_device
-        from .trainer import Trainer, torch_threads
+        from .network import cpu_threads, resolve_device
+        from .trainer import Trainer
 
         config = NeuralConfig(**self.get_params())
         skey = (system.key(), json.dumps(self.get_params(), sort_keys=True, default=str))
@@ -303,7 +308,7 @@ class NeuralEstimator(RoaEstimator):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
                 out[i] = self._finish(system, loops[i], grid, skey, config, r, extra, exact)
 
-        with torch_threads(self.threads):
+        with cpu_threads(self.threads):
             # Cold and warm gains are trained as separate batches (stacking does not
             # change a network's training), so a batch gives what estimating its gains one
             # after another gives, leaders first.

@@ -8,8 +8,10 @@ as the estimate's ``lyapunov``. This module knows neither the training nor the c
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
+import os
 
 import numpy as np
 import torch
@@ -20,7 +22,8 @@ from roacompare.interval import bisect_widest
 
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
-__all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN"]
+__all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN", "cpu_threads",
+           "row_parallel"]
 
 _TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
@@ -45,6 +48,83 @@ def resolve_device(device: str) -> torch.device:
             raise RuntimeError(f"device={device!r} requested but only {torch.cuda.device_count()} "
                                f"CUDA device(s) are visible")
     return torch.device(device)
+
+
+# -- an estimate's CPU threads --------------------------------------------------------
+#: Worker threads of :func:`row_parallel` (set by :func:`cpu_threads` during an estimate).
+_ROW_WORKERS = 1
+_ROW_POOL = None
+#: The fewest rows a part of :func:`row_parallel` gets: far above the sizes where BLAS
+#: switches to small-matrix kernels, so a row's arithmetic is that of the whole call.
+ROW_PART_MIN = 4096
+_BLAS = None
+
+
+def _blas_pools():
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController().select(user_api="blas")
+    return _BLAS
+
+
+def _auto_threads() -> int:
+    """The process's share of the CPUs: numpy's BLAS threads now (every CPU in a plain
+    process, ``cpu_count // jobs`` in a runner's worker, which limits them)."""
+    counts = [int(info["num_threads"]) for info in _blas_pools().info()]
+    if not counts:
+        counts = [len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1]
+    return max(1, max(counts))
+
+
+@contextlib.contextmanager
+def cpu_threads(threads):
+    """An estimate's CPU threads, restored afterwards.
+
+    torch's intra-op threads and the row-parallel numpy work (:func:`row_parallel`: V on
+    the grid, the gap rollouts) get T threads: ``threads``, or with "auto" the process's
+    share of the CPUs (:func:`_auto_threads`); None leaves torch as it is and runs the
+    numpy work on the calling thread. When T > 1 numpy's BLAS gets one thread meanwhile:
+    OpenBLAS's threads spin-wait after every call and take the cores from torch's (a
+    41-point K_O synthesis took 95 s with both at 2 threads, 60 s with BLAS at one).
+    Results do not depend on T: torch's matrix products split their outputs, not their
+    sums, between threads, and every row of a row-parallel call is computed as the whole
+    call computes it (``tests/test_neural.py`` checks both bit for bit).
+    """
+    global _ROW_WORKERS
+    if threads is None:
+        yield
+        return
+    T = _auto_threads() if threads == "auto" else int(threads)
+    old, old_rows = torch.get_num_threads(), _ROW_WORKERS
+    torch.set_num_threads(T)
+    _ROW_WORKERS = T
+    try:
+        with _blas_pools().limit(limits=1) if T > 1 else contextlib.nullcontext():
+            yield
+    finally:
+        torch.set_num_threads(old)
+        _ROW_WORKERS = old_rows
+
+
+def row_parallel(fn, n_rows: int) -> None:
+    """``fn(start, stop)`` over contiguous ranges covering ``range(n_rows)``, on the
+    current worker threads (:func:`cpu_threads`) when every range gets at least
+    :data:`ROW_PART_MIN` rows, else once on the calling thread. ``fn`` must treat rows
+    independently and write only its own rows (numpy releases the GIL in its array
+    loops and BLAS calls); numpy's error state is per thread, so ``fn`` sets its own."""
+    global _ROW_POOL
+    k = max(1, min(_ROW_WORKERS, n_rows // ROW_PART_MIN))
+    if k == 1:
+        fn(0, n_rows)
+        return
+    if _ROW_POOL is None or _ROW_POOL._max_workers < k:
+        from concurrent.futures import ThreadPoolExecutor
+        _ROW_POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows")
+    edges = [n_rows * i // k for i in range(k + 1)]
+    parts = [_ROW_POOL.submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
+    for part in parts:
+        part.result()
 
 
 class _CpuTanh(torch.autograd.Function):
@@ -184,14 +264,19 @@ class NetworkFunction:
         if not grad and self.inv_scale.device.type == "cpu":
             WT, inv_scale = self._numpy_weights()
             act = _NP_ACTIVATIONS[self.act]
-            # a diverged network's V is NaN or inf: its callers test V for that
-            with np.errstate(invalid="ignore", over="ignore"):
-                for s in range(0, len(x2), self.chunk):
-                    z = x2[s:s + self.chunk].astype(inv_scale.dtype) * inv_scale
-                    for W in WT:
-                        z = z @ W
-                        act(z, z)
-                    out[s:s + self.chunk] = np.einsum("ij,ij->i", z, z)
+
+            def rows(a, b):
+                # a diverged network's V is NaN or inf: its callers test V for that
+                with np.errstate(invalid="ignore", over="ignore"):
+                    for s in range(a, b, self.chunk):
+                        e = min(b, s + self.chunk)
+                        z = x2[s:e].astype(inv_scale.dtype) * inv_scale
+                        for W in WT:
+                            z = z @ W
+                            act(z, z)
+                        out[s:e] = np.einsum("ij,ij->i", z, z)
+
+            row_parallel(rows, len(x2))
             return out.reshape(shape[:-1])
         for s in range(0, len(x2), self.chunk):
             xt = torch.tensor(x2[s:s + self.chunk], dtype=self.inv_scale.dtype, device=self.inv_scale.device)

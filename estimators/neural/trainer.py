@@ -8,7 +8,6 @@ certifier front end, nothing of the estimator's cache or of estimates.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 from dataclasses import dataclass
@@ -19,9 +18,9 @@ import torch
 from roacompare import Certificate, EstimationError, certify, certify_lyapunov, cost_matrix, rk4_step
 
 from .config import NeuralConfig
-from .network import EVEN, Parametrization
+from .network import EVEN, Parametrization, row_parallel
 
-__all__ = ["Trainer", "TrainedNetwork", "Iterate", "torch_threads"]
+__all__ = ["Trainer", "TrainedNetwork", "Iterate"]
 
 
 @dataclass(frozen=True)
@@ -77,19 +76,6 @@ class TrainedNetwork:
     values: np.ndarray
 
 
-@contextlib.contextmanager
-def torch_threads(threads):
-    """torch's CPU threads set to ``threads`` (None: unchanged), restored afterwards."""
-    old = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    try:
-        yield
-    finally:
-        if threads is not None:
-            torch.set_num_threads(old)
-
-
 class Trainer:
     """Trains the networks of G closed loops of one system on one grid at once.
 
@@ -133,6 +119,9 @@ class Trainer:
         self.have_end = np.zeros((self.G, len(self.X)), bool)
         self.failed = [""] * self.G
         self.even = config.activation in EVEN
+        # whether each closed loop is odd on the grid, tested once (certify_lyapunov's ``odd``)
+        self.odd = [bool(self.even and grid.symmetric and np.array_equal(xn[::-1], -xn, equal_nan=True))
+                    for xn in self.Xn]
         # the gap states' horizon: the configuration's, else the system's hint
         self.horizon = int(config.horizon if config.horizon is not None else system.hint("neural_horizon"))
         # every iterate is certified in this mode; "verified" proves only the reported
@@ -158,7 +147,8 @@ class Trainer:
                 try:
                     cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
                                             gradient=V.gradient if mode == "lipschitz" else None,
-                                            values=None if known is None else known[g], even=self.even)
+                                            values=None if known is None else known[g], even=self.even,
+                                            odd=self.odd[g])
                 except EstimationError:  # a mode this network cannot serve: the estimate fails
                     raise
                 except ValueError:  # the front end refuses a V that is NaN on the grid
@@ -177,15 +167,22 @@ class Trainer:
     def _rollouts(self, gaps):
         """End states of ``horizon`` closed-loop steps from the grid points ``gaps[g]`` of
         every gain, simulated once (cached) and all gains in one RK4 loop with a gain per
-        state (a state's trajectory does not depend on which others share the loop)."""
+        state (a state's trajectory does not depend on which others share the loop, so
+        the states are also split between the estimate's threads: :func:`row_parallel`)."""
         todo = [(g, idx[~self.have_end[g, idx]]) for g, idx in enumerate(gaps)]
         todo = [(g, t) for g, t in todo if len(t)]
         if todo:
             x = np.concatenate([self.X[t] for _, t in todo])
             K = np.concatenate([np.broadcast_to(self.Ks[g], (len(t),) + self.Ks[g].shape) for g, t in todo])
-            with np.errstate(all="ignore"):
-                for _ in range(self.horizon):
-                    x = rk4_step(self.system, x, K)
+
+            def rows(a, b):
+                with np.errstate(all="ignore"):
+                    xs = x[a:b]
+                    for _ in range(self.horizon):
+                        xs = rk4_step(self.system, xs, K[a:b])
+                    x[a:b] = xs
+
+            row_parallel(rows, len(x))
             start = 0
             for g, t in todo:
                 self.end[g, t] = x[start:start + len(t)]
