@@ -167,7 +167,7 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience, threads=1, points=251):
+def synthesis(max_iter, patience, threads="auto", points=251):
     """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 150 s at
     251 points per axis, 60 s at 41)."""
     s = rc.benchmark("pendulum_a")
@@ -180,8 +180,20 @@ def synthesis(max_iter, patience, threads=1, points=251):
             f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / wall:.0f} % of the "
             f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
+    if threads == "auto":
+        threads = f"auto ({network_threads()})"
     return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall],
                  target=target, note=note)]
+
+
+def _threads(text):
+    return text if text == "auto" else int(text)
+
+
+def network_threads():
+    """The thread count "auto" resolves to in this process."""
+    from roacompare.estimators.neural.network import auto_threads
+    return auto_threads()
 
 
 def main(argv=None):
@@ -194,7 +206,8 @@ def main(argv=None):
     ap.add_argument("--patience", type=int, default=100)
     ap.add_argument("--only-synthesis", action="store_true")
     ap.add_argument("--only-sizes", action="store_true")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads of the synthesis' estimator")
+    ap.add_argument("--threads", type=_threads, default="auto",
+                    help="the synthesis' estimator's threads: a count or 'auto' (the default: the process's CPUs)")
     ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "

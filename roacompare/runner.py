@@ -589,18 +589,29 @@ def _cache_path() -> Path:
 
 
 def calibrate(estimator, params: dict, system_name: str, overrides: dict, points_per_dim: int,
-              cache: dict | None = None, progress=None) -> dict:
+              cache: dict | None = None, progress=None, threads: int | None = None) -> dict:
     """Measured seconds of one estimate: ``cold`` (a fresh estimator at K_LQR) and ``warm``
     (the same instance at a gain 2 % away, as inside a PSO). ``estimator`` None is the
-    reference ROA. Results are cached by code version, machine and arguments;
-    ``progress(estimator, system_name, points_per_dim)`` is called before a probe runs
-    (not for a cached one)."""
+    reference ROA. ``threads``: the BLAS / OpenMP threads the probe runs under (a
+    worker's share of the CPUs, which estimators that size themselves to the process,
+    such as ``neural``'s ``threads="auto"``, follow); None: the process's. Results are
+    cached by code version, machine and arguments; ``progress(estimator, system_name,
+    points_per_dim)`` is called before a probe runs (not for a cached one)."""
     key = json.dumps([code_version(), platform.processor() or platform.machine(), os.cpu_count(), estimator,
-                      params, system_name, overrides, points_per_dim], sort_keys=True, default=str)
+                      params, system_name, overrides, points_per_dim, threads], sort_keys=True, default=str)
     if cache is not None and key in cache:
         return cache[key]
     if progress:
         progress(estimator, system_name, points_per_dim)
+    if threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=threads):
+            out = calibrate(estimator, params, system_name, overrides, points_per_dim, progress=None)
+        if cache is not None:
+            cache[key] = out
+            _save_cache(cache)
+        return out
     system = benchmark(system_name, **overrides)
     grid = StateGrid(system, points_per_dim)
     grid.points, grid.boundary
@@ -649,6 +660,7 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
         cache = json.loads(path.read_text())
     except (OSError, ValueError):
         cache = {}
+    threads = max(1, (os.cpu_count() or 1) // max(1, workers))   # a worker's share, as process_pool gives
     rows = []
     for spec in specs.values():
         kind = KINDS[spec["kind"]]
@@ -662,7 +674,7 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
         for c in cells + more:
             t = n = 0.0
             for est, par, b, ov, ppd, count, warm in kind.planned_estimates(c):
-                m = calibrate(est, par, b, ov, ppd, cache, progress)
+                m = calibrate(est, par, b, ov, ppd, cache, progress, threads=threads)
                 t += count * m["warm" if warm else "cold"]
                 n += count
             rows.append(dict(experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1,

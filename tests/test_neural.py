@@ -384,6 +384,30 @@ def test_row_parallel_splits_rows_and_restores_threads():
         assert torch.get_num_threads() == max(1, max(before))
 
 
+def _rows_in_a_child(n):
+    from roacompare.estimators.neural import network
+
+    inherited = network._ROW_POOL is not None
+    seen = []
+    with network.cpu_threads(2):
+        network.row_parallel(lambda a, b: seen.append((a, b)), n)
+    return inherited, sorted(seen)
+
+
+def test_row_parallel_in_a_forked_worker():
+    # a runner's worker forked after the parent used the row threads gets threads of its
+    # own (the parent's pool object has none in the child: work sent to it can hang)
+    import multiprocessing
+
+    from roacompare.estimators.neural import network
+
+    n = 2 * network.ROW_PART_MIN
+    halves = [(0, n // 2), (n // 2, n)]
+    assert _rows_in_a_child(n)[1] == halves and network._ROW_POOL is not None
+    with multiprocessing.get_context("fork").Pool(1) as pool:
+        assert pool.apply_async(_rows_in_a_child, (n,)).get(timeout=60) == (False, halves)
+
+
 def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
     # Within a batch, gains near an earlier cold-started ("leader") gain start from its
     # network: the batch gives exactly what one-after-another estimates give.

@@ -329,6 +329,39 @@ def test_plan_runs_nothing_and_projects_from_a_cached_calibration(tmp_path, caps
     assert t["cells"].iloc[-1] == n_cells and t["wall_s"].iloc[-1] == pytest.approx(t["cpu_s"].iloc[-1] / 2)
 
 
+def test_calibration_probes_under_a_workers_share_of_the_cpus(monkeypatch):
+    # --plan's probes run with the BLAS threads a worker gets (estimators that size
+    # themselves to the process, as neural's threads="auto", follow), and the share is
+    # part of the cached key
+    from threadpoolctl import threadpool_info
+
+    from roacompare import runner
+
+    seen = []
+    real = runner.get_estimator
+
+    def recording(name, **params):
+        est = real(name, **params)
+        estimate = est.estimate
+
+        def spy(*args, **kw):
+            seen.append(sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
+            return estimate(*args, **kw)
+
+        est.estimate = spy
+        return est
+
+    monkeypatch.setattr(runner, "get_estimator", recording)
+    monkeypatch.setattr(runner, "_save_cache", lambda cache: None)
+    cache = {}
+    runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache, threads=1)
+    assert seen == [[1], [1]] and len(cache) == 1
+    runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache, threads=1)
+    assert len(seen) == 2                                   # cached
+    runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache)
+    assert len(seen) == 4 and len(cache) == 2               # the process's share: another key
+
+
 def test_worker_processes_share_the_cpus():
     # each worker process's BLAS gets cpu_count // jobs threads (two workers with a thread
     # per CPU each ran the neural proofs at half speed on 2 cores)

@@ -3,7 +3,9 @@
 :class:`Parametrization` maps free parameters, stacked along a leading gain axis, to layer
 weights ``W = [G1^T G1 + eps I ; G2]`` and evaluates V on batches; :class:`NetworkFunction`
 is the numpy V(x) (and grad V) of one network, used by the certifier during training and
-as the estimate's ``lyapunov``. This module knows neither the training nor the certifier.
+as the estimate's ``lyapunov``; :func:`cpu_threads` sets an estimate's CPU threads, which
+:func:`row_parallel` shares rows between. This module knows neither the training nor the
+certifier.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from roacompare.interval import bisect_widest
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
 __all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN", "cpu_threads",
-           "row_parallel"]
+           "auto_threads", "row_parallel"]
 
 _TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
@@ -68,7 +70,7 @@ def _blas_pools():
     return _BLAS
 
 
-def _auto_threads() -> int:
+def auto_threads() -> int:
     """The process's share of the CPUs: numpy's BLAS threads now (every CPU in a plain
     process, ``cpu_count // jobs`` in a runner's worker, which limits them)."""
     counts = [int(info["num_threads"]) for info in _blas_pools().info()]
@@ -83,7 +85,7 @@ def cpu_threads(threads):
 
     torch's intra-op threads and the row-parallel numpy work (:func:`row_parallel`: V on
     the grid, the gap rollouts) get T threads: ``threads``, or with "auto" the process's
-    share of the CPUs (:func:`_auto_threads`); None leaves torch as it is and runs the
+    share of the CPUs (:func:`auto_threads`); None leaves torch as it is and runs the
     numpy work on the calling thread. When T > 1 numpy's BLAS gets one thread meanwhile:
     OpenBLAS's threads spin-wait after every call and take the cores from torch's (a
     41-point K_O synthesis took 95 s with both at 2 threads, 60 s with BLAS at one).
@@ -95,7 +97,7 @@ def cpu_threads(threads):
     if threads is None:
         yield
         return
-    T = _auto_threads() if threads == "auto" else int(threads)
+    T = auto_threads() if threads == "auto" else int(threads)
     old, old_rows = torch.get_num_threads(), _ROW_WORKERS
     torch.set_num_threads(T)
     _ROW_WORKERS = T
@@ -105,6 +107,16 @@ def cpu_threads(threads):
     finally:
         torch.set_num_threads(old)
         _ROW_WORKERS = old_rows
+
+
+def _forget_pool():
+    # a forked child (a runner's worker) has the pool object but none of its threads
+    global _ROW_POOL
+    _ROW_POOL = None
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool)
 
 
 def row_parallel(fn, n_rows: int) -> None:
@@ -240,8 +252,9 @@ _NP_ACTIVATIONS = {torch.tanh: lambda z, out: np.tanh(z, out=out),
 class NetworkFunction:
     """numpy ``V(x)`` (..., n) -> (...) of one network, evaluated in chunks of ``chunk``
     states in the weights' dtype: on the CPU by numpy (its vectorized tanh is about 4x
-    faster than torch's in float64, and V on the grid is the certifier's main cost), on
-    another device by torch there; :meth:`gradient` by autograd."""
+    faster than torch's in float64, and V on the grid is the certifier's main cost), the
+    rows shared between an estimate's threads (:func:`row_parallel`), on another device
+    by torch there; :meth:`gradient` by autograd."""
 
     def __init__(self, weights, inv_scale, act, chunk):
         self.weights = weights
