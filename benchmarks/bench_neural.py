@@ -181,19 +181,14 @@ def synthesis(max_iter, patience, threads="auto", points=251):
             f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
     if threads == "auto":
-        threads = f"auto ({network_threads()})"
+        from roacompare.estimators.neural.network import auto_threads
+        threads = f"auto ({auto_threads()})"
     return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall],
                  target=target, note=note)]
 
 
 def _threads(text):
     return text if text == "auto" else int(text)
-
-
-def network_threads():
-    """The thread count "auto" resolves to in this process."""
-    from roacompare.estimators.neural.network import auto_threads
-    return auto_threads()
 
 
 def main(argv=None):

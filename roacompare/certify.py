@@ -123,7 +123,7 @@ from .estimator import EstimationError
 from .grid import StateGrid
 
 __all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex",
-           "check_budget"]
+           "check_budget", "odd_successors"]
 
 MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -343,6 +343,13 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
                        lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1))
 
 
+def odd_successors(successors) -> bool:
+    """``successors[N-1-i] == -successors[i]`` bit for bit (NaN equal to NaN): on a grid
+    symmetric about the origin, the closed loop is odd at its points (the test behind
+    :func:`certify_lyapunov`'s ``odd``)."""
+    return bool(np.array_equal(successors[::-1], -successors, equal_nan=True))
+
+
 def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=None, values=None,
                      successors=None, even: bool = False, odd: bool | None = None, rtol: float = 1e-9,
                      budget: int = 400_000, max_depth: int = 12) -> Certificate:
@@ -375,8 +382,8 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         evaluated point by point.
     odd : bool, optional
         With ``even`` on a symmetric grid: whether ``successors`` is odd bit for bit,
-        ``successors[N-1-i] == -successors[i]`` (NaN equal to NaN); tested here when
-        omitted. A caller certifying many V with the same successors tests once and
+        ``successors[N-1-i] == -successors[i]`` (NaN equal to NaN,
+        :func:`odd_successors`); tested here when omitted. A caller certifying many V with the same successors tests once and
         passes the answer (a wrong True would mirror values that are not V's).
     budget, max_depth : int
         Verified mode: the most boxes whose decrease bound is evaluated, and the most
@@ -432,7 +439,7 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     if fold is None or successors is None:
         odd = False
     elif odd is None:
-        odd = np.array_equal(successors[::-1], -successors, equal_nan=True)
+        odd = odd_successors(successors)
     Vn = np.full(N, np.inf)
     cand = np.flatnonzero(Vx < Vx[grid.boundary].min()) if mode == "grid" else np.arange(N)
     if odd:

@@ -18,6 +18,7 @@ profile or code version is refused with a message, never mixed in.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -336,8 +337,12 @@ def process_pool(jobs: int):
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    threads = max(1, (os.cpu_count() or 1) // max(1, jobs))
-    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(threads,))
+    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(worker_share(jobs),))
+
+
+def worker_share(jobs: int) -> int:
+    """A worker's BLAS / OpenMP threads when ``jobs`` workers share this machine's CPUs."""
+    return max(1, (os.cpu_count() or 1) // max(1, jobs))
 
 
 def _processes(cells, jobs, scheduler):
@@ -603,15 +608,17 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
         return cache[key]
     if progress:
         progress(estimator, system_name, points_per_dim)
-    if threads is not None:
-        from threadpoolctl import threadpool_limits
+    from threadpoolctl import threadpool_limits
 
-        with threadpool_limits(limits=threads):
-            out = calibrate(estimator, params, system_name, overrides, points_per_dim, progress=None)
-        if cache is not None:
-            cache[key] = out
-            _save_cache(cache)
-        return out
+    with threadpool_limits(limits=threads) if threads is not None else contextlib.nullcontext():
+        out = _probe(estimator, params, system_name, overrides, points_per_dim)
+    if cache is not None:
+        cache[key] = out
+        _save_cache(cache)  # after every probe: an interrupted plan keeps what it measured
+    return out
+
+
+def _probe(estimator, params, system_name, overrides, points_per_dim) -> dict:
     system = benchmark(system_name, **overrides)
     grid = StateGrid(system, points_per_dim)
     grid.points, grid.boundary
@@ -627,11 +634,7 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
         t0 = time.perf_counter()
         est.estimate(system, K * np.array(1.02), grid)
         warm = time.perf_counter() - t0
-    out = {"cold": cold, "warm": warm}
-    if cache is not None:
-        cache[key] = out
-        _save_cache(cache)  # after every probe: an interrupted plan keeps what it measured
-    return out
+    return {"cold": cold, "warm": warm}
 
 
 def _save_cache(cache: dict) -> None:
@@ -660,7 +663,7 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
         cache = json.loads(path.read_text())
     except (OSError, ValueError):
         cache = {}
-    threads = max(1, (os.cpu_count() or 1) // max(1, workers))   # a worker's share, as process_pool gives
+    threads = worker_share(workers)
     rows = []
     for spec in specs.values():
         kind = KINDS[spec["kind"]]

@@ -26,7 +26,7 @@ def relative_distance(K, K_ref):
     """``|K - K_ref|_F / |K_ref|_F``: how far a gain is from a cached (or leading) one;
     ``K_ref`` (m, p) gives a float, a stack (M, m, p) an array (M,), by one formula."""
     K_ref = np.asarray(K_ref, float)
-    d = np.sqrt(np.square(K - K_ref).sum(axis=(-2, -1))) / np.maximum(np.sqrt(np.square(K_ref).sum(axis=(-2, -1))), 1e-12)
+    d = np.linalg.norm(K - K_ref, axis=(-2, -1)) / np.maximum(np.linalg.norm(K_ref, axis=(-2, -1)), 1e-12)
     return float(d) if d.ndim == 0 else d
 
 

@@ -55,7 +55,7 @@ def resolve_device(device: str) -> torch.device:
 # -- an estimate's CPU threads --------------------------------------------------------
 #: Worker threads of :func:`row_parallel` (set by :func:`cpu_threads` during an estimate).
 _ROW_WORKERS = 1
-_ROW_POOL = None
+_ROW_POOL = None    # (threads, ThreadPoolExecutor), made at the first split call
 #: The fewest rows a part of :func:`row_parallel` gets: far above the sizes where BLAS
 #: switches to small-matrix kernels, so a row's arithmetic is that of the whole call.
 ROW_PART_MIN = 4096
@@ -130,11 +130,11 @@ def row_parallel(fn, n_rows: int) -> None:
     if k == 1:
         fn(0, n_rows)
         return
-    if _ROW_POOL is None or _ROW_POOL._max_workers < k:
+    if _ROW_POOL is None or _ROW_POOL[0] < k:
         from concurrent.futures import ThreadPoolExecutor
-        _ROW_POOL = ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows")
+        _ROW_POOL = (k, ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows"))
     edges = [n_rows * i // k for i in range(k + 1)]
-    parts = [_ROW_POOL.submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
+    parts = [_ROW_POOL[1].submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
     for part in parts:
         part.result()
 

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from roacompare import Certificate, EstimationError, certify, certify_lyapunov, cost_matrix, rk4_step
+from roacompare.certify import odd_successors
 
 from .config import NeuralConfig
 from .network import EVEN, Parametrization, row_parallel
@@ -120,8 +121,7 @@ class Trainer:
         self.failed = [""] * self.G
         self.even = config.activation in EVEN
         # whether each closed loop is odd on the grid, tested once (certify_lyapunov's ``odd``)
-        self.odd = [bool(self.even and grid.symmetric and np.array_equal(xn[::-1], -xn, equal_nan=True))
-                    for xn in self.Xn]
+        self.odd = [bool(self.even and grid.symmetric and odd_successors(xn)) for xn in self.Xn]
         # the gap states' horizon: the configuration's, else the system's hint
         self.horizon = int(config.horizon if config.horizon is not None else system.hint("neural_horizon"))
         # every iterate is certified in this mode; "verified" proves only the reported
