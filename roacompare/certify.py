@@ -404,6 +404,8 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     """
     if mode not in MODES:
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
+    if odd is not None and not isinstance(odd, (bool, np.bool_)):
+        raise ValueError(f"odd must be True, False or None (tested), got {odd!r}")
     if mode == "verified":
         check_budget(budget, "budget")
         _verification_hooks(V)

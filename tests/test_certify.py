@@ -119,3 +119,5 @@ def test_even_v_with_odd_successors_declared_or_tested():
         assert certs[odd].level == certs[None].level
         assert np.array_equal(certs[odd].inside, certs[None].inside)
     assert evaluated[True] == evaluated[None] < evaluated[False]
+    with pytest.raises(ValueError, match="odd must be"):
+        rc.certify_lyapunov(V, None, g, successors=succ, even=True, odd="yes")
