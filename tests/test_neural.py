@@ -427,6 +427,53 @@ def test_batch_followers_warm_start_from_leaders_like_sequential_calls():
     assert not any(b.diagnostics["warm_started"] for b in cold)
 
 
+def test_a_warm_start_kept_at_its_start_reuses_the_float64_grid_values(monkeypatch):
+    # A float32 warm start whose kept iterate is its first (the start's network, as in most
+    # warm starts inside a synthesis) certifies it in float64 with the cached float64 V on
+    # the grid instead of evaluating it again; a kept later iterate is evaluated. Either
+    # way the same estimates as with the cached float64 values dropped.
+    import dataclasses
+
+    import torch
+
+    from roacompare.estimators.neural import cache, network
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    # cold; warm from float64 weights (no float64 values reusable); warm kept at 1; warm kept at 0
+    chain = [K * f for f in ([1.0, 1.0], [1.01, 0.995], [1.03, 0.98], [1.04, 0.97])]
+    half = (grid.n_points + 1) // 2
+    evals = []
+    real_call, real_nearest = network.NetworkFunction.__call__, cache.NetworkCache.nearest
+
+    def counting(self, x):
+        evals[-1] += len(x) == half and self.weights[0].dtype == torch.float64
+        return real_call(self, x)
+
+    def dropping(self, *args):
+        hit = real_nearest(self, *args)
+        return None if hit is None else dataclasses.replace(hit, exact_values=None)
+
+    monkeypatch.setattr(network.NetworkFunction, "__call__", counting)
+    runs = []
+    for drop in (False, True):
+        if drop:
+            monkeypatch.setattr(cache.NetworkCache, "nearest", dropping)
+        est = rc.get_estimator("neural", **FAST)
+        runs.append([])
+        for Kc in chain:
+            evals.append(0)
+            runs[-1].append(est.estimate(system, Kc, grid))
+    kept = [r.diagnostics["kept_iter"] for r in runs[0][1:]]
+    assert [r.diagnostics["warm_started"] for r in runs[0]] == [False, True, True, True]
+    assert kept[1] > 0 and kept[2] == 0, kept     # the chain covers both cases
+    assert evals[:4] == [*evals[4:7], evals[7] - 1]   # one float64 evaluation fewer, the last
+    for a, b in zip(*runs):
+        assert a.level == b.level and np.array_equal(a.inside, b.inside)
+        assert all(np.array_equal(u, v) for u, v in zip(a.lyapunov.kernels, b.lyapunov.kernels))
+
+
 @pytest.mark.parametrize("warm_dtype", ["float64", "float32"])
 def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch, warm_dtype):
     # A warm start takes the cached network's V on the grid instead of evaluating it

@@ -41,12 +41,16 @@ class WarmStart:
     distance : float
         :func:`relative_distance` of the gain to the cached one.
     values : array (N,) or None
-        Its V on the grid asked about, when kept.
+        Its V on the grid asked about, when kept, as its training evaluated it (in the
+        training dtype).
+    exact_values : array (N,) or None
+        The same network's float64 V there (its certificate's), when kept.
     """
 
     weights: list
     distance: float
     values: np.ndarray | None
+    exact_values: np.ndarray | None = None
 
 
 @dataclass
@@ -54,7 +58,7 @@ class _Entry:
     K: np.ndarray
     weights: list
     estimates: dict = field(default_factory=dict)   # grid shape -> RoaEstimate
-    values: tuple | None = None                     # (grid shape, V on that grid)
+    values: tuple | None = None                     # (grid shape, V on that grid, float64 V there)
 
 
 class NetworkCache:
@@ -107,20 +111,21 @@ class NetworkCache:
         best, best_d = entries[i], float(d[i])
         if best_d > radius:
             return None
-        values = best.values[1] if best.values is not None and best.values[0] == grid_shape else None
-        return WarmStart(weights=best.weights, distance=best_d, values=values)
+        values, exact = best.values[1:] if best.values is not None and best.values[0] == grid_shape else (None, None)
+        return WarmStart(weights=best.weights, distance=best_d, values=values, exact_values=exact)
 
-    def add(self, skey, K, weights, grid_shape, estimate, values=None) -> None:
+    def add(self, skey, K, weights, grid_shape, estimate, values=None, exact_values=None) -> None:
         """Cache gain K's network trained on a grid of this shape, its estimate there and
-        its V on that grid (kept for the ``VALUES_KEPT`` most recent networks: a warm start
-        from it then skips one evaluation). The estimates of the gain on other grids stay."""
+        its V on that grid, in the training dtype and in float64 (kept for the
+        ``VALUES_KEPT`` most recent networks: a warm start from it then skips an
+        evaluation or two). The estimates of the gain on other grids stay."""
         if self.size == 0:
             return
         key = (skey, K.tobytes())
         old = self._entries.pop(key, None)
         entry = _Entry(K=K.copy(), weights=weights, estimates=old.estimates if old else {})
         entry.estimates[grid_shape] = estimate
-        entry.values = None if values is None else (grid_shape, values)
+        entry.values = None if values is None else (grid_shape, values, exact_values)
         self._entries[key] = entry
         while len(self._entries) > self.size:
             self._entries.popitem(last=False)

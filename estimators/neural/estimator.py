@@ -75,7 +75,9 @@ class NeuralEstimator(RoaEstimator):
     returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
     (relative Frobenius distance) of a cached one starts from that network, skips
     pre-training and runs ``warm_iters`` outer iterations, trained in ``warm_dtype``
-    (float32 by default; the kept iterate certified in float64), which is what makes the
+    (float32 by default; the kept iterate certified in float64, with the cached network's
+    float64 V on the grid when the kept iterate is the start's network, as in most warm
+    starts of a synthesis), which is what makes the
     estimator usable inside a particle swarm (each particle restarts from its previous
     iterate). Within one batch, gains without a cached neighbour are split greedily (in
     batch order) into leaders, each farther than ``warm_radius`` from every earlier
@@ -287,8 +289,6 @@ class NeuralEstimator(RoaEstimator):
                                    ignore=("certifier", "verify_budget", "cache_size")) + (str(device),)
 
         def train(idx, starts=None):
-            # the training's V on the grid is the float64 V only when it trained in float64
-            exact = (config if starts is None else warm_config).dtype == "float64"
             if starts is None:
                 key = cold_key(idx)
                 res = _COLD.get(key, self.certifier) if key is not None else None
@@ -300,13 +300,13 @@ class NeuralEstimator(RoaEstimator):
             else:
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.
-                dt = np.dtype(warm_config.dtype)
+                same = [s.weights[0].dtype == np.dtype(warm_config.dtype) for s in starts]
                 res = Trainer(warm_config, system, [loops[i] for i in idx], grid, device).run(
-                    [s.weights for s in starts],
-                    [s.values if s.weights[0].dtype == dt else None for s in starts])
+                    [s.weights for s in starts], [s.values if ok else None for s, ok in zip(starts, same)],
+                    [s.exact_values if ok else None for s, ok in zip(starts, same)])
             for j, (i, r) in enumerate(zip(idx, res)):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
-                out[i] = self._finish(system, loops[i], grid, skey, config, r, extra, exact)
+                out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)
 
         with cpu_threads(self.threads):
             # Cold and warm gains are trained as separate batches (stacking does not
@@ -345,7 +345,7 @@ class NeuralEstimator(RoaEstimator):
                 leaders.append(i)
         return leaders, followers
 
-    def _finish(self, system, loop, grid, skey, config, r, extra, exact_values):
+    def _finish(self, system, loop, grid, skey, config, r, extra):
         from .network import lyapunov_function
 
         diagnostics = {**r.diagnostics, **extra}
@@ -354,14 +354,14 @@ class NeuralEstimator(RoaEstimator):
                                       status=Status.FAILED, message=r.failed, diagnostics=diagnostics)
         V = lyapunov_function(r.kernels, config, system.scale)
         if self.certifier == "verified":
-            est = self._verified(system, loop, grid, config, r, V, diagnostics, exact_values)
+            est = self._verified(system, loop, grid, config, r, V, diagnostics)
         else:
             est = self.make_estimate(system, loop.K, grid, inside=r.inside, level=r.level, lyapunov=V,
                                      diagnostics=diagnostics)
-        self._cache.add(skey, loop.K, r.weights, grid.shape, est, r.values)
+        self._cache.add(skey, loop.K, r.weights, grid.shape, est, r.values, r.exact_values)
         return est
 
-    def _verified(self, system, loop, grid, config, r, V, diagnostics, exact_values):
+    def _verified(self, system, loop, grid, config, r, V, diagnostics):
         """The verified estimate of the kept network: its level proved for every state
         by :func:`roacompare.certify_lyapunov` (mode "verified", V's enclosures from
         :class:`~roacompare.estimators.neural.network.NetworkFunction`) on the true closed
@@ -373,7 +373,7 @@ class NeuralEstimator(RoaEstimator):
         from .network import EVEN
 
         cert = certify_lyapunov(V, loop.step, grid, mode="verified", even=config.activation in EVEN,
-                                values=r.values if exact_values else None, budget=config.verify_budget)
+                                values=r.exact_values, budget=config.verify_budget)
         below = int(np.count_nonzero(cert.values < cert.level))
         count = int(cert.inside.sum())
         diagnostics = {**diagnostics, "limited_by": str(cert.limited_by), "margin": float(cert.margin),

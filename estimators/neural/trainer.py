@@ -65,7 +65,11 @@ class TrainedNetwork:
     diagnostics : dict
         Scalars for the estimate (history of levels and counts as JSON strings).
     values : array (N,)
-        Its V on the grid (reused by a warm start from it on the same grid).
+        Its V on the grid as the training evaluated it (reused by a warm start from it on
+        the same grid).
+    exact_values : array (N,)
+        Its float64 V on the grid, the certificate's (``values`` when it trained in
+        float64; reused by a warm start from it whose kept iterate is its first).
     """
 
     failed: str
@@ -75,6 +79,7 @@ class TrainedNetwork:
     kernels: list
     diagnostics: dict
     values: np.ndarray
+    exact_values: np.ndarray
 
 
 class Trainer:
@@ -387,12 +392,13 @@ class Trainer:
             labels.append(lab)
         return self._sgd(params, sets, labels, c_train)
 
-    def run(self, starts=None, known=None) -> list[TrainedNetwork]:
+    def run(self, starts=None, known=None, known_exact=None) -> list[TrainedNetwork]:
         """Train and certify; one :class:`TrainedNetwork` per gain.
 
         ``starts``: None for a cold start (initialization and pre-training), else one
         cached weight list per gain (warm start, no pre-training); ``known``: the cached
-        networks' V on this grid (or None per gain).
+        networks' V on this grid in the training dtype, ``known_exact`` in float64 (or
+        None per gain; each must be that of the start's network exactly).
         """
         cfg = self.cfg
         G = self.G
@@ -439,7 +445,7 @@ class Trainer:
 
         proxies = [b.certificate for b in best]
         if not exact:
-            best = self._certify_exact(best)
+            best = self._certify_exact(best, known_exact)
         out = []
         for g in range(G):
             b = best[g]
@@ -456,18 +462,22 @@ class Trainer:
                       "counts": json.dumps([h[1] for h in history[g]])})
             out.append(TrainedNetwork(failed=self.failed[g], inside=cert.inside, level=float(cert.level),
                                       weights=b.weights, kernels=b.kernels, diagnostics=d,
-                                      values=proxies[g].values))
+                                      values=proxies[g].values, exact_values=cert.values))
         return out
 
-    def _certify_exact(self, best: list[Iterate]) -> list[Iterate]:
+    def _certify_exact(self, best: list[Iterate], known_exact=None) -> list[Iterate]:
         """The kept iterates of a network trained in float32, certified in float64: the
         layer weights are recomputed in float64 from the (exactly converted) free
         parameters and V is evaluated in float64, so the certificate is that of the
-        float64 network on the true closed loop, as for a network trained in float64."""
+        float64 network on the true closed loop, as for a network trained in float64.
+        A kept first iterate of a warm start is the start's network: its float64 V on the
+        grid, when known (``known_exact``), is not evaluated again (it is the kept iterate
+        of most warm starts inside a synthesis)."""
         params = self.exact.stack([b.weights for b in best])
         with torch.no_grad():
             Ws = self.exact.kernels(params)
-        certs = self._certify(Ws, net=self.exact)
+        known = [None if known_exact is None or b.iteration != 0 else known_exact[g] for g, b in enumerate(best)]
+        certs = self._certify(Ws, known, net=self.exact)
         return [dataclasses.replace(b, certificate=cert, count=int(cert.inside.sum()),
                                     kernels=[W[g].detach().cpu().numpy().copy() for W in Ws])
                 for g, (b, cert) in enumerate(zip(best, certs))]
