@@ -2,7 +2,7 @@
 
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
                                       [--synthesis | --only-synthesis | --only-sizes] [--max-iter N] [--patience N]
-                                      [--threads T] [--points P]
+                                      [--threads T] [--points P] [--synthesis-repeats N]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -26,9 +26,10 @@ sizes (every benchmark at K_LQR, its default grid)
     the number of neural grid points the simulation rejects (must be 0).
 
 synthesis (``--synthesis``)
-    one K_O synthesis on pendulum_a with 20 particles and the paper's stopping rule on a
-    ``--points`` grid (default 251; target 150 s, 60 s at 41 points), with iterations,
-    estimator calls and the time share.
+    K_O syntheses on pendulum_a with 20 particles and the paper's stopping rule on a
+    ``--points`` grid (default 251; target 150 s, 60 s at 41 points): the median wall
+    time of ``--synthesis-repeats`` runs (default 1; they must agree exactly), with
+    iterations, estimator calls and the time share.
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -167,23 +168,33 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience, threads="auto", points=251):
-    """One K_O synthesis on pendulum_a, 20 particles, neural estimator (target 150 s at
-    251 points per axis, 60 s at 41)."""
+def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
+    """K_O syntheses on pendulum_a, 20 particles, neural estimator (target 150 s at 251
+    points per axis, 60 s at 41): the median wall time of ``repeats`` runs, each with a
+    fresh estimator and the process-wide stores cleared (nothing carried over); the runs
+    must agree (same seed, same synthesis: iterations, estimator calls and gain)."""
     s = rc.benchmark("pendulum_a")
     g = rc.StateGrid(s, points)
-    t0 = time.perf_counter()
-    r = rc.synthesize(s, _fresh(threads=threads), objective="K_O", particles=20, seed=0,
-                      grid=g, max_iter=max_iter, patience=patience)
-    wall = time.perf_counter() - t0
+    walls, results = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        results.append(rc.synthesize(s, _fresh(threads=threads), objective="K_O", particles=20, seed=0,
+                                     grid=g, max_iter=max_iter, patience=patience))
+        walls.append(time.perf_counter() - t0)
+    r = results[0]
+    for other in results[1:]:
+        if (other.iterations, other.estimates) != (r.iterations, r.estimates) or \
+                not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
+            raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
+    wall = statistics.median(walls)
     note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
-            f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / wall:.0f} % of the "
-            f"time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
+            f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
+            f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
     if threads == "auto":
         from roacompare.estimators.neural.network import auto_threads
         threads = f"auto ({auto_threads()})"
-    return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", [wall],
+    return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", walls,
                  target=target, note=note)]
 
 
@@ -204,6 +215,8 @@ def main(argv=None):
     ap.add_argument("--threads", type=_threads, default="auto",
                     help="the synthesis' estimator's threads: a count or 'auto' (the default: the process's CPUs)")
     ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
+    ap.add_argument("--synthesis-repeats", type=int, default=1,
+                    help="syntheses timed (their median is the figure; each takes minutes)")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
@@ -211,7 +224,7 @@ def main(argv=None):
     if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
-        rows += synthesis(args.max_iter, args.patience, args.threads, args.points)
+        rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats)
     write_csv(Path(args.out) / "bench_neural.csv", FIELDS, rows)
 
 
