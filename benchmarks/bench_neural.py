@@ -199,12 +199,22 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
 
 
 def _threads(text):
-    return text if text == "auto" else int(text)
+    return text if text == "auto" else _positive(text)
+
+
+def _positive(text):
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}")
+    return n
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=_positive, default=3)
     ap.add_argument("--out", default="results")
     ap.add_argument("--skip-sizes", action="store_true")
     ap.add_argument("--synthesis", action="store_true", help="also time one K_O synthesis (minutes)")
@@ -215,7 +225,7 @@ def main(argv=None):
     ap.add_argument("--threads", type=_threads, default="auto",
                     help="the synthesis' estimator's threads: a count or 'auto' (the default: the process's CPUs)")
     ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
-    ap.add_argument("--synthesis-repeats", type=int, default=1,
+    ap.add_argument("--synthesis-repeats", type=_positive, default=1,
                     help="syntheses timed (their median is the figure; each takes minutes)")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
