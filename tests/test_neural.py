@@ -6,6 +6,7 @@ Small grids and shortened training keep this file fast; the 251-point figures co
 
 import dataclasses
 import importlib.util
+import json
 import pickle
 import subprocess
 import sys
@@ -21,6 +22,17 @@ import roacompare as rc  # noqa: E402
 # Shortened training for the tests that check mechanics rather than quality.
 FAST = dict(pretrain_steps=60, outer_iters=4, inner_steps=5, batch_size=300, pretrain_batch=300)
 FAST_WARM_ITERS = 3  # the default warm_iters
+
+
+def _patience_stop(counts, patience, iters):
+    """The outer iterations a warm start with ``warm_patience`` runs, read off its history
+    of certified counts: it stops after ``patience`` iterates in a row without a new best."""
+    best, stale = counts[0], 0
+    for k, c in enumerate(counts[1:], 1):
+        best, stale = (c, 0) if c > best else (best, stale + 1)
+        if stale >= patience:
+            return k
+    return iters
 
 
 @pytest.fixture(scope="module")
@@ -59,6 +71,8 @@ def test_faithful_defaults():
     assert p["classifier_level"] == 1.0 and p["pretrain_target"] == "reference"
     # Warm starts (the in-loop cost of a swarm) train in float32, certified in float64.
     assert p["warm_dtype"] == "float32" and p["warm_iters"] == 3
+    # and stop after an iterate that does not enlarge the set
+    assert p["warm_patience"] == 1
 
 
 def _pretrain_mae(system, grid, K, **kw):
@@ -314,7 +328,9 @@ def test_batch_matches_single_and_warm_start():
     # A nearby gain starts from the cached network, without pre-training.
     near = est.estimate(system, K * [[1.04, 0.98]], grid)
     assert near.status == "ok" and near.diagnostics["warm_started"]
-    assert near.diagnostics["outer_iters_run"] == est.warm_iters
+    run = near.diagnostics["outer_iters_run"]
+    assert 1 <= run <= est.warm_iters and len(json.loads(near.diagnostics["counts"])) == run + 1
+    assert run == _patience_stop(json.loads(near.diagnostics["counts"]), est.warm_patience, est.warm_iters)
     assert near.diagnostics["warm_distance"] < est.warm_radius
     # Without warm starts the same gain is estimated cold, as a fresh instance would.
     cold = rc.get_estimator("neural", warm_start=False, **FAST)
@@ -511,8 +527,9 @@ def test_warm_start_reuses_the_cached_networks_grid_values(monkeypatch, warm_dty
     # warm estimates: one grid evaluation per growth iteration, plus the start's unless
     # reused, plus the float64 certificate of the kept float32 iterate
     extra = warm_dtype == "float32"
-    assert grid_evals[1::2] == [FAST_WARM_ITERS + extra, FAST_WARM_ITERS + 1 + extra]
     a, b = runs
+    n = a.diagnostics["outer_iters_run"]
+    assert grid_evals[1::2] == [n + extra, n + 1 + extra]
     assert a.diagnostics["warm_started"] and b.diagnostics["warm_started"]
     assert np.array_equal(a.inside, b.inside) and a.level == b.level
     assert a.diagnostics["counts"] == b.diagnostics["counts"]
@@ -801,3 +818,54 @@ def test_pretraining_is_kept_per_process(monkeypatch):
     assert len(steps) - trained == 2 * trained - FAST["pretrain_steps"]  # pre-trained again
     assert b.level == c.level and np.array_equal(b.inside, c.inside)
     assert b.diagnostics["pretrain_loss"] == c.diagnostics["pretrain_loss"] == a.diagnostics["pretrain_loss"]
+
+
+def test_warm_patience_stops_a_gain_and_leaves_the_others_as_they_were():
+    # Two warm starts in one stack: a converged network, whose iterates certify less than
+    # its start, and an early one, which fails to grow once and then grows. Patience 2
+    # stops the first after its second iterate (the count of iterates since the best
+    # restarts at an improvement); it leaves the stack and the other trains on bit for bit
+    # as with no patience, each giving what it gives alone. Patience 1 stops both at once.
+    from roacompare.estimators.neural.config import NeuralConfig
+    from roacompare.estimators.neural.network import resolve_device
+    from roacompare.estimators.neural.trainer import Trainer
+
+    system = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(system, 41)
+    K = rc.lqr_gain(system)
+    # gains far apart: their successors differ where the decrease term is active
+    loops = [rc.ClosedLoop(system, K * [[2.0, 0.6]]), rc.ClosedLoop(system, K * [[0.97, 1.02]])]
+    cpu = resolve_device("cpu")
+    params = rc.get_estimator("neural", **FAST).get_params()
+
+    def cold(outer_iters):
+        cfg = NeuralConfig(**{**params, "outer_iters": outer_iters})
+        return Trainer(cfg, system, [rc.ClosedLoop(system, K)], grid, cpu).run()[0].weights
+
+    starts = [cold(12), cold(1)]
+
+    def warm(patience, idx):
+        cfg = NeuralConfig(**{**params, "dtype": "float32", "warm_patience": patience})
+        return Trainer(cfg, system, [loops[i] for i in idx], grid, cpu).run([starts[i] for i in idx])
+
+    def runs(rs):
+        return [r.diagnostics["outer_iters_run"] for r in rs]
+
+    none, two = warm(None, [0, 1]), warm(2, [0, 1])
+    alone = warm(2, [0]) + warm(2, [1])
+    counts = [json.loads(r.diagnostics["counts"]) for r in none]
+    c0, c1 = counts
+    assert max(c0[1:]) < c0[0] and c1[1] <= c1[0] < c1[2] < c1[3], counts  # the two cases
+    assert runs(none) == [FAST_WARM_ITERS] * 2 and runs(two) == [2, FAST_WARM_ITERS]
+    assert json.loads(two[0].diagnostics["counts"]) == c0[:3]
+
+    def same(a, b):
+        return (a.level == b.level and np.array_equal(a.inside, b.inside) and repr(a.diagnostics) == repr(b.diagnostics)
+                and all(np.array_equal(u, v) for u, v in zip(a.kernels, b.kernels)))
+
+    assert same(two[1], none[1])
+    assert all(same(a, b) for a, b in zip(two, alone))
+    one = warm(1, [0, 1])
+    assert runs(one) == [1, 1] and [json.loads(r.diagnostics["counts"]) for r in one] == [c0[:2], c1[:2]]
+    assert [r.diagnostics["kept_iter"] for r in one] == [0, 0]
+    assert [r.diagnostics["proxy_count"] for r in one] == [c0[0], c1[0]]

@@ -60,6 +60,7 @@ class NeuralConfig:
     warm_start: bool
     warm_radius: float
     warm_iters: int
+    warm_patience: int | None
     warm_dtype: str
     cache_size: int
     seed: int
@@ -104,6 +105,8 @@ class NeuralConfig:
         _flag("warm_start", self.warm_start)
         _positive("warm_radius", self.warm_radius, allow_zero=True)
         _count("warm_iters", self.warm_iters, minimum=0)
+        if self.warm_patience is not None:
+            _count("warm_patience", self.warm_patience)
         _count("cache_size", self.cache_size, minimum=0)
         if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")

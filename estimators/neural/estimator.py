@@ -74,7 +74,8 @@ class NeuralEstimator(RoaEstimator):
     (parameters and random stream are those it would have computed). Every trained network is cached by gain: an exact hit
     returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
     (relative Frobenius distance) of a cached one starts from that network, skips
-    pre-training and runs ``warm_iters`` outer iterations, trained in ``warm_dtype``
+    pre-training and runs up to ``warm_iters`` outer iterations (stopping after
+    ``warm_patience`` that do not enlarge its set), trained in ``warm_dtype``
     (float32 by default; the kept iterate certified in float64, with the cached network's
     float64 V on the grid when the kept iterate is the start's network, as in most warm
     starts of a synthesis), which is what makes the
@@ -172,7 +173,16 @@ class NeuralEstimator(RoaEstimator):
     warm_radius : float
         Largest ``|K - K'|_F / |K'|_F`` for a warm start.
     warm_iters : int
-        Outer iterations after a warm start.
+        Outer iterations after a warm start (at most).
+    warm_patience : int or None
+        A warm start stops growing after this many consecutive iterates that certify no
+        more grid points than its best one so far (None: all ``warm_iters``). The default
+        1 stops after the first iterate that does not enlarge the set: inside a synthesis
+        almost every warm start keeps its start's network (98 % of the warm estimates of
+        a 41-point K_O synthesis on pendulum_a keep iterate 0, and 14 of 2068 gained from
+        a second or third iterate after a first that did not), so the iterates after a
+        non-improving one are mostly spent. Cold starts (every fraction at a fixed gain)
+        do not depend on it.
     warm_dtype : {"float32", "float64"}
         The training dtype after a warm start (see ``dtype``; certified in float64 either
         way). Warm starts are the in-loop cost of a particle swarm, and a cold estimate
@@ -221,7 +231,8 @@ class NeuralEstimator(RoaEstimator):
                  decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
                  boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
                  warm_start: bool = True,
-                 warm_radius: float = 0.25, warm_iters: int = 3, warm_dtype: str = "float32",
+                 warm_radius: float = 0.25, warm_iters: int = 3, warm_patience: int | None = 1,
+                 warm_dtype: str = "float32",
                  cache_size: int = 256,
                  seed: int = 0, device: str = "cpu", threads: int | str | None = "auto",
                  eval_chunk: int = 32768, verify_budget: int = 400_000):

@@ -124,6 +124,9 @@ class Trainer:
         self.end = np.full((self.G,) + self.X.shape, np.nan)               # gap rollouts
         self.have_end = np.zeros((self.G, len(self.X)), bool)
         self.failed = [""] * self.G
+        # the gains still training, in stack order (a warm start's ``warm_patience`` drops
+        # the others): per-gain state here is indexed by gain, stacked tensors by position
+        self.live = np.arange(self.G)
         self.even = config.activation in EVEN
         # whether each closed loop is odd on the grid, tested once (certify_lyapunov's ``odd``)
         self.odd = [bool(self.even and grid.symmetric and odd_successors(xn)) for xn in self.Xn]
@@ -135,24 +138,24 @@ class Trainer:
 
     # -- certification ---------------------------------------------------------------
     def _certify(self, Ws, known=None, net=None) -> list[Certificate]:
-        """The certificate (with V on the grid) of every gain's network.
+        """The certificate (with V on the grid) of every live gain's network.
 
-        ``known[g]``: gain g's V on the grid, already computed (a warm start's cached
-        network), or None. ``net``: the parametrization whose dtype evaluates V (the
-        training's by default). A gain whose V is not finite on the grid has failed: it
+        ``known[j]``: the V on the grid of the j-th live gain, already computed (a warm
+        start's cached network), or None. ``net``: the parametrization whose dtype
+        evaluates V (the training's by default). A gain whose V is not finite on the grid has failed: it
         gets the certificate of V = 0 (nothing inside) from then on.
         """
         mode = self.mode
         net = self.net if net is None else net
         certs = []
-        for g in range(self.G):
+        for j, g in enumerate(self.live):
             cert = None
             if not self.failed[g]:
-                V = net.function(Ws, g)
+                V = net.function(Ws, j)
                 try:
                     cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
                                             gradient=V.gradient if mode == "lipschitz" else None,
-                                            values=None if known is None else known[g], even=self.even,
+                                            values=None if known is None else known[j], even=self.even,
                                             odd=self.odd[g])
                 except EstimationError:  # a mode this network cannot serve: the estimate fails
                     raise
@@ -170,11 +173,11 @@ class Trainer:
         return dataclasses.replace(cert, values=V, next_values=Vn)
 
     def _rollouts(self, gaps):
-        """End states of ``horizon`` closed-loop steps from the grid points ``gaps[g]`` of
-        every gain, simulated once (cached) and all gains in one RK4 loop with a gain per
+        """End states of ``horizon`` closed-loop steps from the grid points ``gaps[j]`` of
+        every live gain, simulated once (cached) and all gains in one RK4 loop with a gain per
         state (a state's trajectory does not depend on which others share the loop, so
         the states are also split between the estimate's threads: :func:`row_parallel`)."""
-        todo = [(g, idx[~self.have_end[g, idx]]) for g, idx in enumerate(gaps)]
+        todo = [(g, idx[~self.have_end[g, idx]]) for g, idx in zip(self.live, gaps)]
         todo = [(g, t) for g, t in todo if len(t)]
         if todo:
             x = np.concatenate([self.X[t] for _, t in todo])
@@ -193,7 +196,7 @@ class Trainer:
                 self.end[g, t] = x[start:start + len(t)]
                 self.have_end[g, t] = True
                 start += len(t)
-        return [self.end[g, idx] for g, idx in enumerate(gaps)]
+        return [self.end[g, idx] for g, idx in zip(self.live, gaps)]
 
     # -- phases -------------------------------------------------------------------------
     def _pretrain(self, params):
@@ -277,7 +280,8 @@ class Trainer:
         return loss.expand(self.G)
 
     def _sgd(self, params, sets, labels, c_train):
-        """``inner_steps`` steps of the growth objective; sets[g] indexes the grid.
+        """``inner_steps`` steps of the growth objective; sets[j] (the j-th live gain's)
+        indexes the grid.
 
         A step's B draws (with replacement) are evaluated at their distinct points, each
         weighted by how often it was drawn: the objective and gradient of the mean over
@@ -318,7 +322,8 @@ class Trainer:
                 c = c_all[gt] if isinstance(c_all, torch.Tensor) else c_all
                 V = self.net.forward(Ws, Xt[it])
                 yt = self.net.tensor(y)
-                Vn = self._successor_values(params, gains, Ws, Xnt[gt[:, None], it], V, yt, cnt)
+                at = torch.as_tensor(self.live[gains], device=dev)   # the gains' own successors
+                Vn = self._successor_values(params, gains, Ws, Xnt[at[:, None], it], V, yt, cnt)
                 parts.append(_growth_objective(V, Vn, yt, self.net.tensor(w), c, cfg.decrease_weight,
                                                cfg.eps, self.net.tensor(cnt), B))
                 order.append(gains)
@@ -365,24 +370,24 @@ class Trainer:
 
     def _grow(self, params, Ws, certs, roa):
         """One ROA-growth iteration's training data, then its SGD steps (``params`` in
-        place); returns the loss per gain."""
+        place, stacked as the live gains; ``roa`` by gain); returns the loss per live gain."""
         alpha = float(self.cfg.level_multiplier)
-        sets, labels, c_train, bigs, gaps = [], [], np.empty(self.G), [], []
-        for g, cert in enumerate(certs):
+        sets, labels, c_train, bigs, gaps = [], [], np.empty(len(self.live)), [], []
+        for j, (g, cert) in enumerate(zip(self.live, certs)):
             V = cert.values
             init_level = V[self.init_set].max() if self.init_set.any() else 0.0
             c = max(float(cert.level), float(init_level))
-            c_train[g] = c
+            c_train[j] = c
             bigs.append(V <= alpha * c)
-            gaps.append(np.flatnonzero(bigs[g] & ~(V <= c) & ~roa[g]))
+            gaps.append(np.flatnonzero(bigs[j] & ~(V <= c) & ~roa[g]))
         ends = self._rollouts(gaps)
-        for g in range(self.G):
-            c, big, gap, end = c_train[g], bigs[g], gaps[g], ends[g]
+        for j, g in enumerate(self.live):
+            c, big, gap, end = c_train[j], bigs[j], gaps[j], ends[j]
             if len(gap):
                 ok = np.all(np.isfinite(end), axis=1)
                 v_end = np.full(len(gap), np.inf)
                 if ok.any():
-                    v_end[ok] = self.net.function(Ws, g)(end[ok])
+                    v_end[ok] = self.net.function(Ws, j)(end[ok])
                 roa[g, gap] = v_end <= c
             target = np.flatnonzero(big | roa[g])
             sets.append(target)
@@ -399,6 +404,11 @@ class Trainer:
         cached weight list per gain (warm start, no pre-training); ``known``: the cached
         networks' V on this grid in the training dtype, ``known_exact`` in float64 (or
         None per gain; each must be that of the start's network exactly).
+
+        A warm start with ``warm_patience`` p stops a gain's growth after p consecutive
+        iterates that certify no more grid points than its best so far; the gain leaves
+        the stack (what the others compute does not depend on it), so a batch still
+        gives what its gains give one at a time.
         """
         cfg = self.cfg
         G = self.G
@@ -415,8 +425,11 @@ class Trainer:
         else:
             params = self.net.stack(starts)
             iters = int(cfg.warm_iters)
+        patience = cfg.warm_patience if starts is not None else None
         history = [[] for _ in range(G)]
         best: list[Iterate | None] = [None] * G
+        stale = np.zeros(G, np.int64)             # iterates since the gain's best one
+        final_loss = np.full(G, np.nan)
 
         exact = self.exact is self.net
 
@@ -424,24 +437,38 @@ class Trainer:
             with torch.no_grad():
                 Ws = self.net.kernels(params)
             certs = self._certify(Ws, known)
-            for g, cert in enumerate(certs):
+            for j, (g, cert) in enumerate(zip(self.live, certs)):
                 count = int(cert.inside.sum())
                 history[g].append((float(cert.level), count))
-                if cfg.keep == "last" or best[g] is None or count > best[g].count:
+                better = best[g] is None or count > best[g].count
+                stale[g] = 0 if better else stale[g] + 1
+                if cfg.keep == "last" or better:
                     best[g] = Iterate(iteration=k, count=count, certificate=cert,
-                                      weights=[p[g].detach().cpu().numpy().copy() for p in params],
-                                      kernels=[W[g].detach().cpu().numpy().copy() for W in Ws] if exact else None)
+                                      weights=[p[j].detach().cpu().numpy().copy() for p in params],
+                                      kernels=[W[j].detach().cpu().numpy().copy() for W in Ws] if exact else None)
             return Ws, certs
 
         Ws, certs = certify_and_record(0, known)
         roa = np.stack([c.inside for c in certs]) | self.init_set[None, :]
-        loss = None
         for k in range(1, iters + 1):
-            if all(self.failed):
+            if all(self.failed[g] for g in self.live):
                 break
             loss = self._grow(params, Ws, certs, roa)
+            if loss is not None:                   # None: no SGD step (inner_steps 0)
+                final_loss[self.live] = loss.cpu().numpy()
             Ws, certs = certify_and_record(k)
-            roa |= np.stack([c.inside for c in certs])
+            for g, cert in zip(self.live, certs):
+                roa[g] |= cert.inside
+            if patience is not None and (stale[self.live] >= patience).any():
+                keep = np.flatnonzero(stale[self.live] < patience)
+                if not len(keep):
+                    break
+                at = torch.as_tensor(keep, device=self.net.device)
+                params = [p.detach()[at].clone() for p in params]
+                Ws = [W[at] for W in Ws]
+                certs = [certs[j] for j in keep]
+                self.live = self.live[keep]
+        self.live = np.arange(G)
 
         proxies = [b.certificate for b in best]
         if not exact:
@@ -456,7 +483,7 @@ class Trainer:
             d.update({"outer_iters_run": len(history[g]) - 1, "kept_iter": b.iteration,
                       "limited_by": str(cert.limited_by), "margin": float(cert.margin),
                       "lipschitz_v": float(cert.lipschitz_v),
-                      "final_loss": float(loss[g]) if loss is not None else float("nan"),
+                      "final_loss": float(final_loss[g]),
                       "roa_estimate_fraction": float(roa[g].mean()),
                       "levels": json.dumps([round(h[0], 10) for h in history[g]]),
                       "counts": json.dumps([h[1] for h in history[g]])})
