@@ -3,6 +3,7 @@
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
                                       [--synthesis | --only-synthesis | --only-sizes] [--max-iter N] [--patience N]
                                       [--threads T] [--points P] [--synthesis-repeats N]
+                                      [--warm-patience N|none]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -29,7 +30,9 @@ synthesis (``--synthesis``)
     K_O syntheses on pendulum_a with 20 particles and the paper's stopping rule on a
     ``--points`` grid (default 251; target 150 s, 60 s at 41 points): the median wall
     time of ``--synthesis-repeats`` runs (default 1; they must agree exactly), with
-    iterations, estimator calls and the time share.
+    iterations, estimator calls and the time share; ``--warm-patience`` sets the
+    estimator's ``warm_patience`` for them (``none``: every warm start runs all its
+    ``warm_iters``, the behaviour before that option).
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -168,7 +171,7 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
+def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_patience=1):
     """K_O syntheses on pendulum_a, 20 particles, neural estimator (target 150 s at 251
     points per axis, 60 s at 41): the median wall time of ``repeats`` runs, each with a
     fresh estimator and the process-wide stores cleared (nothing carried over); the runs
@@ -178,7 +181,8 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
     walls, results = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        results.append(rc.synthesize(s, _fresh(threads=threads), objective="K_O", particles=20, seed=0,
+        est = _fresh(threads=threads, warm_patience=warm_patience)
+        results.append(rc.synthesize(s, est, objective="K_O", particles=20, seed=0,
                                      grid=g, max_iter=max_iter, patience=patience))
         walls.append(time.perf_counter() - t0)
     r = results[0]
@@ -187,7 +191,7 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
                 not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
             raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
     wall = statistics.median(walls)
-    note = (f"max_iter {max_iter}, patience {patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
+    note = (f"max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
             f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
             f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
@@ -200,6 +204,10 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1):
 
 def _threads(text):
     return text if text == "auto" else _positive(text)
+
+
+def _patience(text):
+    return None if text == "none" else _positive(text)
 
 
 def _positive(text):
@@ -227,6 +235,8 @@ def main(argv=None):
     ap.add_argument("--points", type=int, default=251, help="points per axis of the synthesis' search grid")
     ap.add_argument("--synthesis-repeats", type=_positive, default=1,
                     help="syntheses timed (their median is the figure; each takes minutes)")
+    ap.add_argument("--warm-patience", type=_patience, default=1,
+                    help="the synthesis' estimator's warm_patience: a count or 'none' (default 1, the estimator's)")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
@@ -234,7 +244,8 @@ def main(argv=None):
     if not (args.skip_sizes or args.only_synthesis):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
-        rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats)
+        rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats,
+                          args.warm_patience)
     write_csv(Path(args.out) / "bench_neural.csv", FIELDS, rows)
 
 
