@@ -386,7 +386,8 @@ def test_row_parallel_splits_rows_and_restores_threads():
         assert set(blas()) == {1}          # BLAS on one thread while the estimate runs
         network.row_parallel(lambda a, b: seen.append((a, b)), n)
         network.row_parallel(lambda a, b: seen.append((a, b)), n - 10)   # too few for two parts
-    assert sorted(seen) == sorted([(0, n - 10), (0, n // 2), (n // 2, n)])
+    edge = n // 2 // network.ROW_ALIGN * network.ROW_ALIGN          # parts start aligned
+    assert sorted(seen) == sorted([(0, n - 10), (0, edge), (edge, n)]) and edge != n // 2
     assert blas() == before and torch.get_num_threads() == torch_before
     # V by rows on two threads is V on one, bit for bit
     system = rc.benchmark("pendulum_a")
@@ -395,9 +396,38 @@ def test_row_parallel_splits_rows_and_restores_threads():
     one = V(x)
     with network.cpu_threads(2):
         two = V(x)
-    assert np.array_equal(one, two)
+    with network.cpu_threads(1):
+        single = V(x)
+    assert np.array_equal(one, two) and np.array_equal(one, single)
     with network.cpu_threads("auto"):
         assert torch.get_num_threads() == max(1, max(before))
+
+
+def test_v_by_numpy_runs_on_one_blas_thread_whoever_calls_it(monkeypatch):
+    # A threaded BLAS product splits its rows where it likes, and a row's kernel (so its
+    # rounding) may depend on where it sits in a call: V by numpy always runs with BLAS on
+    # one thread, so a user's V(x) is the certificate's V at the same state.
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from roacompare.estimators.neural import network
+
+    system = rc.benchmark("pendulum_a")
+    V = rc.get_estimator("neural", **FAST).estimate(system, rc.lqr_gain(system), rc.StateGrid(system, 21)).lyapunov
+    seen = []
+    real = network.row_parallel
+
+    def spy(fn, n):
+        seen.append(sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        return real(fn, n)
+
+    monkeypatch.setattr(network, "row_parallel", spy)
+    x = np.zeros((5, 2))
+    with threadpool_limits(2, user_api="blas"):
+        V(x)
+        with network.cpu_threads(2):
+            V(x)
+        after = sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+    assert seen == [[1] * len(seen[0])] * 2 and after == [2] * len(after)
 
 
 def _rows_in_a_child(n):

@@ -206,7 +206,9 @@ class NeuralEstimator(RoaEstimator):
         Results do not depend on it (bit for bit: matrix products split their outputs
         between threads, not their sums, and rows are evaluated independently).
     eval_chunk : int
-        Grid points per network evaluation call.
+        Grid points per network evaluation call (rounded down to a multiple of 64, at
+        least 64: calls start at multiples of 64 rows, so that a state's V does not depend
+        on the call that computes it).
     verify_budget : int
         ``certifier="verified"``: the most boxes whose decrease bound the proof evaluates
         (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers

@@ -59,7 +59,14 @@ _ROW_POOL = None    # (threads, ThreadPoolExecutor), made at the first split cal
 #: The fewest rows a part of :func:`row_parallel` gets: far above the sizes where BLAS
 #: switches to small-matrix kernels, so a row's arithmetic is that of the whole call.
 ROW_PART_MIN = 4096
+#: Parts of :func:`row_parallel` and evaluation chunks start at multiples of this many
+#: rows: a single-threaded BLAS product may compute a row by another kernel depending on
+#: where the row sits in the call (OpenBLAS's Haswell kernels give an odd call's last row
+#: its own, which rounds differently), and with every call starting at a multiple of 64
+#: rows, a row sits at the same place, modulo 64, in whichever call computes it.
+ROW_ALIGN = 64
 _BLAS = None
+_BLAS_ONE = False   # numpy's BLAS held at one thread (cpu_threads)
 
 
 def _blas_pools():
@@ -86,27 +93,45 @@ def cpu_threads(threads):
     torch's intra-op threads and the row-parallel numpy work (:func:`row_parallel`: V on
     the grid, the gap rollouts) get T threads: ``threads``, or with "auto" the process's
     share of the CPUs (:func:`auto_threads`); None leaves torch as it is and runs the
-    numpy work on the calling thread. When T > 1 numpy's BLAS gets one thread meanwhile:
-    OpenBLAS's threads spin-wait after every call and take the cores from torch's (a
-    41-point K_O synthesis took 95 s with both at 2 threads, 60 s with BLAS at one).
+    numpy work on the calling thread. numpy's BLAS gets one thread meanwhile: OpenBLAS's
+    threads spin-wait after every call and take the cores from torch's (a 41-point K_O
+    synthesis took 95 s with both at 2 threads, 60 s with BLAS at one), and a threaded
+    BLAS product splits its rows where it likes (see :data:`ROW_ALIGN`).
     Results do not depend on T: torch's matrix products split their outputs, not their
     sums, between threads, and every row of a row-parallel call is computed as the whole
     call computes it (``tests/test_neural.py`` checks both bit for bit).
     """
-    global _ROW_WORKERS
+    global _ROW_WORKERS, _BLAS_ONE
     if threads is None:
         yield
         return
     T = auto_threads() if threads == "auto" else int(threads)
-    old, old_rows = torch.get_num_threads(), _ROW_WORKERS
+    old, old_rows, old_one = torch.get_num_threads(), _ROW_WORKERS, _BLAS_ONE
     torch.set_num_threads(T)
     _ROW_WORKERS = T
     try:
-        with _blas_pools().limit(limits=1) if T > 1 else contextlib.nullcontext():
+        with one_blas_thread():
             yield
     finally:
         torch.set_num_threads(old)
-        _ROW_WORKERS = old_rows
+        _ROW_WORKERS, _BLAS_ONE = old_rows, old_one
+
+
+@contextlib.contextmanager
+def one_blas_thread():
+    """numpy's BLAS on one thread (restored afterwards) unless it is already: V on states
+    by numpy is computed so, whoever calls it, so that it does not depend on the threads
+    (nor a user's V(x) differ from the certificate's V at the same state)."""
+    global _BLAS_ONE
+    if _BLAS_ONE:
+        yield
+        return
+    with _blas_pools().limit(limits=1):
+        _BLAS_ONE = True
+        try:
+            yield
+        finally:
+            _BLAS_ONE = False
 
 
 def _forget_pool():
@@ -122,7 +147,8 @@ if hasattr(os, "register_at_fork"):
 def row_parallel(fn, n_rows: int) -> None:
     """``fn(start, stop)`` over contiguous ranges covering ``range(n_rows)``, on the
     current worker threads (:func:`cpu_threads`) when every range gets at least
-    :data:`ROW_PART_MIN` rows, else once on the calling thread. ``fn`` must treat rows
+    :data:`ROW_PART_MIN` rows (about: a range starts at a multiple of :data:`ROW_ALIGN`),
+    else once on the calling thread. ``fn`` must treat rows
     independently and write only its own rows (numpy releases the GIL in its array
     loops and BLAS calls); numpy's error state is per thread, so ``fn`` sets its own."""
     global _ROW_POOL
@@ -133,7 +159,7 @@ def row_parallel(fn, n_rows: int) -> None:
     if _ROW_POOL is None or _ROW_POOL[0] < k:
         from concurrent.futures import ThreadPoolExecutor
         _ROW_POOL = (k, ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows"))
-    edges = [n_rows * i // k for i in range(k + 1)]
+    edges = [0] + [n_rows * i // k // ROW_ALIGN * ROW_ALIGN for i in range(1, k)] + [n_rows]
     parts = [_ROW_POOL[1].submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
     for part in parts:
         part.result()
@@ -260,7 +286,7 @@ class NetworkFunction:
         self.weights = weights
         self.inv_scale = inv_scale
         self.act = act
-        self.chunk = chunk
+        self.chunk = max(ROW_ALIGN, int(chunk) // ROW_ALIGN * ROW_ALIGN)   # calls start aligned
         self._enclosure = None
         self._numpy = None
 
@@ -289,7 +315,8 @@ class NetworkFunction:
                             act(z, z)
                         out[s:e] = np.einsum("ij,ij->i", z, z)
 
-            row_parallel(rows, len(x2))
+            with one_blas_thread():
+                row_parallel(rows, len(x2))
             return out.reshape(shape[:-1])
         for s in range(0, len(x2), self.chunk):
             xt = torch.tensor(x2[s:s + self.chunk], dtype=self.inv_scale.dtype, device=self.inv_scale.device)
