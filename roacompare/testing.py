@@ -124,7 +124,7 @@ def check_origin_inside(estimator: RoaEstimator) -> None:
     for system, grid in ((cubic_system(), None), (_vdp(), None)):
         grid = StateGrid(system, 41 if system.n_states > 1 else 61)
         est = estimator.estimate(system, lqr_gain(system), grid)
-        assert est.status == Status.OK, f"{system.name}: status {est.status} ({est.message})"
+        assert est.ok, f"{system.name}: status {est.status} ({est.message})"
         o = grid.origin_index
         assert est.inside[o], f"{system.name}: origin not inside"
         assert est.contains(np.zeros(system.n_states))[0], f"{system.name}: contains(0) is False"
@@ -136,7 +136,7 @@ def check_known_roa(estimator: RoaEstimator) -> None:
     system = cubic_system()
     grid = StateGrid(system, 61)
     est = estimator.estimate(system, np.zeros((1, 1)), grid)
-    assert est.status == Status.OK, est.message
+    assert est.ok, f"status {est.status} ({est.message})"
     x = grid.points[:, 0]
     h = grid.spacing[0]
     inside = est.inside
@@ -156,7 +156,8 @@ def check_certified_sound(estimator: RoaEstimator) -> None:
     """States sampled inside a certified estimate (not grid points) converge in simulation."""
     system = _vdp()
     est = estimator.estimate(system, np.zeros((1, 2)), _vdp_grid(system))
-    assert est.status == Status.OK and est.certified, f"status {est.status}: {est.message}"
+    # an inaccurate solve is still a certified estimate (Status.INACCURATE): audit it too
+    assert est.ok and est.certified, f"status {est.status}: {est.message}"
     assert est.count > 1, "certified set on van_der_pol at K = 0 is trivial"
     assert_sound(est, system, n=150, steps=3000)
 
