@@ -168,8 +168,10 @@ def row_parallel(fn, n_rows: int) -> None:
 class _CpuTanh(torch.autograd.Function):
     """tanh of a CPU tensor by numpy, differentiated by torch's own tanh backward: numpy's
     vectorized tanh is about 4x faster than torch's in float32 and 1.6x in float64 (1.3M
-    values: 0.47 against 1.84 ms, 2.2 against 3.5 ms), and tanh is most of a training
-    step's forward pass."""
+    values: 0.47 against 1.84 ms, 2.2 against 3.5 ms, on an AVX-512 machine), and tanh is
+    most of a training step's forward pass. On an AVX2 machine (numpy's X86_V3 loops) it
+    is the other way round: 13.4 against 10.7 ms in float32, 70 against 32 ms in float64,
+    one thread each (not switched: the choice changes every result's last bits)."""
 
     @staticmethod
     def forward(ctx, x):
