@@ -407,27 +407,34 @@ def test_v_by_numpy_runs_on_one_blas_thread_whoever_calls_it(monkeypatch):
     # A threaded BLAS product splits its rows where it likes, and a row's kernel (so its
     # rounding) may depend on where it sits in a call: V by numpy always runs with BLAS on
     # one thread, so a user's V(x) is the certificate's V at the same state.
-    from threadpoolctl import threadpool_info, threadpool_limits
+    from threadpoolctl import threadpool_limits
 
     from roacompare.estimators.neural import network
 
     system = rc.benchmark("pendulum_a")
     V = rc.get_estimator("neural", **FAST).estimate(system, rc.lqr_gain(system), rc.StateGrid(system, 21)).lyapunov
+
+    def numpy_blas():
+        # the BLAS libraries loaded with numpy (the module's controller; scipy may load
+        # another one later, which V does not use)
+        return sorted(i["num_threads"] for i in network._blas_pools().info())
+
     seen = []
     real = network.row_parallel
 
     def spy(fn, n):
-        seen.append(sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"))
+        seen.append(numpy_blas())
         return real(fn, n)
 
     monkeypatch.setattr(network, "row_parallel", spy)
     x = np.zeros((5, 2))
     with threadpool_limits(2, user_api="blas"):
+        before = numpy_blas()             # 2 where a library can have 2
         V(x)
         with network.cpu_threads(2):
             V(x)
-        after = sorted(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
-    assert seen == [[1] * len(seen[0])] * 2 and after == [2] * len(after)
+        after = numpy_blas()
+    assert 2 in before and seen == [[1] * len(before)] * 2 and after == before
 
 
 def _rows_in_a_child(n):
