@@ -428,7 +428,8 @@ class Trainer:
         patience = cfg.warm_patience if starts is not None else None
         history = [[] for _ in range(G)]
         best: list[Iterate | None] = [None] * G
-        stale = np.zeros(G, np.int64)             # iterates since the gain's best one
+        stale = np.zeros(G, np.int64)             # iterates since the gain's largest count
+        top = np.full(G, -1, np.int64)            # its largest count so far
         final_loss = np.full(G, np.nan)
 
         exact = self.exact is self.net
@@ -440,7 +441,8 @@ class Trainer:
             for j, (g, cert) in enumerate(zip(self.live, certs)):
                 count = int(cert.inside.sum())
                 history[g].append((float(cert.level), count))
-                better = best[g] is None or count > best[g].count
+                better = count > top[g]
+                top[g] = max(top[g], count)
                 stale[g] = 0 if better else stale[g] + 1
                 if cfg.keep == "last" or better:
                     best[g] = Iterate(iteration=k, count=count, certificate=cert,
