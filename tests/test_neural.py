@@ -858,11 +858,12 @@ def test_pretraining_is_kept_per_process(monkeypatch):
 
 
 def test_warm_patience_stops_a_gain_and_leaves_the_others_as_they_were():
-    # Two warm starts in one stack: a converged network, whose iterates certify less than
-    # its start, and an early one, which fails to grow once and then grows. Patience 2
-    # stops the first after its second iterate (the count of iterates since the best
-    # restarts at an improvement); it leaves the stack and the other trains on bit for bit
-    # as with no patience, each giving what it gives alone. Patience 1 stops both at once.
+    # Two warm starts in one stack, 4 warm iterations: a converged network far from its
+    # gain, whose iterates certify less than its start, and an early one that grows once
+    # and then does not. Patience 2 stops the first after 2 iterates and the second after
+    # 3 (the count of iterates since the largest count restarts at an improvement); the
+    # first leaves the stack while the second trains on, bit for bit as with no patience
+    # (the same history as far as it goes) and as each alone.
     from roacompare.estimators.neural.config import NeuralConfig
     from roacompare.estimators.neural.network import resolve_device
     from roacompare.estimators.neural.trainer import Trainer
@@ -871,38 +872,43 @@ def test_warm_patience_stops_a_gain_and_leaves_the_others_as_they_were():
     grid = rc.StateGrid(system, 41)
     K = rc.lqr_gain(system)
     # gains far apart: their successors differ where the decrease term is active
-    loops = [rc.ClosedLoop(system, K * [[2.0, 0.6]]), rc.ClosedLoop(system, K * [[0.97, 1.02]])]
+    loops = [rc.ClosedLoop(system, K * [[2.0, 0.6]]), rc.ClosedLoop(system, K * [[1.1, 0.9]])]
     cpu = resolve_device("cpu")
     params = rc.get_estimator("neural", **FAST).get_params()
+    iters = 4
 
     def cold(outer_iters):
         cfg = NeuralConfig(**{**params, "outer_iters": outer_iters})
         return Trainer(cfg, system, [rc.ClosedLoop(system, K)], grid, cpu).run()[0].weights
 
-    starts = [cold(12), cold(1)]
+    starts = [cold(12), cold(3)]
 
     def warm(patience, idx):
-        cfg = NeuralConfig(**{**params, "dtype": "float32", "warm_patience": patience})
+        cfg = NeuralConfig(**{**params, "dtype": "float32", "warm_patience": patience, "warm_iters": iters})
         return Trainer(cfg, system, [loops[i] for i in idx], grid, cpu).run([starts[i] for i in idx])
 
     def runs(rs):
         return [r.diagnostics["outer_iters_run"] for r in rs]
 
+    def history(r):
+        return json.loads(r.diagnostics["counts"])
+
     none, two = warm(None, [0, 1]), warm(2, [0, 1])
     alone = warm(2, [0]) + warm(2, [1])
-    counts = [json.loads(r.diagnostics["counts"]) for r in none]
-    c0, c1 = counts
-    assert max(c0[1:]) < c0[0] and c1[1] <= c1[0] < c1[2] < c1[3], counts  # the two cases
-    assert runs(none) == [FAST_WARM_ITERS] * 2 and runs(two) == [2, FAST_WARM_ITERS]
-    assert json.loads(two[0].diagnostics["counts"]) == c0[:3]
+    c0, c1 = counts = [history(r) for r in none]
+    assert max(c0[1:]) < c0[0] and c1[0] < c1[1] >= max(c1[2:]), counts   # the two cases
+    assert runs(none) == [iters] * 2 and runs(two) == [2, 3]
+    assert [_patience_stop(c, 2, iters) for c in counts] == [2, 3]
+    assert [history(r) for r in two] == [c0[:3], c1[:4]]
 
-    def same(a, b):
-        return (a.level == b.level and np.array_equal(a.inside, b.inside) and repr(a.diagnostics) == repr(b.diagnostics)
+    def same(a, b, diagnostics=True):
+        return (a.level == b.level and np.array_equal(a.inside, b.inside)
+                and (not diagnostics or repr(a.diagnostics) == repr(b.diagnostics))
                 and all(np.array_equal(u, v) for u, v in zip(a.kernels, b.kernels)))
 
-    assert same(two[1], none[1])
+    # the second gain kept its first iterate either way: the same network and set
+    assert none[1].diagnostics["kept_iter"] == two[1].diagnostics["kept_iter"] == 1
+    assert same(two[1], none[1], diagnostics=False)
     assert all(same(a, b) for a, b in zip(two, alone))
     one = warm(1, [0, 1])
-    assert runs(one) == [1, 1] and [json.loads(r.diagnostics["counts"]) for r in one] == [c0[:2], c1[:2]]
-    assert [r.diagnostics["kept_iter"] for r in one] == [0, 0]
-    assert [r.diagnostics["proxy_count"] for r in one] == [c0[0], c1[0]]
+    assert runs(one) == [1, 2] and [history(r) for r in one] == [c0[:2], c1[:3]]
