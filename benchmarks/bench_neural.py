@@ -191,7 +191,8 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
                 not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
             raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
     wall = statistics.median(walls)
-    note = (f"max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: {r.iterations} iterations, {r.evaluations} evaluations, "
+    note = (f"max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: {r.iterations} iterations, "
+            f"{r.evaluations} evaluations, "
             f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
             f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None

@@ -101,12 +101,12 @@ def cpu_threads(threads):
     sums, between threads, and every row of a row-parallel call is computed as the whole
     call computes it (``tests/test_neural.py`` checks both bit for bit).
     """
-    global _ROW_WORKERS, _BLAS_ONE
+    global _ROW_WORKERS
     if threads is None:
         yield
         return
     T = auto_threads() if threads == "auto" else int(threads)
-    old, old_rows, old_one = torch.get_num_threads(), _ROW_WORKERS, _BLAS_ONE
+    old, old_rows = torch.get_num_threads(), _ROW_WORKERS
     torch.set_num_threads(T)
     _ROW_WORKERS = T
     try:
@@ -114,7 +114,7 @@ def cpu_threads(threads):
             yield
     finally:
         torch.set_num_threads(old)
-        _ROW_WORKERS, _BLAS_ONE = old_rows, old_one
+        _ROW_WORKERS = old_rows
 
 
 @contextlib.contextmanager

@@ -142,8 +142,8 @@ class Trainer:
 
         ``known[j]``: the V on the grid of the j-th live gain, already computed (a warm
         start's cached network), or None. ``net``: the parametrization whose dtype
-        evaluates V (the training's by default). A gain whose V is not finite on the grid has failed: it
-        gets the certificate of V = 0 (nothing inside) from then on.
+        evaluates V (the training's by default). A gain whose V is not finite on the grid
+        has failed: it gets the certificate of V = 0 (nothing inside) from then on.
         """
         mode = self.mode
         net = self.net if net is None else net
