@@ -3,7 +3,7 @@
     python benchmarks/bench_neural.py [--repeats 3] [--out results] [--skip-sizes]
                                       [--synthesis | --only-synthesis | --only-sizes] [--max-iter N] [--patience N]
                                       [--threads T] [--points P] [--synthesis-repeats N]
-                                      [--warm-patience N|none]
+                                      [--warm-patience N|none] [--seeds 0,1,...] [--report P]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -32,7 +32,9 @@ synthesis (``--synthesis``)
     time of ``--synthesis-repeats`` runs (default 1; they must agree exactly), with
     iterations, estimator calls and the time share; ``--warm-patience`` sets the
     estimator's ``warm_patience`` for them (``none``: every warm start runs all its
-    ``warm_iters``, the behaviour before that option).
+    ``warm_iters``, the behaviour before that option); ``--seeds`` runs one synthesis per
+    seed, and ``--report P`` scores each found gain again on a P-point grid by fresh
+    networks (the report-grid fitness, what a faster search costs in quality).
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -171,36 +173,57 @@ def sizes():
     return rows
 
 
-def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_patience=1):
+def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_patience=1, seeds=(0,),
+              report=None):
     """K_O syntheses on pendulum_a, 20 particles, neural estimator (target 150 s at 251
-    points per axis, 60 s at 41): the median wall time of ``repeats`` runs, each with a
-    fresh estimator and the process-wide stores cleared (nothing carried over); the runs
-    must agree (same seed, same synthesis: iterations, estimator calls and gain)."""
+    points per axis, 60 s at 41), one per seed: the median wall time of ``repeats`` runs,
+    each with a fresh estimator and the process-wide stores cleared (nothing carried over);
+    the runs of a seed must agree (same synthesis: iterations, estimator calls and gain).
+    With ``report`` (points per axis) the found gain is also scored there by fresh networks
+    (cold, default hyperparameters), as is K_LQR: the report-grid fitness
+    ``w1 J/J_LQR - w2 |R|/|R_LQR|`` says what a faster search costs in result quality."""
     s = rc.benchmark("pendulum_a")
     g = rc.StateGrid(s, points)
-    walls, results = [], []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        est = _fresh(threads=threads, warm_patience=warm_patience)
-        results.append(rc.synthesize(s, est, objective="K_O", particles=20, seed=0,
-                                     grid=g, max_iter=max_iter, patience=patience))
-        walls.append(time.perf_counter() - t0)
-    r = results[0]
-    for other in results[1:]:
-        if (other.iterations, other.estimates) != (r.iterations, r.estimates) or \
-                not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
-            raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
-    wall = statistics.median(walls)
-    note = (f"max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: {r.iterations} iterations, "
-            f"{r.evaluations} evaluations, "
-            f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
-            f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}")
-    target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
     if threads == "auto":
         from roacompare.estimators.neural.network import auto_threads
-        threads = f"auto ({auto_threads()})"
-    return [_row("synth", s.name, points, f"K_O 20 particles, {threads} thread(s)", wall, "s", walls,
-                 target=target, note=note)]
+        threads_text = f"auto ({auto_threads()})"
+    else:
+        threads_text = str(threads)
+    target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
+    rows, count0 = [], None
+    for seed in seeds:
+        walls, results = [], []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            est = _fresh(threads=threads, warm_patience=warm_patience)
+            results.append(rc.synthesize(s, est, objective="K_O", particles=20, seed=seed,
+                                         grid=g, max_iter=max_iter, patience=patience))
+            walls.append(time.perf_counter() - t0)
+        r = results[0]
+        for other in results[1:]:
+            if (other.iterations, other.estimates) != (r.iterations, r.estimates) or \
+                    not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
+                raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
+        wall = statistics.median(walls)
+        note = (f"seed {seed}, max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: "
+                f"{r.iterations} iterations, {r.evaluations} evaluations, "
+                f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
+                f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}; K {np.asarray(r.K).ravel().tolist()}")
+        rows.append(_row("synth", s.name, points, f"K_O 20 particles, {threads_text} thread(s)", wall, "s", walls,
+                         target=target, note=note))
+        rows.append(_row("synth", s.name, points, "fitness_search", r.fitness, "fitness",
+                         note=f"seed {seed}, warm_patience {warm_patience}; grid mode"))
+        if report:
+            rep = rc.StateGrid(s, report)
+            if count0 is None:
+                count0 = _fresh().estimate(s, rc.lqr_gain(s), rep).count
+            own = _fresh().estimate(s, r.K, rep).count
+            w1, w2 = r.weights
+            fit = w1 * r.J / r.J_lqr - w2 * own / count0 if count0 else float("nan")
+            rows.append(_row("synth", s.name, report, "fitness_report", fit, "fitness",
+                             note=f"seed {seed}, warm_patience {warm_patience}, searched at {points}: {own} points "
+                                  f"against {count0} at K_LQR, fresh cold networks; grid mode"))
+    return rows
 
 
 def _threads(text):
@@ -209,6 +232,16 @@ def _threads(text):
 
 def _patience(text):
     return None if text == "none" else _positive(text)
+
+
+def _seeds(text):
+    try:
+        seeds = [int(t) for t in text.split(",")]
+    except ValueError:
+        seeds = []
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"must be seeds >= 0 separated by commas, got {text!r}")
+    return seeds
 
 
 def _positive(text):
@@ -238,6 +271,11 @@ def main(argv=None):
                     help="syntheses timed (their median is the figure; each takes minutes)")
     ap.add_argument("--warm-patience", type=_patience, default=1,
                     help="the synthesis' estimator's warm_patience: a count or 'none' (default 1, the estimator's)")
+    ap.add_argument("--seeds", type=_seeds, default=[0],
+                    help="the syntheses' seeds, separated by commas (default 0): one synthesis each")
+    ap.add_argument("--report", type=_positive, default=None,
+                    help="also score each synthesized gain on a grid of this many points per axis "
+                         "(fresh networks; the report-grid fitness)")
     args = ap.parse_args(argv)
     print(f"torch {torch.__version__}, {platform.processor() or platform.machine()}, "
           f"cuda available: {torch.cuda.is_available()}")
@@ -246,7 +284,7 @@ def main(argv=None):
         rows += sizes()
     if args.synthesis or args.only_synthesis:
         rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats,
-                          args.warm_patience)
+                          args.warm_patience, args.seeds, args.report)
     write_csv(Path(args.out) / "bench_neural.csv", FIELDS, rows)
 
 
