@@ -340,14 +340,17 @@ def test_batch_matches_single_and_warm_start():
     assert not c1.diagnostics["warm_started"] and np.array_equal(c1.inside, c2.inside)
 
 
-@pytest.mark.parametrize("part_min", [None, 64])
-def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min):
+@pytest.mark.parametrize("part_min, numpy_tanh", [(None, True), (64, False)])
+def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min, numpy_tanh):
     # An estimate's threads (torch's, and the row-parallel V on the grid and gap
     # rollouts) change no result: a grid whose half has more than 2 x ROW_PART_MIN points,
     # so the certificate's V is split, and batches whose tensors exceed torch's grain
     # size, so its kernels run on 2 threads; with parts of 64 rows the gap rollouts (a
-    # few hundred states here) and the lazy successors are split too.
+    # few hundred states here) and the lazy successors are split too. With numpy's tanh
+    # and with torch's, whichever this machine uses.
     from roacompare.estimators.neural import network
+
+    monkeypatch.setattr(network, "NUMPY_TANH", {"float64": numpy_tanh, "float32": numpy_tanh})
 
     system = rc.benchmark("pendulum_a")
     grid = rc.StateGrid(system, 141)
@@ -367,6 +370,38 @@ def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min):
     for a, b in zip(*runs):
         assert a.level == b.level and np.array_equal(a.inside, b.inside)
         assert all(np.array_equal(u, v) for u, v in zip(a.lyapunov.kernels, b.lyapunov.kernels))
+
+
+@pytest.mark.parametrize("numpy_tanh", [True, False])
+def test_tanh_is_numpys_or_torchs_as_chosen(monkeypatch, numpy_tanh):
+    # NUMPY_TANH picks, per dtype, whose tanh V and the training's forward use (numpy's
+    # where its loops are the faster, torch's on AVX2): the values are that library's,
+    # bit for bit, across torch's blocks and for an input that is not contiguous.
+    import torch
+
+    from roacompare.estimators.neural import network
+
+    monkeypatch.setattr(network, "NUMPY_TANH", {"float64": numpy_tanh, "float32": numpy_tanh})
+    rng = np.random.default_rng(0)
+    act = network._NP_ACTIVATIONS[torch.tanh]
+    for dtype in (np.float64, np.float32):
+        z = (3 * rng.standard_normal((3 * network._TORCH_TANH_BLOCK // 64 + 5, 64))).astype(dtype)
+        by_numpy, by_torch = np.tanh(z), torch.tanh(torch.from_numpy(z)).numpy()
+        assert not np.array_equal(by_numpy, by_torch)      # else this test could not tell
+        want = by_numpy if numpy_tanh else by_torch
+        out = z.copy()
+        assert act(out, out) is out and np.array_equal(out, want)
+        if not numpy_tanh:
+            res = np.empty((len(z), 32), dtype)
+            act(z[:, ::2], res)
+            assert np.array_equal(res, want[:, ::2])
+    x = torch.as_tensor(rng.uniform(-1, 1, (2, 300, 2)))
+    Ws = [torch.as_tensor(rng.standard_normal((64, 2))), torch.as_tensor(rng.standard_normal((64, 64)) / 8)]
+    ref = x
+    for W in Ws:
+        h = ref @ W.transpose(-1, -2)
+        ref = torch.from_numpy(np.tanh(h.numpy())) if numpy_tanh else torch.tanh(h)
+    assert torch.equal(network._phi_sq(x, Ws, torch.tanh), (ref * ref).sum(-1))
 
 
 def test_row_parallel_splits_rows_and_restores_threads():

@@ -165,13 +165,41 @@ def row_parallel(fn, n_rows: int) -> None:
         part.result()
 
 
+def _numpy_tanh_dispatch() -> dict:
+    """numpy's tanh loop per dtype on this CPU ("float64": "X86_V4", ...), from numpy's
+    own dispatch report (``numpy.lib.introspect``, numpy >= 2.0; empty before)."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+        info = opt_func_info(func_name="^tanh$").get("tanh", {})
+    except Exception:  # numpy < 2.0, or a report in another form
+        return {}
+    return {name: str(info.get(sig, {}).get("current", "")) for name, sig in (("float64", "dd"), ("float32", "ff"))}
+
+
+#: Whether tanh on the CPU is numpy's (else torch's), per dtype name. numpy's AVX-512
+#: loops are about 4x faster than torch's in float32 and 1.6x in float64 (1.3M values:
+#: 0.47 against 1.84 ms, 2.2 against 3.5 ms, one thread each); its AVX2 (X86_V3) loops are
+#: the slower: 13.1 against 10.1 ms, 59 against 27.5 ms on an AVX2-only EPYC, so there
+#: tanh is torch's (a cold estimate 0.78x the time); on any other target (unmeasured) it
+#: is numpy's, as before. The choice follows numpy's dispatch target, not a timing, so it
+#: is fixed for a machine and a numpy build: an estimate's last bits, which already depend
+#: on the CPU (BLAS kernels, tanh loops), stay a function of its inputs there. Both give a
+#: value's tanh whatever its position in the array or the threads (tests/test_neural.py).
+NUMPY_TANH = {name: not target.startswith("X86_V3") for name, target in _numpy_tanh_dispatch().items()}
+
+#: torch's tanh on numpy arrays in blocks of this many values: below torch's grain size
+#: (32768), so a block runs on the calling thread (a row-parallel part's) alone.
+_TORCH_TANH_BLOCK = 16384
+
+
+def _numpy_tanh(dtype) -> bool:
+    return NUMPY_TANH.get(str(dtype).removeprefix("torch."), True)
+
+
 class _CpuTanh(torch.autograd.Function):
-    """tanh of a CPU tensor by numpy, differentiated by torch's own tanh backward: numpy's
-    vectorized tanh is about 4x faster than torch's in float32 and 1.6x in float64 (1.3M
-    values: 0.47 against 1.84 ms, 2.2 against 3.5 ms, on an AVX-512 machine), and tanh is
-    most of a training step's forward pass. On an AVX2 machine (numpy's X86_V3 loops) it
-    is the other way round: 13.4 against 10.7 ms in float32, 70 against 32 ms in float64,
-    one thread each (not switched: the choice changes every result's last bits)."""
+    """tanh of a CPU tensor by numpy where numpy's is the faster (:data:`NUMPY_TANH`),
+    differentiated by torch's own tanh backward; tanh is most of a training step's
+    forward pass."""
 
     @staticmethod
     def forward(ctx, x):
@@ -186,7 +214,7 @@ class _CpuTanh(torch.autograd.Function):
 
 
 def _phi_sq(z, Ws, act):
-    if act is torch.tanh and z.device.type == "cpu":
+    if act is torch.tanh and z.device.type == "cpu" and _numpy_tanh(z.dtype):
         act = _CpuTanh.apply
     for W in Ws:
         z = act(z @ W.transpose(-1, -2))
@@ -273,14 +301,26 @@ def _np_leaky_relu(z, out):
     return np.multiply(z, np.where(z > 0, 1.0, 0.01).astype(z.dtype), out=out)
 
 
-_NP_ACTIVATIONS = {torch.tanh: lambda z, out: np.tanh(z, out=out),
-                   torch.nn.functional.leaky_relu: _np_leaky_relu}
+def _np_tanh(z, out):
+    # numpy's tanh, or torch's on the same memory (:data:`NUMPY_TANH`); z, out C-contiguous
+    if _numpy_tanh(z.dtype):
+        return np.tanh(z, out=out)
+    if not (z.flags.c_contiguous and out.flags.c_contiguous):
+        out[...] = torch.tanh(torch.from_numpy(np.ascontiguousarray(z))).numpy()
+        return out
+    src, dst = torch.from_numpy(z.reshape(-1)), torch.from_numpy(out.reshape(-1))
+    for s in range(0, len(src), _TORCH_TANH_BLOCK):
+        torch.tanh(src[s:s + _TORCH_TANH_BLOCK], out=dst[s:s + _TORCH_TANH_BLOCK])
+    return out
+
+
+_NP_ACTIVATIONS = {torch.tanh: _np_tanh, torch.nn.functional.leaky_relu: _np_leaky_relu}
 
 
 class NetworkFunction:
     """numpy ``V(x)`` (..., n) -> (...) of one network, evaluated in chunks of ``chunk``
-    states in the weights' dtype: on the CPU by numpy (its vectorized tanh is about 4x
-    faster than torch's in float64, and V on the grid is the certifier's main cost), the
+    states in the weights' dtype: on the CPU by numpy (tanh by numpy's or torch's,
+    :data:`NUMPY_TANH`; V on the grid is the certifier's main cost), the
     rows shared between an estimate's threads (:func:`row_parallel`), on another device
     by torch there; :meth:`gradient` by autograd."""
 
