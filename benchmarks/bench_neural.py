@@ -191,6 +191,7 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
         threads_text = str(threads)
     target = 150.0 if points >= 251 else 60.0 if points <= 41 else None
     rows, count0 = [], None
+    rep = rc.StateGrid(s, report) if report else None
     for seed in seeds:
         walls, results = [], []
         for _ in range(repeats):
@@ -213,8 +214,7 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
                          target=target, note=note))
         rows.append(_row("synth", s.name, points, "fitness_search", r.fitness, "fitness",
                          note=f"seed {seed}, warm_patience {warm_patience}; grid mode"))
-        if report:
-            rep = rc.StateGrid(s, report)
+        if rep is not None:
             if count0 is None:
                 count0 = _fresh().estimate(s, rc.lqr_gain(s), rep).count
             own = _fresh().estimate(s, r.K, rep).count

@@ -192,8 +192,13 @@ NUMPY_TANH = {name: not target.startswith("X86_V3") for name, target in _numpy_t
 _TORCH_TANH_BLOCK = 16384
 
 
+_DTYPE_NAMES = {torch.float64: "float64", torch.float32: "float32",
+                np.dtype(np.float64): "float64", np.dtype(np.float32): "float32"}
+
+
 def _numpy_tanh(dtype) -> bool:
-    return NUMPY_TANH.get(str(dtype).removeprefix("torch."), True)
+    # a torch or numpy dtype; looked up per layer call, so by the dtype object, not its text
+    return NUMPY_TANH.get(_DTYPE_NAMES.get(dtype), True)
 
 
 class _CpuTanh(torch.autograd.Function):
