@@ -3,7 +3,9 @@
 Each case runs a few repeats and reports min/median/max wall time; comparisons are run
 side by side, interleaved, in the same process, and reported as ratios of medians
 (this machine is shared and noisy). Results: ``<out>/bench.csv`` (one row per case),
-appended to when ``--append`` is given, else rewritten.
+appended to when ``--append`` is given, else rewritten. Every benchmark CSV, this one's
+and the ``benchmarks/`` scripts', ends with the :data:`PROVENANCE` columns: the machine,
+the code (git commit) and the time of its rows.
 
 Cases:
 
@@ -21,8 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
-import os
-import platform
+import datetime
 import statistics
 import time
 from pathlib import Path
@@ -32,7 +33,7 @@ import numpy as np
 
 from . import ClosedLoop, StateGrid, benchmark, get_estimator, lqr_gain
 
-__all__ = ["register_case", "time_it", "write_csv", "main"]
+__all__ = ["PROVENANCE", "check_appendable", "provenance", "register_case", "time_it", "write_csv", "main"]
 
 _CASES: dict[str, Callable[[int], list[dict]]] = {}
 
@@ -50,17 +51,56 @@ def register_case(name: str):
     return deco
 
 
-def write_csv(path, fields, rows, *, append: bool = False) -> Path:
-    """Write benchmark rows (dicts keyed by ``fields``) as CSV, creating the folder; with
-    ``append`` add to an existing file without a second header. Prints and returns the path."""
+#: Columns every benchmark CSV ends with: where, from which code and when its rows were
+#: measured (a figure means little without its machine).
+PROVENANCE = ["machine", "code", "measured_at"]
+
+
+def provenance() -> dict[str, str]:
+    """This process's :data:`PROVENANCE` values: the machine (CPU model, CPU count, vector
+    extension), the code (git commit of roacompare's own checkout, ``-dirty`` with
+    uncommitted changes, else the installed version) and the time (UTC)."""
+    from .report import code_provenance, machine_description
+
+    code = code_provenance()
+    return {"machine": machine_description(), "code": code["git_commit"] or code["version"],
+            "measured_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+
+
+def _columns(fields) -> list[str]:
+    return list(fields) + [c for c in PROVENANCE if c not in fields]
+
+
+def check_appendable(path, fields) -> bool:
+    """Whether ``path`` holds rows to append to (False: no file, or an empty one); a
+    file with other columns than ``fields`` and :data:`PROVENANCE` raises ValueError,
+    naming both. Call it before measuring, so a refused append loses no measurement."""
     path = Path(path)
+    if not path.is_file() or not path.stat().st_size:
+        return False
+    with path.open(newline="") as fh:
+        header = next(csv.reader(fh), [])
+    if header != _columns(fields):
+        raise ValueError(f"{path} has the columns {header}, not this benchmark's {_columns(fields)}: "
+                         "write to another --out, or without --append")
+    return True
+
+
+def write_csv(path, fields, rows, *, append: bool = False) -> Path:
+    """Write benchmark rows (dicts keyed by ``fields``) as CSV, creating the folder, with
+    the :data:`PROVENANCE` columns after ``fields``; with ``append`` add to an existing
+    file of the same columns without a second header (another file's columns are refused
+    by name, nothing written). Prints and returns the path."""
+    path = Path(path)
+    columns = _columns(fields)
+    mode = "a" if append and check_appendable(path, fields) else "w"
     path.parent.mkdir(parents=True, exist_ok=True)
-    mode = "a" if append and path.exists() else "w"
+    prov = provenance()
     with path.open(mode, newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=fields)
+        w = csv.DictWriter(fh, fieldnames=columns)
         if mode == "w":
             w.writeheader()
-        w.writerows(rows)
+        w.writerows({**prov, **row} for row in rows)
     print(f"wrote {len(rows)} rows to {path}")
     return path
 
@@ -172,13 +212,16 @@ def main(argv=None) -> int:
     if unknown:
         parser.error(f"unknown case(s) {unknown}; available: {sorted(_CASES)}")
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     path = out / "bench.csv"
+    if args.append:
+        try:
+            check_appendable(path, FIELDS)
+        except ValueError as e:
+            parser.error(str(e))
+    out.mkdir(parents=True, exist_ok=True)
     rows = []
     for c in cases:
         for row in _CASES[c](args.repeats):
-            row["note"] = (row.get("note") or "") + f" [{platform.processor() or platform.machine()}, " \
-                                                     f"{os.cpu_count()} cpus]"
             rows.append(row)
             print(f"{row['case']:18s} {row['variant']:24s} median {row['median_s']:.4f}s "
                   f"(min {row['min_s']:.4f}, max {row['max_s']:.4f})"

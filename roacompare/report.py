@@ -100,14 +100,39 @@ def code_provenance() -> dict[str, str]:
     return out
 
 
-def _cpu():
+def _cpuinfo() -> tuple[str, set[str]]:
+    """The CPU's model name and feature flags (Linux's /proc/cpuinfo; elsewhere the
+    platform's processor name and no flags)."""
+    model, flags = "", set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            if key.strip() == "model name" and not model:
+                model = value.strip()
+            elif key.strip() == "flags" and not flags:
+                flags = set(value.split())
     except OSError:
         pass
-    return platform.processor()
+    return model or platform.processor() or platform.machine(), flags
+
+
+def _cpu():
+    return _cpuinfo()[0]
+
+
+def simd_level() -> str:
+    """The widest x86 vector extension the CPU has ("avx512f", "avx2", "sse4_2"), or ""
+    where unknown: numpy's and BLAS's kernels, and with them a result's last bits and most
+    timings, depend on it."""
+    flags = _cpuinfo()[1]
+    return next((f for f in ("avx512f", "avx2", "sse4_2") if f in flags), "")
+
+
+def machine_description() -> str:
+    """One line naming the machine a figure was measured on: CPU model, CPU count and
+    vector extension (e.g. "AMD EPYC, 2 CPUs, avx2")."""
+    simd = simd_level()
+    return f"{_cpu()}, {os.cpu_count()} CPUs" + (f", {simd}" if simd else "")
 
 
 def write_report(out: Path, specs, estimators, command: str, started, ended, computed, skipped) -> Path:
@@ -129,6 +154,7 @@ def write_report(out: Path, specs, estimators, command: str, started, ended, com
     add("machine", "platform", platform.platform())
     add("machine", "cpu", _cpu())
     add("machine", "cpu_count", os.cpu_count())
+    add("machine", "simd", simd_level())
     prov = code_provenance()
     add("run", "git_commit", prov["git_commit"])
     add("run", "code_source", prov["source"])
