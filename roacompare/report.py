@@ -116,23 +116,23 @@ def _cpuinfo() -> tuple[str, set[str]]:
     return model or platform.processor() or platform.machine(), flags
 
 
-def _cpu():
-    return _cpuinfo()[0]
+def _widest(flags) -> str:
+    return next((f for f in ("avx512f", "avx2", "sse4_2") if f in flags), "")
 
 
 def simd_level() -> str:
     """The widest x86 vector extension the CPU has ("avx512f", "avx2", "sse4_2"), or ""
     where unknown: numpy's and BLAS's kernels, and with them a result's last bits and most
     timings, depend on it."""
-    flags = _cpuinfo()[1]
-    return next((f for f in ("avx512f", "avx2", "sse4_2") if f in flags), "")
+    return _widest(_cpuinfo()[1])
 
 
 def machine_description() -> str:
     """One line naming the machine a figure was measured on: CPU model, CPU count and
     vector extension (e.g. "AMD EPYC, 2 CPUs, avx2")."""
-    simd = simd_level()
-    return f"{_cpu()}, {os.cpu_count()} CPUs" + (f", {simd}" if simd else "")
+    model, flags = _cpuinfo()
+    simd = _widest(flags)
+    return f"{model}, {os.cpu_count()} CPUs" + (f", {simd}" if simd else "")
 
 
 def write_report(out: Path, specs, estimators, command: str, started, ended, computed, skipped) -> Path:
@@ -152,9 +152,10 @@ def write_report(out: Path, specs, estimators, command: str, started, ended, com
     add("version", "code_version", code_version())
     add("version", "python", sys.version.split()[0])
     add("machine", "platform", platform.platform())
-    add("machine", "cpu", _cpu())
+    model, flags = _cpuinfo()
+    add("machine", "cpu", model)
     add("machine", "cpu_count", os.cpu_count())
-    add("machine", "simd", simd_level())
+    add("machine", "simd", _widest(flags))
     prov = code_provenance()
     add("run", "git_commit", prov["git_commit"])
     add("run", "code_source", prov["source"])
