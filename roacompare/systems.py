@@ -582,6 +582,19 @@ def _builtin(name, specs, rhs, *, u_max, **fields):
 
 
 def _stack(*cols):
+    """The built-in models' columns as the last axis: ``np.stack`` of the broadcast
+    columns. Float arrays of one shape and dtype (every call on states) are copied into
+    the result directly, the same values at a third of ``np.stack``'s overhead, which is
+    most of a model call on the few states of an audit or a rollout (the integrator calls
+    the model 4 times per step); anything else (scalars, Interval, Dual, object arrays of
+    Taylor polynomials) goes through ``np.stack``, which those types override."""
+    first = cols[0]
+    if type(first) is np.ndarray and first.dtype.kind == "f" and \
+            all(type(c) is np.ndarray and c.shape == first.shape and c.dtype == first.dtype for c in cols):
+        out = np.empty(first.shape + (len(cols),), first.dtype)
+        for i, c in enumerate(cols):
+            out[..., i] = c
+        return out
     return np.stack(np.broadcast_arrays(*cols), axis=-1)
 
 

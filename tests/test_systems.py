@@ -27,6 +27,29 @@ def test_shapes_and_documentation(name):
         s.Q[0, 0] = 5.0  # frozen
 
 
+@pytest.mark.parametrize("name", rc.benchmarks())
+def test_models_stack_their_columns_exactly_as_np_stack_in_every_dtype(name, monkeypatch):
+    # the built-in models' direct copy of float columns against np.stack of the same
+    # columns: the same values bit for bit, dtype and layout
+    import roacompare.systems as systems
+    s = rc.benchmark(name)
+    n, m = s.n_states, s.n_inputs
+    rng = np.random.default_rng(1)
+    cases = []
+    for dtype, shape in ((np.float64, (9,)), (np.float32, (9,)), (np.float64, (3, 4))):
+        x = rng.uniform(s.domain[0], s.domain[1], shape + (n,)).astype(dtype)
+        u = rng.uniform(-1, 1, shape + (m,)).astype(dtype)
+        cases.append((x, u, s.f(x, u)))
+    monkeypatch.setattr(systems, "_stack", lambda *c: np.stack(np.broadcast_arrays(*c), axis=-1))
+    for x, u, fx in cases:
+        ref = s.f(x, u)
+        assert fx.dtype == ref.dtype == x.dtype and fx.flags.c_contiguous
+        assert fx.shape == ref.shape and np.array_equal(fx, ref)
+    monkeypatch.undo()
+    # a scalar column (the fallback) still broadcasts
+    assert np.array_equal(systems._stack(np.arange(3.0), 0.0), [[0, 0], [1, 0], [2, 0]])
+
+
 def test_pendulum_a_model_closed_form():
     s = rc.benchmark("pendulum_a")
     m, l, b, g = 0.15, 0.5, 0.1, 9.81
