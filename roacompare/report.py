@@ -117,14 +117,10 @@ def _cpuinfo() -> tuple[str, set[str]]:
 
 
 def _widest(flags) -> str:
+    """The widest x86 vector extension among the CPU's ``flags`` ("avx512f", "avx2",
+    "sse4_2"), or "" where unknown: numpy's and BLAS's kernels, and with them a result's
+    last bits and most timings, depend on it."""
     return next((f for f in ("avx512f", "avx2", "sse4_2") if f in flags), "")
-
-
-def simd_level() -> str:
-    """The widest x86 vector extension the CPU has ("avx512f", "avx2", "sse4_2"), or ""
-    where unknown: numpy's and BLAS's kernels, and with them a result's last bits and most
-    timings, depend on it."""
-    return _widest(_cpuinfo()[1])
 
 
 def machine_description() -> str:

@@ -59,5 +59,5 @@ def test_cli_refuses_a_foreign_append_before_measuring(tmp_path, monkeypatch, ca
                                           ({"sse4_2"}, "sse4_2"), (set(), "")])
 def test_machine_names_the_widest_vector_extension(monkeypatch, flags, level):
     monkeypatch.setattr(report, "_cpuinfo", lambda: ("Some CPU", flags))
-    assert report.simd_level() == level
+    assert report._widest(flags) == level                  # report.csv's machine, simd
     assert report.machine_description() == f"Some CPU, {os.cpu_count()} CPUs" + (f", {level}" if level else "")
