@@ -321,27 +321,43 @@ def _inprocess(cells, jobs, scheduler):
         yield run_cell(c)
 
 
+#: The thread-count variables a library reads when it is first loaded (OpenMP's, which
+#: torch's intra-op pool follows, and the BLAS libraries'): a worker sets them to its share.
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
 def _worker_threads(threads: int) -> None:
-    """A worker process's initializer: its BLAS / OpenMP pools get ``threads`` threads
-    (threadpoolctl), so ``jobs`` workers share the CPUs instead of each spinning one
-    thread per CPU (measured: two workers with OpenBLAS's default 2 threads each on this
-    2-core machine took 2.0x as long for the neural verified proofs as with 1 each)."""
+    """A worker process's initializer: its thread pools get ``threads`` threads, so
+    ``jobs`` workers share the CPUs instead of each running one thread per CPU.
+
+    The pools already loaded (numpy's BLAS) are limited by threadpoolctl; the libraries a
+    cell loads later read :data:`THREAD_ENV`, set here where the user has not set them
+    (torch sizes its intra-op pool by ``OMP_NUM_THREADS`` when it starts, and is limited
+    directly when the worker inherited it started). Measured on a 2-core machine: two
+    workers with OpenBLAS's default 2 threads each took 2.0x as long for the neural
+    verified proofs as with 1 each, and with torch's default 2 threads each a soundness
+    audit of a ``neural`` estimate (50 states, 600 steps) took 7.0 s instead of 0.75-1.0 s
+    (its V's tanh by torch, 2 ms a call instead of 0.05)."""
     from threadpoolctl import threadpool_limits
 
+    torch = sys.modules.get("torch")
+    if torch is not None and "OMP_NUM_THREADS" not in os.environ:
+        torch.set_num_threads(threads)
+    for var in THREAD_ENV:
+        os.environ.setdefault(var, str(threads))
     threadpool_limits(limits=threads)
 
 
 def process_pool(jobs: int):
-    """A pool of ``jobs`` worker processes that share the CPUs: each worker's BLAS gets
-    ``cpu_count // jobs`` threads (see ``_worker_threads``)."""
-    import os
+    """A pool of ``jobs`` worker processes that share the CPUs: each worker's thread pools
+    get ``cpu_count // jobs`` threads (see ``_worker_threads``)."""
     from concurrent.futures import ProcessPoolExecutor
 
     return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(worker_share(jobs),))
 
 
 def worker_share(jobs: int) -> int:
-    """A worker's BLAS / OpenMP threads when ``jobs`` workers share this machine's CPUs."""
+    """A worker's BLAS / OpenMP / torch threads when ``jobs`` workers share this machine's CPUs."""
     return max(1, (os.cpu_count() or 1) // max(1, jobs))
 
 

@@ -1,6 +1,7 @@
 """Specs, the runner's resume and executors, and the tables CLI end to end (smoke profile)."""
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -369,3 +370,22 @@ def test_worker_processes_share_the_cpus():
             "_worker_threads(1); print(sorted({i['num_threads'] for i in threadpool_info()}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[1]"
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one CPU: torch's default is one thread anyway")
+@pytest.mark.parametrize("torch_first", [False, True])
+def test_worker_processes_give_torch_their_share(torch_first):
+    # torch's intra-op pool defaults to a thread per core; with two workers so on 2 cores a
+    # neural estimate's soundness audit took 7 s instead of 1 (torch's tanh in its V).
+    # Whether torch starts after the initializer (a cell imports it) or before (a forked
+    # parent had), the worker's torch gets the worker's share; variables the user set stay.
+    pytest.importorskip("torch")
+    first = "import torch; " if torch_first else ""
+    code = (first + "import os; from roacompare.runner import _worker_threads; _worker_threads(1); import torch; "
+            "print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])")
+    env = {k: v for k, v in os.environ.items() if k not in runner.THREAD_ENV}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split() == ["1", "1", "1"]
+    env["OMP_NUM_THREADS"] = "2"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
+    assert out.split()[1:] == ["2", "1"]
