@@ -12,7 +12,8 @@ from .estimator import RoaEstimate
 from .reference import ReferenceRoa
 from .systems import ControlSystem
 
-__all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "invariance", "pareto_front", "sample_inside"]
+__all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "audits", "invariance", "pareto_front",
+           "sample_inside"]
 
 
 def tightness(estimate: RoaEstimate, reference) -> dict:
@@ -126,25 +127,50 @@ def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: 
         whether or not it left the set), ``worst_state`` (the first violating initial
         state, or None) and ``worst_unconverged`` (likewise).
     """
-    x0 = sample_inside(estimate, system, n=n, seed=seed)
-    out = {"n_sampled": len(x0), "n_left_domain": 0, "n_left_set": 0, "n_failed": 0, "n_undecided": 0,
-           "n_not_converged": 0, "worst_state": None, "worst_unconverged": None}
-    if len(x0) == 0:
-        return out
-    V = estimate.lyapunov if (estimate.certified and estimate.level is not None) else None
-    left_set, left_domain, x = invariance(system, estimate.K, V, estimate.level, x0, steps=steps, substeps=substeps)
-    stayed, in_set = ~left_domain, ~left_set
-    final = np.linalg.norm(x / system.scale, axis=1)
-    violated = ~stayed | ~in_set
-    undecided = ~violated & ~(final < tol)
-    out.update(n_left_domain=int(np.count_nonzero(~stayed)), n_left_set=int(np.count_nonzero(stayed & ~in_set)),
-               n_failed=int(np.count_nonzero(violated)), n_undecided=int(np.count_nonzero(undecided)))
-    not_conv = stayed & ~(final < tol)
-    out["n_not_converged"] = int(np.count_nonzero(not_conv))
-    if violated.any():
-        out["worst_state"] = x0[np.flatnonzero(violated)[0]].tolist()
-    if not_conv.any():
-        out["worst_unconverged"] = x0[np.flatnonzero(not_conv)[0]].tolist()
+    return audits([estimate], system, n=n, steps=steps, substeps=substeps, tol=tol, seed=seed)[0]
+
+
+def audits(estimates, system: ControlSystem, *, n: int = 200, steps: int = 3000, substeps: int = 10,
+           tol: float = 0.02, seed: int = 0) -> list[dict]:
+    """:func:`audit` of several estimates of one system: the same dicts, in order.
+
+    The states sampled inside the estimates of one gain are simulated as one array, one
+    integrator call per sub-step for all of them (on an audit's few states a model call's
+    overhead, not its arithmetic, is most of the time), each estimate's rows checked
+    against its own V and level; each estimate's states are those :func:`audit` samples.
+    """
+    estimates = list(estimates)
+    out = [None] * len(estimates)
+    groups: dict = {}
+    for i, e in enumerate(estimates):
+        x0 = sample_inside(e, system, n=n, seed=seed)
+        out[i] = {"n_sampled": len(x0), "n_left_domain": 0, "n_left_set": 0, "n_failed": 0, "n_undecided": 0,
+                  "n_not_converged": 0, "worst_state": None, "worst_unconverged": None}
+        if len(x0):
+            K = np.asarray(e.K, float)
+            groups.setdefault((K.shape, K.tobytes()), (K, []))[1].append((i, x0))
+    for K, members in groups.values():
+        edges = np.cumsum([0] + [len(x0) for _, x0 in members])
+        checks = []
+        for (i, _), a, b in zip(members, edges[:-1], edges[1:]):
+            e = estimates[i]
+            if e.certified and e.level is not None:
+                checks.append((a, b, e.lyapunov, e.level))
+        x0 = np.concatenate([x0 for _, x0 in members])
+        left_set, left_domain, x = _invariance(system, K, x0, checks, steps=steps, substeps=substeps)
+        final = np.linalg.norm(x / system.scale, axis=1)
+        for (i, x0_i), a, b in zip(members, edges[:-1], edges[1:]):
+            stayed, in_set, conv = ~left_domain[a:b], ~left_set[a:b], final[a:b] < tol
+            violated = ~stayed | ~in_set
+            not_conv = stayed & ~conv
+            res = out[i]
+            res.update(n_left_domain=int(np.count_nonzero(~stayed)), n_left_set=int(np.count_nonzero(stayed & ~in_set)),
+                       n_failed=int(np.count_nonzero(violated)), n_undecided=int(np.count_nonzero(~violated & ~conv)),
+                       n_not_converged=int(np.count_nonzero(not_conv)))
+            if violated.any():
+                res["worst_state"] = x0_i[np.flatnonzero(violated)[0]].tolist()
+            if not_conv.any():
+                res["worst_unconverged"] = x0_i[np.flatnonzero(not_conv)[0]].tolist()
     return out
 
 
@@ -155,6 +181,14 @@ def invariance(system: ControlSystem, K, V, level, x0, *, steps: int, substeps: 
 
     Returns ``(left_set, left_domain, x_final)``: two bool arrays (M,) and the end states.
     """
+    x0 = np.asarray(x0, dtype=float)
+    checks = [] if V is None else [(0, len(x0), V, level)]
+    return _invariance(system, K, x0, checks, steps=steps, substeps=substeps)
+
+
+def _invariance(system, K, x0, checks, *, steps, substeps):
+    """:func:`invariance` of stacked states, rows ``a:b`` checked against their own set
+    {V < level} for each ``(a, b, V, level)`` of ``checks``."""
     cl = ClosedLoop(system, K, substeps=substeps)
     x = np.array(x0, dtype=float)
     left_domain = ~system.in_domain(x)
@@ -163,8 +197,8 @@ def invariance(system: ControlSystem, K, V, level, x0, *, steps: int, substeps: 
         for _ in range(steps):
             x = cl.step(x)
             left_domain |= ~system.in_domain(x)
-            if V is not None:
-                left_set |= ~(V(x) < level)
+            for a, b, V, level in checks:
+                left_set[a:b] |= ~(V(x[a:b]) < level)
     return left_set & ~left_domain, left_domain, x
 
 

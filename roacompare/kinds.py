@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 from .closedloop import ClosedLoop
-from .compare import audit, pareto_front, ranking_agreement, tightness
+from .compare import audit, audits, pareto_front, ranking_agreement, tightness
 from .estimator import Status
 from .grid import StateGrid
 from .lqr import lqr_cost, lqr_gain
@@ -770,7 +770,7 @@ class ComparisonKind(SynthesisKind):
         common = dict(n_points=grid.n_points, gain_id=cell["gain_id"], gain_source=cell["gain_source"],
                       K=_gain_json(K), J=lqr_cost(system, K), count_sampling=ref.count,
                       undecided=int(ref.n_undecided))
-        rows = []
+        rows, audited = [], []
         for name, params in cell["evaluators"]:
             t0 = time.perf_counter()
             row = dict(common, estimator=name, estimator_params=params)
@@ -780,17 +780,48 @@ class ComparisonKind(SynthesisKind):
                 row.update(_estimate_fields(e), tightness=t["ratio"], coverage=t["coverage"], outside=t["outside"],
                            estimate_time_s=e.wall_time)
                 if e.certified and cell["audit_samples"] > 0:
-                    a = audit(e, system, n=cell["audit_samples"], steps=cell["audit_steps"],
-                              substeps=cell["audit_substeps"], seed=cell["seed"])
-                    row.update(audit_n=a["n_sampled"], audit_failed=a["n_failed"],
-                               audit_left_domain=a["n_left_domain"], audit_left_set=a["n_left_set"],
-                               audit_undecided=a["n_undecided"],
-                               audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
+                    audited.append((row, e))
             except Exception as exc:
                 row.update(_failed(exc))
             row["wall_time_s"] = time.perf_counter() - t0
             rows.append(row)
+        ComparisonKind._audit(cell, system, audited)
         return rows
+
+    @staticmethod
+    def _audit(cell, system, audited):
+        """The soundness audits of a cell's certified estimates (one gain), simulated
+        together (:func:`roacompare.compare.audits`); each row's ``wall_time_s`` gets its
+        share of their time by states sampled. Should that fail, each is audited alone,
+        so a failure is its own row's."""
+        kw = dict(n=cell["audit_samples"], steps=cell["audit_steps"], substeps=cell["audit_substeps"],
+                  seed=cell["seed"])
+        if not audited:
+            return
+        t0 = time.perf_counter()
+        try:
+            results = audits([e for _, e in audited], system, **kw)
+        except Exception:
+            results = None
+        if results is not None:
+            dt, total = time.perf_counter() - t0, sum(a["n_sampled"] for a in results)
+            for (row, _), a in zip(audited, results):
+                row.update(ComparisonKind._audit_fields(a))
+                row["wall_time_s"] += dt * (a["n_sampled"] / total if total else 1.0 / len(audited))
+            return
+        for row, e in audited:
+            t0 = time.perf_counter()
+            try:
+                row.update(ComparisonKind._audit_fields(audit(e, system, **kw)))
+            except Exception as exc:
+                row.update(_failed(exc))
+            row["wall_time_s"] += time.perf_counter() - t0
+
+    @staticmethod
+    def _audit_fields(a) -> dict:
+        return dict(audit_n=a["n_sampled"], audit_failed=a["n_failed"], audit_left_domain=a["n_left_domain"],
+                    audit_left_set=a["n_left_set"], audit_undecided=a["n_undecided"],
+                    audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
 
     def pivot(self, spec, rows, context):
         ev = rows[rows["kind"] == "evaluation"].copy()

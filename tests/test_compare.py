@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
-from roacompare.compare import audit, discordant_pairs, pareto_front, ranking_agreement, tightness
+from roacompare.compare import audit, audits, discordant_pairs, pareto_front, ranking_agreement, tightness
 
 
 def test_kendall_matches_brute_force_pairs():
@@ -85,6 +85,60 @@ def test_audit_catches_an_unsound_estimator():
     assert bad.contains(x0)[0]  # the offending state is inside the claimed set
     good = audit(rc.get_estimator("quadratic").estimate(s, K, g), s, n=200, steps=1500, substeps=2)
     assert good["n_failed"] == 0 and good["n_sampled"] == 200
+
+
+def test_audits_together_are_the_audits_one_by_one():
+    # states of one gain are simulated as one array, each estimate's rows against its own
+    # V and level: an unsound set beside sound ones, another gain, an uncertified estimate
+    # and an empty one must each get exactly the audit it gets alone
+    s = rc.benchmark("pendulum_a")
+    g = rc.StateGrid(s, 41)
+    K = rc.lqr_gain(s)
+    K2 = 1.3 * K
+    quad = rc.get_estimator("quadratic")
+    empty = quad.make_estimate(s, K, g, inside=np.zeros(g.n_points, bool), level=0.0,
+                               lyapunov=quad.estimate(s, K, g).lyapunov)
+    ests = [quad.estimate(s, K, g), _Unsound().estimate(s, K, g), quad.estimate(s, K2, g),
+            rc.get_estimator("sampling").estimate(s, K, g), empty, _Unsound(blow_up=10.0).estimate(s, K2, g)]
+    kw = dict(n=60, steps=400, substeps=2, seed=3)
+    together = audits(ests, s, **kw)
+    alone = [audit(e, s, **kw) for e in ests]
+    assert together == alone
+    assert together[1]["n_failed"] > 0 and together[0]["n_failed"] == 0 and together[4]["n_sampled"] == 0
+
+
+class _RaisingV(_Unsound):
+    """A certified estimate whose V fails when the audit evaluates it off the grid."""
+
+    name = "raising_v"
+
+    def _estimate(self, system, loop, grid):
+        e = super()._estimate(system, loop, grid)
+
+        def V(x):
+            if len(x) != grid.n_points:
+                raise RuntimeError("V broke")
+            return e.lyapunov(x)
+
+        return self.make_estimate(system, loop.K, grid, inside=e.inside, level=e.level, lyapunov=V)
+
+
+def test_a_failing_audit_fails_its_own_row_only(monkeypatch):
+    from roacompare import kinds
+
+    made = {"quadratic": lambda: rc.get_estimator("quadratic"), "raising_v": _RaisingV,
+            "unsound": _Unsound}
+    monkeypatch.setattr(kinds, "get_estimator", lambda name, **params: made[name]())
+    s = rc.benchmark("pendulum_a")
+    cell = dict(benchmark="pendulum_a", points_per_dim=21, K=rc.lqr_gain(s).tolist(), reference_horizon=1,
+                gain_id="K_LQR", gain_source="lqr", seed=0, audit_samples=30, audit_steps=50, audit_substeps=1,
+                evaluators=[["quadratic", {}], ["raising_v", {}], ["unsound", {}]])
+    rows = kinds.ComparisonKind._evaluate(cell)
+    assert [r["status"] for r in rows] == [rc.Status.OK, rc.Status.FAILED, rc.Status.OK]
+    assert "V broke" in rows[1]["message"] and rows[1]["count"] > 0      # the estimate's fields stay
+    assert rows[0]["audit_n"] == 30 and rows[0]["audit_failed"] == 0
+    assert rows[2]["audit_n"] == 30 and rows[2]["audit_failed"] > 0
+    assert all(r["wall_time_s"] >= r["estimate_time_s"] for r in rows)
 
 
 def test_pareto_front():
