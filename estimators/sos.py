@@ -897,6 +897,15 @@ class _PolyLyapunov:
         Boxes narrower than ``NARROW`` (scaled units) along every axis, points among
         them (the certifier's centres and their images), get the natural extension
         alone: there it is as tight as the forms, at a fraction of their cost."""
+        return self._enclose(lo, hi, True)
+
+    def enclose_upper(self, lo, hi):
+        """The upper bounds of :meth:`enclose` alone, the same values, without the branch
+        and bound that tightens the lower bounds of wide boxes (the certifier's component
+        test asks for upper bounds only)."""
+        return self._enclose(lo, hi, False)[1]
+
+    def _enclose(self, lo, hi, lower):
         from roacompare.interval import Interval
 
         lo = np.asarray(lo, float)
@@ -911,11 +920,11 @@ class _PolyLyapunov:
             v = self._enc_v.enclose(Interval(Y.lo[narrow], Y.hi[narrow]))[0]
             vlo[narrow], vhi[narrow] = v.lo, v.hi
             wide = ~narrow
-            wlo, whi = self.enclose(lo[wide], hi[wide])
+            wlo, whi = self._enclose(lo[wide], hi[wide], lower)
             vlo[wide], vhi[wide] = wlo, whi
             return vlo, vhi
         vlo, vhi, _ = self._y_enclose(Y)
-        big = np.flatnonzero(np.any(Y.hi - Y.lo > self.REFINE, axis=-1))
+        big = np.flatnonzero(np.any(Y.hi - Y.lo > self.REFINE, axis=-1)) if lower else ()
         if len(big):
             vlo = vlo.copy()
             vlo[big] = self._refined_min(Y.lo[big], Y.hi[big])

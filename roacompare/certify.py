@@ -65,7 +65,9 @@ Modes (``mode=``):
     ``V.enclose(lo, hi) -> (vlo, vhi)`` (M,), ``V.gradient_enclose(lo, hi)`` -> bounds
     (M, n), ``V.hessian_enclose(lo, hi)`` -> bounds (M, n, n), all rigorous; with
     ``grad V(0) = 0``. :func:`roacompare.quadratic_form` provides them (exact ranges for
-    x^T P x). A V without them raises :class:`VerificationUnavailable` (an
+    x^T P x). An optional fourth, ``V.enclose_upper(lo, hi) -> vhi`` (M,), gives the
+    upper bounds of ``V.enclose`` alone where they cost less than both (the component
+    test below needs only those; ``sos`` has it). A V without them raises :class:`VerificationUnavailable` (an
     :class:`EstimationError` and a ValueError) naming what is missing; so does a closed
     loop that does not run on interval arrays (a numpy function the interval types do not
     support).
@@ -743,6 +745,13 @@ def declares_convex(V) -> bool:
     return getattr(V, "convex", False) is True
 
 
+def _enclosed_max(V, lo, hi) -> np.ndarray:
+    """Rigorous upper bounds (M,) of V over the boxes: ``V.enclose_upper`` where V has
+    it, else the upper half of ``V.enclose``."""
+    upper = getattr(V, "enclose_upper", None)
+    return np.asarray(upper(lo, hi) if callable(upper) else V.enclose(lo, hi)[1], float)
+
+
 def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
     """The connected component of ``{V < level}`` holding the origin, on the grid and
     for arbitrary states, rigorously from the inside (see the verified mode in the
@@ -774,7 +783,7 @@ def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
             both = below[a] & below[b]
             a, b = a[both], b[both]
             if len(a):
-                vhi = np.asarray(V.enclose(np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))[1], float)
+                vhi = _enclosed_max(V, np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))
                 ok = vhi < level
                 rows.append(a[ok])
                 cols.append(b[ok])
@@ -789,7 +798,7 @@ def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
         near = near[below[near]]
         if len(near):
             z = np.zeros_like(X[near])
-            vhi = np.asarray(V.enclose(np.minimum(X[near], z), np.maximum(X[near], z))[1], float)
+            vhi = _enclosed_max(V, np.minimum(X[near], z), np.maximum(X[near], z))
             seeds = near[vhi < level]
             keep = below & np.isin(label, np.unique(label[seeds]))
     keep.setflags(write=False)
@@ -816,7 +825,7 @@ def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
             cand = np.flatnonzero(~found & keep[j])
             if len(cand):
                 p = X[j[cand]]
-                vhi = np.asarray(V.enclose(np.minimum(xs[cand], p), np.maximum(xs[cand], p))[1], float)
+                vhi = _enclosed_max(V, np.minimum(xs[cand], p), np.maximum(xs[cand], p))
                 found[cand[vhi < level]] = True
         ok[rows[~found]] = False
         return ok

@@ -32,6 +32,41 @@ def _estimates(estimator, name):
     return _CACHE[key]
 
 
+def test_sos_upper_enclosures_are_those_of_enclose():
+    """enclose_upper gives enclose's upper bounds bit for bit (narrow, mid and wide boxes,
+    where only the lower bounds are refined), and the origin's component -- on the grid
+    and for arbitrary states -- is the same with the hook as without it."""
+    from roacompare.certify import _origin_component
+
+    for n in (2, 3):
+        basis = monomials(n, 2, 4)
+        V = _PolyLyapunov(Poly.from_coefs(basis, RNG.normal(size=len(basis))), RNG.uniform(0.3, 3.0, n))
+        c = RNG.uniform(-2, 2, (600, n))
+        w = RNG.uniform(0, 1, (600, n)) * RNG.choice([0.0, 1e-10, 1e-3, 0.1, 1.0], (600, 1))
+        vlo, vhi = V.enclose(c - w, c + w)
+        assert np.array_equal(V.enclose_upper(c - w, c + w), vhi)
+        assert np.any(vlo > V._enclose(c - w, c + w, False)[0])    # the refinement it skips
+
+    class Without:
+        """The same V without the hook."""
+
+        def __init__(self, V):
+            self.V, self.enclose = V, V.enclose
+
+        def __call__(self, x):
+            return self.V(x)
+
+    s, K, grid, _, ver = _estimates("sos", "aircraft_pitch")
+    V, level = ver.lyapunov, ver.level
+    below = V(grid.points) < level
+    keep, member = _origin_component(V, grid, level, below)
+    keep0, member0 = _origin_component(Without(V), grid, level, below)
+    assert keep.sum() > 0 and np.array_equal(keep, keep0)
+    lo, hi = s.domain
+    x = lo + (hi - lo) * RNG.uniform(0, 1, (3000, s.n_states))
+    assert member(x).any() and np.array_equal(member(x), member0(x))
+
+
 def test_sos_enclosures_contain_sampled_values():
     """enclose / gradient_enclose / hessian_enclose of V(x) = p(x / scale) hold every
     sampled value (finite differences for the Hessian) on random boxes, points and zero
