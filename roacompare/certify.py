@@ -67,10 +67,10 @@ Modes (``mode=``):
     ``grad V(0) = 0``. :func:`roacompare.quadratic_form` provides them (exact ranges for
     x^T P x). An optional fourth, ``V.enclose_upper(lo, hi) -> vhi`` (M,), gives the
     upper bounds of ``V.enclose`` alone where they cost less than both (the component
-    test below needs only those; ``sos`` has it). A V without them raises :class:`VerificationUnavailable` (an
-    :class:`EstimationError` and a ValueError) naming what is missing; so does a closed
-    loop that does not run on interval arrays (a numpy function the interval types do not
-    support).
+    test below needs only those; ``sos`` has it). A V without the three raises
+    :class:`VerificationUnavailable` (an :class:`EstimationError` and a ValueError) naming
+    what is missing; so does a closed loop that does not run on interval arrays (a numpy
+    function the interval types do not support).
 
     The proved set. For a V that declares itself convex (an attribute ``V.convex`` that
     is True: V is a convex function on all of R^n, as ``x^T P x`` with P positive

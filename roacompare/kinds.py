@@ -794,10 +794,10 @@ class ComparisonKind(SynthesisKind):
         together (:func:`roacompare.compare.audits`); each row's ``wall_time_s`` gets its
         share of their time by states sampled. Should that fail, each is audited alone,
         so a failure is its own row's."""
-        kw = dict(n=cell["audit_samples"], steps=cell["audit_steps"], substeps=cell["audit_substeps"],
-                  seed=cell["seed"])
         if not audited:
             return
+        kw = dict(n=cell["audit_samples"], steps=cell["audit_steps"], substeps=cell["audit_substeps"],
+                  seed=cell["seed"])
         t0 = time.perf_counter()
         try:
             results = audits([e for _, e in audited], system, **kw)
