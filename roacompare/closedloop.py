@@ -84,13 +84,20 @@ def rk4_held(f, x, u, h: float, substeps: int = 1):
     The one integrator of roacompare: the closed loop, the sampling reference, the
     soundness audit (``substeps > 1``) and the polynomial models of the SOS estimator
     (``x`` a numpy object array of Taylor polynomials) all call it.
+
+    A model that defines ``f.hold(u)`` (see :class:`~roacompare.systems.ControlSystem`)
+    is called through it: ``g = f.hold(u)`` once, then ``g(x)`` at every stage, so terms
+    of the held input alone are computed once per call instead of at each of RK4's four
+    stages (the same values: ``g(x)`` must equal ``f(x, u)``).
     """
     dt = h / substeps
+    hold = getattr(f, "hold", None)
+    g = hold(u) if hold is not None else (lambda z: f(z, u))
     for _ in range(substeps):
-        k1 = f(x, u)
-        k2 = f(x + (0.5 * dt) * k1, u)
-        k3 = f(x + (0.5 * dt) * k2, u)
-        k4 = f(x + dt * k3, u)
+        k1 = g(x)
+        k2 = g(x + (0.5 * dt) * k1)
+        k3 = g(x + (0.5 * dt) * k2)
+        k4 = g(x + dt * k3)
         x = x + (dt / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
     return x
 

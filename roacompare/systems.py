@@ -103,7 +103,12 @@ class ControlSystem:
     f : callable
         ``f(x, u) -> xdot``, ``x`` of shape ``(..., n)``, ``u`` of shape ``(..., m)``,
         vectorized over leading dimensions, ``f(0, 0) = 0``. With ``params``:
-        ``f(x, u, p)``, p the mapping of parameter values.
+        ``f(x, u, p)``, p the mapping of parameter values. Optional, for a model whose
+        terms in the input alone are expensive: an attribute ``f.hold(u)`` (with
+        ``params``: ``f.hold(u, p)``) returning a function of ``x`` alone equal to
+        ``f(x, u)``; the closed loop's integrator (:func:`roacompare.rk4_held`) then
+        computes them once per step instead of at each of RK4's four stages, where the
+        input is held (the vehicle's steering terms ``tan(delta)`` and its slip angle).
     domain : (lo, hi)
         State domain box S, two sequences of n numbers, containing the origin.
     u_max : sequence of m numbers
@@ -209,7 +214,8 @@ class ControlSystem:
         # f as given stays in _model; self.f is always the two-argument dynamics
         object.__setattr__(self, "_model", self.f)
         if specs:
-            object.__setattr__(self, "f", _WithParams(self.f, self.params))
+            bound = _HeldWithParams if callable(getattr(self.f, "hold", None)) else _WithParams
+            object.__setattr__(self, "f", bound(self.f, self.params))
         x0, u0 = np.zeros((1, n)), np.zeros((1, m))
         try:
             f0 = np.asarray(self.f(x0, u0), dtype=float)
@@ -442,7 +448,17 @@ class _WithParams:
         return self.model(x, u, self.params)
 
     def __reduce__(self):
-        return (_WithParams, (self.model, dict(self.params)))
+        return (type(self), (self.model, dict(self.params)))
+
+
+class _HeldWithParams(_WithParams):
+    """:class:`_WithParams` of a model with ``model.hold(u, p)``: ``hold(u)`` with the
+    parameter values bound (what :func:`roacompare.rk4_held` looks for)."""
+
+    __slots__ = ()
+
+    def hold(self, u):
+        return self.model.hold(u, self.params)
 
 
 def _is_number(v):
@@ -669,13 +685,28 @@ _VEHICLE = {
 }
 
 
-def _vehicle_rhs(x, u, p):
+def _vehicle_steering(u, p):
+    """The terms of the steering input alone: tan(delta) and the slip angle alpha."""
     # time normalized by b/v0 and lateral position by b, so only gamma = a/b remains.
     gamma = p["a"] / p["b"]
     delta = u[..., 0]
     tan_d = np.tan(delta)
-    alpha = np.arctan(gamma * tan_d)
+    return tan_d, np.arctan(gamma * tan_d)
+
+
+def _vehicle_rhs(x, u, p):
+    tan_d, alpha = _vehicle_steering(u, p)
     return _stack(np.sin(x[..., 1] + alpha), tan_d)
+
+
+def _vehicle_hold(u, p):
+    # the input is held over an RK4 step: its two transcendental terms once, not 4 times
+    # (two thirds of the model's cost on the reference's state arrays)
+    tan_d, alpha = _vehicle_steering(u, p)
+    return lambda x: _stack(np.sin(x[..., 1] + alpha), tan_d)
+
+
+_vehicle_rhs.hold = _vehicle_hold
 
 
 vehicle_steering = _builtin(

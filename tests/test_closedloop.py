@@ -63,3 +63,78 @@ def test_stability_flag():
     s = rc.benchmark("pendulum_a")
     assert rc.ClosedLoop(s, rc.lqr_gain(s)).is_stable
     assert not rc.ClosedLoop(s, [[0.0, 0.0]]).is_stable  # upright pendulum, no feedback
+
+
+def _unheld(f):
+    """The same model without its ``hold``: the integrator's four full calls per step."""
+    return lambda x, u: f(x, u)
+
+
+def test_vehicle_held_input_terms_give_the_same_steps_bit_for_bit():
+    # the vehicle's model computes tan(delta) and the slip angle once per held step; the
+    # steps must be those of calling the full model at every stage, on states, on
+    # interval boxes (the verified mode) and with substeps (the audit)
+    from roacompare.interval import Dual, Interval
+
+    s = rc.benchmark("vehicle_steering", a=1.2)
+    assert callable(s.f.hold)
+    rng = np.random.default_rng(7)
+    X = rng.uniform(s.domain[0], s.domain[1], (400, 2))
+    for K in ([[1.0, 2.0]], [[0.3, 9.0]], [[17.0, 0.5]]):   # unsaturated to saturated
+        u = rc.ClosedLoop(s, K).control(X)
+        for substeps in (1, 3):
+            held = rc.rk4_held(s.f, X, u, s.tau, substeps)
+            full = rc.rk4_held(_unheld(s.f), X, u, s.tau, substeps)
+            assert np.array_equal(held, full)
+        lo, hi = X[:50], X[:50] + 0.05
+        with np.errstate(invalid="ignore"):   # as in the certifier: unbounded enclosures are legitimate
+            box = Interval(lo, hi)
+            ub = box @ (-np.asarray(K).T)
+            a, b = rc.rk4_held(s.f, box, ub, s.tau), rc.rk4_held(_unheld(s.f), box, ub, s.tau)
+            assert np.array_equal(a.lo, b.lo, equal_nan=True) and np.array_equal(a.hi, b.hi, equal_nan=True)
+            d = Dual.variables(lo, hi)
+            ud = d @ (-np.asarray(K).T)
+            a, b = rc.rk4_held(s.f, d, ud, s.tau), rc.rk4_held(_unheld(s.f), d, ud, s.tau)
+            assert np.array_equal(a.v.lo, b.v.lo, equal_nan=True) and np.array_equal(a.d.hi, b.d.hi, equal_nan=True)
+    assert np.array_equal(s.f(X, u), s.f.hold(u)(X))
+
+
+def test_a_models_hold_is_what_the_integrator_calls():
+    import pickle
+
+    calls = {"full": 0, "hold": 0, "inner": 0}
+
+    def model(x, u, p):
+        calls["full"] += 1
+        return np.stack([x[..., 1], -p["k"] * x[..., 0] + np.tanh(u[..., 0])], -1)
+
+    def hold(u, p):
+        calls["hold"] += 1
+        t = np.tanh(u[..., 0])
+
+        def g(x):
+            calls["inner"] += 1
+            return np.stack([x[..., 1], -p["k"] * x[..., 0] + t], -1)
+        return g
+
+    model.hold = hold
+    s = rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0], params={"k": 2.0})
+    X = np.random.default_rng(0).uniform(-1, 1, (20, 2))
+    calls.update(full=0, hold=0, inner=0)
+    x1 = rc.ClosedLoop(s, [[1.0, 1.0]], substeps=2).step(X)
+    assert calls == {"full": 0, "hold": 1, "inner": 8}
+    plain = rc.ControlSystem("plain", lambda x, u, p: model(x, u, p), ([-1, -1], [1, 1]), [1.0], params={"k": 2.0})
+    assert not hasattr(plain.f, "hold")
+    assert np.array_equal(rc.ClosedLoop(plain, [[1.0, 1.0]], substeps=2).step(X), x1)
+    assert np.array_equal(rc.ClosedLoop(s.with_params(k=3.0), [[1.0, 1.0]]).step(X),
+                          rc.ClosedLoop(plain.with_params(k=3.0), [[1.0, 1.0]]).step(X))
+    # a model without parameters: f.hold(u) itself; and the built-in's bound model keeps
+    # its hold through pickling
+    s0 = rc.ControlSystem("held0", lambda x, u: model(x, u, {"k": 2.0}), ([-1, -1], [1, 1]), [1.0])
+    s0.f.hold = lambda u: hold(u, {"k": 2.0})
+    calls.update(full=0, hold=0, inner=0)
+    assert np.array_equal(rc.ClosedLoop(s0, [[1.0, 1.0]], substeps=2).step(X), x1) and calls["full"] == 0
+    v = rc.benchmark("vehicle_steering")
+    f = pickle.loads(pickle.dumps(v.f))
+    u = rc.ClosedLoop(v, [[1.0, 2.0]]).control(X)
+    assert callable(f.hold) and np.array_equal(rc.rk4_held(f, X, u, v.tau), rc.rk4_held(v.f, X, u, v.tau))
