@@ -13,6 +13,9 @@ Cases:
 ``quadratic_batch`` a batch of 30 gains (target 0.3 s)
 ``sampling``       the sampling estimator against a straightforward numpy RK4 loop over the
                    whole grid for the same horizon (target: at least 4x faster)
+``reference``      the report's true ROA of a synthesized vehicle gain at 251 points per axis
+                   (one of table2's report scores, the doubled horizon), from a cold cache;
+                   the point-steps simulated per second
 ``synthesis``      one K_O synthesis on pendulum_a, 30 particles, quadratic estimator, the
                    paper's stopping rule (target < 60 s); evaluations/s and time split
 
@@ -176,6 +179,33 @@ def _sampling(repeats):
     return [_row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.hint('horizon')}"),
             _row("sampling", "sampling estimator", s.name, 251, t_s, ">= 4x faster than plain", ratio,
                  ratio >= 4.0, f"horizon {s.hint('horizon')}")]
+
+
+#: table2's quick-profile vehicle K_max synthesized with sampling (its report score is
+#: 20-35 s of a default run's cell on a 2 GHz AVX2 core)
+_VEHICLE_K = [[1.244754321089, 7.370038784601]]
+
+
+@register_case("reference")
+def _reference(repeats):
+    from . import reference
+
+    s = benchmark("vehicle_steering")
+    g = StateGrid(s, 251)
+    g.points
+    horizon = int(s.hint("horizon"))
+    out = []
+
+    def run():
+        reference._PHASES.clear()    # no continuation from an earlier call's simulation
+        out.append(reference.reference_roa(s, _VEHICLE_K, g, max_horizon=2 * horizon))
+
+    t = time_it(run, repeats)
+    r = out[-1]
+    rate = r.steps / statistics.median(t)
+    return [_row("reference", "report true ROA", s.name, 251, t,
+                 note=f"K {_VEHICLE_K[0]}, horizon {horizon} doubled once; {r.count} inside, {r.n_undecided} "
+                      f"undecided; {r.steps} point-steps, {rate / 1e6:.2f} M/s")]
 
 
 @register_case("synthesis")
