@@ -13,9 +13,10 @@ class SamplingEstimator(RoaEstimator):
 
     The framework's reference ROA (:func:`roacompare.reference.reference_roa`) as an
     estimator: a state is inside when its trajectory never leaves the domain box and
-    converges (ends within ``radius`` of the origin, domain-scaled, or enters the
-    origin's terminal set ``{x^T P x < c_t}`` earlier; P the LQR-cost matrix of K, c_t
-    ``terminal_fraction`` times its grid-certified level). Points the reference leaves
+    converges (ends within ``radius`` of the origin, domain-scaled, or enters one of the
+    origin's terminal sets ``{x^T P x < c_t}`` earlier; P the LQR-cost matrix of K or the
+    modal matrix of the closed loop's Jacobian, c_t ``terminal_fraction`` times its
+    grid-certified level). Points the reference leaves
     undecided after ``max_horizon`` steps are not inside (the estimate is two-valued);
     their fraction is recorded as ``undecided_fraction``.
 

@@ -10,8 +10,9 @@ failure.
 
 Speed: all gains' trajectories advance in one stacked array (one gain per row), and a
 trajectory is dropped as soon as it leaves the domain or enters an attracting invariant
-set (the origin's: the LQR-cost ellipsoid at a fraction of its grid-certified level; or
-that of a stable equilibrium other than the origin, which saturated pendulums have).
+set (the origin's: the LQR-cost ellipsoid and the modal ellipsoid of the closed loop's
+Jacobian, each at a fraction of its grid-certified level; or that of a stable equilibrium
+other than the origin, which saturated pendulums have).
 
 This module knows systems, closed loops, grids and the certifier; no estimator.
 """
@@ -51,7 +52,8 @@ class ReferenceRoa(GridSet):
     steps : int
         Point-steps simulated (work).
     terminal_level : float
-        Level of the origin's terminal ellipsoid (0 when none).
+        Level of the origin's LQR-cost terminal ellipsoid (0 when none; the modal one,
+        where certified, is among ``attractors``).
     spurious_attractors : int
         Stable equilibria other than the origin that were found.
     stable : bool
@@ -105,8 +107,9 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
         A trajectory counts as converged when it ends within this domain-scaled radius
         of the origin; default the system's ``converge_radius`` hint.
     terminal_fraction : float
-        Fraction of the certified quadratic level used as the origin's terminal set (0:
-        none, only the final radius test decides).
+        Fraction of each certified quadratic level used as a terminal set (the origin's
+        LQR-cost and modal ellipsoids, other stable equilibria's; 0: none, only the final
+        radius test decides).
     check_every : int
         Steps between checks for finished trajectories.
 
@@ -205,16 +208,24 @@ def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, ho
 def _attractors(system, K, grid, terminal_fraction):
     """Sets known to be forward invariant and attracting, as (center, P, level, to_origin).
 
-    The origin's is the LQR-cost ellipsoid; each Schur-stable equilibrium other than
-    the origin (saturated pendulums have them) gets one from its own linearization.
-    Levels come from the shared certifier on the grid (one step of Phi from every grid
-    point), scaled by ``terminal_fraction``.
+    The origin has two: the LQR-cost ellipsoid, and the modal ellipsoid of the closed
+    loop's Jacobian at the origin (:func:`_modal_matrix`), which for a slowly converging
+    gain reaches along the slow mode where the cost ellipsoid, steep there, does not: the
+    trajectories that crawl along it are decided when they enter it instead of running
+    out the horizon undecided. Each Schur-stable equilibrium other than the origin
+    (saturated pendulums have them) gets one from its own linearization. Levels come
+    from the shared certifier on the grid (one step of Phi from every grid point),
+    scaled by ``terminal_fraction``.
     """
     if terminal_fraction == 0.0:
         return []
     X = grid.points
     Xn = rk4_step(system, X, K)
-    sets = [(np.zeros(system.n_states), cost_matrix(system, K), True)]
+    origin = np.zeros(system.n_states)
+    sets = [(origin, cost_matrix(system, K), True)]
+    P_modal = _modal_matrix(_jacobian(lambda z: rk4_step(system, z, K), origin, system.scale), system.domain)
+    if P_modal is not None:
+        sets.append((origin, P_modal, True))
     for xe in _stable_equilibria(system, K):
         J = _jacobian(lambda z: rk4_step(system, z, K), xe, system.scale)
         sets.append((xe, scipy.linalg.solve_discrete_lyapunov(J.T, np.eye(len(xe))), False))
@@ -225,6 +236,53 @@ def _attractors(system, K, grid, terminal_fraction):
         if level > 0:
             out.append((center, P, float(terminal_fraction * level), to_origin))
     return out
+
+
+def _modal_matrix(J, domain, max_condition=1e8):
+    """P of the modal norm of a Schur-stable map's Jacobian J, scaled to the domain.
+
+    With J = T L T^-1 in its real modal form (a real eigenvector per real eigenvalue, the
+    real and imaginary parts of one eigenvector per complex pair, so L is block diagonal
+    with blocks |lambda| times a rotation), V(x) = sum_k (z_k / r_k)^2 of the modal
+    coordinates z = T^-1 x decreases along the linearization for any positive weights
+    that are equal within a pair: each real mode by lambda^2, each pair by |lambda|^2.
+    r_k is how far mode k's direction reaches inside the domain (for a pair the smaller
+    of its two), so the ellipsoid has every mode's extent in proportion, however slowly
+    that mode decays. None when J is not diagonalizable in floating point (T's condition
+    number above ``max_condition``) or V does not decrease along J (checked).
+    """
+    lam, T = np.linalg.eig(J)
+    if np.max(np.abs(lam)) >= 1.0:
+        return None
+    lo, hi = (np.asarray(b, float) for b in domain)
+    bound = np.minimum(-lo, hi)
+    cols, groups, used = [], [], np.zeros(len(lam), bool)
+    for i in np.argsort(-np.abs(lam), kind="stable"):
+        if used[i]:
+            continue
+        used[i] = True
+        if abs(lam[i].imag) > 1e-12 * max(1.0, abs(lam[i])):
+            j = [k for k in range(len(lam)) if not used[k] and abs(lam[k] - np.conj(lam[i])) <= 1e-9 * abs(lam[i])]
+            if not j:
+                return None
+            used[j[0]] = True
+            groups.append([len(cols), len(cols) + 1])
+            cols += [T[:, i].real, T[:, i].imag]
+        else:
+            groups.append([len(cols)])
+            cols.append(T[:, i].real)
+    B = np.array(cols).T
+    if np.linalg.cond(B) > max_condition:
+        return None
+    reach = np.array([np.min(bound / np.maximum(np.abs(v), 1e-300)) for v in B.T])
+    for g in groups:
+        reach[g] = reach[g].min()
+    Binv = np.linalg.inv(B)
+    P = Binv.T @ np.diag(1.0 / reach ** 2) @ Binv
+    P = 0.5 * (P + P.T)
+    if np.max(np.linalg.eigvalsh(J.T @ P @ J - P)) >= 0.0:
+        return None
+    return P
 
 
 def _jacobian(fun, x, scale):

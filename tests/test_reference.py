@@ -89,3 +89,60 @@ def test_a_longer_horizon_continues_the_latest_simulation_exactly(monkeypatch):
     # a shorter horizon than the latest is simulated anew from the grid
     again = reference_roa(s, K, grid, horizon=200, max_horizon=200)
     assert calls[-1] == grid.n_points and again.n_undecided == short.n_undecided
+
+
+def test_modal_matrix_is_a_lyapunov_function_of_its_map_scaled_to_the_domain():
+    from roacompare.reference import _modal_matrix
+
+    rng = np.random.default_rng(3)
+    domain = (np.array([-0.5, -0.02, -1.0]), np.array([0.5, 0.02, 1.0]))
+    for _ in range(20):
+        # a stable map with a complex pair and a slow real mode, in random coordinates
+        r, th, slow = rng.uniform(0.5, 0.99), rng.uniform(0.1, 1.0), 1 - 10 ** rng.uniform(-6, -2)
+        L = np.array([[r * np.cos(th), r * np.sin(th), 0], [-r * np.sin(th), r * np.cos(th), 0], [0, 0, slow]])
+        T = rng.normal(size=(3, 3)) * np.array([0.5, 0.02, 1.0])[:, None]
+        J = T @ L @ np.linalg.inv(T)
+        P = _modal_matrix(J, domain)
+        assert P is not None and np.allclose(P, P.T) and np.linalg.eigvalsh(P)[0] > 0
+        assert np.linalg.eigvalsh(J.T @ P @ J - P)[-1] < 0           # decreases along J
+        # the slow mode's direction reaches the domain's boundary at V = 1: its extent is
+        # the domain's, not shrunk by how slowly it decays
+        v = T[:, 2] / np.max(np.abs(T[:, 2]) / domain[1])
+        assert np.isclose(v @ P @ v, 1.0)
+    assert _modal_matrix(np.array([[0.9, 1.0], [0.0, 0.9]]), ([-1, -1], [1, 1])) is None   # a Jordan block
+    assert _modal_matrix(np.diag([1.01, 0.5]), ([-1, -1], [1, 1])) is None                 # not stable
+
+
+def test_slow_convergers_are_decided_by_the_modal_set_and_truly_converge(monkeypatch):
+    # a gain synthesized for the aircraft whose slowest mode decays by 0.99974 per step: the
+    # LQR-cost ellipsoid is steep along that mode, so without the modal ellipsoid most
+    # points crawl along it past the horizon undecided
+    import roacompare.reference as reference
+
+    s = rc.benchmark("aircraft_pitch")
+    K = [[3.032552940519, 27.548711339466, 0.83621195936]]
+    grid = rc.StateGrid(s, 11)
+    kw = dict(max_horizon=2 * s.hint("horizon"))
+    new = reference_roa(s, K, grid, **kw)
+    assert len(new.attractors) == 2
+    reference._PHASES.clear()
+    monkeypatch.setattr(reference, "_modal_matrix", lambda J, domain: None)
+    old = reference_roa(s, K, grid, **kw)
+    assert len(old.attractors) == 1
+    assert old.n_undecided > 0.3 * grid.n_points and new.n_undecided < 0.1 * old.n_undecided
+    assert new.steps < 0.6 * old.steps
+    decided = ~old.undecided       # what was decided keeps its class; the rest is inside or open
+    assert np.array_equal(new.inside[decided], old.inside[decided])
+    assert np.array_equal(new.outside[decided], old.outside[decided])
+    newly = old.undecided & ~new.undecided
+    assert not (newly & new.outside).any()
+    # brute force: those points, simulated on plainly for 8 times the horizon, never leave
+    # the domain and converge (0.99974 ** 24000 < 0.002)
+    loop = rc.ClosedLoop(s, K)
+    x = grid.points[newly]
+    low, high = x.min(axis=0), x.max(axis=0)
+    for _ in range(24000):
+        x = loop.step(x)
+        low, high = np.minimum(low, x.min(axis=0)), np.maximum(high, x.max(axis=0))
+    assert np.all(low >= s.domain[0]) and np.all(high <= s.domain[1])
+    assert np.all(np.linalg.norm(x / s.scale, axis=1) <= s.hint("converge_radius"))
