@@ -1,8 +1,8 @@
 """``python -m roacompare.plots DIR``: the paper's figures and the comparison's, as PNG.
 
 Reads the CSV files that ``python -m roacompare.tables`` wrote in DIR and writes, with
-fixed names: ``fig1.png`` (trajectories; ``fig1_<benchmark>_<estimator>.png`` for further
-systems and estimators), ``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.png``,
+fixed names: ``fig1_<estimator>.png`` (trajectories of the gains synthesized with it;
+``fig1_<benchmark>_<estimator>.png`` for a system other than the paper's pendulum_a), ``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.png``,
 ``roa_<benchmark>.png`` (the simulated reference ROA of K_LQR and of a synthesized K_O,
 with every certified estimator's set outlined; recomputed here, which takes seconds per
 estimator), and ``pareto_<estimator>.png``. Needs matplotlib (the ``plots`` extra).
@@ -163,14 +163,13 @@ def _fig1(out):
     if not path.exists():
         return []
     df = pd.read_csv(path)
-    first_bench = df["benchmark"].iloc[0] if len(df) else None
     written = []
     for (bench, est), d in df.groupby(["benchmark", "estimator"], sort=False):
         system = benchmark(bench)
         fig = plot_trajectories(d, system)
         fig.suptitle(f"{system.name}: trajectories (K_O, K_max synthesized with {est})")
-        first_est = sorted(df.loc[df["benchmark"] == bench, "estimator"].unique())[0]
-        stem = "fig1" + ("" if bench == first_bench else f"_{bench}") + ("" if est == first_est else f"_{est}")
+        # named per estimator, as fig2 and fig3 are (the paper's figure is pendulum_a's)
+        stem = "fig1" + ("" if bench == "pendulum_a" else f"_{bench}") + f"_{est}"
         _save(fig, out / f"{stem}.png", written)
     return written
 

@@ -18,7 +18,7 @@ def test_figures_written_and_non_empty(tmp_path):
     out = tmp_path / "res"
     assert tables_main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0  # figures by default
     names = {p.name for p in out.glob("*.png")}
-    for expected in ["fig1.png", "fig2_mass_quadratic.png", "fig3_grid_quadratic.png", "fig3_grid_sampling.png",
+    for expected in ["fig1_quadratic.png", "fig2_mass_quadratic.png", "fig3_grid_quadratic.png", "fig3_grid_sampling.png",
                      "roa_pendulum_a.png", "pareto_quadratic.png"]:
         assert expected in names, (expected, sorted(names))
     for p in out.glob("*.png"):
@@ -30,6 +30,18 @@ def test_figures_written_and_non_empty(tmp_path):
         p.unlink()
     assert plots_main([str(other)]) == 0
     assert {p.name for p in other.glob("*.png")} == names
+    # fig1 is named per estimator like fig2 and fig3 (and per system beside pendulum_a)
+    import pandas as pd
+
+    from roacompare import plots
+
+    traj = pd.read_csv(out / "fig1_trajectories.csv")
+    traj = traj[traj["estimator"] == "quadratic"]
+    more = pd.concat([traj, traj.assign(estimator="sampling"), traj.assign(benchmark="van_der_pol")])
+    more.to_csv(other / "fig1_trajectories.csv", index=False)
+    written = {p.name for p in plots._fig1(other)}
+    assert written == {"fig1_quadratic.png", "fig1_sampling.png", "fig1_van_der_pol_quadratic.png"}
+    assert "fig1.png" not in names
 
 
 def test_roa_pictures_in_worker_processes_match_in_process(tmp_path):
