@@ -2,7 +2,8 @@
 
 Reads the CSV files that ``python -m roacompare.tables`` wrote in DIR and writes, with
 fixed names: ``fig1_<estimator>.png`` (trajectories of the gains synthesized with it;
-``fig1_<benchmark>_<estimator>.png`` for a system other than the paper's pendulum_a), ``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.png``,
+``fig1_<benchmark>_<estimator>.png`` for a system other than the paper's pendulum_a),
+``fig2_mass_<estimator>.png``, ``fig3_grid_<estimator>.png``,
 ``roa_<benchmark>.png`` (the simulated reference ROA of K_LQR and of a synthesized K_O,
 with every certified estimator's set outlined; recomputed here, which takes seconds per
 estimator), and ``pareto_<estimator>.png``. Needs matplotlib (the ``plots`` extra).

@@ -222,12 +222,16 @@ def _attractors(system, K, grid, terminal_fraction):
     X = grid.points
     Xn = rk4_step(system, X, K)
     origin = np.zeros(system.n_states)
+
+    def step(z):
+        return rk4_step(system, z, K)
+
     sets = [(origin, cost_matrix(system, K), True)]
-    P_modal = _modal_matrix(_jacobian(lambda z: rk4_step(system, z, K), origin, system.scale), system.domain)
+    P_modal = _modal_matrix(_jacobian(step, origin, system.scale), system.domain)
     if P_modal is not None:
         sets.append((origin, P_modal, True))
     for xe in _stable_equilibria(system, K):
-        J = _jacobian(lambda z: rk4_step(system, z, K), xe, system.scale)
+        J = _jacobian(step, xe, system.scale)
         sets.append((xe, scipy.linalg.solve_discrete_lyapunov(J.T, np.eye(len(xe))), False))
     out = []
     for center, P, to_origin in sets:
@@ -248,31 +252,28 @@ def _modal_matrix(J, domain, max_condition=1e8):
     that are equal within a pair: each real mode by lambda^2, each pair by |lambda|^2.
     r_k is how far mode k's direction reaches inside the domain (for a pair the smaller
     of its two), so the ellipsoid has every mode's extent in proportion, however slowly
-    that mode decays. None when J is not diagonalizable in floating point (T's condition
-    number above ``max_condition``) or V does not decrease along J (checked).
+    that mode decays. None when J has non-finite entries, is not diagonalizable in
+    floating point (T's condition number above ``max_condition``) or V does not
+    decrease along J (checked).
     """
+    if not np.all(np.isfinite(J)):
+        return None
     lam, T = np.linalg.eig(J)
     if np.max(np.abs(lam)) >= 1.0:
         return None
     lo, hi = (np.asarray(b, float) for b in domain)
     bound = np.minimum(-lo, hi)
-    cols, groups, used = [], [], np.zeros(len(lam), bool)
+    cols, groups = [], []
     for i in np.argsort(-np.abs(lam), kind="stable"):
-        if used[i]:
-            continue
-        used[i] = True
-        if abs(lam[i].imag) > 1e-12 * max(1.0, abs(lam[i])):
-            j = [k for k in range(len(lam)) if not used[k] and abs(lam[k] - np.conj(lam[i])) <= 1e-9 * abs(lam[i])]
-            if not j:
-                return None
-            used[j[0]] = True
+        im = lam[i].imag / max(1.0, abs(lam[i]))
+        if im > 1e-12:        # a complex pair, at its member of positive imaginary part
             groups.append([len(cols), len(cols) + 1])
             cols += [T[:, i].real, T[:, i].imag]
-        else:
+        elif im >= -1e-12:    # a real mode
             groups.append([len(cols)])
             cols.append(T[:, i].real)
     B = np.array(cols).T
-    if np.linalg.cond(B) > max_condition:
+    if B.shape != J.shape or np.linalg.cond(B) > max_condition:
         return None
     reach = np.array([np.min(bound / np.maximum(np.abs(v), 1e-300)) for v in B.T])
     for g in groups:
