@@ -227,12 +227,33 @@ class ControlSystem:
                              f"for x of shape (1, {n})")
         if not np.allclose(f0, 0.0, atol=1e-9 * (1 + np.abs(hi).max())):
             raise ValueError(f"system {self.name!r}: the origin must be an equilibrium, f(0, 0) = {f0[0].tolist()}")
+        self._check_hold(lo, hi, u_max)
         if self.gain_range is None:
             object.__setattr__(self, "gain_range", self._default_gain_range())
         glo, ghi = (frozen(a, 2) for a in self.gain_range)
         if glo.shape != (m, n) or ghi.shape != (m, n) or not np.all(glo <= ghi):
             raise ValueError(f"system {self.name!r}: gain_range must be two arrays of shape ({m}, {n}) with lo <= hi")
         object.__setattr__(self, "gain_range", (glo, ghi))
+
+    def _check_hold(self, lo, hi, u_max):
+        """A model's optional ``hold`` must be callable and give what ``f`` gives: at the
+        origin and at a state and input inside the domain and the limits (a wrong hold
+        would change every closed-loop step silently)."""
+        if not hasattr(self._model, "hold"):
+            return
+        if not callable(self._model.hold):
+            raise ValueError(f"system {self.name!r}: f.hold must be callable (hold(u) -> function of x), "
+                             f"got {type(self._model.hold).__name__}")
+        x = np.stack([np.zeros_like(lo), 0.3 * hi - 0.2 * lo])
+        u = np.stack([np.zeros_like(u_max), 0.4 * u_max])
+        try:
+            held = np.asarray(self.f.hold(u)(x), dtype=float)
+        except Exception as exc:
+            raise ValueError(f"system {self.name!r}: f.hold(u)(x) fails: {type(exc).__name__}: {exc}") from exc
+        full = np.asarray(self.f(x, u), dtype=float)
+        if held.shape != full.shape or not np.allclose(held, full, rtol=1e-12, atol=1e-12):
+            raise ValueError(f"system {self.name!r}: f.hold(u)(x) must equal f(x, u); at x = {x[1].tolist()}, "
+                             f"u = {u[1].tolist()} it gives {held.tolist()} against {full.tolist()}")
 
     def _default_gain_range(self):
         from .lqr import lqr_gain

@@ -138,3 +138,27 @@ def test_a_models_hold_is_what_the_integrator_calls():
     f = pickle.loads(pickle.dumps(v.f))
     u = rc.ClosedLoop(v, [[1.0, 2.0]]).control(X)
     assert callable(f.hold) and np.array_equal(rc.rk4_held(f, X, u, v.tau), rc.rk4_held(v.f, X, u, v.tau))
+
+
+def test_a_models_hold_is_checked_when_the_system_is_built():
+    def model(x, u):
+        return np.stack([x[..., 1], -2.0 * x[..., 0] + np.tanh(u[..., 0])], -1)
+
+    model.hold = 3.0                      # not callable, without and with parameters
+    with pytest.raises(ValueError, match="f.hold must be callable"):
+        rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
+    with pytest.raises(ValueError, match="f.hold must be callable"):
+        rc.ControlSystem("held", _with_hold(lambda x, u, p: model(x, u), 3.0), ([-1, -1], [1, 1]), [1.0],
+                         params={"k": 1.0})
+    # a hold that drops the input's term: not what f gives, refused with the state it differs at
+    model.hold = lambda u: (lambda x: np.stack([x[..., 1], -2.0 * x[..., 0]], -1))
+    with pytest.raises(ValueError, match=r"f.hold\(u\)\(x\) must equal f\(x, u\)"):
+        rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
+    model.hold = lambda u: (lambda x: np.stack([x[..., 1], -2.0 * x[..., 0] + np.tanh(u[..., 0])], -1))
+    s = rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
+    assert callable(s.f.hold)
+
+
+def _with_hold(f, hold):
+    f.hold = hold
+    return f
