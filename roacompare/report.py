@@ -101,19 +101,34 @@ def code_provenance() -> dict[str, str]:
 
 
 def _cpuinfo() -> tuple[str, set[str]]:
-    """The CPU's model name and feature flags (Linux's /proc/cpuinfo; elsewhere the
-    platform's processor name and no flags)."""
-    model, flags = "", set()
+    """The CPU's model name and feature flags (Linux's /proc/cpuinfo, :func:`_parse_cpuinfo`;
+    elsewhere the platform's processor name and no flags)."""
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            if key.strip() == "model name" and not model:
-                model = value.strip()
-            elif key.strip() == "flags" and not flags:
-                flags = set(value.split())
+        model, flags = _parse_cpuinfo(Path("/proc/cpuinfo").read_text())
     except OSError:
-        pass
+        model, flags = "", set()
     return model or platform.processor() or platform.machine(), flags
+
+
+def _parse_cpuinfo(text: str) -> tuple[str, set[str]]:
+    """The first processor's model name, with its x86 family and model numbers where
+    /proc/cpuinfo gives them ("AMD EPYC (family 25, model 1)": a virtual machine's
+    generic name is the same for CPU generations whose speed and rounding differ), and
+    its feature flags."""
+    info = {}
+    for line in text.splitlines():
+        key, sep, value = line.partition(":")
+        key = key.strip()
+        if not sep:
+            continue
+        if key == "processor" and info:
+            break                                   # the first processor's block only
+        info.setdefault(key, value.strip())
+    model = info.get("model name", "")
+    family, number = info.get("cpu family", ""), info.get("model", "")
+    if model and family.isdigit() and number.isdigit():
+        model = f"{model} (family {family}, model {number})"
+    return model, set(info.get("flags", "").split())
 
 
 def _widest(flags) -> str:
@@ -125,7 +140,7 @@ def _widest(flags) -> str:
 
 def machine_description() -> str:
     """One line naming the machine a figure was measured on: CPU model, CPU count and
-    vector extension (e.g. "AMD EPYC, 2 CPUs, avx2")."""
+    vector extension (e.g. "AMD EPYC (family 25, model 1), 2 CPUs, avx2")."""
     model, flags = _cpuinfo()
     simd = _widest(flags)
     return f"{model}, {os.cpu_count()} CPUs" + (f", {simd}" if simd else "")

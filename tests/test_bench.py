@@ -61,3 +61,14 @@ def test_machine_names_the_widest_vector_extension(monkeypatch, flags, level):
     monkeypatch.setattr(report, "_cpuinfo", lambda: ("Some CPU", flags))
     assert report._widest(flags) == level                  # report.csv's machine, simd
     assert report.machine_description() == f"Some CPU, {os.cpu_count()} CPUs" + (f", {level}" if level else "")
+
+
+def test_machine_names_the_cpu_family_and_model_of_a_generic_cpu_name():
+    # two virtual EPYCs of different generations are both "AMD EPYC": family and model
+    # tell them apart; only the first processor's block is read
+    text = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+            "model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx2\n\n"
+            "processor\t: 1\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: Other\nflags\t\t: fpu\n")
+    model, flags = report._parse_cpuinfo(text)
+    assert model == "AMD EPYC (family 25, model 1)" and flags == {"fpu", "sse4_2", "avx2"}
+    assert report._parse_cpuinfo("model name\t: Apple M2\nFeatures\t: fp asimd\n") == ("Apple M2", set())
