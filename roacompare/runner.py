@@ -24,7 +24,6 @@ import hashlib
 import io
 import json
 import os
-import platform
 import sys
 import time
 import tomllib
@@ -616,9 +615,13 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
     reference ROA. ``threads``: the BLAS / OpenMP threads the probe runs under (a
     worker's share of the CPUs, which estimators that size themselves to the process,
     such as ``neural``'s ``threads="auto"``, follow); None: the process's. Results are
-    cached by code version, machine and arguments; ``progress(estimator, system_name,
+    cached by code version, machine (:func:`roacompare.report.machine_description`: CPU
+    model, family, count and vector extension, so a home directory shared by different
+    machines keeps each one's probes) and arguments; ``progress(estimator, system_name,
     points_per_dim)`` is called before a probe runs (not for a cached one)."""
-    key = json.dumps([code_version(), platform.processor() or platform.machine(), os.cpu_count(), estimator,
+    from .report import machine_description
+
+    key = json.dumps([code_version(), machine_description(), estimator,
                       params, system_name, overrides, points_per_dim, threads], sort_keys=True, default=str)
     if cache is not None and key in cache:
         return cache[key]

@@ -361,6 +361,12 @@ def test_calibration_probes_under_a_workers_share_of_the_cpus(monkeypatch):
     assert len(seen) == 2                                   # cached
     runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache)
     assert len(seen) == 4 and len(cache) == 2               # the process's share: another key
+    # another CPU behind the same home directory probes again (its own key)
+    from roacompare import report
+
+    monkeypatch.setattr(report, "_cpuinfo", lambda: ("Other CPU (family 23, model 49)", {"avx2"}))
+    runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache, threads=1)
+    assert len(seen) == 6 and len(cache) == 3
 
 
 def test_worker_processes_share_the_cpus():
