@@ -109,6 +109,7 @@ class ControlSystem:
         ``f(x, u)``; the closed loop's integrator (:func:`roacompare.rk4_held`) then
         computes them once per step instead of at each of RK4's four stages, where the
         input is held (the vehicle's steering terms ``tan(delta)`` and its slip angle).
+        Checked when the system is built: callable, and equal to ``f`` at a test state.
     domain : (lo, hi)
         State domain box S, two sequences of n numbers, containing the origin.
     u_max : sequence of m numbers
