@@ -346,7 +346,8 @@ def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min, numpy_tanh):
     # rollouts) change no result: a grid whose half has more than 2 x ROW_PART_MIN points,
     # so the certificate's V is split, and batches whose tensors exceed torch's grain
     # size, so its kernels run on 2 threads; with parts of 64 rows the gap rollouts (a
-    # few hundred states here) and the lazy successors are split too. With numpy's tanh
+    # few hundred states here) and the lazy successors are split too; at 2 threads the
+    # batch's two certificates run one per thread (each_on_a_thread). With numpy's tanh
     # and with torch's, whichever this machine uses.
     from roacompare.estimators.neural import network
 
@@ -470,6 +471,45 @@ def test_v_by_numpy_runs_on_one_blas_thread_whoever_calls_it(monkeypatch):
             V(x)
         after = numpy_blas()
     assert 2 in before and seen == [[1] * len(before)] * 2 and after == before
+
+
+def test_each_on_a_thread_shares_items_between_the_threads_where_rows_would_be_split():
+    # The gains' certificates of a batch run one per thread where V on the grid would be
+    # split between the threads anyway; inside an item row_parallel stays on its thread;
+    # results come back in item order and the first failing item's exception is raised.
+    import threading
+
+    from roacompare.estimators.neural import network
+
+    big = 2 * network.ROW_PART_MIN
+
+    def item(i):
+        rows = []
+        network.row_parallel(lambda a, b: rows.append((a, b)), big)
+        return i, threading.current_thread().name, rows
+
+    with network.cpu_threads(2):
+        shared = network.each_on_a_thread(item, range(4), rows=big)
+        small = network.each_on_a_thread(item, range(3), rows=big - 1)
+    assert [r[0] for r in shared] == [0, 1, 2, 3]
+    assert all(name.startswith("roacompare-rows") and rows == [(0, big)] for _, name, rows in shared)
+    main = threading.current_thread().name
+    assert [r[0] for r in small] == [0, 1, 2] and all(name == main for _, name, _ in small)
+    assert all(len(rows) == 2 for _, _, rows in small)          # split as without items
+    one = network.each_on_a_thread(item, range(2), rows=big)    # one worker: in order, here
+    assert all(name == main for _, name, _ in one)
+
+    ran = []
+
+    def failing(i):
+        ran.append(i)
+        if i in (1, 2):
+            raise ValueError(f"item {i}")
+        return i
+
+    with network.cpu_threads(2), pytest.raises(ValueError, match="item 1"):
+        network.each_on_a_thread(failing, range(4), rows=big)
+    assert sorted(ran) == [0, 1, 2, 3]                           # every call ended first
 
 
 def _rows_in_a_child(n):

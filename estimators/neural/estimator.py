@@ -198,7 +198,8 @@ class NeuralEstimator(RoaEstimator):
         dynamics and the certifier stay in numpy.
     threads : int, "auto" or None
         CPU threads of an estimate (restored afterwards): torch's, and the threads that
-        share V on the grid and the gap rollouts by rows; numpy's BLAS gets one thread
+        share V on the grid and the gap rollouts by rows (a batch's certificates by gain,
+        on grids large enough to split); numpy's BLAS gets one thread
         meanwhile when there are several (``network.cpu_threads``). "auto" (the default):
         the process's share of the CPUs, read from numpy's BLAS threads (every CPU in a
         plain process, ``cpu_count // jobs`` in a runner's worker, so parallel runners do

@@ -14,6 +14,7 @@ import contextlib
 import itertools
 import math
 import os
+import threading
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from roacompare.interval import bisect_widest
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
 __all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN", "cpu_threads",
-           "auto_threads", "row_parallel"]
+           "auto_threads", "row_parallel", "each_on_a_thread"]
 
 _TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
@@ -56,6 +57,7 @@ def resolve_device(device: str) -> torch.device:
 #: Worker threads of :func:`row_parallel` (set by :func:`cpu_threads` during an estimate).
 _ROW_WORKERS = 1
 _ROW_POOL = None    # (threads, ThreadPoolExecutor), made at the first split call
+_ON_ONE = threading.local()   # .on: this thread runs one item of each_on_a_thread
 #: The fewest rows a part of :func:`row_parallel` gets: far above the sizes where BLAS
 #: switches to small-matrix kernels, so a row's arithmetic is that of the whole call.
 ROW_PART_MIN = 4096
@@ -144,25 +146,68 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pool)
 
 
+def _pool(k):
+    global _ROW_POOL
+    if _ROW_POOL is None or _ROW_POOL[0] < k:
+        from concurrent.futures import ThreadPoolExecutor
+        _ROW_POOL = (k, ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows"))
+    return _ROW_POOL[1]
+
+
+def _serial() -> bool:
+    return _ROW_WORKERS <= 1 or getattr(_ON_ONE, "on", False)
+
+
 def row_parallel(fn, n_rows: int) -> None:
     """``fn(start, stop)`` over contiguous ranges covering ``range(n_rows)``, on the
     current worker threads (:func:`cpu_threads`) when every range gets at least
     :data:`ROW_PART_MIN` rows (about: a range starts at a multiple of :data:`ROW_ALIGN`),
-    else once on the calling thread. ``fn`` must treat rows
+    else once on the calling thread (always inside :func:`each_on_a_thread`, whose
+    items already share the threads). ``fn`` must treat rows
     independently and write only its own rows (numpy releases the GIL in its array
     loops and BLAS calls); numpy's error state is per thread, so ``fn`` sets its own."""
-    global _ROW_POOL
-    k = max(1, min(_ROW_WORKERS, n_rows // ROW_PART_MIN))
+    k = 1 if _serial() else max(1, min(_ROW_WORKERS, n_rows // ROW_PART_MIN))
     if k == 1:
         fn(0, n_rows)
         return
-    if _ROW_POOL is None or _ROW_POOL[0] < k:
-        from concurrent.futures import ThreadPoolExecutor
-        _ROW_POOL = (k, ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows"))
+    pool = _pool(k)
     edges = [0] + [n_rows * i // k // ROW_ALIGN * ROW_ALIGN for i in range(1, k)] + [n_rows]
-    parts = [_ROW_POOL[1].submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
+    parts = [pool.submit(fn, a, b) for a, b in zip(edges[:-1], edges[1:])]
     for part in parts:
         part.result()
+
+
+def each_on_a_thread(fn, items, rows: int) -> list:
+    """``[fn(item) for item in items]``, the items shared between the current worker
+    threads (:func:`cpu_threads`), each call on one thread (its :func:`row_parallel`
+    calls stay there): for independent items whose work has serial parts (a
+    certificate's sorting and masking) that row splitting leaves on one core.
+
+    ``rows``: the rows of an item's largest :func:`row_parallel` call. Items share the
+    threads only where that call would have been split between them (below, the
+    threads' handoffs and the GIL cost more than they save: a 41-point K_O synthesis
+    took 1.14x as long), else they run in order on the calling thread, as they do with
+    one worker, one item or inside another item. A call computes what it computes
+    alone (rows do not depend on the threads, see :func:`cpu_threads`); the first
+    exception, in item order, is raised once every call has ended."""
+    items = list(items)
+    if _serial() or len(items) < 2 or rows < 2 * ROW_PART_MIN:
+        return [fn(item) for item in items]
+
+    def one(item):
+        _ON_ONE.on = True
+        try:
+            return fn(item)
+        finally:
+            _ON_ONE.on = False
+
+    pool = _pool(_ROW_WORKERS)
+    futures = [pool.submit(one, item) for item in items]
+    errors = [f.exception() for f in futures]
+    for e in errors:
+        if e is not None:
+            raise e
+    return [f.result() for f in futures]
 
 
 def _numpy_tanh_dispatch() -> dict:

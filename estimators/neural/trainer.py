@@ -19,7 +19,7 @@ from roacompare import Certificate, EstimationError, certify, certify_lyapunov, 
 from roacompare.certify import odd_successors
 
 from .config import NeuralConfig
-from .network import EVEN, Parametrization, row_parallel
+from .network import EVEN, Parametrization, each_on_a_thread, row_parallel
 
 __all__ = ["Trainer", "TrainedNetwork", "Iterate"]
 
@@ -91,7 +91,8 @@ class Trainer:
     index each gain's own training set), so a gain trains exactly as it would alone.
     Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
     grid's successors (one RK4 step, computed once) and V declared even for an odd
-    activation. In float64 every iterate's certificate is final; in float32 the
+    activation, one gain per thread on grids whose V would be split between the
+    threads (:func:`~.network.each_on_a_thread`). In float64 every iterate's certificate is final; in float32 the
     iterates' certificates (float32 V) drive the growth and rank the iterates, and the
     kept one is certified again in float64 (one float64 grid evaluation per gain).
     """
@@ -147,22 +148,32 @@ class Trainer:
         """
         mode = self.mode
         net = self.net if net is None else net
+
+        def one(j):
+            g = self.live[j]
+            if self.failed[g]:
+                return None
+            V = net.function(Ws, j)
+            try:
+                return certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
+                                        gradient=V.gradient if mode == "lipschitz" else None,
+                                        values=None if known is None else known[j], even=self.even,
+                                        odd=self.odd[g])
+            except EstimationError:  # a mode this network cannot serve: the estimate fails
+                raise
+            except ValueError:  # the front end refuses a V that is NaN on the grid
+                return None
+
+        # the gains' certificates are independent: on the CPU each is computed on one of
+        # the estimate's threads where V on the grid would be split between them (the
+        # serial parts, sorting and masking, then overlap), exactly as alone
+        jobs = range(len(self.live))
+        rows = (len(self.X) + 1) // 2 if self.even and self.grid.symmetric else len(self.X)
+        found = each_on_a_thread(one, jobs, rows) if net.device.type == "cpu" else [one(j) for j in jobs]
         certs = []
-        for j, g in enumerate(self.live):
-            cert = None
-            if not self.failed[g]:
-                V = net.function(Ws, j)
-                try:
-                    cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
-                                            gradient=V.gradient if mode == "lipschitz" else None,
-                                            values=None if known is None else known[j], even=self.even,
-                                            odd=self.odd[g])
-                except EstimationError:  # a mode this network cannot serve: the estimate fails
-                    raise
-                except ValueError:  # the front end refuses a V that is NaN on the grid
-                    pass
-                if cert is None or not np.isfinite(cert.values).all():
-                    self.failed[g] = "the network's V is not finite on the grid (training diverged)"
+        for g, cert in zip(self.live, found):
+            if not self.failed[g] and (cert is None or not np.isfinite(cert.values).all()):
+                self.failed[g] = "the network's V is not finite on the grid (training diverged)"
             certs.append(cert if cert is not None else self._nothing())
         return certs
 
