@@ -118,7 +118,7 @@ class Trainer:
                                   f"dimension {self.n}: phi would have a nullspace")
         self.inv_scale = 1.0 / np.asarray(system.scale, float)
         self.X = np.asarray(grid.points, float)
-        self.Xn = rk4_step(system, self.X[None], self.Ks[:, None])          # (G, N, n)
+        self.Xn = self._successors()                                          # (G, N, n)
         self._tensors = None                       # X and Xn as tensors, at the first growth step
         self.rng = np.random.default_rng(config.seed)
         self.init_set = np.linalg.norm(self.X * self.inv_scale, axis=1) <= config.initial_radius
@@ -136,6 +136,18 @@ class Trainer:
         # every iterate is certified in this mode; "verified" proves only the reported
         # network (the estimator does that), its iterates are ranked in grid mode
         self.mode = "grid" if config.certifier == "verified" else config.certifier
+
+    def _successors(self):
+        """Every grid point's successor under every gain, the points shared between the
+        estimate's threads (:func:`row_parallel`: a state's step does not depend on the
+        others in the call)."""
+        Xn = np.empty((self.G,) + self.X.shape)
+
+        def rows(a, b):
+            Xn[:, a:b] = rk4_step(self.system, self.X[None, a:b], self.Ks[:, None])
+
+        row_parallel(rows, len(self.X))
+        return Xn
 
     # -- certification ---------------------------------------------------------------
     def _certify(self, Ws, known=None, net=None) -> list[Certificate]:
