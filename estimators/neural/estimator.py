@@ -271,8 +271,8 @@ class NeuralEstimator(RoaEstimator):
         return self._estimate_batch(system, [loop], grid)[0]
 
     def _estimate_batch(self, system, loops, grid):
-        from .network import cpu_threads, resolve_device
-        from .trainer import Trainer
+        from .network import cpu_threads, each_on_a_thread, resolve_device, worker_threads
+        from .trainer import Trainer, grid_rows
 
         config = NeuralConfig(**self.get_params())
         skey = (system.key(), json.dumps(self.get_params(), sort_keys=True, default=str))
@@ -315,9 +315,22 @@ class NeuralEstimator(RoaEstimator):
                 # A cached V on the grid is the warm start's first iterate only when the
                 # network is the same: cached weights of the warm training dtype.
                 same = [s.weights[0].dtype == np.dtype(warm_config.dtype) for s in starts]
-                res = Trainer(warm_config, system, [loops[i] for i in idx], grid, device).run(
-                    [s.weights for s in starts], [s.values if ok else None for s, ok in zip(starts, same)],
-                    [s.exact_values if ok else None for s, ok in zip(starts, same)])
+
+                def warm_part(at):
+                    return Trainer(warm_config, system, [loops[idx[j]] for j in at], grid, device).run(
+                        [starts[j].weights for j in at],
+                        [starts[j].values if same[j] else None for j in at],
+                        [starts[j].exact_values if same[j] else None for j in at])
+
+                # The warm gains are independent (a batch trains each as alone): on the
+                # CPU, where V on the grid would be split between the threads, each thread
+                # trains a contiguous part of them alone, torch on one thread (no
+                # handoffs between the threads inside a step, and one part's serial
+                # Python overlaps the other's numerical work).
+                k = min(worker_threads(), len(idx)) if device.type == "cpu" else 1
+                parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
+                res = [r for part in each_on_a_thread(warm_part, parts, grid_rows(grid, config), torch_alone=True)
+                       for r in part]
             for j, (i, r) in enumerate(zip(idx, res)):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
                 out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)

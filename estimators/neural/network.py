@@ -26,7 +26,7 @@ from roacompare.interval import bisect_widest
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
 __all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN", "cpu_threads",
-           "auto_threads", "row_parallel", "each_on_a_thread"]
+           "auto_threads", "row_parallel", "each_on_a_thread", "worker_threads"]
 
 _TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
@@ -177,7 +177,13 @@ def row_parallel(fn, n_rows: int) -> None:
         part.result()
 
 
-def each_on_a_thread(fn, items, rows: int) -> list:
+def worker_threads() -> int:
+    """The threads :func:`each_on_a_thread` would share items between now (1 outside an
+    estimate's :func:`cpu_threads`, or inside an item)."""
+    return 1 if _serial() else _ROW_WORKERS
+
+
+def each_on_a_thread(fn, items, rows: int, torch_alone: bool = False) -> list:
     """``[fn(item) for item in items]``, the items shared between the current worker
     threads (:func:`cpu_threads`), each call on one thread (its :func:`row_parallel`
     calls stay there): for independent items whose work has serial parts (a
@@ -189,21 +195,32 @@ def each_on_a_thread(fn, items, rows: int) -> list:
     took 1.14x as long), else they run in order on the calling thread, as they do with
     one worker, one item or inside another item. A call computes what it computes
     alone (rows do not depend on the threads, see :func:`cpu_threads`); the first
-    exception, in item order, is raised once every call has ended."""
+    exception, in item order, is raised once every call has ended. ``torch_alone``: the
+    items run torch too (whole trainings), which then gets one thread while they run (its
+    products do not depend on the threads either), else each item's torch calls would
+    share the cores with the other items'."""
     items = list(items)
     if _serial() or len(items) < 2 or rows < 2 * ROW_PART_MIN:
         return [fn(item) for item in items]
 
     def one(item):
         _ON_ONE.on = True
+        if torch_alone:   # OpenMP's thread count is per calling thread: set it here too
+            torch.set_num_threads(1)
         try:
             return fn(item)
         finally:
             _ON_ONE.on = False
 
     pool = _pool(_ROW_WORKERS)
-    futures = [pool.submit(one, item) for item in items]
-    errors = [f.exception() for f in futures]
+    old = torch.get_num_threads()
+    if torch_alone:
+        torch.set_num_threads(1)
+    try:
+        futures = [pool.submit(one, item) for item in items]
+        errors = [f.exception() for f in futures]
+    finally:
+        torch.set_num_threads(old)
     for e in errors:
         if e is not None:
             raise e

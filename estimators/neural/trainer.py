@@ -21,7 +21,7 @@ from roacompare.certify import odd_successors
 from .config import NeuralConfig
 from .network import EVEN, Parametrization, each_on_a_thread, row_parallel
 
-__all__ = ["Trainer", "TrainedNetwork", "Iterate"]
+__all__ = ["Trainer", "TrainedNetwork", "Iterate", "grid_rows"]
 
 
 @dataclass(frozen=True)
@@ -180,7 +180,7 @@ class Trainer:
         # the estimate's threads where V on the grid would be split between them (the
         # serial parts, sorting and masking, then overlap), exactly as alone
         jobs = range(len(self.live))
-        rows = (len(self.X) + 1) // 2 if self.even and self.grid.symmetric else len(self.X)
+        rows = grid_rows(self.grid, self.cfg)
         found = each_on_a_thread(one, jobs, rows) if net.device.type == "cpu" else [one(j) for j in jobs]
         certs = []
         for g, cert in zip(self.live, found):
@@ -533,6 +533,13 @@ class Trainer:
         return [dataclasses.replace(b, certificate=cert, count=int(cert.inside.sum()),
                                     kernels=[W[g].detach().cpu().numpy().copy() for W in Ws])
                 for g, (b, cert) in enumerate(zip(best, certs))]
+
+
+def grid_rows(grid, config: NeuralConfig) -> int:
+    """The states of V on the grid in a certificate: half the grid (mirrored) for an even
+    V on a symmetric grid, else all of it."""
+    N = grid.n_points
+    return (N + 1) // 2 if config.activation in EVEN and grid.symmetric else N
 
 
 def _sgd_step(params, per_gain, lr):
