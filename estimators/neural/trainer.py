@@ -92,9 +92,10 @@ class Trainer:
     Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
     grid's successors (one RK4 step, computed once) and V declared even for an odd
     activation, one gain per thread on grids whose V would be split between the
-    threads (:func:`~.network.each_on_a_thread`). In float64 every iterate's certificate is final; in float32 the
-    iterates' certificates (float32 V) drive the growth and rank the iterates, and the
-    kept one is certified again in float64 (one float64 grid evaluation per gain).
+    threads (:func:`~.network.each_on_a_thread`). In float64 every iterate's
+    certificate is final; in float32 the iterates' certificates (float32 V) drive the
+    growth and rank the iterates, and the kept one is certified again in float64 (one
+    float64 grid evaluation per gain).
     """
 
     def __init__(self, config: NeuralConfig, system, loops, grid, device, pretrained: dict | None = None):
