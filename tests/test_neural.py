@@ -346,9 +346,9 @@ def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min, numpy_tanh):
     # rollouts) change no result: a grid whose half has more than 2 x ROW_PART_MIN points,
     # so the certificate's V is split, and batches whose tensors exceed torch's grain
     # size, so its kernels run on 2 threads; with parts of 64 rows the gap rollouts (a
-    # few hundred states here) and the lazy successors are split too; at 2 threads the
-    # batch's two certificates run one per thread (each_on_a_thread). With numpy's tanh
-    # and with torch's, whichever this machine uses.
+    # few hundred states here) and the lazy successors are split too; at 2 threads each
+    # batch's two gains are trained one per thread (each_on_a_thread), cold and warm.
+    # With numpy's tanh and with torch's, whichever this machine uses.
     from roacompare.estimators.neural import network
 
     monkeypatch.setattr(network, "NUMPY_TANH", {"float64": numpy_tanh, "float32": numpy_tanh})
@@ -359,13 +359,14 @@ def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min, numpy_tanh):
     if part_min is not None:
         monkeypatch.setattr(network, "ROW_PART_MIN", part_min)
     K = rc.lqr_gain(system)
-    Ks = np.stack([K, K * [[1.2, 0.9]]])
+    Ks = np.stack([K, K * [[1.6, 0.6]]])     # farther apart than warm_radius: two leaders
     cfg = dict(FAST, batch_size=1000, pretrain_batch=1000)
     runs = []
     for threads in (1, 2):
         est = rc.get_estimator("neural", threads=threads, **cfg)
         cold = est.estimate_batch(system, Ks, grid)
         warm = est.estimate_batch(system, Ks * [[1.03, 0.98]], grid)
+        assert not any(c.diagnostics["warm_started"] for c in cold)
         assert all(w.diagnostics["warm_started"] for w in warm)
         runs.append(cold + warm)
     for a, b in zip(*runs):

@@ -198,8 +198,9 @@ class NeuralEstimator(RoaEstimator):
         dynamics and the certifier stay in numpy.
     threads : int, "auto" or None
         CPU threads of an estimate (restored afterwards): torch's, and the threads that
-        share V on the grid and the gap rollouts by rows (a batch's certificates by gain,
-        on grids large enough to split); numpy's BLAS gets one thread
+        share V on the grid and the gap rollouts by rows (on grids large enough to split,
+        a batch's gains instead, in contiguous parts, each trained on one thread);
+        numpy's BLAS gets one thread
         meanwhile when there are several (``network.cpu_threads``). "auto" (the default):
         the process's share of the CPUs, read from numpy's BLAS threads (every CPU in a
         plain process, ``cpu_count // jobs`` in a runner's worker, so parallel runners do
@@ -302,13 +303,29 @@ class NeuralEstimator(RoaEstimator):
             return ModeHandoff.key(self, system, loops[idx[0]].K, grid,
                                    ignore=("certifier", "verify_budget", "cache_size")) + (str(device),)
 
+        def in_parts(idx, run):
+            # The gains of a batch are independent (a batch trains each as alone): on
+            # the CPU, where V on the grid would be split between the threads, each thread
+            # trains a contiguous part of them alone, torch on one thread (no handoffs
+            # between the threads inside a step, and one part's serial Python overlaps
+            # the other's numerical work); ``run(positions)`` trains a part.
+            k = min(worker_threads(), len(idx)) if device.type == "cpu" else 1
+            parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
+            return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config), torch_alone=True)
+                    for r in part]
+
         def train(idx, starts=None):
             if starts is None:
                 key = cold_key(idx)
                 res = _COLD.get(key, self.certifier) if key is not None else None
                 if res is None:
-                    res = Trainer(config, system, [loops[i] for i in idx], grid, device,
-                                  pretrained=self._cache.pretrained).run()
+                    def cold(at):
+                        # (parts that find no pre-trained network in the store each
+                        # compute the same one, at the same time)
+                        return Trainer(config, system, [loops[idx[j]] for j in at], grid, device,
+                                       pretrained=self._cache.pretrained).run()
+
+                    res = in_parts(idx, cold)
                     if key is not None:
                         _COLD.put(key, self.certifier, res)
             else:
@@ -316,21 +333,13 @@ class NeuralEstimator(RoaEstimator):
                 # network is the same: cached weights of the warm training dtype.
                 same = [s.weights[0].dtype == np.dtype(warm_config.dtype) for s in starts]
 
-                def warm_part(at):
+                def warm(at):
                     return Trainer(warm_config, system, [loops[idx[j]] for j in at], grid, device).run(
                         [starts[j].weights for j in at],
                         [starts[j].values if same[j] else None for j in at],
                         [starts[j].exact_values if same[j] else None for j in at])
 
-                # The warm gains are independent (a batch trains each as alone): on the
-                # CPU, where V on the grid would be split between the threads, each thread
-                # trains a contiguous part of them alone, torch on one thread (no
-                # handoffs between the threads inside a step, and one part's serial
-                # Python overlaps the other's numerical work).
-                k = min(worker_threads(), len(idx)) if device.type == "cpu" else 1
-                parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
-                res = [r for part in each_on_a_thread(warm_part, parts, grid_rows(grid, config), torch_alone=True)
-                       for r in part]
+                res = in_parts(idx, warm)
             for j, (i, r) in enumerate(zip(idx, res)):
                 extra = {} if starts is None else {"warm_distance": starts[j].distance}
                 out[i] = self._finish(system, loops[i], grid, skey, config, r, extra)

@@ -186,13 +186,14 @@ def worker_threads() -> int:
 def each_on_a_thread(fn, items, rows: int, torch_alone: bool = False) -> list:
     """``[fn(item) for item in items]``, the items shared between the current worker
     threads (:func:`cpu_threads`), each call on one thread (its :func:`row_parallel`
-    calls stay there): for independent items whose work has serial parts (a
-    certificate's sorting and masking) that row splitting leaves on one core.
+    calls stay there): for independent items whose work has serial parts that row
+    splitting leaves on one core (a certificate's sorting and masking, the small steps
+    of a training: the estimator trains a batch's gains in parts this way).
 
     ``rows``: the rows of an item's largest :func:`row_parallel` call. Items share the
     threads only where that call would have been split between them (below, the
-    threads' handoffs and the GIL cost more than they save: a 41-point K_O synthesis
-    took 1.14x as long), else they run in order on the calling thread, as they do with
+    threads' handoffs and the GIL cost more than they save: with certificates as items,
+    a 41-point K_O synthesis took 1.14x as long), else they run in order on the calling thread, as they do with
     one worker, one item or inside another item. A call computes what it computes
     alone (rows do not depend on the threads, see :func:`cpu_threads`); the first
     exception, in item order, is raised once every call has ended. ``torch_alone``: the

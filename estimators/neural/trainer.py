@@ -19,7 +19,7 @@ from roacompare import Certificate, EstimationError, certify, certify_lyapunov, 
 from roacompare.certify import odd_successors
 
 from .config import NeuralConfig
-from .network import EVEN, Parametrization, each_on_a_thread, row_parallel
+from .network import EVEN, Parametrization, row_parallel
 
 __all__ = ["Trainer", "TrainedNetwork", "Iterate", "grid_rows"]
 
@@ -91,9 +91,7 @@ class Trainer:
     index each gain's own training set), so a gain trains exactly as it would alone.
     Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
     grid's successors (one RK4 step, computed once) and V declared even for an odd
-    activation, one gain per thread on grids whose V would be split between the
-    threads (:func:`~.network.each_on_a_thread`). In float64 every iterate's
-    certificate is final; in float32 the iterates' certificates (float32 V) drive the
+    activation. In float64 every iterate's certificate is final; in float32 the iterates' certificates (float32 V) drive the
     growth and rank the iterates, and the kept one is certified again in float64 (one
     float64 grid evaluation per gain).
     """
@@ -177,12 +175,7 @@ class Trainer:
             except ValueError:  # the front end refuses a V that is NaN on the grid
                 return None
 
-        # the gains' certificates are independent: on the CPU each is computed on one of
-        # the estimate's threads where V on the grid would be split between them (the
-        # serial parts, sorting and masking, then overlap), exactly as alone
-        jobs = range(len(self.live))
-        rows = grid_rows(self.grid, self.cfg)
-        found = each_on_a_thread(one, jobs, rows) if net.device.type == "cpu" else [one(j) for j in jobs]
+        found = [one(j) for j in range(len(self.live))]
         certs = []
         for g, cert in zip(self.live, found):
             if not self.failed[g] and (cert is None or not np.isfinite(cert.values).all()):
