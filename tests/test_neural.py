@@ -512,13 +512,13 @@ def test_each_on_a_thread_shares_items_between_the_threads_where_rows_would_be_s
         network.each_on_a_thread(failing, range(4), rows=big)
     assert sorted(ran) == [0, 1, 2, 3]                           # every call ended first
 
-    # whole trainings as items: torch on one thread inside them, restored afterwards
+    # torch on one thread inside the items, restored afterwards
     import torch
 
     with network.cpu_threads(2):
         assert network.worker_threads() == 2
         inside = network.each_on_a_thread(lambda i: (torch.get_num_threads(), network.worker_threads()),
-                                          range(2), rows=big, torch_alone=True)
+                                          range(2), rows=big)
         assert torch.get_num_threads() == 2
     assert inside == [(1, 1), (1, 1)] and network.worker_threads() == 1
 

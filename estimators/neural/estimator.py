@@ -311,7 +311,7 @@ class NeuralEstimator(RoaEstimator):
             # the other's numerical work); ``run(positions)`` trains a part.
             k = min(worker_threads(), len(idx)) if device.type == "cpu" else 1
             parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
-            return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config), torch_alone=True)
+            return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config))
                     for r in part]
 
         def train(idx, starts=None):

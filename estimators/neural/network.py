@@ -183,31 +183,30 @@ def worker_threads() -> int:
     return 1 if _serial() else _ROW_WORKERS
 
 
-def each_on_a_thread(fn, items, rows: int, torch_alone: bool = False) -> list:
+def each_on_a_thread(fn, items, rows: int) -> list:
     """``[fn(item) for item in items]``, the items shared between the current worker
     threads (:func:`cpu_threads`), each call on one thread (its :func:`row_parallel`
-    calls stay there): for independent items whose work has serial parts that row
-    splitting leaves on one core (a certificate's sorting and masking, the small steps
-    of a training: the estimator trains a batch's gains in parts this way).
+    calls stay there, and torch gets one thread meanwhile, in each item too: its
+    products do not depend on the threads either): for independent items whose work has
+    serial parts that row splitting leaves on one core (the small steps of a training,
+    a certificate's sorting and masking: the estimator trains a batch's gains in parts
+    this way).
 
     ``rows``: the rows of an item's largest :func:`row_parallel` call. Items share the
     threads only where that call would have been split between them (below, the
     threads' handoffs and the GIL cost more than they save: with certificates as items,
-    a 41-point K_O synthesis took 1.14x as long), else they run in order on the calling thread, as they do with
-    one worker, one item or inside another item. A call computes what it computes
-    alone (rows do not depend on the threads, see :func:`cpu_threads`); the first
-    exception, in item order, is raised once every call has ended. ``torch_alone``: the
-    items run torch too (whole trainings), which then gets one thread while they run (its
-    products do not depend on the threads either), else each item's torch calls would
-    share the cores with the other items'."""
+    a 41-point K_O synthesis took 1.14x as long), else they run in order on the calling
+    thread, as they do with one worker, one item or inside another item. A call
+    computes what it computes alone (rows do not depend on the threads, see
+    :func:`cpu_threads`); the first exception, in item order, is raised once every call
+    has ended."""
     items = list(items)
     if _serial() or len(items) < 2 or rows < 2 * ROW_PART_MIN:
         return [fn(item) for item in items]
 
     def one(item):
         _ON_ONE.on = True
-        if torch_alone:   # OpenMP's thread count is per calling thread: set it here too
-            torch.set_num_threads(1)
+        torch.set_num_threads(1)   # OpenMP's thread count is per calling thread: here too
         try:
             return fn(item)
         finally:
@@ -215,8 +214,7 @@ def each_on_a_thread(fn, items, rows: int, torch_alone: bool = False) -> list:
 
     pool = _pool(_ROW_WORKERS)
     old = torch.get_num_threads()
-    if torch_alone:
-        torch.set_num_threads(1)
+    torch.set_num_threads(1)
     try:
         futures = [pool.submit(one, item) for item in items]
         errors = [f.exception() for f in futures]

@@ -91,9 +91,9 @@ class Trainer:
     index each gain's own training set), so a gain trains exactly as it would alone.
     Certification is per gain, through :func:`roacompare.certify_lyapunov` with the
     grid's successors (one RK4 step, computed once) and V declared even for an odd
-    activation. In float64 every iterate's certificate is final; in float32 the iterates' certificates (float32 V) drive the
-    growth and rank the iterates, and the kept one is certified again in float64 (one
-    float64 grid evaluation per gain).
+    activation. In float64 every iterate's certificate is final; in float32 the
+    iterates' certificates (float32 V) drive the growth and rank the iterates, and the
+    kept one is certified again in float64 (one float64 grid evaluation per gain).
     """
 
     def __init__(self, config: NeuralConfig, system, loops, grid, device, pretrained: dict | None = None):
@@ -159,27 +159,22 @@ class Trainer:
         """
         mode = self.mode
         net = self.net if net is None else net
-
-        def one(j):
-            g = self.live[j]
-            if self.failed[g]:
-                return None
-            V = net.function(Ws, j)
-            try:
-                return certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
-                                        gradient=V.gradient if mode == "lipschitz" else None,
-                                        values=None if known is None else known[j], even=self.even,
-                                        odd=self.odd[g])
-            except EstimationError:  # a mode this network cannot serve: the estimate fails
-                raise
-            except ValueError:  # the front end refuses a V that is NaN on the grid
-                return None
-
-        found = [one(j) for j in range(len(self.live))]
         certs = []
-        for g, cert in zip(self.live, found):
-            if not self.failed[g] and (cert is None or not np.isfinite(cert.values).all()):
-                self.failed[g] = "the network's V is not finite on the grid (training diverged)"
+        for j, g in enumerate(self.live):
+            cert = None
+            if not self.failed[g]:
+                V = net.function(Ws, j)
+                try:
+                    cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
+                                            gradient=V.gradient if mode == "lipschitz" else None,
+                                            values=None if known is None else known[j], even=self.even,
+                                            odd=self.odd[g])
+                except EstimationError:  # a mode this network cannot serve: the estimate fails
+                    raise
+                except ValueError:  # the front end refuses a V that is NaN on the grid
+                    pass
+                if cert is None or not np.isfinite(cert.values).all():
+                    self.failed[g] = "the network's V is not finite on the grid (training diverged)"
             certs.append(cert if cert is not None else self._nothing())
         return certs
 
