@@ -522,6 +522,16 @@ def test_each_on_a_thread_shares_items_between_the_threads_where_rows_would_be_s
         assert torch.get_num_threads() == 2
     assert inside == [(1, 1), (1, 1)] and network.worker_threads() == 1
 
+    # a single item where rows are split: on this thread, its rows still split between
+    # the threads, torch on one thread meanwhile (restored); below the split size torch
+    # keeps its threads
+    with network.cpu_threads(2):
+        (single,) = network.each_on_a_thread(lambda i: (torch.get_num_threads(), item(i)), [0], rows=big)
+        (unsplit,) = network.each_on_a_thread(lambda i: torch.get_num_threads(), [0], rows=big - 1)
+        assert torch.get_num_threads() == 2
+    threads, (_, name, rows) = single
+    assert threads == 1 and name == main and len(rows) == 2 and unsplit == 2
+
 
 def _rows_in_a_child(n):
     from roacompare.estimators.neural import network

@@ -308,8 +308,11 @@ class NeuralEstimator(RoaEstimator):
             # the CPU, where V on the grid would be split between the threads, each thread
             # trains a contiguous part of them alone, torch on one thread (no handoffs
             # between the threads inside a step, and one part's serial Python overlaps
-            # the other's numerical work); ``run(positions)`` trains a part.
-            k = min(worker_threads(), len(idx)) if device.type == "cpu" else 1
+            # the other's numerical work); one gain is trained on this thread, its V on
+            # the grid split, torch on one thread too; ``run(positions)`` trains a part.
+            if device.type != "cpu":
+                return run(np.arange(len(idx)))
+            k = min(worker_threads(), len(idx))
             parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
             return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config))
                     for r in part]

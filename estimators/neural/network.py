@@ -92,7 +92,8 @@ def auto_threads() -> int:
 def cpu_threads(threads):
     """An estimate's CPU threads, restored afterwards.
 
-    torch's intra-op threads and the row-parallel numpy work (:func:`row_parallel`: V on
+    torch's intra-op threads (one while work is shared between the row threads, see
+    :func:`each_on_a_thread`) and the row-parallel numpy work (:func:`row_parallel`: V on
     the grid, the gap rollouts) get T threads: ``threads``, or with "auto" the process's
     share of the CPUs (:func:`auto_threads`); None leaves torch as it is and runs the
     numpy work on the calling thread. numpy's BLAS gets one thread meanwhile: OpenBLAS's
@@ -196,12 +197,16 @@ def each_on_a_thread(fn, items, rows: int) -> list:
     threads only where that call would have been split between them (below, the
     threads' handoffs and the GIL cost more than they save: with certificates as items,
     a 41-point K_O synthesis took 1.14x as long), else they run in order on the calling
-    thread, as they do with one worker, one item or inside another item. A call
-    computes what it computes alone (rows do not depend on the threads, see
-    :func:`cpu_threads`); the first exception, in item order, is raised once every call
-    has ended."""
+    thread, as they do with one worker or inside another item. A single item where the
+    call is split runs on the calling thread, its :func:`row_parallel` calls shared
+    between the threads and torch on one thread: torch's own threads, which wait for
+    work by spinning, and the row threads took each other's cores (one cold estimate at
+    251 points 5.2 s with torch on two threads, 4.1 s on one, alternating in one
+    process). A call computes what it computes alone (rows do not depend on the
+    threads, see :func:`cpu_threads`); the first exception, in item order, is raised
+    once every call has ended."""
     items = list(items)
-    if _serial() or len(items) < 2 or rows < 2 * ROW_PART_MIN:
+    if _serial() or rows < 2 * ROW_PART_MIN:
         return [fn(item) for item in items]
 
     def one(item):
@@ -212,10 +217,12 @@ def each_on_a_thread(fn, items, rows: int) -> list:
         finally:
             _ON_ONE.on = False
 
-    pool = _pool(_ROW_WORKERS)
     old = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
+        if len(items) < 2:
+            return [fn(item) for item in items]
+        pool = _pool(_ROW_WORKERS)
         futures = [pool.submit(one, item) for item in items]
         errors = [f.exception() for f in futures]
     finally:
