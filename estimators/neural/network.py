@@ -196,7 +196,8 @@ def each_on_a_thread(fn, items, rows: int) -> list:
     ``rows``: the rows of an item's largest :func:`row_parallel` call. Items share the
     threads only where that call would have been split between them (below, the
     threads' handoffs and the GIL cost more than they save: with certificates as items,
-    a 41-point K_O synthesis took 1.14x as long), else they run in order on the calling
+    a 41-point K_O synthesis took 1.14x as long, and a 41-point batch of 20 gains
+    trained in two parts 1.04x), else they run in order on the calling
     thread, as they do with one worker or inside another item. A single item where the
     call is split runs on the calling thread, its :func:`row_parallel` calls shared
     between the threads and torch on one thread: torch's own threads, which wait for
