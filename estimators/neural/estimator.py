@@ -199,8 +199,8 @@ class NeuralEstimator(RoaEstimator):
     threads : int, "auto" or None
         CPU threads of an estimate (restored afterwards): torch's, and the threads that
         share V on the grid and the gap rollouts by rows (on grids large enough to split,
-        a batch's gains instead, in contiguous parts, each trained on one thread);
-        numpy's BLAS gets one thread
+        a batch's gains instead, in contiguous parts, each trained on one thread, and a
+        single gain's rows with torch on one thread); numpy's BLAS gets one thread
         meanwhile when there are several (``network.cpu_threads``). "auto" (the default):
         the process's share of the CPUs, read from numpy's BLAS threads (every CPU in a
         plain process, ``cpu_count // jobs`` in a runner's worker, so parallel runners do
