@@ -20,11 +20,14 @@ speed (pendulum_a, 251 points per axis, K_LQR and gains around it)
     target 4 s), both with ratios to one cold estimate and, for the warm batch, to one
     warm estimate; then ``batch20_cold`` and ``batch20_warm`` on a 41-point search grid
     (target 2 s).
-sizes (every benchmark at K_LQR, its default grid)
+sizes (every benchmark at K_LQR, its default grid, grid mode)
     fraction of the grid inside ``neural`` and its time (defaults; ``pretrain_target="lqr"``,
-    the LQR-cost pre-training target; ``boundary_outside=True``; ``horizon=1000``),
-    ``quadratic`` and ``sampling``, the share of the sampled ROA neural covers, and
-    the number of neural grid points the simulation rejects (must be 0).
+    the LQR-cost pre-training target; ``dtype="float32"``; ``boundary_outside=True``;
+    ``horizon=1000``), ``quadratic`` and ``sampling``, the share of the sampled ROA
+    neural covers, and the number of neural grid points the simulation rejects (must be
+    0). Each ``neural`` variant at each of ``--seeds`` (the ``seed`` column), and with more
+    than one seed its median over them (``<variant>_median``; ``min``/``max``: the
+    seeds' extremes), since one seed's fraction is one draw of the training's spread.
 
 synthesis (``--synthesis``)
     K_O syntheses on pendulum_a with 20 particles and the paper's stopping rule on a
@@ -53,7 +56,7 @@ import torch
 import roacompare as rc
 from roacompare.bench import write_csv
 
-FIELDS = ["case", "system", "points_per_dim", "variant", "value", "unit", "repeats", "min", "max",
+FIELDS = ["case", "system", "points_per_dim", "variant", "seed", "value", "unit", "repeats", "min", "max",
           "target", "meets_target", "note"]
 
 
@@ -66,13 +69,14 @@ def _timed(fn, repeats):
     return out, res
 
 
-def _row(case, system, ppd, variant, value, unit, times=None, target=None, note=""):
-    row = {"case": case, "system": system, "points_per_dim": ppd, "variant": variant,
+def _row(case, system, ppd, variant, value, unit, times=None, target=None, note="", seed=""):
+    row = {"case": case, "system": system, "points_per_dim": ppd, "variant": variant, "seed": seed,
            "value": value, "unit": unit, "repeats": len(times) if times else "",
            "min": min(times) if times else "", "max": max(times) if times else "",
            "target": "" if target is None else target,
            "meets_target": "" if target is None else bool(value <= target), "note": note}
-    print(f"{case:6s} {system:17s} {variant:28s} {value:10.4g} {unit:8s} {note}", flush=True)
+    at = f"@{seed}" if seed != "" and case == "size" and not variant.endswith("_median") else ""
+    print(f"{case:6s} {system:17s} {variant + at:28s} {value:10.4g} {unit:8s} {note}", flush=True)
     return row
 
 
@@ -147,7 +151,18 @@ def speed(repeats):
     return rows
 
 
-def sizes():
+VARIANTS = (("neural", {}), ("neural_pretrain_lqr", {"pretrain_target": "lqr"}),
+            ("neural_float32", {"dtype": "float32"}),
+            ("neural_boundary_outside", {"boundary_outside": True}),
+            ("neural_horizon1000", {"horizon": 1000}))
+
+
+def sizes(seeds=(0,)):
+    """Every benchmark at K_LQR on its default grid: the fraction each ``neural`` variant
+    certifies at each seed (its network's initialization and its draws), and, for more
+    than one seed, the median over the seeds (``<variant>_median``, its ``min`` and
+    ``max`` the seeds' smallest and largest fraction): how far one seed's fraction is
+    from what the variant certifies typically."""
     rows = []
     for name in rc.benchmarks():
         system = rc.benchmark(name)
@@ -159,17 +174,26 @@ def sizes():
         rows.append(_row("size", name, ppd, "sampling", samp.fraction, "fraction"))
         rows.append(_row("size", name, ppd, "quadratic", quad.fraction, "fraction",
                          note=f"covers {quad.count / max(samp.count, 1):.3f} of sampling"))
-        for variant, kw in (("neural", {}), ("neural_pretrain_lqr", {"pretrain_target": "lqr"}),
-                            ("neural_boundary_outside", {"boundary_outside": True}),
-                            ("neural_horizon1000", {"horizon": 1000})):
-            t0 = time.perf_counter()
-            est = _fresh(**kw).estimate(system, K, grid)
-            dt = time.perf_counter() - t0
-            bad = int((est.inside & ~samp.inside).sum())
-            rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", [dt],
-                             note=f"covers {est.count / max(samp.count, 1):.3f} of sampling; "
-                                  f"{bad} points outside sampling; {dt:.1f} s; "
-                                  f"limited by {est.diagnostics.get('limited_by')}"))
+        for variant, kw in VARIANTS:
+            fractions, times = [], []
+            for seed in seeds:
+                t0 = time.perf_counter()
+                est = _fresh(seed=seed, **kw).estimate(system, K, grid)
+                dt = time.perf_counter() - t0
+                bad = int((est.inside & ~samp.inside).sum())
+                fractions.append(est.fraction)
+                times.append(dt)
+                rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", [dt], seed=seed,
+                                 note=f"covers {est.count / max(samp.count, 1):.3f} of sampling; "
+                                      f"{bad} points outside sampling; {dt:.1f} s; "
+                                      f"limited by {est.diagnostics.get('limited_by')}; grid mode"))
+            if len(seeds) > 1:
+                row = _row("size", name, ppd, f"{variant}_median", statistics.median(fractions), "fraction",
+                           seed=" ".join(map(str, seeds)),
+                           note=f"median over {len(seeds)} seeds (min, max: their fractions); "
+                                f"median time {statistics.median(times):.1f} s; grid mode")
+                row.update(repeats=len(seeds), min=min(fractions), max=max(fractions))
+                rows.append(row)
     return rows
 
 
@@ -211,8 +235,8 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
                 f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
                 f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}; K {np.asarray(r.K).ravel().tolist()}")
         rows.append(_row("synth", s.name, points, f"K_O 20 particles, {threads_text} thread(s)", wall, "s", walls,
-                         target=target, note=note))
-        rows.append(_row("synth", s.name, points, "fitness_search", r.fitness, "fitness",
+                         target=target, note=note, seed=seed))
+        rows.append(_row("synth", s.name, points, "fitness_search", r.fitness, "fitness", seed=seed,
                          note=f"seed {seed}, warm_patience {warm_patience}; grid mode"))
         if rep is not None:
             if count0 is None:
@@ -220,7 +244,7 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
             own = _fresh().estimate(s, r.K, rep).count
             w1, w2 = r.weights
             fit = w1 * r.J / r.J_lqr - w2 * own / count0 if count0 else float("nan")
-            rows.append(_row("synth", s.name, report, "fitness_report", fit, "fitness",
+            rows.append(_row("synth", s.name, report, "fitness_report", fit, "fitness", seed=seed,
                              note=f"seed {seed}, warm_patience {warm_patience}, searched at {points}: {own} points "
                                   f"against {count0} at K_LQR, fresh cold networks; grid mode"))
     return rows
@@ -272,7 +296,8 @@ def main(argv=None):
     ap.add_argument("--warm-patience", type=_patience, default=1,
                     help="the synthesis' estimator's warm_patience: a count or 'none' (default 1, the estimator's)")
     ap.add_argument("--seeds", type=_seeds, default=[0],
-                    help="the syntheses' seeds, separated by commas (default 0): one synthesis each")
+                    help="seeds, separated by commas (default 0): one synthesis each, and each size "
+                         "measured at each (with the median over them)")
     ap.add_argument("--report", type=_positive, default=None,
                     help="also score each synthesized gain on a grid of this many points per axis "
                          "(fresh networks; the report-grid fitness)")
@@ -281,7 +306,7 @@ def main(argv=None):
           f"cuda available: {torch.cuda.is_available()}")
     rows = [] if args.only_synthesis or args.only_sizes else speed(args.repeats)
     if not (args.skip_sizes or args.only_synthesis):
-        rows += sizes()
+        rows += sizes(args.seeds)
     if args.synthesis or args.only_synthesis:
         rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats,
                           args.warm_patience, args.seeds, args.report)

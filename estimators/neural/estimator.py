@@ -117,9 +117,12 @@ class NeuralEstimator(RoaEstimator):
         from its free parameters and certified again in float64 (the reported level,
         set, ``V`` and ``limited_by`` are that network's; ``proxy_count`` in the
         diagnostics is the float32 count that ranked it), so only the training differs.
-        "float32" is about 2.5x faster on CPU, but it is another training trajectory:
-        at K_LQR it certifies more on some benchmarks and less on others
-        (``benchmarks/bench_neural.py``), so "float64", the reference, is the default.
+        "float32" is faster on CPU (a cold estimate of pendulum_a at 251 points 0.72x
+        the float64 time on a 2-core AVX2 machine), but it is another training
+        trajectory: at K_LQR its median fraction over five seeds is within the seeds'
+        spread of float64's, higher on one benchmark and lower on three
+        (``benchmarks/bench_neural.py --only-sizes --seeds 0,1,2,3,4``), so "float64",
+        the reference, is the default.
     initial_radius : float
         Radius of the initial safe set in domain-scaled coordinates.
     pretrain_target : {"reference", "lqr"}
