@@ -28,6 +28,8 @@ sizes (every benchmark at K_LQR, its default grid, grid mode)
     0). Each ``neural`` variant at each of ``--seeds`` (the ``seed`` column), and with more
     than one seed its median over them (``<variant>_median``; ``min``/``max``: the
     seeds' extremes), since one seed's fraction is one draw of the training's spread.
+    (As everywhere in the CSV, ``min``/``max`` are those of the row's ``value``; a size
+    row's time is in its note.)
 
 synthesis (``--synthesis``)
     K_O syntheses on pendulum_a with 20 particles and the paper's stopping rule on a
@@ -183,7 +185,7 @@ def sizes(seeds=(0,)):
                 bad = int((est.inside & ~samp.inside).sum())
                 fractions.append(est.fraction)
                 times.append(dt)
-                rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", [dt], seed=seed,
+                rows.append(_row("size", name, ppd, variant, est.fraction, "fraction", seed=seed,
                                  note=f"covers {est.count / max(samp.count, 1):.3f} of sampling; "
                                       f"{bad} points outside sampling; {dt:.1f} s; "
                                       f"limited by {est.diagnostics.get('limited_by')}; grid mode"))
