@@ -4,6 +4,7 @@
                                       [--synthesis | --only-synthesis | --only-sizes] [--max-iter N] [--patience N]
                                       [--threads T] [--points P] [--synthesis-repeats N]
                                       [--warm-patience N|none] [--seeds 0,1,...] [--report P]
+                                      [--variants NAME,...] [--params KEY=VALUE,...]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -29,7 +30,9 @@ sizes (every benchmark at K_LQR, its default grid, grid mode)
     than one seed its median over them (``<variant>_median``; ``min``/``max``: the
     seeds' extremes), since one seed's fraction is one draw of the training's spread.
     (As everywhere in the CSV, ``min``/``max`` are those of the row's ``value``; a size
-    row's time is in its note.)
+    row's time is in its note.) ``--variants`` picks some of the variants, ``--params
+    KEY=VALUE,...`` adds one of your own (``neural(KEY=VALUE,...)``): what a set of
+    hyperparameters certifies, over seeds, against the default's.
 
 synthesis (``--synthesis``)
     K_O syntheses on pendulum_a with 20 particles and the paper's stopping rule on a
@@ -47,6 +50,7 @@ This machine is shared: medians of repeats, and ratios of medians from the same 
 from __future__ import annotations
 
 import argparse
+import ast
 import platform
 import statistics
 import time
@@ -159,7 +163,7 @@ VARIANTS = (("neural", {}), ("neural_pretrain_lqr", {"pretrain_target": "lqr"}),
             ("neural_horizon1000", {"horizon": 1000}))
 
 
-def sizes(seeds=(0,)):
+def sizes(seeds=(0,), variants=VARIANTS):
     """Every benchmark at K_LQR on its default grid: the fraction each ``neural`` variant
     certifies at each seed (its network's initialization and its draws), and, for more
     than one seed, the median over the seeds (``<variant>_median``, its ``min`` and
@@ -176,7 +180,7 @@ def sizes(seeds=(0,)):
         rows.append(_row("size", name, ppd, "sampling", samp.fraction, "fraction"))
         rows.append(_row("size", name, ppd, "quadratic", quad.fraction, "fraction",
                          note=f"covers {quad.count / max(samp.count, 1):.3f} of sampling"))
-        for variant, kw in VARIANTS:
+        for variant, kw in variants:
             fractions, times = [], []
             for seed in seeds:
                 t0 = time.perf_counter()
@@ -270,6 +274,38 @@ def _seeds(text):
     return seeds
 
 
+def _variant_names(text):
+    names = [t for t in text.split(",") if t]
+    known = [v for v, _ in VARIANTS]
+    unknown = [n for n in names if n not in known]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown or text!r}; use some of {known}")
+    return names
+
+
+def _params(text):
+    """``KEY=VALUE,...`` -> (variant name, keyword arguments of the neural estimator);
+    a value is a Python literal (``batch_size=500``, ``dtype='float32'``) or else the
+    word itself (``dtype=float32``). The estimator validates the keywords when the
+    variant is measured, naming a bad one."""
+    kw = {}
+    for item in text.split(","):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip().isidentifier():
+            raise argparse.ArgumentTypeError(f"must be KEY=VALUE pairs separated by commas, got {text!r}")
+        try:
+            kw[key.strip()] = ast.literal_eval(value.strip())
+        except (ValueError, SyntaxError):
+            kw[key.strip()] = value.strip()
+    if "seed" in kw:
+        raise argparse.ArgumentTypeError("the seeds come from --seeds, not from --params")
+    try:
+        rc.get_estimator("neural", **kw)      # a bad keyword fails here, before anything runs
+    except (TypeError, ValueError) as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return "neural(" + ",".join(f"{k}={v}" for k, v in kw.items()) + ")", kw
+
+
 def _positive(text):
     try:
         n = int(text)
@@ -300,6 +336,12 @@ def main(argv=None):
     ap.add_argument("--seeds", type=_seeds, default=[0],
                     help="seeds, separated by commas (default 0): one synthesis each, and each size "
                          "measured at each (with the median over them)")
+    ap.add_argument("--variants", type=_variant_names, default=None,
+                    help="the built-in neural variants the sizes measure, separated by commas (default all: "
+                         + ", ".join(v for v, _ in VARIANTS) + ")")
+    ap.add_argument("--params", type=_params, action="append", default=[],
+                    help="one more neural variant for the sizes: its hyperparameters as KEY=VALUE,... "
+                         "(e.g. dtype=float32,batch_size=500; repeatable)")
     ap.add_argument("--report", type=_positive, default=None,
                     help="also score each synthesized gain on a grid of this many points per axis "
                          "(fresh networks; the report-grid fitness)")
@@ -308,7 +350,8 @@ def main(argv=None):
           f"cuda available: {torch.cuda.is_available()}")
     rows = [] if args.only_synthesis or args.only_sizes else speed(args.repeats)
     if not (args.skip_sizes or args.only_synthesis):
-        rows += sizes(args.seeds)
+        chosen = [(v, kw) for v, kw in VARIANTS if args.variants is None or v in args.variants]
+        rows += sizes(args.seeds, chosen + args.params)
     if args.synthesis or args.only_synthesis:
         rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats,
                           args.warm_patience, args.seeds, args.report)
