@@ -286,8 +286,8 @@ def _variant_names(text):
 def _params(text):
     """``KEY=VALUE,...`` -> (variant name, keyword arguments of the neural estimator);
     a value is a Python literal (``batch_size=500``, ``dtype='float32'``) or else the
-    word itself (``dtype=float32``). The estimator validates the keywords when the
-    variant is measured, naming a bad one."""
+    word itself (``dtype=float32``). The estimator validates the keywords here, while the
+    arguments are parsed, so a bad one is named before anything is measured."""
     kw = {}
     for item in text.split(","):
         key, eq, value = item.partition("=")

@@ -203,9 +203,9 @@ def each_on_a_thread(fn, items, rows: int) -> list:
     between the threads and torch on one thread: torch's own threads, which wait for
     work by spinning, and the row threads took each other's cores (one cold estimate at
     251 points, the process's network pre-trained, 5.2 s with torch on two threads,
-    4.1 s on one: medians of 4, alternating in one process). A call computes what it computes alone (rows do not depend on the
-    threads, see :func:`cpu_threads`); the first exception, in item order, is raised
-    once every call has ended."""
+    4.1 s on one: medians of 4, alternating in one process). A call computes what it
+    computes alone (rows do not depend on the threads, see :func:`cpu_threads`); the
+    first exception, in item order, is raised once every call has ended."""
     items = list(items)
     if _serial() or rows < 2 * ROW_PART_MIN:
         return [fn(item) for item in items]
