@@ -363,15 +363,35 @@ def worker_share(jobs: int) -> int:
 def _processes(cells, jobs, scheduler):
     from concurrent.futures import as_completed
 
-    with process_pool(jobs) as pool:
+    pool = process_pool(jobs)
+    try:
         futures = [pool.submit(run_cell, c) for c in cells]
-        try:
-            for f in as_completed(futures):
-                yield f.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+        for f in as_completed(futures):
+            yield f.result()
+    except BaseException:
+        # An interrupt, a cell's error or the caller closing the run: stop now. Waiting
+        # for the running cells (minutes for a neural synthesis), or letting the cells
+        # already queued to a worker start, would only compute rows nobody writes.
+        _stop_workers(pool)
+        raise
+    pool.shutdown()
+
+
+def _stop_workers(pool) -> None:
+    """Cancel a process pool's pending cells and terminate its workers, running cells
+    included (their rows are lost: the runner writes a cell's rows only once it returns)."""
+    terminate = getattr(pool, "terminate_workers", None)   # Python >= 3.14
+    if terminate is not None:   # (it cancels the pending cells too)
+        terminate()
+        return
+    # the workers, read before the shutdown (which lets the pool forget them)
+    workers = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in workers:
+        if p.is_alive():
+            p.terminate()
+    for p in workers:
+        p.join()
 
 
 def _dask(cells, jobs, scheduler):

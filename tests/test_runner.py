@@ -395,3 +395,35 @@ def test_worker_processes_give_torch_their_share(torch_first):
     env["OMP_NUM_THREADS"] = "2"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
     assert out.split()[1:] == ["2", "1"]
+
+
+def _cell_that_marks(cell):
+    # stands in for run_cell in a worker: records that it started, sleeps, records that it finished
+    from pathlib import Path
+
+    Path(cell["dir"], f"started_{cell['i']}").write_text(str(os.getpid()))
+    time.sleep(cell["sleep"])
+    Path(cell["dir"], f"finished_{cell['i']}").write_text("")
+    return [cell["i"]]
+
+
+def test_process_pool_stops_running_cells_when_the_run_is_interrupted(tmp_path, monkeypatch):
+    # An interrupt (here: the runner closing the executor's generator, what a
+    # KeyboardInterrupt raised into it does too) terminates the workers: the running cell
+    # never finishes and the queued ones never start, instead of the run waiting for them.
+    monkeypatch.setattr(runner, "run_cell", _cell_that_marks)
+    cells = [{"dir": str(tmp_path), "i": 0, "sleep": 0.0}] + \
+            [{"dir": str(tmp_path), "i": i, "sleep": 30.0} for i in range(1, 6)]
+    gen = runner.EXECUTORS["processes"](cells, 2, None)
+    assert next(gen) == [0]
+    deadline = time.monotonic() + 30
+    while not (tmp_path / "started_1").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert (tmp_path / "started_1").exists(), "the slow cell never started"
+    pid = int((tmp_path / "started_1").read_text())
+    gen.close()
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)                                   # the worker is gone (and reaped)
+    time.sleep(1.0)
+    assert not list(tmp_path.glob("finished_[1-5]"))      # no slow cell ran to its end
+    assert len(list(tmp_path.glob("started_*"))) <= 3     # the fast one and at most one per worker
