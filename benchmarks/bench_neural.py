@@ -5,6 +5,7 @@
                                       [--threads T] [--points P] [--synthesis-repeats N]
                                       [--warm-patience N|none] [--seeds 0,1,...] [--report P]
                                       [--variants NAME,...] [--params KEY=VALUE,...]
+                                      [--synthesis-params KEY=VALUE,...]
 
 Writes ``<out>/bench_neural.csv``, long form, one measurement per row:
 
@@ -42,7 +43,9 @@ synthesis (``--synthesis``)
     estimator's ``warm_patience`` for them (``none``: every warm start runs all its
     ``warm_iters``, the behaviour before that option); ``--seeds`` runs one synthesis per
     seed, and ``--report P`` scores each found gain again on a P-point grid by fresh
-    networks (the report-grid fitness, what a faster search costs in quality).
+    networks (the report-grid fitness, what a faster search costs in quality);
+    ``--synthesis-params KEY=VALUE,...`` sets more of the synthesis estimator's
+    hyperparameters (e.g. ``warm_iters=0``: what a search with untrained warm starts finds).
 
 This machine is shared: medians of repeats, and ratios of medians from the same run.
 """
@@ -204,14 +207,17 @@ def sizes(seeds=(0,), variants=VARIANTS):
 
 
 def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_patience=1, seeds=(0,),
-              report=None):
+              report=None, params=None):
     """K_O syntheses on pendulum_a, 20 particles, neural estimator (target 150 s at 251
     points per axis, 60 s at 41), one per seed: the median wall time of ``repeats`` runs,
     each with a fresh estimator and the process-wide stores cleared (nothing carried over);
     the runs of a seed must agree (same synthesis: iterations, estimator calls and gain).
     With ``report`` (points per axis) the found gain is also scored there by fresh networks
     (cold, default hyperparameters), as is K_LQR: the report-grid fitness
-    ``w1 J/J_LQR - w2 |R|/|R_LQR|`` says what a faster search costs in result quality."""
+    ``w1 J/J_LQR - w2 |R|/|R_LQR|`` says what a faster search costs in result quality.
+    ``params``: more hyperparameters of the synthesis' estimator (``--synthesis-params``,
+    a ``(label, keywords)`` pair of :func:`_params`)."""
+    label, extra = params if params is not None else ("", {})
     s = rc.benchmark("pendulum_a")
     g = rc.StateGrid(s, points)
     if threads == "auto":
@@ -226,7 +232,7 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
         walls, results = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            est = _fresh(threads=threads, warm_patience=warm_patience)
+            est = _fresh(threads=threads, warm_patience=warm_patience, **extra)
             results.append(rc.synthesize(s, est, objective="K_O", particles=20, seed=seed,
                                          grid=g, max_iter=max_iter, patience=patience))
             walls.append(time.perf_counter() - t0)
@@ -236,14 +242,17 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
                     not np.array_equal(np.asarray(other.K), np.asarray(r.K)):
                 raise SystemExit("two syntheses with the same seed differ: the estimator is not deterministic")
         wall = statistics.median(walls)
-        note = (f"seed {seed}, max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}: "
+        note = (f"seed {seed}, max_iter {max_iter}, patience {patience}, warm_patience {warm_patience}"
+                + (f", {label}" if label else "") + ": "
                 f"{r.iterations} iterations, {r.evaluations} evaluations, "
                 f"{r.estimates} estimates, stop {r.stop_reason}; estimator {100 * r.estimate_time / walls[0]:.0f} % of "
                 f"the time; pct_cost {r.pct_cost:.2f}, pct_roa {r.pct_roa:.2f}; K {np.asarray(r.K).ravel().tolist()}")
-        rows.append(_row("synth", s.name, points, f"K_O 20 particles, {threads_text} thread(s)", wall, "s", walls,
+        rows.append(_row("synth", s.name, points, f"K_O 20 particles, {threads_text} thread(s)"
+                         + (f", {label}" if label else ""), wall, "s", walls,
                          target=target, note=note, seed=seed))
         rows.append(_row("synth", s.name, points, "fitness_search", r.fitness, "fitness", seed=seed,
-                         note=f"seed {seed}, warm_patience {warm_patience}; grid mode"))
+                         note=f"seed {seed}, warm_patience {warm_patience}" + (f", {label}" if label else "")
+                         + "; grid mode"))
         if rep is not None:
             if count0 is None:
                 count0 = _fresh().estimate(s, rc.lqr_gain(s), rep).count
@@ -251,7 +260,8 @@ def synthesis(max_iter, patience, threads="auto", points=251, repeats=1, warm_pa
             w1, w2 = r.weights
             fit = w1 * r.J / r.J_lqr - w2 * own / count0 if count0 else float("nan")
             rows.append(_row("synth", s.name, report, "fitness_report", fit, "fitness", seed=seed,
-                             note=f"seed {seed}, warm_patience {warm_patience}, searched at {points}: {own} points "
+                             note=f"seed {seed}, warm_patience {warm_patience}" + (f", {label}" if label else "")
+                                  + f", searched at {points}: {own} points "
                                   f"against {count0} at K_LQR, fresh cold networks; grid mode"))
     return rows
 
@@ -281,6 +291,14 @@ def _variant_names(text):
     if not names or unknown:
         raise argparse.ArgumentTypeError(f"unknown variant(s) {unknown or text!r}; use some of {known}")
     return names
+
+
+def _synthesis_params(text):
+    label, kw = _params(text)
+    for key, flag in (("threads", "--threads"), ("warm_patience", "--warm-patience")):
+        if key in kw:
+            raise argparse.ArgumentTypeError(f"the synthesis' {key} comes from {flag}, not from --synthesis-params")
+    return label, kw
 
 
 def _params(text):
@@ -342,6 +360,8 @@ def main(argv=None):
     ap.add_argument("--params", type=_params, action="append", default=[],
                     help="one more neural variant for the sizes: its hyperparameters as KEY=VALUE,... "
                          "(e.g. dtype=float32,batch_size=500; repeatable)")
+    ap.add_argument("--synthesis-params", type=_synthesis_params, default=None,
+                    help="more hyperparameters of the synthesis' estimator as KEY=VALUE,... (e.g. warm_iters=0)")
     ap.add_argument("--report", type=_positive, default=None,
                     help="also score each synthesized gain on a grid of this many points per axis "
                          "(fresh networks; the report-grid fitness)")
@@ -354,7 +374,7 @@ def main(argv=None):
         rows += sizes(args.seeds, chosen + args.params)
     if args.synthesis or args.only_synthesis:
         rows += synthesis(args.max_iter, args.patience, args.threads, args.points, args.synthesis_repeats,
-                          args.warm_patience, args.seeds, args.report)
+                          args.warm_patience, args.seeds, args.report, args.synthesis_params)
     write_csv(Path(args.out) / "bench_neural.csv", FIELDS, rows)
 
 
