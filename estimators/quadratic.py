@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import RoaEstimator, certify_lyapunov, quadratic_form
+from roacompare import EstimationError, RoaEstimator, certify_lyapunov, quadratic_form
 from roacompare.certify import MODES, check_budget
 from roacompare.lqr import strict_cost_matrix
 
@@ -61,6 +61,9 @@ class QuadraticEstimator(RoaEstimator):
 
     def _estimate(self, system, loop, grid):
         P, regularized = strict_cost_matrix(system, loop.K, float(self.regularize))
+        if P is None:   # a stable loop whose cost matrix the solve could not give
+            raise EstimationError(f"no positive semidefinite LQR cost matrix at K = {loop.K.tolist()} "
+                                  f"(spectral radius {loop.spectral_radius:.17g})")
         V = quadratic_form(P)  # convex where P is positive definite: {V < c} connected
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient,
                                 budget=self.verify_budget)

@@ -10,7 +10,14 @@ import numpy as np
 
 from .systems import ControlSystem
 
-__all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step", "rk4_held"]
+__all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step", "rk4_held", "STABILITY_MARGIN"]
+
+#: ``A_cl`` counts as Schur stable when its spectral radius is below ``1 - STABILITY_MARGIN``.
+#: Closer to the unit circle the LQR cost (the stage cost times about 1 / (1 - rho^2)) is
+#: beyond a float64 Lyapunov solve (at rho = 1 - 1e-16 on pendulum_a it returned a negative
+#: definite P, J = -2.5e17, which a synthesis would have taken for the best gain), and the
+#: origin's basin is too slow to estimate: such a gain is unstable for every estimate.
+STABILITY_MARGIN = 1e-9
 
 
 def as_gain(system: ControlSystem, K) -> np.ndarray:
@@ -179,8 +186,9 @@ class ClosedLoop:
 
     @property
     def is_stable(self) -> bool:
-        """Schur stability of ``A_cl`` (the origin is locally exponentially stable)."""
-        return self.spectral_radius < 1.0
+        """Schur stability of ``A_cl`` (the origin is locally exponentially stable), with
+        the margin :data:`STABILITY_MARGIN`."""
+        return self.spectral_radius < 1.0 - STABILITY_MARGIN
 
     def __repr__(self) -> str:
         return f"ClosedLoop({self.system.name!r}, K={self.K.tolist()})"

@@ -1,7 +1,8 @@
 """LQR gain and cost of the ZOH-discretized linearization (scipy's Riccati/Lyapunov solvers).
 
 J(K) = lambda_max(P(K)) with (A - B K)^T P (A - B K) - P + Q + K^T R K = 0; +inf when
-A - B K is not Schur stable. K_LQR, from the discrete algebraic Riccati equation,
+A - B K is not Schur stable (spectral radius >= 1 - :data:`~roacompare.closedloop.STABILITY_MARGIN`,
+as :attr:`ClosedLoop.is_stable <roacompare.ClosedLoop.is_stable>`). K_LQR, from the discrete algebraic Riccati equation,
 minimizes J.
 """
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.linalg
 
-from .closedloop import as_gain, as_gains
+from .closedloop import STABILITY_MARGIN, as_gain, as_gains
 from .systems import ControlSystem
 
 __all__ = ["lqr_gain", "lqr_cost", "lqr_costs", "cost_matrix", "strict_cost_matrix", "SINGULAR"]
@@ -19,16 +20,35 @@ __all__ = ["lqr_gain", "lqr_cost", "lqr_costs", "cost_matrix", "strict_cost_matr
 #: domain-scaled coordinates) is below this fraction of its largest.
 SINGULAR = 1e-9
 
+#: A solved P(K) whose smallest eigenvalue is below ``-INDEFINITE`` times its largest
+#: magnitude is not the cost matrix (which is positive semidefinite, ``P >= Q + K^T R K``):
+#: the Lyapunov solve broke down next to the stability boundary.
+INDEFINITE = 1e-9
+
 
 def lqr_gain(system: ControlSystem) -> np.ndarray:
-    """K_LQR of ``system``: ``(m, n)`` from the discrete algebraic Riccati equation."""
+    """K_LQR of ``system``: ``(m, n)`` from the discrete algebraic Riccati equation.
+
+    Raises
+    ------
+    ValueError
+        The Riccati equation has no stabilizing solution (the linearization is not
+        stabilizable, or (Q, A) has an unstable mode it does not detect), naming the system.
+    """
     Ad, Bd = system.discretization
-    P = scipy.linalg.solve_discrete_are(Ad, Bd, system.Q, system.R)
+    try:
+        P = scipy.linalg.solve_discrete_are(Ad, Bd, system.Q, system.R)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        raise ValueError(f"system {system.name!r}: no LQR gain: the discrete Riccati equation of its "
+                         f"linearization has no stabilizing solution ({exc}); is (A, B) stabilizable?") from None
     return np.linalg.solve(system.R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
 
 
 def cost_matrix(system: ControlSystem, K) -> np.ndarray | None:
-    """P(K) of the LQR cost, ``(n, n)`` symmetric; ``None`` when K is not Schur stable."""
+    """P(K) of the LQR cost, ``(n, n)`` symmetric positive semidefinite; ``None`` when K is
+    not Schur stable (with the margin of :attr:`ClosedLoop.is_stable
+    <roacompare.ClosedLoop.is_stable>`), or when the solved P is not positive semidefinite
+    or not finite (the solve broke down; not met on the benchmarks outside the margin)."""
     K = as_gain(system, K)
     return _cost_matrix(system, K)
 
@@ -36,10 +56,16 @@ def cost_matrix(system: ControlSystem, K) -> np.ndarray | None:
 def _cost_matrix(system: ControlSystem, K: np.ndarray) -> np.ndarray | None:
     Ad, Bd = system.discretization
     A_cl = Ad - Bd @ K
-    if np.max(np.abs(np.linalg.eigvals(A_cl))) >= 1.0:
+    if np.max(np.abs(np.linalg.eigvals(A_cl))) >= 1.0 - STABILITY_MARGIN:
         return None
     P = scipy.linalg.solve_discrete_lyapunov(A_cl.T, system.Q + K.T @ system.R @ K)
-    return 0.5 * (P + P.T)
+    P = 0.5 * (P + P.T)
+    if not np.isfinite(P).all():
+        return None
+    w = np.linalg.eigvalsh(P)
+    if w[0] < -INDEFINITE * max(abs(w[0]), abs(w[-1])):
+        return None
+    return P
 
 
 def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
@@ -76,7 +102,7 @@ def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
     n = system.n_states
     X = np.eye(n)
     M = rk4_held(lambda x, u: x @ A.T + u @ B.T, X, -X @ K.T, system.tau).T  # row i: image of e_i
-    if np.max(np.abs(np.linalg.eigvals(M))) >= 1.0:
+    if np.max(np.abs(np.linalg.eigvals(M))) >= 1.0 - STABILITY_MARGIN:
         return None, True
     Sinv = np.diag(1.0 / system.scale)
     Wr = W + float(regularize) * float(w[-1]) * (Sinv @ Sinv)

@@ -127,7 +127,9 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
     if not 0.0 <= terminal_fraction < 1.0:
         raise ValueError(f"terminal_fraction must be in [0, 1), got {terminal_fraction!r}")
     N = grid.n_points
-    stable = [ClosedLoop(system, K).is_stable for K in Ks]
+    # Schur stable without the estimates' margin (ClosedLoop.is_stable): a loop within
+    # 1e-9 of the unit circle still has a basin, which the simulation may decide
+    stable = [ClosedLoop(system, K).spectral_radius < 1.0 for K in Ks]
     out: list[ReferenceRoa | None] = [None] * len(Ks)
     todo = [g for g in range(len(Ks)) if stable[g]]
     for g in range(len(Ks)):
@@ -226,7 +228,8 @@ def _attractors(system, K, grid, terminal_fraction):
     def step(z):
         return rk4_step(system, z, K)
 
-    sets = [(origin, cost_matrix(system, K), True)]
+    P_cost = cost_matrix(system, K)   # None within the stability margin: no LQR terminal set
+    sets = [] if P_cost is None else [(origin, P_cost, True)]
     P_modal = _modal_matrix(_jacobian(step, origin, system.scale), system.domain)
     if P_modal is not None:
         sets.append((origin, P_modal, True))

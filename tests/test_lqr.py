@@ -70,3 +70,55 @@ def test_unstable_gain_infinite_cost():
 def test_cost_rejects_bad_gain():
     with pytest.raises(ValueError, match="shape"):
         rc.lqr_cost(rc.benchmark("pendulum_a"), [[1.0, 2.0, 3.0]])
+
+
+def _towards_the_boundary(s, direction, steps=200):
+    """Bisection from K_LQR (stable) along ``direction`` to the last float64 gain with
+    spectral radius < 1: the gains closest to the unit circle."""
+    K0 = rc.lqr_gain(s)
+    lo, hi = 0.0, 1.0
+    while rc.ClosedLoop(s, K0 + hi * direction).spectral_radius < 1.0:
+        hi *= 2.0
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if rc.ClosedLoop(s, K0 + mid * direction).spectral_radius < 1.0:
+            lo = mid
+        else:
+            hi = mid
+    return K0 + lo * direction
+
+
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b"])
+def test_gains_next_to_the_unit_circle_cost_inf_never_negative(name):
+    # At spectral radius 1 - 1e-16 the Lyapunov solve returned a negative definite P
+    # (J = -2.5e17 on pendulum_a, the synthesis' best gain by far, `quadratic` "ok" with
+    # level -6.7e17): within the margin a gain is unstable for the cost and every estimate,
+    # and outside it P is positive semidefinite.
+    s = rc.benchmark(name)
+    rng = np.random.default_rng(1)
+    grid = rc.StateGrid(s, 9)
+    for _ in range(12):
+        d = rng.standard_normal(rc.lqr_gain(s).shape)
+        K = _towards_the_boundary(s, d)
+        rho = rc.ClosedLoop(s, K).spectral_radius
+        assert 1.0 - 1e-12 < rho < 1.0
+        assert rc.lqr_cost(s, K) == np.inf and rc.cost_matrix(s, K) is None
+        assert not rc.ClosedLoop(s, K).is_stable
+        assert rc.get_estimator("quadratic").estimate(s, K, grid).status == rc.Status.UNSTABLE
+        # just outside the margin: the true cost is huge, and P is the cost matrix
+        K_in = rc.lqr_gain(s) + (K - rc.lqr_gain(s)) * (1.0 - 1e-6)
+        P = rc.cost_matrix(s, K_in)
+        assert P is not None and np.linalg.eigvalsh(P)[0] >= 0 and rc.lqr_cost(s, K_in) > 1e4
+    K_bad = [[4.886330010597636, -0.937134904674553]]       # the gain that gave J = -2.5e17
+    if name == "pendulum_a":
+        assert rc.lqr_cost(s, K_bad) == np.inf
+
+
+def test_lqr_gain_of_an_unstabilizable_system_names_it():
+    # an unstable mode the input cannot reach: no stabilizing Riccati solution
+    f = lambda x, u: np.stack([x[..., 0], u[..., 0]], -1)  # noqa: E731
+    s = rc.ControlSystem("unreachable", f, ([-1, -1], [1, 1]), [1.0], gain_range=([-5, -5], [5, 5]))
+    with pytest.raises(ValueError, match="system 'unreachable': no LQR gain.*stabilizable"):
+        rc.lqr_gain(s)
