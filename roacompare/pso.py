@@ -18,13 +18,14 @@ of control.
 
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-__all__ = ["pso", "PsoResult", "TRELEA_PARAMETER_SETS"]
+__all__ = ["pso", "PsoResult", "TRELEA_PARAMETER_SETS", "check_settings"]
 
 #: The paper's two (w, eta) parameter sets, drawn with equal probability per run.
 TRELEA_PARAMETER_SETS = ((0.7, 1.6), (0.33, 2.35))
@@ -78,6 +79,40 @@ class PsoResult:
     visited_fitness: np.ndarray | None = field(default=None, repr=False)
 
 
+def check_settings(*, particles=20, max_iter=15000, patience=100, variant="trelea", parameters=None,
+                   seed=0, gbest_update="iteration") -> None:
+    """Validate :func:`pso`'s settings (its defaults where omitted), so that a caller with
+    costly work before the search (a synthesis estimates at K_LQR first) can refuse bad
+    ones before it.
+
+    Raises
+    ------
+    ValueError
+        Naming the setting: a count that is not an integer in range, a seed that is not
+        a non-negative integer, an unknown variant or gbest order, parameters of the
+        wrong length or not finite.
+    """
+    for name, value, least in (("particles", particles, 1), ("max_iter", max_iter, 0), ("patience", patience, 1),
+                               ("seed", seed, 0)):
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+    if variant not in ("trelea", "classic"):
+        raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
+    if gbest_update not in ("iteration", "particle"):
+        raise ValueError(f"unknown gbest_update {gbest_update!r}; use 'iteration' or 'particle'")
+    if parameters is not None:
+        names = "(w, eta)" if variant == "trelea" else "(w, c1, c2)"
+        try:
+            values = [float(p) for p in parameters]
+        except (TypeError, ValueError):
+            values = None
+        if values is None or len(values) != (2 if variant == "trelea" else 3) or \
+                any(isinstance(p, (bool, np.bool_)) for p in parameters):
+            raise ValueError(f"{variant} parameters are {names}, numbers, got {parameters!r}")
+        if not all(np.isfinite(values)):
+            raise ValueError(f"{variant} parameters {names} must be finite, got {parameters!r}")
+
+
 def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int = 20,
         max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
         parameters: tuple | None = None, seed: int = 0, init=None, record: bool = False,
@@ -118,28 +153,24 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
     Returns
     -------
     PsoResult
+
+    Raises
+    ------
+    ValueError
+        A search box that is not finite or has lo > hi; a bad setting (:func:`check_settings`);
+        an objective that returns the wrong shape.
     """
     lo = np.asarray(lo, dtype=float).ravel()
     hi = np.asarray(hi, dtype=float).ravel()
     if lo.shape != hi.shape or not np.all(np.isfinite(lo) & np.isfinite(hi)) or np.any(lo > hi):
         raise ValueError(f"search box must be finite with lo <= hi, got lo={lo.tolist()}, hi={hi.tolist()}")
-    for name, value, least in (("particles", particles, 1), ("max_iter", max_iter, 0), ("patience", patience, 1)):
-        if isinstance(value, bool) or int(value) != value or value < least:
-            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
-    if variant not in ("trelea", "classic"):
-        raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
-    if gbest_update not in ("iteration", "particle"):
-        raise ValueError(f"unknown gbest_update {gbest_update!r}; use 'iteration' or 'particle'")
+    check_settings(particles=particles, max_iter=max_iter, patience=patience, variant=variant,
+                   parameters=parameters, seed=seed, gbest_update=gbest_update)
+    particles, max_iter, patience, seed = int(particles), int(max_iter), int(patience), int(seed)
     rng = np.random.default_rng(seed)
-    if variant == "trelea":
-        if parameters is None:
-            parameters = TRELEA_PARAMETER_SETS[int(rng.integers(len(TRELEA_PARAMETER_SETS)))]
-        if len(parameters) != 2:
-            raise ValueError(f"trelea parameters are (w, eta), got {parameters!r}")
-    else:
-        parameters = CLASSIC_PARAMETERS if parameters is None else parameters
-        if len(parameters) != 3:
-            raise ValueError(f"classic parameters are (w, c1, c2), got {parameters!r}")
+    if parameters is None:
+        parameters = TRELEA_PARAMETER_SETS[int(rng.integers(len(TRELEA_PARAMETER_SETS)))] \
+            if variant == "trelea" else CLASSIC_PARAMETERS
     parameters = tuple(float(p) for p in parameters)
 
     t_start = time.perf_counter()

@@ -19,7 +19,7 @@ from .closedloop import as_gain
 from .estimator import EstimationError, RoaEstimate, RoaEstimator, Status
 from .grid import StateGrid
 from .lqr import lqr_cost, lqr_costs, lqr_gain
-from .pso import pso
+from .pso import check_settings, pso
 from .registry import get_estimator
 from .systems import ControlSystem
 
@@ -205,7 +205,9 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         Non-negative, not both zero. Default: the named objective's (K_O: (1, 1)).
     objective : {"K_LQR", "K_max", "K_O"}, optional
         Named objective; with explicit ``weights`` it only names the result. K_LQR
-        returns the Riccati gain without a search.
+        returns the Riccati gain without a search (its weights, if given, are (w1 > 0, 0)).
+        Without it the result is named ``K_max`` or ``K_O`` when the weights are that
+        objective's, else ``custom``; weights alone always search (``(1, 0)`` too).
     particles, seed, max_iter, patience, variant, parameters
         PSO settings (:func:`roacompare.pso.pso`); the paper's rule is max_iter 15000,
         patience 100.
@@ -230,8 +232,9 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
     Raises
     ------
     ValueError
-        Unknown objective, bad weights, bad gain range, or an empty ROA at K_LQR when
-        the ROA term is weighted.
+        Unknown objective, bad weights, bad gain range, bad PSO settings, a grid of
+        another system, an estimator that cannot serve the system (all before any
+        estimate), or an empty ROA at K_LQR when the ROA term is weighted.
     """
     if objective is not None and objective not in OBJECTIVES:
         raise ValueError(f"unknown objective {objective!r}; use one of {list(OBJECTIVES)}")
@@ -239,17 +242,27 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         weights = OBJECTIVES[objective or "K_O"]
         objective = objective or "K_O"
     try:
+        if isinstance(weights, (str, bytes)):   # "12" would be (1, 2)
+            raise TypeError
         w1, w2 = (float(w) for w in weights)
     except (TypeError, ValueError):
         raise ValueError(f"weights must be two numbers (w1, w2), got {weights!r}") from None
     if not (math.isfinite(w1) and math.isfinite(w2)) or w1 < 0 or w2 < 0 or w1 == w2 == 0:
         raise ValueError(f"weights must be finite, non-negative and not both zero, got {weights!r}")
+    if objective == "K_LQR" and w2 != 0:
+        raise ValueError(f"objective 'K_LQR' is the Riccati gain, whose weights are (w1, 0); got {weights!r}")
     if objective is None:
-        objective = next((k for k, v in OBJECTIVES.items() if v == (w1, w2)), "custom")
+        objective = next((k for k, v in OBJECTIVES.items() if v == (w1, w2) and k != "K_LQR"), "custom")
+    check_settings(particles=particles, max_iter=max_iter, patience=patience, variant=variant,
+                   parameters=parameters, seed=seed, gbest_update=gbest_update)
     est = get_estimator(estimator)
-    grid = StateGrid(system) if grid is None else grid
-    lo, hi = system.gain_range if gain_range is None else gain_range
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    grid = est._check_grid(system, grid)
+    est._check_system(system)
+    try:
+        lo, hi = system.gain_range if gain_range is None else gain_range
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    except (TypeError, ValueError):
+        raise ValueError(f"gain_range must be two arrays (lo, hi) of numbers, got {gain_range!r}") from None
     shape = (system.n_inputs, system.n_states)
     if lo.size != np.prod(shape) or hi.size != np.prod(shape):
         raise ValueError(f"gain_range bounds must have {np.prod(shape)} entries (shape {shape})")

@@ -74,7 +74,13 @@ def test_init_positions_guarantee():
 @pytest.mark.parametrize("kwargs, word", [
     ({"particles": 0}, "particles"), ({"max_iter": -1}, "max_iter"), ({"patience": 0}, "patience"),
     ({"variant": "swarmy"}, "variant"), ({"parameters": (0.5,)}, "parameters"),
-    ({"init": [[0.0, 0.0, 0.0]]}, "init")])
+    ({"init": [[0.0, 0.0, 0.0]]}, "init"),
+    # each of these used to run (a NaN swarm returned its initial best; seed None ran
+    # unseeded, then failed building the result) or fail with a bare TypeError/OverflowError
+    ({"parameters": (float("nan"), 1.6)}, "parameters .* must be finite"), ({"parameters": 0.7}, "parameters"),
+    ({"particles": 3.0}, "particles must be an integer"), ({"particles": float("nan")}, "particles"),
+    ({"max_iter": float("inf")}, "max_iter"), ({"seed": None}, "seed must be an integer"),
+    ({"seed": -1}, "seed"), ({"variant": "classic", "parameters": (0.7, 1.5, float("inf"))}, "finite")])
 def test_bad_arguments(kwargs, word):
     with pytest.raises(ValueError, match=word):
         pso(sphere, -np.ones(2), np.ones(2), **kwargs)

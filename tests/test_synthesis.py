@@ -79,11 +79,58 @@ def test_unstable_gains_have_infinite_fitness(pendulum):
 
 @pytest.mark.parametrize("kwargs, word", [({"objective": "K_best"}, "objective"), ({"weights": (0, 0)}, "weights"),
                                           ({"weights": (-1, 1)}, "weights"), ({"weights": "ab"}, "weights"),
-                                          ({"gain_range": ([0.0], [1.0])}, "gain_range")])
+                                          ({"weights": "12"}, "weights"),
+                                          ({"gain_range": ([0.0], [1.0])}, "gain_range"),
+                                          ({"gain_range": ([0, 0], [1, 1], [2, 2])}, "gain_range"),
+                                          ({"parameters": (float("nan"), 1.6)}, "parameters"),
+                                          ({"particles": 3.0}, "particles"), ({"seed": None}, "seed"),
+                                          ({"objective": "K_LQR", "variant": "bogus"}, "variant"),
+                                          ({"objective": "K_LQR", "weights": (1, 1)}, "K_LQR")])
 def test_bad_synthesis_arguments(pendulum, kwargs, word):
     s, g = pendulum
     with pytest.raises(ValueError, match=word):
         rc.synthesize(s, "quadratic", grid=g, **kwargs)
+
+
+class _Counting(rc.RoaEstimator):
+    """quadratic's estimate, counting the calls."""
+    name = "counting"
+    certified = False
+
+    def __init__(self):
+        self.calls = 0
+        self._store_params({})
+
+    def _estimate(self, system, loop, grid):
+        self.calls += 1
+        return rc.get_estimator("quadratic")._estimate(system, loop, grid)
+
+
+@pytest.mark.parametrize("kwargs, word", [({"particles": -3}, "particles"), ({"variant": "bogus"}, "variant"),
+                                          ({"grid": "other"}, "does not cover")])
+def test_bad_settings_are_refused_before_any_estimate(pendulum, kwargs, word):
+    # the K_LQR estimate comes first (minutes with sos or neural at 251 points): a bad PSO
+    # setting or a grid of another system is refused before it; the grid's error is a
+    # ValueError naming both, not an estimator failure "at K_LQR"
+    s, g = pendulum
+    est = _Counting()
+    if kwargs.get("grid") == "other":
+        kwargs = {"grid": rc.StateGrid(rc.benchmark("pendulum_b"), 15)}
+    with pytest.raises(ValueError, match=word):
+        rc.synthesize(s, est, **{"grid": g, **kwargs})
+    assert est.calls == 0
+
+
+def test_weights_alone_always_search(pendulum):
+    # weights (1, 0) are K_LQR's, but without objective="K_LQR" they run the search in
+    # the given range (they used to return the Riccati gain, outside the range, unsearched)
+    s, g = pendulum
+    lo, hi = np.array([[5.0, 1.0]]), np.array([[6.0, 2.0]])
+    r = rc.synthesize(s, "quadratic", weights=(1, 0), gain_range=(lo, hi), grid=g, particles=4, max_iter=3,
+                      patience=3)
+    assert r.objective == "custom" and r.iterations == 3
+    assert np.all(r.K >= lo) and np.all(r.K <= hi)
+    assert rc.synthesize(s, "quadratic", weights=(0, 1), grid=g, particles=3, max_iter=1).objective == "K_max"
 
 
 def test_unknown_estimator_name(pendulum):
