@@ -25,7 +25,11 @@ Modes (``mode=``):
     and a global bound swallows it. dV vanishes at the origin faster than any margin, so
     near the origin the margin is replaced by the linearization: below the level where
     dV stays within half of its quadratic part 0.5 x^T H x (H the Hessian of dV at the
-    origin, negative definite), the decrease is carried by the linearized dynamics.
+    origin, negative definite), the decrease is carried by the linearized dynamics. That
+    region is checked at the grid points only, and on a coarse grid it can hold most of
+    the set: a quadratic V on pendulum_b at K = (14.711, -0.227), 11 points per axis,
+    gets the grid mode's level, and 469 of 2000 sampled states in it do not converge.
+    So this mode is an estimate between grid points, not a proof; ``"verified"`` is.
     The local constants are the maxima of
     |grad V| (analytic where the estimator supplies it) and |grad dV| (finite
     differences) over the 3^n neighbourhood of each grid point: an estimate of the
@@ -238,7 +242,8 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
     if mode == "lipschitz":
         return _certify_lipschitz(V, dV, positive, grid, gradients)
 
-    fails = positive & ~(dV < -ROUNDING * V)
+    nonpos = _nonpositive(V, positive, grid)
+    fails = positive & ~(dV < -ROUNDING * V) | nonpos
     c_dec = _masked_min(V, fails)
     if mode == "grid":
         c_box = V[..., grid.boundary].min(axis=-1)
@@ -250,9 +255,21 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
     if none.any():  # nothing failed and no containment: every grid point
         level = np.where(none, np.nextafter(V.max(axis=-1), np.inf), level)
         limited = np.where(none, "none", limited)
+    level = np.where(nonpos.any(axis=-1), 0.0, level)
     nan = np.full(lead, np.nan)
-    return Certificate(level=level, inside=V < level[..., None], limited_by=limited,
+    return Certificate(level=level, inside=(V < level[..., None]) & ~nonpos, limited_by=limited,
                        margin=np.zeros(lead), lipschitz_v=nan, lipschitz_dv=nan)
+
+
+def _nonpositive(V, positive, grid):
+    """The grid points other than the origin where V <= 0, and the origin where V < 0. V
+    must be positive away from the origin: such a point lies in every ``{V < c}``, c > 0,
+    so it counts as a failure and the level is 0 (nothing certified). A V negative somewhere (an SOS or network V off by its
+    solver's tolerance) used to pass unchecked, with a negative grid-mode level."""
+    nonpos = ~positive
+    if grid.origin_index is not None:
+        nonpos[..., grid.origin_index] = V[..., grid.origin_index] < 0
+    return nonpos
 
 
 def _grid_gradient(grid: StateGrid, arr: np.ndarray, nlead: int) -> np.ndarray:
@@ -327,7 +344,8 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     c_lin = _linear_region(V, dV, positive, grid)
     near = V < c_lin[..., None]
     margin = np.where(near, 0.0, L_dV * r)
-    fails = positive & ~(dV < -margin)
+    nonpos = _nonpositive(V, positive, grid)
+    fails = positive & ~(dV < -margin) | nonpos
     # A state x with V(x) < c lies within r of a grid point x_i with V(x_i) < c + L_V,i r:
     # every such grid point must pass, and the box boundary must stay above c likewise.
     low = V - L_V * r
@@ -338,7 +356,8 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     # The linear region is certified by the linearization even when the margin fails
     # right outside it.
     level = np.maximum(np.maximum(level, np.minimum(c_lin, c_box)), 0.0)
-    inside = V < level[..., None]
+    level = np.where(nonpos.any(axis=-1), 0.0, level)
+    inside = (V < level[..., None]) & ~nonpos
     worst = np.where(inside, margin, 0.0).max(axis=-1)
     return Certificate(level=level, inside=inside, limited_by=limited, margin=worst,
                        lipschitz_v=np.where(inside, L_V, 0.0).max(axis=-1),

@@ -121,3 +121,25 @@ def test_even_v_with_odd_successors_declared_or_tested():
     assert evaluated[True] == evaluated[None] < evaluated[False]
     with pytest.raises(ValueError, match="odd must be"):
         rc.certify_lyapunov(V, None, g, successors=succ, even=True, odd="yes")
+
+
+def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
+    # A V that dips to <= 0 away from the origin is not a Lyapunov function: that point
+    # lies in every {V < c}, c > 0. It used to pass unchecked (grid mode: level -275 with
+    # three points near the dip "inside", lipschitz: level 0 with seven inside).
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    loop = rc.ClosedLoop(s, K)
+    Vq = rc.quadratic_form(rc.cost_matrix(s, K))
+    a = np.array([0.9, 0.9])
+    dip = 2 * Vq(a[None])[0]
+
+    def V(x):
+        return Vq(x) - dip * np.exp(-np.sum(((np.asarray(x) - a) / 0.15) ** 2, -1))
+
+    g = rc.StateGrid(s, 21)
+    for mode in ("grid", "lipschitz", "clipped"):
+        c = rc.certify_lyapunov(V, loop.step, g, mode=mode, gradient=None)
+        assert float(c.level) == 0.0 and not c.inside.any(), mode
+    ok = rc.certify_lyapunov(Vq, loop.step, g, mode="grid")        # the same V without the dip
+    assert ok.level > 0 and ok.inside.sum() > 1
