@@ -163,7 +163,9 @@ def _fig1(out):
     path = out / "fig1_trajectories.csv"
     if not path.exists():
         return []
-    df = pd.read_csv(path)
+    df = _read(path)
+    if not len(df):
+        return []
     written = []
     for (bench, est), d in df.groupby(["benchmark", "estimator"], sort=False):
         system = benchmark(bench)
@@ -175,11 +177,20 @@ def _fig1(out):
     return written
 
 
+def _read(path) -> pd.DataFrame:
+    """A table of the run; one without rows or columns (every run of its estimator
+    failed, or no benchmark of its spec had the figure's dimension) is empty."""
+    try:
+        return pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return pd.DataFrame()
+
+
 def _per_estimator_figures(out, prefix, draw):
     written = []
     for path in sorted(out.glob(f"{prefix}_*.csv")):
         est = path.stem[len(prefix) + 1:]
-        d = pd.read_csv(path)
+        d = _read(path)
         if len(d):
             _save(draw(d, est), out / f"{prefix}_{est}.png", written)
     return written

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from ._version import __version__
+from .estimator import Status
 from .kinds import KINDS
 from .runner import Runner, code_version, plan
 from .systems import benchmark
@@ -224,12 +225,38 @@ def _side_by_side(per, keys, names, what, cell, paper_key, paper_name, paper_cel
     return rows
 
 
-def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> list[tuple[str, pd.DataFrame]]:
+def _has_rows(d: pd.DataFrame) -> bool:
+    """Whether an estimator's table has a row of a run that did not fail (the synthesis
+    tables keep only those; Fig. 3's keeps every run with its status)."""
+    return bool(len(d)) and ("status" not in d or bool((d["status"] != Status.FAILED).any()))
+
+
+def _no_rows(title: str, name: str, spec: dict, labels, runs: pd.DataFrame | None) -> tuple[str, pd.DataFrame]:
+    """The summary entry of the estimators (labels: ``quadratic``, ``quadratic[grid]``)
+    whose table of a spec has no successful row: each with its first failure message
+    (from ``runs``, the rows of runs.csv, where given)."""
+    first = []
+    for label in labels:
+        msg = "see the message column of runs.csv"
+        if runs is not None and {"experiment", "spec_hash", "estimator", "status", "message"} <= set(runs.columns):
+            d = runs[(runs["experiment"] == name) & (runs["spec_hash"] == spec["spec_hash"])
+                     & (runs["estimator"] == label.split("[")[0]) & (runs["status"] == Status.FAILED)]
+            msgs = d["message"].dropna()
+            msg = str(msgs.iloc[0]) if len(msgs) else "-"
+        first.append(msg)
+    return f"{title}: no successful rows", pd.DataFrame({"estimator": list(labels), "first failure": first})
+
+
+def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
+                   runs: pd.DataFrame | None = None) -> list[tuple[str, pd.DataFrame]]:
     """Compact tables of a run, every estimator side by side, rounded: one per spec
     (Table 1, Table 2, Fig. 2 and Fig. 3 series, the comparison's ranking).
 
     Cells of synthesis tables read ``dJ/dR/dR_true``: % change of the LQR cost, of the
     estimator's own ROA (report grid) and of the simulated reference ROA w.r.t. K_LQR.
+    Estimators whose table has no successful row (every run failed) are left out of it
+    and listed in an entry "<title>: no successful rows", with their first failure
+    message where ``runs`` (the rows of runs.csv) is given.
     """
     out = []
     for name, spec in specs.items():
@@ -237,6 +264,9 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> l
         stem = kind.output(spec)
         per = _per_estimator(tables, stem)
         title = f"{name}: {spec.get('description', '')}".rstrip(": ")
+        empty = ([est for est, d in per.items() if not _has_rows(d)]
+                 if spec["kind"] in ("synthesis", "grid_sweep") else [])
+        per = {est: d for est, d in per.items() if est not in empty}
         if spec["kind"] == "synthesis" and per:
             layout = kind.table(spec)
             if layout == "policies":
@@ -281,21 +311,31 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> l
             out.append((title + " (ROA count and estimate time at K_LQR)", pd.DataFrame(rows)))
         elif spec["kind"] == "comparison" and f"{stem}_ranking.csv" in tables:
             r = tables[f"{stem}_ranking.csv"]
-            t = r.pivot_table(index="benchmark", columns="estimator_mode", sort=False, aggfunc="first",
-                              values=["coverage_median", "kendall_tau"])
-            rows = []
-            for b in dict.fromkeys(r["benchmark"]):
-                row = {"benchmark": b}
-                for mode in dict.fromkeys(r["estimator_mode"]):
-                    row[mode] = f"{_num(t.loc[b, ('coverage_median', mode)], 2)}/{_num(t.loc[b, ('kendall_tau', mode)], 2)}"
-                rows.append(row)
-            out.append((title + " (median coverage of the true ROA / Kendall tau)", pd.DataFrame(rows)))
+            if len(r):                  # a mode that ranked no gain anywhere: all its evaluations failed
+                scored = set(r.loc[r["n_gains"] > 0, "estimator_mode"])
+                empty = [m for m in dict.fromkeys(r["estimator_mode"]) if m not in scored]
+                r = r[r["estimator_mode"].isin(scored)]
+            if len(r):
+                t = r.pivot_table(index="benchmark", columns="estimator_mode", sort=False, aggfunc="first",
+                                  values=["coverage_median", "kendall_tau"], dropna=False)
+                rows = []
+                for b in dict.fromkeys(r["benchmark"]):
+                    row = {"benchmark": b}
+                    for mode in dict.fromkeys(r["estimator_mode"]):
+                        row[mode] = (f"{_num(t.loc[b, ('coverage_median', mode)], 2)}/"
+                                     f"{_num(t.loc[b, ('kendall_tau', mode)], 2)}")
+                    rows.append(row)
+                out.append((title + " (median coverage of the true ROA / Kendall tau)", pd.DataFrame(rows)))
+        if empty:
+            out.append(_no_rows(title, name, spec, empty, runs))
     return out
 
 
 def format_summary(summary: list[tuple[str, pd.DataFrame]]) -> str:
-    """The summary as plain text for a terminal."""
-    return "\n\n".join(f"{title}\n{df.to_string(index=False)}" for title, df in summary if len(df))
+    """The summary as plain text for a terminal (a table without rows as "(no rows)", as
+    in report.md)."""
+    return "\n\n".join(f"{title}\n{df.to_string(index=False) if len(df) else '(no rows)'}"
+                       for title, df in summary)
 
 
 def trust_table(tables: dict[str, pd.DataFrame]) -> tuple[pd.DataFrame, list[str]]:
@@ -358,7 +398,8 @@ def write_markdown(out: Path, specs: dict[str, dict], tables: dict[str, pd.DataF
              f"roacompare {prov['version']} ({prov['source']}{', commit ' + prov['git_commit'] if prov['git_commit'] else ''}), "
              f"code version {code_version()}  ",
              f"Python {sys.version.split()[0]}, {platform.platform()}, {os.cpu_count()} CPUs", ""]
-    summary = summary_tables(tables, specs)
+    runs = pd.read_csv(out / "runs.csv") if (out / "runs.csv").exists() else None
+    summary = summary_tables(tables, specs, runs)
     if summary:
         lines += ["## Summary", "",
                   "Synthesis cells read `dJ/dR/dR_true`: % change of the LQR cost, of the synthesizing estimator's "
@@ -431,6 +472,8 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
     facts = _pendulum_facts()
     _, t1 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "policies")
     for est, d in (t1 or {}).items():
+        if "policy" not in d:                       # every run failed: no rows
+            continue
         r = d.set_index("policy")
         if not {"K_O", "K_max"} <= set(r.index):
             continue
@@ -458,6 +501,8 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             f"swarm can only help through more evaluations")
     s2, f2 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "sweep")
     for est, d in (f2 or {}).items():
+        if "value" not in d:                        # every run failed: no rows
+            continue
         d = d.sort_values("value")
         if len(d) < 2 or d["parameter"].iloc[0] != "mass":
             continue
@@ -475,6 +520,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
                           zip(heavy["value"], heavy["n_stabilized"], heavy["n_runs"])), reason)
     _, f3 = _find(specs, tables, lambda s: s["kind"] == "grid_sweep")
     for est, d in (f3 or {}).items():
+        d = d[d["status"] != Status.FAILED]         # a failed estimate has no count to compare
         parts, grows, slower, flat = [], [], [], []
         for b, dd in d.groupby("benchmark", sort=False):
             dd = dd.sort_values("points_per_dim")
@@ -518,7 +564,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
         for b in dict.fromkeys(rank["benchmark"]):
             n = next((cov[(b, m)] for m in ("neural[grid]", "neural") if (b, m) in cov), None)
             q = next((cov[(b, m)] for m in ("quadratic[grid]", "quadratic") if (b, m) in cov), None)
-            if n is None or q is None:
+            if n is None or q is None or not (np.isfinite(n) and np.isfinite(q)):
                 continue
             more.append(n >= 1.5 * q)
             parts.append(f"{b} {n:.2f} vs {q:.2f}")
@@ -604,6 +650,15 @@ def run_experiment(name, *, profile: str = "quick", estimators=None, systems=Non
     return _frames(tables, pd.read_csv(Path(out) / "runs.csv"))
 
 
+def _read_table(path: Path) -> pd.DataFrame:
+    """A table written by :func:`write_tables`; one without rows or columns (every run of
+    its estimator failed) is an empty DataFrame."""
+    try:
+        return pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return pd.DataFrame()
+
+
 def load_results(out="results") -> dict[str, pd.DataFrame]:
     """Read a results directory written by roacompare back into the objects
     :func:`run_experiment` returns (tables by name and ``"runs"``)."""
@@ -612,6 +667,6 @@ def load_results(out="results") -> dict[str, pd.DataFrame]:
     if not manifest.exists():
         raise FileNotFoundError(f"{out} is not a results directory of roacompare (no manifest.json)")
     listed = json.loads(manifest.read_text()).get("files", [])
-    tables = {n: with_gain_columns(pd.read_csv(out / n)) for n in listed
+    tables = {n: with_gain_columns(_read_table(out / n)) for n in listed
               if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
     return _frames(tables, pd.read_csv(out / "runs.csv"))
