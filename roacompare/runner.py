@@ -38,7 +38,7 @@ from .grid import StateGrid
 from .kinds import KINDS, ExperimentKind, SpecError
 from .lqr import lqr_gain
 from .reference import reference_roa
-from .registry import available_estimators, estimator_class, get_estimator, missing_modules
+from .registry import available_estimators, estimator_class, get_estimator, missing_modules, rejected_plugins
 from .systems import benchmark, benchmarks
 
 __all__ = ["calibrate", "project", "SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
@@ -99,12 +99,102 @@ def _validate(table: dict, kind: ExperimentKind, where: str, context: str) -> No
 
 
 def check_systems(names: Iterable[str], where: str = "--system") -> list[str]:
-    """The names, if every one is a registered system; else :class:`SpecError`."""
-    names = list(names)
+    """The names, if every one is a registered system; else :class:`SpecError`. A name
+    given twice counts once (the first keeps its place)."""
+    names = list(dict.fromkeys(names))
     unknown = [b for b in names if b not in benchmarks()]
     if unknown:
         raise SpecError(f"{where}: unknown benchmark(s) {unknown}; available: {', '.join(benchmarks())}")
     return names
+
+
+#: Keys whose list values must be distinct: each value is a cell (or a row) of its own, so a
+#: repeated one would compute the same cell twice. Per-benchmark (per-estimator) tables of
+#: lists are checked list by list; ``sweep`` by its ``values``.
+_DISTINCT = ("benchmarks", "estimators", "objectives", "particles", "points", "pareto_weights", "pareto_estimators",
+             "evaluators", "certifier_modes", "labels")
+
+#: Keys that may be a table of benchmark name (or 'default') -> value (``per_key`` by benchmark).
+_PER_BENCHMARK = ("points_per_dim", "search_grid", "report_grid", "points")
+
+#: Keys that name estimators: lists of names, or tables keyed by name (``certifier_modes``
+#: by estimator name or 'default').
+_ESTIMATOR_LISTS = ("estimators", "pareto_estimators", "evaluators")
+_ESTIMATOR_TABLES = ("estimator_params", "certifier_modes")
+
+
+def _check_distinct(table: dict, where: str, context: str) -> None:
+    for key in _DISTINCT + ("sweep",):
+        if key not in table:
+            continue
+        value = table[key]
+        if key == "sweep":
+            lists = [(f"{context}sweep.values", value["values"])]
+        elif isinstance(value, dict):
+            lists = [(f"{context}{key}.{k}", v) for k, v in value.items()]
+        else:
+            lists = [(context + key, value)]
+        for name, items in lists:
+            if not isinstance(items, list):
+                continue
+            repeated = [x for i, x in enumerate(items) if x in items[:i]]
+            if repeated:
+                raise SpecError(f"{where}: key {name!r}: values must be distinct, {repeated[0]!r} is given twice "
+                                f"(in {items!r})")
+
+
+def _check_file_name(value, where: str, key: str) -> None:
+    """``name`` and ``output`` become file names in --out: no directories, no '.'/'..'."""
+    seps = {"/", "\\", os.sep} | ({os.altsep} if os.altsep else set())
+    if not value.strip() or value in (".", "..") or any(c in value for c in seps) or "\0" in value:
+        raise SpecError(f"{where}: key {key!r}: expected a file name (no path separator, not '.' or '..'), "
+                        f"got {value!r}")
+
+
+def _unknown_estimators(names: Iterable[str]) -> list[str]:
+    """The names that are not registered estimators (registered includes those whose
+    modules are missing, and plug-ins refused at registration, which are left out later)."""
+    names = [n for n in names if n not in available_estimators()]
+    if names:
+        refused = rejected_plugins()  # loads the pending plug-ins: only when a name is not known yet
+        names = [n for n in names if n not in refused and n not in available_estimators()]
+    return names
+
+
+def _check_estimator_names(table: dict, where: str, context: str) -> None:
+    found = [(context + key, n) for key in _ESTIMATOR_LISTS if isinstance(table.get(key), list)
+             for n in table[key]]
+    found += [(context + key, n) for key in _ESTIMATOR_TABLES if isinstance(table.get(key), dict)
+              for n in table[key] if not (key == "certifier_modes" and n == "default")]
+    for key, name in found:
+        if _unknown_estimators([name]):
+            raise SpecError(f"{where}: key {key!r}: unknown estimator {name!r}; "
+                            f"available: {', '.join(available_estimators()) or 'none'}")
+
+
+def _check_per_benchmark(spec: dict, overrides: dict, prof: dict, profile: str, where: str) -> None:
+    """Every per-benchmark table gives a value for every benchmark the spec runs on (its
+    own or a 'default'), and names only registered benchmarks: found at load time, not
+    when the cells are expanded (after --fresh has removed the old results)."""
+    tables = [(spec, lambda key: f"profiles.{profile}.{key}" if key in prof else key)]
+    tables += [({**spec, **ov}, lambda key, est=est, ov=ov: f"profiles.{profile}.estimator_overrides.{est}.{key}"
+                if key in ov else (f"profiles.{profile}.{key}" if key in prof else key))
+               for est, ov in overrides.items()]
+    known = set(benchmarks())
+    for s, context in tables:
+        for key in _PER_BENCHMARK:
+            value = s.get(key)
+            if not isinstance(value, dict):
+                continue
+            unknown = [b for b in value if b != "default" and b not in known]
+            if unknown:
+                raise SpecError(f"{where}: key {context(key)!r}: unknown benchmark(s) {unknown} (the keys are "
+                                f"benchmark names or 'default'); available: {', '.join(benchmarks())}")
+            if "default" not in value:
+                missing = [b for b in s["benchmarks"] if b not in value]
+                if missing:
+                    raise SpecError(f"{where}: key {context(key)!r}: no value for benchmark(s) {missing} and no "
+                                    f"'default' in {value!r}")
 
 
 def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] | None = None) -> dict:
@@ -148,7 +238,18 @@ def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] |
             raise SpecError(f"{where}: key {context!r}: cannot override {sorted(bad)}; "
                             f"overridable: {sorted(kind.per_estimator)}")
         _validate(table, kind, where, context + ".")
+    for table, context in [(raw, ""), (prof, f"profiles.{profile}.")] + \
+            [(t, f"profiles.{profile}.estimator_overrides.{e}.") for e, t in overrides.items()]:
+        _check_distinct(table, where, context)
+        _check_estimator_names(table, where, context)
+    for est in overrides:
+        if _unknown_estimators([est]):
+            raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': unknown estimator "
+                            f"{est!r}; available: {', '.join(available_estimators()) or 'none'}")
     spec = {**raw, **prof}
+    for key in ("name", "output"):
+        if isinstance(spec.get(key), str):
+            _check_file_name(spec[key], where, f"profiles.{profile}.{key}" if key in prof else key)
     if systems is not None:
         spec["benchmarks"] = check_systems(systems)
     missing = [k for k in kind.required if k not in spec]
@@ -156,6 +257,7 @@ def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] |
         raise SpecError(f"{where}: missing key(s) {missing} for kind {kind.name!r} (profile {profile!r})")
     kind.check(spec, where)
     check_systems(spec["benchmarks"], f"{where}: key 'benchmarks'")
+    _check_per_benchmark(spec, overrides, prof, profile, where)
     spec["estimator_overrides"] = overrides
     spec["profile"] = profile
     spec["source"] = where
@@ -164,11 +266,11 @@ def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] |
     return spec
 
 
-def with_dependencies(names: Iterable[str], profile: str = "quick") -> list[str]:
+def with_dependencies(names: Iterable[str], profile: str = "quick", *, systems: list[str] | None = None) -> list[str]:
     """The experiments, each preceded by those whose rows it reads (fig1 reads table1's)."""
     names = list(dict.fromkeys(names))
     for n in list(names):
-        spec = load_spec(n, profile)
+        spec = load_spec(n, profile, systems=systems)
         for dep in KINDS[spec["kind"]].dependencies(spec):
             if dep not in names:
                 names.insert(names.index(n), dep)
@@ -181,6 +283,7 @@ def resolve_estimators(specs: Iterable[dict], requested: list[str] | None = None
     specs = list(specs)
     installed = available_estimators(installed_only=True)
     if requested:
+        requested = list(dict.fromkeys(requested))  # a name given twice counts once
         for name in requested:
             cls = estimator_class(name)  # unknown names raise with the list
             if name not in installed:
@@ -198,7 +301,7 @@ def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] 
     if systems is not None:
         check_systems(systems)
     specs: dict[str, dict] = {}
-    for n in with_dependencies(names, profile):
+    for n in with_dependencies(names, profile, systems=systems):
         spec = load_spec(n, profile, systems=systems)
         other = specs.setdefault(spec["name"], spec)
         if other["source"] != spec["source"]:
@@ -208,8 +311,24 @@ def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] 
 
 # ----------------------------------------------------------------------------- cells
 def expand(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict] = ()) -> list[dict]:
-    """The cells of a resolved spec for the given estimators, given the rows on disk."""
-    return KINDS[spec["kind"]].expand(spec, estimators, seed, rows)
+    """The cells of a resolved spec for the given estimators, given the rows on disk
+    (each cell once: an estimator named twice counts once)."""
+    cells = KINDS[spec["kind"]].expand(spec, list(dict.fromkeys(estimators)), seed, rows)
+    return unique_cells(cells, spec.get("source", spec.get("name", "")))
+
+
+def unique_cells(cells: Iterable[dict], where: str = "") -> list[dict]:
+    """The cells, each ``cell_id`` once (the first keeps its place). Two different cells
+    with the same id (spec values that print alike in the id) are a :class:`SpecError`:
+    runs.csv would hold one id for two computations."""
+    out: dict[str, dict] = {}
+    for c in cells:
+        other = out.setdefault(c["cell_id"], c)
+        if other is not c and other != c:
+            diff = sorted(k for k in set(other) | set(c) if other.get(k) != c.get(k))
+            raise SpecError(f"{where + ': ' if where else ''}two different cells have the id {c['cell_id']!r} "
+                            f"(they differ in {diff}); make the values that name them distinct")
+    return list(out.values())
 
 
 def run_cell(cell: dict) -> list[dict]:
@@ -548,6 +667,7 @@ class Runner:
         if executor not in EXECUTORS:
             raise RunnerError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
         done = self.done()
+        cells = unique_cells(cells)  # a cell id is written once
         todo = [c for c in cells if c["cell_id"] not in done]
         skipped = len(cells) - len(todo)
         if not todo:

@@ -42,15 +42,15 @@ def default_jobs(executor=None) -> int:
         try:
             return max(int(env), 1)
         except ValueError:
-            raise SystemExit(f"error: ROACOMPARE_JOBS must be an integer, got {env!r}") from None
+            raise ValueError(f"the environment variable ROACOMPARE_JOBS must be an integer, got {env!r}") from None
     return min(os.cpu_count() or 1, 8)
 
 
-def _paper_order(names, profile="quick"):
+def _paper_order(names, profile="quick", systems=None):
     """The experiments a plain run runs (not those with ``run_by_default = false``), in
     the paper's order (Table 1, Table 2, Fig. 1-3), then the comparison, then others."""
     order = ["table1", "table2", "fig1", "fig2", "fig3", "comparison"]
-    names = [n for n in names if load_spec(n, profile).get("run_by_default", True)]
+    names = [n for n in names if load_spec(n, profile, systems=systems).get("run_by_default", True)]
     return sorted(names, key=lambda n: (order.index(n) if n in order else len(order), n))
 
 
@@ -123,17 +123,32 @@ def main(argv=None) -> int:
         print(list_everything())
         return 0
     argv_list = list(sys.argv[1:] if argv is None else argv)
-    jobs = args.jobs if args.jobs is not None else default_jobs(args.executor)
+    if args.jobs is None:
+        try:
+            jobs = default_jobs(args.executor)
+        except ValueError as exc:
+            parser.error(str(exc))
+    else:
+        jobs = args.jobs
     if jobs < 1:
         parser.error("--jobs must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        parser.error("--workers must be >= 1")
+    # a name given twice counts once (order kept): it would compute every cell twice
+    if args.estimator:
+        args.estimator = list(dict.fromkeys(args.estimator))
+    if args.system:
+        args.system = list(dict.fromkeys(args.system))
+    if args.experiment:
+        args.experiment = list(dict.fromkeys(args.experiment))
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
     if args.plan:
         try:
-            specs, ests = plan(args.experiment or _paper_order(available_experiments(), args.profile), args.profile,
-                               estimators=args.estimator, systems=args.system)
-            workers = args.workers or jobs
+            names = args.experiment or _paper_order(available_experiments(), args.profile, args.system)
+            specs, ests = plan(names, args.profile, estimators=args.estimator, systems=args.system)
+            workers = jobs if args.workers is None else args.workers
 
             def note(est, b, ppd):
                 if not args.quiet:
@@ -154,7 +169,7 @@ def main(argv=None) -> int:
     command = " ".join(["python -m roacompare.tables"] + argv_list)
     try:
         tables, specs, written, computed, skipped, wall = execute(
-            args.experiment or _paper_order(available_experiments(), args.profile), profile=args.profile,
+            args.experiment or _paper_order(available_experiments(), args.profile, args.system), profile=args.profile,
             estimators=args.estimator, systems=args.system, out=out, seed=args.seed, fresh=args.fresh, jobs=jobs,
             executor=executor, scheduler=args.scheduler, progress=not args.quiet, plots=not args.no_plots,
             command=command, notes=notes)
@@ -168,8 +183,9 @@ def main(argv=None) -> int:
         return 2
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    print(format_summary(summary_tables(tables, specs)))
-    n_failed = int((pd.read_csv(out / "runs.csv")["status"] == Status.FAILED).sum())
+    runs = pd.read_csv(out / "runs.csv")
+    print(format_summary(summary_tables(tables, specs, runs)))
+    n_failed = int((runs["status"] == Status.FAILED).sum())
     print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
           f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
     print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")

@@ -427,3 +427,159 @@ def test_process_pool_stops_running_cells_when_the_run_is_interrupted(tmp_path, 
     time.sleep(1.0)
     assert not list(tmp_path.glob("finished_[1-5]"))      # no slow cell ran to its end
     assert len(list(tmp_path.glob("started_*"))) <= 3     # the fast one and at most one per worker
+
+
+GRID = """
+name = "minigrid"
+kind = "grid_sweep"
+benchmarks = ["pendulum_a"]
+points = [11, 13]
+"""
+
+
+def test_repeated_names_compute_each_cell_once(tmp_path):
+    # --estimator/--system given twice count once: every cell id once in runs.csv, n_runs not doubled
+    spec = _write(tmp_path, GOOD + 'table = "policies"\n')
+    out = tmp_path / "dd"
+    args = ["--experiment", spec, "--quiet", "--no-plots", "--out", str(out)]
+    assert main(args + ["--estimator", "quadratic", "--estimator", "quadratic",
+                        "--system", "pendulum_a", "--system", "pendulum_a"]) == 0
+    runs = pd.read_csv(out / "runs.csv")
+    assert runs["cell_id"].is_unique and len(runs) == 2
+    assert list(pd.read_csv(out / "mini_quadratic.csv")["n_runs"]) == [2]
+    # the same run named once: the same spec (hash), nothing recomputed
+    before = (out / "runs.csv").read_bytes()
+    assert main(args + ["--estimator", "quadratic", "--system", "pendulum_a"]) == 0
+    assert (out / "runs.csv").read_bytes() == before
+    # the Python API and the runner dedupe too
+    s = load_spec(spec, systems=["pendulum_a", "pendulum_a"])
+    assert s["benchmarks"] == ["pendulum_a"]
+    assert runner.resolve_estimators([s], ["quadratic", "sampling", "quadratic"])["mini"] == ["quadratic", "sampling"]
+    cells = expand(s, ["quadratic", "quadratic"], 0)
+    assert len(cells) == 2 and len({c["cell_id"] for c in cells}) == 2
+    r = runner.Runner(tmp_path / "r", profile="quick", seed=0)
+    assert r.run(cells + cells, progress=False) == (2, 0)
+    assert pd.read_csv(tmp_path / "r" / "runs.csv")["cell_id"].is_unique
+    with pytest.raises(SpecError, match="two different cells have the id"):
+        runner.unique_cells([cells[0], {**cells[0], "max_iter": 99}])
+
+
+def test_duplicate_values_in_a_spec_list_are_refused(tmp_path):
+    cases = [
+        (GOOD.replace("particles = [4]", "particles = [4, 4]"), "key 'particles': values must be distinct"),
+        (GOOD.replace('["K_O"]', '["K_O", "K_O"]'), "key 'objectives': values must be distinct"),
+        (GOOD.replace('["pendulum_a"]', '["pendulum_a", "pendulum_a"]'), "key 'benchmarks': values must be"),
+        (GOOD + 'estimators = ["quadratic", "quadratic"]\n', "key 'estimators': values must be distinct"),
+        (GOOD + 'sweep = { parameter = "mass", values = [0.1, 0.1] }\n', "key 'sweep.values': values must be"),
+        (GOOD + "[profiles.quick]\nparticles = [3, 3]\n", "key 'profiles.quick.particles': values must be"),
+        (GOOD + "[profiles.quick.estimator_overrides.quadratic]\nparticles = [3, 3]\n",
+         "key 'profiles.quick.estimator_overrides.quadratic.particles': values must be distinct"),
+        (GRID.replace("[11, 13]", "[11, 11]"), "key 'points': values must be distinct"),
+        (GRID.replace("[11, 13]", "{ default = [11, 13], pendulum_a = [9, 9] }"),
+         "key 'points.pendulum_a': values must be distinct"),
+    ]
+    for text, word in cases:
+        with pytest.raises(SpecError, match=word) as info:
+            load_spec(_write(tmp_path, text))
+        assert "spec.toml" in str(info.value)
+    assert load_spec(_write(tmp_path, GRID))["points"] == [11, 13]
+
+
+def test_unknown_estimator_names_in_a_spec_are_refused(tmp_path, capsys, monkeypatch):
+    cases = [
+        (GOOD + 'estimators = ["quadratic", "nope"]\n', "key 'estimators': unknown estimator 'nope'; available: "),
+        (GOOD + "estimator_params = { nope = { certifier = 'grid' } }\n",
+         "key 'estimator_params': unknown estimator 'nope'"),
+        (GOOD + "[profiles.quick]\nestimator_params = { nope = {} }\n",
+         "key 'profiles.quick.estimator_params': unknown estimator 'nope'"),
+        (GOOD + "[profiles.quick.estimator_overrides.nope]\nruns = 1\n",
+         "key 'profiles.quick.estimator_overrides.nope': unknown estimator 'nope'"),
+    ]
+    for text, word in cases:
+        with pytest.raises(SpecError, match=word) as info:
+            load_spec(_write(tmp_path, text))
+        assert "spec.toml" in str(info.value) and "quadratic" in str(info.value)
+    out = tmp_path / "o"
+    spec = _write(tmp_path, GOOD + 'estimators = ["nope"]\n')
+    assert main(["--experiment", spec, "--quiet", "--no-plots", "--out", str(out)]) == 2
+    assert "unknown estimator 'nope'" in capsys.readouterr().err and not out.exists()
+    # registered but not installed: left out where installed ones are chosen, as before
+    from roacompare import registry
+
+    class NeedsGhost(registry.estimator_class("quadratic")):
+        name = "needs_ghost_runner"
+        required_modules = ("no_such_module_xyz",)
+
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    registry.register_estimator(NeedsGhost)
+    s = load_spec(_write(tmp_path, GOOD + 'estimators = ["quadratic", "needs_ghost_runner"]\n'
+                         "[profiles.quick.estimator_overrides.needs_ghost_runner]\nruns = 1\n"))
+    assert runner.resolve_estimators([s])["mini"] == ["quadratic"]
+
+
+def test_name_and_output_must_be_file_names(tmp_path, capsys):
+    for key, value in [("output", "../escaped"), ("output", "."), ("output", ".."), ("output", "a\\\\b"),
+                       ("name", "sub/x"), ("name", "..")]:
+        text = GOOD.replace('name = "mini"\n', "") + f'{key} = "{value}"\n'
+        if key == "output":
+            text += 'name = "mini"\n'
+        with pytest.raises(SpecError, match=f"key '{key}': expected a file name") as info:
+            load_spec(_write(tmp_path, text))
+        assert "spec.toml" in str(info.value)
+    with pytest.raises(SpecError, match="key 'profiles.quick.output': expected a file name"):
+        load_spec(_write(tmp_path, GOOD + '[profiles.quick]\noutput = "x/y"\n'))
+    spec = _write(tmp_path, GOOD + 'output = "../escaped"\n')
+    (tmp_path / "res").mkdir()
+    assert main(["--experiment", spec, "--quiet", "--no-plots", "--estimator", "quadratic",
+                 "--out", str(tmp_path / "res" / "o")]) == 2
+    assert "expected a file name" in capsys.readouterr().err
+    assert not list((tmp_path / "res").iterdir())  # nothing written, inside --out or beside it
+
+
+def test_per_benchmark_tables_are_resolved_at_load_time(tmp_path, capsys):
+    base = GOOD.replace("points_per_dim = 15\n", "")
+    cases = [
+        (base + "search_grid = { nope = 11 }\n", "key 'search_grid': unknown benchmark"),
+        (base + "search_grid = { pendulum_b = 11 }\n",
+         r"key 'search_grid': no value for benchmark\(s\) \['pendulum_a'\] and no 'default'"),
+        (GOOD + "report_grid = { pendulum_b = 11 }\n", "key 'report_grid': no value for benchmark"),
+        (GOOD + "[profiles.quick]\npoints_per_dim = { pendulum_b = 11 }\n",
+         "key 'profiles.quick.points_per_dim': no value for benchmark"),
+        (GOOD + "[profiles.quick.estimator_overrides.quadratic]\npoints_per_dim = { pendulum_b = 11 }\n",
+         "key 'profiles.quick.estimator_overrides.quadratic.points_per_dim': no value for benchmark"),
+        (GRID.replace("[11, 13]", "{ pendulum_b = [11] }"), "key 'points': no value for benchmark"),
+    ]
+    for text, word in cases:
+        with pytest.raises(SpecError, match=word) as info:
+            load_spec(_write(tmp_path, text))
+        assert "spec.toml" in str(info.value)
+    # the benchmarks --system selects are the ones that need a value
+    spec = _write(tmp_path, base + "search_grid = { pendulum_b = 11 }\n")
+    assert load_spec(spec, systems=["pendulum_b"])["benchmarks"] == ["pendulum_b"]
+    with pytest.raises(SpecError, match="no value for benchmark"):
+        load_spec(spec, systems=["pendulum_a"])
+    # refused before --fresh removes anything
+    out = tmp_path / "res"
+    good = _write(tmp_path, GOOD, "good.toml")
+    args = ["--quiet", "--no-plots", "--estimator", "quadratic", "--out", str(out)]
+    assert main(args + ["--experiment", good]) == 0
+    before = (out / "runs.csv").read_bytes()
+    assert main(args + ["--experiment", spec, "--fresh"]) == 2
+    assert "no value for benchmark" in capsys.readouterr().err
+    assert (out / "runs.csv").read_bytes() == before
+
+
+def test_workers_and_jobs_variable_are_checked(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    base = ["--experiment", "table2", "--profile", "smoke", "--quiet", "--out", str(tmp_path / "never")]
+    for workers in ("0", "-2"):
+        with pytest.raises(SystemExit) as info:
+            main(["--plan", "--workers", workers] + base)
+        assert info.value.code == 2 and "--workers must be >= 1" in capsys.readouterr().err
+    monkeypatch.setenv("ROACOMPARE_JOBS", "abc")
+    with pytest.raises(SystemExit) as info:
+        main(base)
+    assert info.value.code == 2
+    assert "ROACOMPARE_JOBS must be an integer, got 'abc'" in capsys.readouterr().err
+    assert not (tmp_path / "never").exists()
