@@ -737,6 +737,8 @@ class ComparisonKind(SynthesisKind):
     def expand(self, spec, estimators, seed, rows=()):
         stage1 = self._syntheses(spec, estimators, seed)
         rows = list(rows)
+        scorers = self._scorers(spec, estimators)
+        self._check_scorers(spec, scorers, rows)     # before stage 1 computes anything
         on_disk = {r["cell_id"] for r in rows}
         if not all(c["cell_id"] in on_disk for c in stage1):
             return stage1
@@ -744,7 +746,6 @@ class ComparisonKind(SynthesisKind):
                        if r.get("experiment") == spec["name"] and r.get("spec_hash") == spec["spec_hash"]
                        and r.get("kind") == "synthesis" and r.get("objective") in ("K_O", "K_max")
                        and r.get("status") in _USABLE}
-        scorers = self._scorers(spec, estimators)
         cells = []
         for b in spec["benchmarks"]:
             for gid, source, K in self._gains(spec, seed, b, synthesized):
@@ -755,6 +756,31 @@ class ComparisonKind(SynthesisKind):
                     audit_substeps=spec.get("audit_substeps", 10),
                     reference_horizon=spec.get("reference_horizon", 4), estimator="", estimator_params={}))
         return stage1 + cells
+
+    @staticmethod
+    def _check_scorers(spec, scorers, rows):
+        """An evaluation cell scores a gain with every scorer at once, and its id does not
+        name them: evaluations on disk scored by another set (a run with more or fewer
+        ``--estimator``s into the same --out) would be read back as done, the new scorers
+        never scored on those gains. Refused, naming both sets."""
+        want = {(name, json.dumps(params, sort_keys=True)) for name, params in scorers}
+        have: dict[str, set] = {}
+        for r in rows:
+            if r.get("experiment") == spec["name"] and r.get("spec_hash") == spec["spec_hash"] \
+                    and r.get("kind") == "evaluation":
+                params = r.get("estimator_params") or "{}"
+                if isinstance(params, dict):
+                    params = json.dumps(params, sort_keys=True)
+                have.setdefault(r["cell_id"], set()).add((r["estimator"], json.dumps(json.loads(params),
+                                                                                     sort_keys=True)))
+        for cell_id, scored in have.items():
+            if scored != want:
+                def names(pairs):
+                    return sorted({n for n, _ in pairs})
+                raise SpecError(f"{spec['name']}: the evaluations in this --out were scored by {names(scored)} "
+                                f"({cell_id}), this run scores by {names(want)}: a comparison's gains are scored "
+                                f"by one set of estimators; rerun with the same --estimator set, or use --fresh "
+                                f"or another --out")
 
     def run(self, cell):
         return self._evaluate(cell) if cell["kind"] == "evaluation" else super().run(cell)

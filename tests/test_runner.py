@@ -583,3 +583,19 @@ def test_workers_and_jobs_variable_are_checked(tmp_path, capsys, monkeypatch):
     assert info.value.code == 2
     assert "ROACOMPARE_JOBS must be an integer, got 'abc'" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def test_a_comparison_is_resumed_only_with_the_same_scorers(tmp_path, capsys):
+    # its evaluation cells score each gain with every scorer at once, under an id that does
+    # not name them: a second run with one more estimator read them back as done, never
+    # scored the new one on those gains (different numbers from a fresh run), then crashed
+    out = tmp_path / "cmp"
+    base = ["--experiment", "comparison", "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out)]
+    assert main(base + ["--estimator", "quadratic"]) == 0
+    before = (out / "runs.csv").read_bytes()
+    capsys.readouterr()
+    assert main(base + ["--estimator", "quadratic", "--estimator", "sampling"]) == 2
+    err = capsys.readouterr().err
+    assert "scored by ['quadratic']" in err and "['quadratic', 'sampling']" in err
+    assert (out / "runs.csv").read_bytes() == before        # nothing computed, nothing lost
+    assert main(base + ["--estimator", "quadratic"]) == 0   # the same set resumes
