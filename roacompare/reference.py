@@ -207,6 +207,11 @@ def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, ho
                      radius, check_every)[0][0]
 
 
+#: The fewest points per axis (by state dimension 1, 2, 3 and more) of the grid that sizes
+#: the attracting sets: no wrong label was found at 9 or more (2 states) and 11 (3 states).
+SIZING_POINTS = (41, 21, 11)
+
+
 def _attractors(system, K, grid, terminal_fraction):
     """Sets known to be forward invariant and attracting, as (center, P, level, to_origin).
 
@@ -217,10 +222,16 @@ def _attractors(system, K, grid, terminal_fraction):
     out the horizon undecided. Each Schur-stable equilibrium other than the origin
     (saturated pendulums have them) gets one from its own linearization. Levels come
     from the shared certifier on the grid (one step of Phi from every grid point),
-    scaled by ``terminal_fraction``.
+    scaled by ``terminal_fraction``; on a grid coarser than :data:`SIZING_POINTS` per
+    axis, on a grid of that many instead (the certifier is sound on grid points only:
+    sized on 5 or 7 points per axis, pendulum_b's cost ellipsoid took in states that
+    end at its saturated equilibria, labelled inside).
     """
     if terminal_fraction == 0.0:
         return []
+    need = SIZING_POINTS[min(system.n_states, len(SIZING_POINTS)) - 1]
+    if min(grid.shape) < need:
+        grid = StateGrid(system, need)
     X = grid.points
     Xn = rk4_step(system, X, K)
     origin = np.zeros(system.n_states)

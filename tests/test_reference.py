@@ -146,3 +146,22 @@ def test_slow_convergers_are_decided_by_the_modal_set_and_truly_converge(monkeyp
         low, high = np.minimum(low, x.min(axis=0)), np.maximum(high, x.max(axis=0))
     assert np.all(low >= s.domain[0]) and np.all(high <= s.domain[1])
     assert np.all(np.linalg.norm(x / s.scale, axis=1) <= s.hint("converge_radius"))
+
+
+@pytest.mark.parametrize("K, points", [([[16.019, -0.409]], 7), ([[16.019, -0.409]], 5), ([[12.186, 0.236]], 7)])
+def test_coarse_grids_label_no_divergent_state_inside(K, points):
+    # the attracting ellipsoids were sized by the grid-mode certifier on the caller's grid,
+    # sound on its points only: at 5-7 points per axis pendulum_b's took in states that end
+    # at the saturated equilibria (+-2.094, 0), and the reference called them inside
+    from roacompare.reference import reference_roa
+
+    s = rc.benchmark("pendulum_b")
+    loop = rc.ClosedLoop(s, K)
+    g = rc.StateGrid(s, points)
+    ref = reference_roa(s, K, g)
+    x, ok = g.points.copy(), s.in_domain(g.points)
+    for _ in range(30000):
+        x = loop.step(x)
+        ok &= s.in_domain(x)
+    converged = ok & (np.linalg.norm(x, axis=1) < 1e-6)
+    assert ref.inside.any() and not (ref.inside & ~converged).any()
