@@ -122,6 +122,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numbers
+
 import numpy as np
 import scipy.ndimage
 
@@ -427,8 +429,18 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
     if odd is not None and not isinstance(odd, (bool, np.bool_)):
         raise ValueError(f"odd must be True, False or None (tested), got {odd!r}")
+    if successors is not None:
+        successors = np.asarray(successors, dtype=float)
+        if successors.shape != (grid.n_points, grid.ndim):
+            raise ValueError(f"successors must be Phi(x_i) for every grid point, shape "
+                             f"({grid.n_points}, {grid.ndim}); got {successors.shape}")
+    elif not callable(step):
+        raise ValueError("certify_lyapunov needs the closed loop: a callable step, or the successors of the "
+                         f"grid points; got step={step!r} and no successors")
     if mode == "verified":
         check_budget(budget, "budget")
+        if isinstance(max_depth, (bool, np.bool_)) or not isinstance(max_depth, numbers.Integral) or max_depth < 0:
+            raise ValueError(f"max_depth must be an integer >= 0, got {max_depth!r}")
         _verification_hooks(V)
         base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
                                 even=even, odd=odd, rtol=rtol)

@@ -143,3 +143,22 @@ def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
         assert float(c.level) == 0.0 and not c.inside.any(), mode
     ok = rc.certify_lyapunov(Vq, loop.step, g, mode="grid")        # the same V without the dip
     assert ok.level > 0 and ok.inside.sum() > 1
+
+
+def test_front_end_names_malformed_closed_loop_input():
+    s = rc.benchmark("pendulum_a")
+    K = rc.lqr_gain(s)
+    loop = rc.ClosedLoop(s, K)
+    V = rc.quadratic_form(rc.cost_matrix(s, K))
+    g = rc.StateGrid(s, 21)
+    Xn = loop.step(g.points)
+    with pytest.raises(ValueError, match=r"successors must be .*441, 2.*\(438, 2\)"):
+        rc.certify_lyapunov(V, None, g, successors=Xn[:438])       # silently accepted before
+    with pytest.raises(ValueError, match="successors must be"):
+        rc.certify_lyapunov(V, None, g, successors=Xn.T)           # an IndexError before
+    with pytest.raises(ValueError, match="needs the closed loop"):
+        rc.certify_lyapunov(V, None, g)                            # a TypeError before
+    with pytest.raises(ValueError, match="max_depth"):
+        rc.certify_lyapunov(V, loop.step, g, mode="verified", max_depth=-1)   # level 0 before
+    ok = rc.certify_lyapunov(V, None, g, successors=Xn)
+    assert ok.level == rc.certify_lyapunov(V, loop.step, g).level > 0
