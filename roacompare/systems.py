@@ -181,6 +181,19 @@ class ControlSystem:
         R = frozen(np.eye(m) if self.R is None else self.R, 2)
         if Q.shape != (n, n) or R.shape != (m, m):
             problems.append(f"Q {Q.shape} and R {R.shape} must be ({n}, {n}) and ({m}, {m})")
+        elif not (np.all(np.isfinite(Q)) and np.all(np.isfinite(R))):
+            problems.append("Q and R must be finite")
+        else:
+            # the LQR cost needs Q symmetric positive semidefinite and R symmetric positive
+            # definite: otherwise K_LQR does not minimize J (R = [[-1]] gave a "K_LQR"
+            # that a nearby gain beat)
+            for name, M, strict in (("Q", Q, False), ("R", R, True)):
+                sym = np.allclose(M, M.T, rtol=1e-12, atol=1e-12 * max(1.0, float(np.abs(M).max())))
+                w = np.linalg.eigvalsh(0.5 * (M + M.T))
+                tol = 1e-12 * max(1.0, float(np.abs(w).max()))
+                if not sym or (w[0] <= 0 if strict else w[0] < -tol):
+                    what = "positive definite" if strict else "positive semidefinite"
+                    problems.append(f"{name} must be symmetric {what} (eigenvalues {np.round(w, 6).tolist()})")
         if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi) \
                 or not np.all(np.isfinite(lo) & np.isfinite(hi)):
             problems.append(f"domain must be two finite arrays of shape ({n},) with lo < hi")

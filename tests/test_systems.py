@@ -235,3 +235,16 @@ def test_system_key_identifies_the_closed_loop_data():
     same = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max)
     heavier_q = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max, Q=2 * np.eye(2))
     assert same.key() != heavier_q.key()
+
+
+@pytest.mark.parametrize("kw, word", [({"R": [[-1.0]]}, "R must be symmetric positive definite"),
+                                      ({"R": [[0.0]]}, "R must be"),
+                                      ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"),
+                                      ({"Q": [[1.0, 0.0], [0.0, -1.0]]}, "Q must be symmetric positive semidefinite"),
+                                      ({"Q": [[1.0, 0.0], [0.0, float("nan")]]}, "finite")])
+def test_lqr_weights_must_define_a_cost(kw, word):
+    # with R = [[-1]] lqr_gain returned a gain that a nearby gain beat on J: not a cost
+    f = lambda x, u: np.stack([x[..., 1], u[..., 0]], -1)  # noqa: E731
+    with pytest.raises(ValueError, match=word):
+        rc.ControlSystem("double_integrator", f, ([-1, -1], [1, 1]), [1.0], **kw)
+    rc.ControlSystem("double_integrator", f, ([-1, -1], [1, 1]), [1.0], Q=[[1.0, 0.0], [0.0, 0.0]])  # PSD Q is fine
