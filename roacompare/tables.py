@@ -134,6 +134,11 @@ def main(argv=None) -> int:
         parser.error("--jobs must be >= 1")
     if args.workers is not None and args.workers < 1:
         parser.error("--workers must be >= 1")
+    if args.workers is not None and not args.plan:
+        parser.error("--workers is for --plan (a run's workers are --jobs)")
+    if args.executor == "inprocess" and args.jobs is not None and args.jobs > 1:
+        parser.error(f"--executor inprocess runs one cell at a time; --jobs {args.jobs} needs "
+                     f"--executor processes or dask")
     # a name given twice counts once (order kept): it would compute every cell twice
     if args.estimator:
         args.estimator = list(dict.fromkeys(args.estimator))

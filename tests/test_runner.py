@@ -599,3 +599,12 @@ def test_a_comparison_is_resumed_only_with_the_same_scorers(tmp_path, capsys):
     assert "scored by ['quadratic']" in err and "['quadratic', 'sampling']" in err
     assert (out / "runs.csv").read_bytes() == before        # nothing computed, nothing lost
     assert main(base + ["--estimator", "quadratic"]) == 0   # the same set resumes
+
+
+@pytest.mark.parametrize("args, word", [(["--workers", "4"], "--workers is for --plan"),
+                                        (["--executor", "inprocess", "--jobs", "2"], "inprocess runs one cell")])
+def test_flags_that_would_be_ignored_are_refused(tmp_path, capsys, args, word):
+    with pytest.raises(SystemExit) as exc:
+        main(["--experiment", "table1", "--profile", "smoke", "--out", str(tmp_path / "x")] + args)
+    assert exc.value.code == 2 and word in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
