@@ -23,13 +23,14 @@ Modes (``mode=``):
     same way, so a state between grid points is covered by its nearest one. Local
     constants (not the global ``L_V (1 + L_Phi)``) matter: with tau = 0.01, dV is O(tau)
     and a global bound swallows it. dV vanishes at the origin faster than any margin, so
-    near the origin the margin is replaced by the linearization: below the level where
-    dV stays within half of its quadratic part 0.5 x^T H x (H the Hessian of dV at the
-    origin, negative definite), the decrease is carried by the linearized dynamics. That
-    region is checked at the grid points only, and on a coarse grid it can hold most of
-    the set: a quadratic V on pendulum_b at K = (14.711, -0.227), 11 points per axis,
-    gets the grid mode's level, and 469 of 2000 sampled states in it do not converge.
-    So this mode is an estimate between grid points, not a proof; ``"verified"`` is.
+    a cell also passes by covering the ratio ``rho = dV / q`` (q = 0.5 x^T H x, H the
+    Hessian of dV at the origin by central differences, negative definite): dV < 0
+    exactly where rho > 0, and rho tends to 1 at the origin instead of vanishing, so
+    ``rho(x_i) - L_rho,i r > 0`` decides the cells at and around the origin (the origin's
+    own cell included). (This replaced a "linear region" checked at grid points only,
+    with no covering: on coarse grids it held most of the set -- a quadratic V on
+    pendulum_b at K = (14.711, -0.227), 11 points per axis, got the grid mode's level, and
+    469 of 2000 sampled states in it did not converge; now level 0 there.)
     The local constants are the maxima of
     |grad V| (analytic where the estimator supplies it) and |grad dV| (finite
     differences) over the 3^n neighbourhood of each grid point: an estimate of the
@@ -314,22 +315,34 @@ def _origin_hessian(grid: StateGrid, a: np.ndarray) -> np.ndarray:
     return H
 
 
-def _linear_region(V, dV, positive, grid):
-    """Level c_lin below which dV is within half of its quadratic (linearized) part
-    0.5 x^T H x, with H the Hessian of dV at the origin, negative definite: there the
-    linearization carries the decrease, between grid points too."""
+def _ratio_test(V, dV, grid, r):
+    """Cells where the decrease holds by covering the ratio ``rho = dV / q`` instead of dV
+    (q = 0.5 x^T H x, H the Hessian of dV at the origin by central differences): where q
+    is negative definite, dV(x) < 0 exactly where rho(x) > 0, and rho, unlike dV, does not
+    vanish at the origin (it tends to 1), so its covering ``rho(x_i) - L_rho,i r > 0``
+    (L_rho the local maximum of |grad rho| over the 3^n neighbourhood) decides the cells
+    at and around the origin, where every dV margin fails. False everywhere when H is not
+    negative definite or the grid lacks an interior origin."""
     lead = V.shape[:-1]
+    none = np.zeros(V.shape, bool)
     if grid.origin_index is None or min(grid.shape) < 3:
-        return np.zeros(lead)
+        return none
     o = np.unravel_index(grid.origin_index, grid.shape)
     if any(oi == 0 or oi == s - 1 for oi, s in zip(o, grid.shape)):
-        return np.zeros(lead)
+        return none
     H = _origin_hessian(grid, dV)
     neg_def = np.linalg.eigvalsh(H)[..., -1] < 0
     X = grid.points
     q = 0.5 * np.einsum("ni,...ij,nj->...n", X, H, X)
-    bad = positive & ~(dV <= 0.5 * q)
-    return np.where(neg_def, _masked_min(V, bad), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rho = np.where(q < 0, dV / np.where(q < 0, q, -1.0), -np.inf)
+    rho[..., grid.origin_index] = 1.0
+    with np.errstate(invalid="ignore"):
+        g = _grid_gradient(grid, grid.reshape(np.where(np.isfinite(rho), rho, np.nan)), len(lead))
+    L_rho = _local_max(grid, np.linalg.norm(g.reshape(lead + (grid.n_points, grid.ndim)), axis=-1))
+    with np.errstate(invalid="ignore"):
+        ok = rho - L_rho * r > 0
+    return ok & neg_def[..., None]
 
 
 def _certify_lipschitz(V, dV, positive, grid, gradients):
@@ -343,21 +356,21 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     with np.errstate(invalid="ignore"):
         g_dV = _grid_gradient(grid, grid.reshape(dV), nl).reshape(lead + (grid.n_points, n))
     L_dV = _local_max(grid, np.linalg.norm(g_dV, axis=-1))
-    c_lin = _linear_region(V, dV, positive, grid)
-    near = V < c_lin[..., None]
-    margin = np.where(near, 0.0, L_dV * r)
+    margin = L_dV * r
+    # a grid point's cell passes by the dV margin or by the ratio's (near the origin)
+    passes = (dV < -margin) | _ratio_test(V, dV, grid, r)
+    check = positive.copy()
+    if grid.origin_index is not None:
+        check[..., grid.origin_index] = True     # the origin's cell must pass too
     nonpos = _nonpositive(V, positive, grid)
-    fails = positive & ~(dV < -margin) | nonpos
+    fails = check & ~passes | nonpos
     # A state x with V(x) < c lies within r of a grid point x_i with V(x_i) < c + L_V,i r:
     # every such grid point must pass, and the box boundary must stay above c likewise.
     low = V - L_V * r
     c_dec = _masked_min(low, fails)
     c_box = _masked_min(low, grid.boundary)
-    level = np.minimum(c_dec, c_box)
+    level = np.maximum(np.minimum(c_dec, c_box), 0.0)
     limited = np.where(c_dec < c_box, "decrease", "boundary")
-    # The linear region is certified by the linearization even when the margin fails
-    # right outside it.
-    level = np.maximum(np.maximum(level, np.minimum(c_lin, c_box)), 0.0)
     level = np.where(nonpos.any(axis=-1), 0.0, level)
     inside = (V < level[..., None]) & ~nonpos
     worst = np.where(inside, margin, 0.0).max(axis=-1)
