@@ -180,8 +180,12 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
 #: after them}. A simulation is a function of the system, the gain, the grid and the
 #: options, and the doubling re-simulation continues from the state it stopped at, so a
 #: later call with a larger ``max_horizon`` (the report's true ROA after the ``sampling``
-#: estimate of the same gain) goes on from there and gets exactly what simulating anew
-#: gives. Two gains kept.
+#: estimate of the same gain) goes on from there instead of simulating anew. Its
+#: segments end at other step counts than a fresh simulation's (a review: max_horizon
+#: 360 against 240, 18600 steps against 18620), so its reported horizon and steps may
+#: differ, and its labels too where a trajectory is within the convergence radius at one
+#: segment end and not at the other's (none seen: the labels matched in every case
+#: tried). Two gains kept.
 _PHASES: "OrderedDict[tuple, dict]" = OrderedDict()
 _PHASES_KEPT = 2
 
