@@ -466,12 +466,38 @@ def _worker_threads(threads: int) -> None:
     threadpool_limits(limits=threads)
 
 
+def _worker_init(threads: int) -> None:
+    """A pool worker's initializer: its threads (``_worker_threads``), and it exits when
+    the runner that started it dies (``_exit_with_parent``)."""
+    _worker_threads(threads)
+    _exit_with_parent()
+
+
+def _exit_with_parent(interval: float = 1.0) -> None:
+    """Exit this process once its parent is gone (a daemon thread checks every
+    ``interval`` seconds). A runner killed with SIGKILL left its pool's workers alive and
+    idle for good, each blocked on a queue whose writers it holds itself; a cell they are
+    running has nobody to write its rows."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch():
+        while True:
+            time.sleep(interval)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="roacompare-parent-watch", daemon=True).start()
+
+
 def process_pool(jobs: int):
     """A pool of ``jobs`` worker processes that share the CPUs: each worker's thread pools
-    get ``cpu_count // jobs`` threads (see ``_worker_threads``)."""
+    get ``cpu_count // jobs`` threads (see ``_worker_threads``), and each exits when the
+    runner dies."""
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_threads, initargs=(worker_share(jobs),))
+    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, initargs=(worker_share(jobs),))
 
 
 def worker_share(jobs: int) -> int:

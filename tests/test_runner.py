@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -608,3 +609,35 @@ def test_flags_that_would_be_ignored_are_refused(tmp_path, capsys, args, word):
         main(["--experiment", "table1", "--profile", "smoke", "--out", str(tmp_path / "x")] + args)
     assert exc.value.code == 2 and word in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or shutil.which("pgrep") is None,
+                    reason="reads /proc and uses pgrep")
+def test_workers_exit_when_the_runner_is_killed(tmp_path):
+    # SIGKILL leaves no handler to stop the pool: the workers used to stay, idle, for good
+    out = tmp_path / "k"
+    cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick", "--quiet",
+           "--no-plots", "--jobs", "2", "--out", str(out), "--estimator", "quadratic"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    kids = []
+    deadline = time.monotonic() + 60
+    while len(kids) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    assert len(kids) >= 2, "the pool's workers did not start"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    deadline = time.monotonic() + 15
+    alive = [int(k) for k in kids]
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.2)
+        alive = [k for k in alive if _alive(k)]
+    assert not alive, f"workers {alive} outlived the runner"
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
