@@ -90,6 +90,9 @@ def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
     from .closedloop import rk4_held
 
     K = as_gain(system, K)
+    if isinstance(regularize, bool) or not (isinstance(regularize, (int, float, np.floating, np.integer))
+                                            and np.isfinite(regularize) and regularize >= 0):
+        raise ValueError(f"regularize must be a finite number >= 0, got {regularize!r}")
     P = _cost_matrix(system, K)
     if P is None or not regularize > 0:
         return P, False

@@ -61,7 +61,8 @@ class SynthesisResult:
         The estimate of the final K.
     visited : dict of arrays or None
         ``K`` (E, m, n), ``J`` (E,), ``count`` (E,), ``fitness`` (E,) over every gain
-        evaluated, when ``record=True``.
+        evaluated, when ``record=True``; ``count`` is -1 where the gain has no ROA size
+        (unstable, its estimate failed, or the ROA term has weight 0).
     """
 
     objective: str
@@ -189,6 +190,10 @@ class RoaFitness:
         return F
 
 
+def _count_or_none(est: RoaEstimate) -> int:
+    return est.count if est.ok else -1
+
+
 def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str | None = None,
                particles: int = 20, seed: int = 0, grid: StateGrid | None = None,
                gain_range=None, max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
@@ -282,7 +287,9 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
     if record and res is not None:
         Ks = res.visited.reshape((-1,) + shape)
         Jv = lqr_costs(system, Ks)
-        counts = np.array([fit.cache[np.ascontiguousarray(k).tobytes()].count
+        # -1 where there is no ROA size: an unstable gain, an unweighted ROA term, or a
+        # failed estimate (a 0 would read as a genuine empty set, e.g. on a Pareto front)
+        counts = np.array([_count_or_none(fit.cache[np.ascontiguousarray(k).tobytes()])
                            if np.isfinite(j) and w2 != 0 else -1 for k, j in zip(Ks, Jv)])
         visited = {"K": Ks, "J": Jv, "count": counts, "fitness": res.visited_fitness}
     count = final.count if final.ok else 0

@@ -137,3 +137,27 @@ def test_unknown_estimator_name(pendulum):
     s, g = pendulum
     with pytest.raises(ValueError, match="unknown estimator"):
         rc.synthesize(s, "neuralish", grid=g)
+
+
+def test_recorded_failed_estimates_have_no_roa_size(pendulum):
+    # a failed estimate's count was 0, a genuine empty set to the Pareto front (which
+    # drops negative sizes, "failed estimates"): now -1, as an unstable gain's
+    s, g = pendulum
+    r = rc.synthesize(s, _Flaky(mode="failed"), objective="K_max", grid=g, particles=8, seed=0, max_iter=6,
+                      include_lqr=False, gain_range=([[1.0, 0.5]], [[10.0, 5.0]]), record=True)
+    v = r.visited
+    failed = np.isfinite(v["J"]) & (v["K"][:, 0, 1] > 3.0)
+    assert failed.any() and (v["count"][failed] == -1).all()
+    assert (v["count"][np.isfinite(v["J"]) & ~failed] >= 0).all()
+    from roacompare.compare import pareto_front
+
+    assert not failed[pareto_front(v["J"], v["count"])].any()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), -1.0, "x"])
+def test_strict_cost_matrix_names_a_bad_regularize(pendulum, bad):
+    from roacompare.lqr import strict_cost_matrix
+
+    s, _ = pendulum
+    with pytest.raises(ValueError, match="regularize"):
+        strict_cost_matrix(s, rc.lqr_gain(s), bad)
