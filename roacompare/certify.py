@@ -123,6 +123,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
 import numbers
 
 import numpy as np
@@ -442,6 +443,8 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
     if odd is not None and not isinstance(odd, (bool, np.bool_)):
         raise ValueError(f"odd must be True, False or None (tested), got {odd!r}")
+    if not (isinstance(rtol, numbers.Real) and not isinstance(rtol, bool) and math.isfinite(rtol) and rtol >= 0):
+        raise ValueError(f"rtol must be a finite number >= 0, got {rtol!r}")
     if successors is not None:
         successors = np.asarray(successors, dtype=float)
         if successors.shape != (grid.n_points, grid.ndim):
@@ -481,6 +484,9 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         with np.errstate(invalid="ignore", over="ignore"):
             Vn = np.asarray(V(Xn), float)
         grads = None if gradient is None else np.asarray(gradient(X), float)
+        if grads is not None and grads.shape != X.shape:
+            raise ValueError(f"gradient must return grad V, one row per state: got shape {grads.shape} for "
+                             f"states {X.shape}")
         cert = certify(Vx, Vn, grid, mode="lipschitz", gradients=grads)
         return _with_values(cert, Vx, Vn)
 

@@ -40,9 +40,12 @@ def default_jobs(executor=None) -> int:
     env = os.environ.get("ROACOMPARE_JOBS", "")
     if env:
         try:
-            return max(int(env), 1)
+            jobs = int(env)
         except ValueError:
-            raise ValueError(f"the environment variable ROACOMPARE_JOBS must be an integer, got {env!r}") from None
+            jobs = 0
+        if jobs < 1:   # as --jobs: a count of 0 or less is refused, not raised to 1
+            raise ValueError(f"the environment variable ROACOMPARE_JOBS must be an integer >= 1, got {env!r}")
+        return jobs
     return min(os.cpu_count() or 1, 8)
 
 

@@ -158,6 +158,10 @@ def test_front_end_names_malformed_closed_loop_input():
         rc.certify_lyapunov(V, None, g, successors=Xn.T)           # an IndexError before
     with pytest.raises(ValueError, match="needs the closed loop"):
         rc.certify_lyapunov(V, None, g)                            # a TypeError before
+    with pytest.raises(ValueError, match="gradient must return grad V"):
+        rc.certify_lyapunov(V, loop.step, g, mode="lipschitz", gradient=lambda x: np.ones(len(x)))  # reshape error
+    with pytest.raises(ValueError, match="rtol"):
+        rc.certify_lyapunov(V, loop.step, g, rtol=float("nan"))
     with pytest.raises(ValueError, match="max_depth"):
         rc.certify_lyapunov(V, loop.step, g, mode="verified", max_depth=-1)   # level 0 before
     ok = rc.certify_lyapunov(V, None, g, successors=Xn)

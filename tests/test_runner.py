@@ -578,11 +578,12 @@ def test_workers_and_jobs_variable_are_checked(tmp_path, capsys, monkeypatch):
         with pytest.raises(SystemExit) as info:
             main(["--plan", "--workers", workers] + base)
         assert info.value.code == 2 and "--workers must be >= 1" in capsys.readouterr().err
-    monkeypatch.setenv("ROACOMPARE_JOBS", "abc")
-    with pytest.raises(SystemExit) as info:
-        main(base)
-    assert info.value.code == 2
-    assert "ROACOMPARE_JOBS must be an integer, got 'abc'" in capsys.readouterr().err
+    for value in ("abc", "0", "-3"):   # 0 and below were raised to 1 silently
+        monkeypatch.setenv("ROACOMPARE_JOBS", value)
+        with pytest.raises(SystemExit) as info:
+            main(base)
+        assert info.value.code == 2
+        assert f"ROACOMPARE_JOBS must be an integer >= 1, got {value!r}" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
 
 
