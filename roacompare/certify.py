@@ -121,10 +121,9 @@ This module knows only arrays, grids and maps: nothing of systems or estimators.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
 import numbers
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.ndimage
@@ -268,8 +267,9 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
 def _nonpositive(V, positive, grid):
     """The grid points other than the origin where V <= 0, and the origin where V < 0. V
     must be positive away from the origin: such a point lies in every ``{V < c}``, c > 0,
-    so it counts as a failure and the level is 0 (nothing certified). A V negative somewhere (an SOS or network V off by its
-    solver's tolerance) used to pass unchecked, with a negative grid-mode level."""
+    so it counts as a failure and the level is 0 (nothing certified). A V negative
+    somewhere (an SOS or network V off by its solver's tolerance) used to pass
+    unchecked, with a negative grid-mode level."""
     nonpos = ~positive
     if grid.origin_index is not None:
         nonpos[..., grid.origin_index] = V[..., grid.origin_index] < 0

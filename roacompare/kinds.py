@@ -763,24 +763,22 @@ class ComparisonKind(SynthesisKind):
         name them: evaluations on disk scored by another set (a run with more or fewer
         ``--estimator``s into the same --out) would be read back as done, the new scorers
         never scored on those gains. Refused, naming both sets."""
-        want = {(name, json.dumps(params, sort_keys=True)) for name, params in scorers}
+        def key(name, params):
+            params = json.loads(params or "{}") if isinstance(params, str) else params
+            return name, json.dumps(params, sort_keys=True)
+
+        want = {key(name, params) for name, params in scorers}
         have: dict[str, set] = {}
         for r in rows:
             if r.get("experiment") == spec["name"] and r.get("spec_hash") == spec["spec_hash"] \
                     and r.get("kind") == "evaluation":
-                params = r.get("estimator_params") or "{}"
-                if isinstance(params, dict):
-                    params = json.dumps(params, sort_keys=True)
-                have.setdefault(r["cell_id"], set()).add((r["estimator"], json.dumps(json.loads(params),
-                                                                                     sort_keys=True)))
+                have.setdefault(r["cell_id"], set()).add(key(r["estimator"], r.get("estimator_params")))
         for cell_id, scored in have.items():
             if scored != want:
-                def names(pairs):
-                    return sorted({n for n, _ in pairs})
-                raise SpecError(f"{spec['name']}: the evaluations in this --out were scored by {names(scored)} "
-                                f"({cell_id}), this run scores by {names(want)}: a comparison's gains are scored "
-                                f"by one set of estimators; rerun with the same --estimator set, or use --fresh "
-                                f"or another --out")
+                raise SpecError(f"{spec['name']}: the evaluations in this --out were scored by "
+                                f"{sorted({n for n, _ in scored})} ({cell_id}), this run scores by "
+                                f"{sorted({n for n, _ in want})}: a comparison's gains are scored by one set of "
+                                f"estimators; rerun with the same --estimator set, or use --fresh or another --out")
 
     def run(self, cell):
         return self._evaluate(cell) if cell["kind"] == "evaluation" else super().run(cell)

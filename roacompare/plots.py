@@ -28,6 +28,7 @@ from .grid import StateGrid
 from .lqr import lqr_gain
 from .reference import reference_roa
 from .registry import available_estimators, estimator_class, get_estimator
+from .report import read_table
 from .systems import benchmark
 
 __all__ = ["make_plots", "main", "plot_trajectories", "plot_sweep", "plot_grid_sweep", "plot_roa", "plot_pareto"]
@@ -163,7 +164,7 @@ def _fig1(out):
     path = out / "fig1_trajectories.csv"
     if not path.exists():
         return []
-    df = _read(path)
+    df = read_table(path)
     if not len(df):
         return []
     written = []
@@ -177,20 +178,11 @@ def _fig1(out):
     return written
 
 
-def _read(path) -> pd.DataFrame:
-    """A table of the run; one without rows or columns (every run of its estimator
-    failed, or no benchmark of its spec had the figure's dimension) is empty."""
-    try:
-        return pd.read_csv(path)
-    except pd.errors.EmptyDataError:
-        return pd.DataFrame()
-
-
 def _per_estimator_figures(out, prefix, draw):
     written = []
     for path in sorted(out.glob(f"{prefix}_*.csv")):
         est = path.stem[len(prefix) + 1:]
-        d = _read(path)
+        d = read_table(path)
         if len(d):
             _save(draw(d, est), out / f"{prefix}_{est}.png", written)
     return written

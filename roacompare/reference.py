@@ -212,7 +212,9 @@ def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, ho
 
 
 #: The fewest points per axis (by state dimension 1, 2, 3 and more) of the grid that sizes
-#: the attracting sets: no wrong label was found at 9 or more (2 states) and 11 (3 states).
+#: the attracting sets. Sized on 5 and 7 points, pendulum_b's took in divergent states; a
+#: review found no wrong label from 9 points on (2 states) and at 11 (3 states): 21 and 11
+#: keep a margin over what was seen.
 SIZING_POINTS = (41, 21, 11)
 
 

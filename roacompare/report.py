@@ -650,9 +650,10 @@ def run_experiment(name, *, profile: str = "quick", estimators=None, systems=Non
     return _frames(tables, pd.read_csv(Path(out) / "runs.csv"))
 
 
-def _read_table(path: Path) -> pd.DataFrame:
+def read_table(path: Path) -> pd.DataFrame:
     """A table written by :func:`write_tables`; one without rows or columns (every run of
-    its estimator failed) is an empty DataFrame."""
+    its estimator failed, or no benchmark of its spec had a figure's dimension) is an
+    empty DataFrame."""
     try:
         return pd.read_csv(path)
     except pd.errors.EmptyDataError:
@@ -667,6 +668,6 @@ def load_results(out="results") -> dict[str, pd.DataFrame]:
     if not manifest.exists():
         raise FileNotFoundError(f"{out} is not a results directory of roacompare (no manifest.json)")
     listed = json.loads(manifest.read_text()).get("files", [])
-    tables = {n: with_gain_columns(_read_table(out / n)) for n in listed
+    tables = {n: with_gain_columns(read_table(out / n)) for n in listed
               if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
     return _frames(tables, pd.read_csv(out / "runs.csv"))

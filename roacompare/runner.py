@@ -151,14 +151,13 @@ def _check_file_name(value, where: str, key: str) -> None:
                         f"got {value!r}")
 
 
-def _unknown_estimators(names: Iterable[str]) -> list[str]:
-    """The names that are not registered estimators (registered includes those whose
+def _unknown_estimator(name: str) -> bool:
+    """Whether ``name`` is no registered estimator (registered includes those whose
     modules are missing, and plug-ins refused at registration, which are left out later)."""
-    names = [n for n in names if n not in available_estimators()]
-    if names:
-        refused = rejected_plugins()  # loads the pending plug-ins: only when a name is not known yet
-        names = [n for n in names if n not in refused and n not in available_estimators()]
-    return names
+    if name in available_estimators():
+        return False
+    # loads the pending plug-ins: only when a name is not known yet
+    return name not in rejected_plugins() and name not in available_estimators()
 
 
 def _check_estimator_names(table: dict, where: str, context: str) -> None:
@@ -167,7 +166,7 @@ def _check_estimator_names(table: dict, where: str, context: str) -> None:
     found += [(context + key, n) for key in _ESTIMATOR_TABLES if isinstance(table.get(key), dict)
               for n in table[key] if not (key == "certifier_modes" and n == "default")]
     for key, name in found:
-        if _unknown_estimators([name]):
+        if _unknown_estimator(name):
             raise SpecError(f"{where}: key {key!r}: unknown estimator {name!r}; "
                             f"available: {', '.join(available_estimators()) or 'none'}")
 
@@ -243,7 +242,7 @@ def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] |
         _check_distinct(table, where, context)
         _check_estimator_names(table, where, context)
     for est in overrides:
-        if _unknown_estimators([est]):
+        if _unknown_estimator(est):
             raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': unknown estimator "
                             f"{est!r}; available: {', '.join(available_estimators()) or 'none'}")
     spec = {**raw, **prof}
@@ -312,12 +311,11 @@ def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] 
 # ----------------------------------------------------------------------------- cells
 def expand(spec: dict, estimators: list[str], seed: int, rows: Iterable[dict] = ()) -> list[dict]:
     """The cells of a resolved spec for the given estimators, given the rows on disk
-    (each cell once: an estimator named twice counts once)."""
-    cells = KINDS[spec["kind"]].expand(spec, list(dict.fromkeys(estimators)), seed, rows)
-    return unique_cells(cells, spec.get("source", spec.get("name", "")))
+    (an estimator named twice counts once)."""
+    return KINDS[spec["kind"]].expand(spec, list(dict.fromkeys(estimators)), seed, rows)
 
 
-def unique_cells(cells: Iterable[dict], where: str = "") -> list[dict]:
+def unique_cells(cells: Iterable[dict]) -> list[dict]:
     """The cells, each ``cell_id`` once (the first keeps its place). Two different cells
     with the same id (spec values that print alike in the id) are a :class:`SpecError`:
     runs.csv would hold one id for two computations."""
@@ -326,7 +324,7 @@ def unique_cells(cells: Iterable[dict], where: str = "") -> list[dict]:
         other = out.setdefault(c["cell_id"], c)
         if other is not c and other != c:
             diff = sorted(k for k in set(other) | set(c) if other.get(k) != c.get(k))
-            raise SpecError(f"{where + ': ' if where else ''}two different cells have the id {c['cell_id']!r} "
+            raise SpecError(f"two different cells have the id {c['cell_id']!r} "
                             f"(they differ in {diff}); make the values that name them distinct")
     return list(out.values())
 

@@ -190,10 +190,6 @@ class RoaFitness:
         return F
 
 
-def _count_or_none(est: RoaEstimate) -> int:
-    return est.count if est.ok else -1
-
-
 def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str | None = None,
                particles: int = 20, seed: int = 0, grid: StateGrid | None = None,
                gain_range=None, max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
@@ -289,8 +285,9 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         Jv = lqr_costs(system, Ks)
         # -1 where there is no ROA size: an unstable gain, an unweighted ROA term, or a
         # failed estimate (a 0 would read as a genuine empty set, e.g. on a Pareto front)
-        counts = np.array([_count_or_none(fit.cache[np.ascontiguousarray(k).tobytes()])
-                           if np.isfinite(j) and w2 != 0 else -1 for k, j in zip(Ks, Jv)])
+        ests = [fit.cache[np.ascontiguousarray(k).tobytes()] if np.isfinite(j) and w2 != 0 else None
+                for k, j in zip(Ks, Jv)]
+        counts = np.array([e.count if e is not None and e.ok else -1 for e in ests])
         visited = {"K": Ks, "J": Jv, "count": counts, "fitness": res.visited_fitness}
     count = final.count if final.ok else 0
     return SynthesisResult(

@@ -142,13 +142,6 @@ def main(argv=None) -> int:
     if args.executor == "inprocess" and args.jobs is not None and args.jobs > 1:
         parser.error(f"--executor inprocess runs one cell at a time; --jobs {args.jobs} needs "
                      f"--executor processes or dask")
-    # a name given twice counts once (order kept): it would compute every cell twice
-    if args.estimator:
-        args.estimator = list(dict.fromkeys(args.estimator))
-    if args.system:
-        args.system = list(dict.fromkeys(args.system))
-    if args.experiment:
-        args.experiment = list(dict.fromkeys(args.experiment))
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
