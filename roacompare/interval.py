@@ -276,15 +276,17 @@ def _i_power(a, p):
     if k == 2:
         return _i_square(a)
     lo, hi = _bounds(a)
-    if k % 2:  # odd: monotone
-        rlo, rhi = lo ** k, hi ** k
-    else:
-        m = np.maximum(np.abs(lo), np.abs(hi))
-        rlo = np.where((lo <= 0) & (hi >= 0), 0.0, np.minimum(np.abs(lo), np.abs(hi)) ** k)
-        rhi = m ** k
     exact = _zero(lo, hi)
-    return Interval(_keep0(_wdn(rlo), rlo, exact | (rlo == 0) & (lo <= 0) & (hi >= 0)),
-                    _keep0(_wup(rhi), rhi, exact))
+    if k % 2:  # odd: monotone (a lower bound that underflows to -0.0 is widened like any other)
+        rlo, rhi = lo ** k, hi ** k
+        exact_lo = exact
+    else:      # even: the lower bound is exactly 0 where the interval holds 0
+        m = np.maximum(np.abs(lo), np.abs(hi))
+        holds0 = (lo <= 0) & (hi >= 0)
+        rlo = np.where(holds0, 0.0, np.minimum(np.abs(lo), np.abs(hi)) ** k)
+        rhi = m ** k
+        exact_lo = exact | holds0
+    return Interval(_keep0(_wdn(rlo), rlo, exact_lo), _keep0(_wup(rhi), rhi, exact))
 
 
 def _monotone(fn, lower=-np.inf, upper=np.inf, odd=True):

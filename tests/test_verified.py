@@ -90,6 +90,14 @@ def test_binary_operations_and_rounding():
     z = Interval(np.zeros(3))
     for r in (z * 7.3, np.sin(z) + np.tan(z) * 2.0, np.arctan(z) - np.tanh(z), z / 3.0):
         assert np.all(r.lo == 0) and np.all(r.hi == 0)
+    # an odd power whose lower bound underflows stays below the real one (a cube of
+    # -1e-200 is about -1e-600, below -0.0), and the point 0 still maps to exactly 0
+    for k in (3, 5):
+        c = Interval(-1e-200, 1e-3) ** k
+        assert c.lo < 0 and Fraction(float(c.lo)) <= Fraction(-1e-200) ** k
+        assert Fraction(float(c.hi)) >= Fraction(1e-3) ** k
+        assert (Interval(0.0) ** k).lo == 0 and (Interval(0.0) ** k).hi == 0
+    assert (Interval(-1e-200, 1e-3) ** 4).lo == 0
     # undecided or unsupported operations fail loudly
     with pytest.raises(TypeError, match="undecided"):
         bool(A > 0)
