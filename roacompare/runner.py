@@ -58,7 +58,7 @@ ROW_FIELDS = [
     "audit_failed", "audit_left_domain", "audit_left_set", "audit_undecided", "audit_worst", "undecided", "front",
     "search_points_per_dim", "count_search", "count_lqr_search", "pct_roa_search", "count_true", "count_lqr_true",
     "pct_true_roa", "undecided_true",
-    "wall_time_s", "estimate_time_s",
+    "wall_time_s", "estimate_time_s", "cost_time_s",
 ]
 
 

@@ -105,6 +105,7 @@ class SynthesisResult:
             "failures": self.failures, "status": self.estimate.status,
             "message": "; ".join(self.messages),
             "wall_time_s": self.wall_time, "estimate_time_s": self.estimate_time,
+            "cost_time_s": self.cost_time,
         }
 
 

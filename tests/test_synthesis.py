@@ -38,6 +38,9 @@ def test_same_seed_same_result(pendulum):
     a = rc.synthesize(s, "quadratic", grid=g, particles=6, seed=11, max_iter=10)
     b = rc.synthesize(s, "quadratic", grid=g, particles=6, seed=11, max_iter=10)
     ra, rb = a.to_record(), b.to_record()
+    # every timing has its column, and the parts are within the whole
+    assert {"wall_time_s", "estimate_time_s", "cost_time_s"} <= set(ra)
+    assert 0 < ra["cost_time_s"] and ra["estimate_time_s"] + ra["cost_time_s"] <= ra["wall_time_s"]
     for k in ra:
         if not k.endswith("_time_s"):
             assert ra[k] == rb[k], k
