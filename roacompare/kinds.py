@@ -173,6 +173,10 @@ class ExperimentKind:
     def check(self, spec: dict, where: str) -> None:
         """Checks across keys of a resolved spec; raises :class:`SpecError`."""
 
+    def check_estimators(self, spec: dict, estimators: list[str]) -> None:
+        """Checks of a resolved spec against the estimators it will run (known once the
+        command line has chosen them, before any cell runs); raises :class:`SpecError`."""
+
     def dependencies(self, spec: dict) -> list[str]:
         """Experiments whose rows this one's pivot reads."""
         return []
@@ -693,6 +697,15 @@ class ComparisonKind(SynthesisKind):
 
     def check(self, spec, where):
         """No cross-key checks: a comparison has no ``table`` or ``sweep``."""
+
+    def check_estimators(self, spec, estimators):
+        """Every scorer has its certifier modes: a ``certifier_modes`` table without a
+        'default' must name every estimator the comparison scores with (else stage 2,
+        after every synthesis, would be the first to find out)."""
+        try:
+            self._scorers(spec, estimators)
+        except SpecError as exc:
+            raise SpecError(f"{spec.get('source', spec['name'])}: key 'certifier_modes': {exc}") from None
 
     def _syntheses(self, spec, estimators, seed):
         cells = []

@@ -305,7 +305,10 @@ def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] 
         other = specs.setdefault(spec["name"], spec)
         if other["source"] != spec["source"]:
             raise SpecError(f"two experiments named {spec['name']!r}: {other['source']} and {spec['source']}")
-    return specs, resolve_estimators(specs.values(), estimators)
+    ests = resolve_estimators(specs.values(), estimators)
+    for name, spec in specs.items():
+        KINDS[spec["kind"]].check_estimators(spec, ests[name])
+    return specs, ests
 
 
 # ----------------------------------------------------------------------------- cells

@@ -642,3 +642,30 @@ def _alive(pid):
             return fh.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_a_certifier_modes_table_must_cover_every_scorer_before_anything_runs(tmp_path, capsys):
+    text = """
+name = "cmp"
+kind = "comparison"
+benchmarks = ["pendulum_a"]
+objectives = ["K_O"]
+particles = [3]
+weights = [1.0, 1.0]
+max_iter = 1
+patience = 1
+points_per_dim = 11
+sample_gains = 1
+estimators = ["quadratic", "sampling"]
+certifier_modes = { quadratic = ["grid"] }
+"""
+    spec = _write(tmp_path, text)
+    with pytest.raises(SpecError, match="key 'certifier_modes': no value for 'sampling' and no 'default'") as info:
+        runner.plan([spec], "quick")
+    assert "spec.toml" in str(info.value)
+    # the estimators the command line chooses decide: quadratic alone is covered
+    specs, ests = runner.plan([spec], "quick", estimators=["quadratic"])
+    assert ests["cmp"] == ["quadratic"]
+    out = tmp_path / "o"
+    assert main(["--experiment", spec, "--quiet", "--no-plots", "--out", str(out)]) == 2
+    assert "no value for 'sampling'" in capsys.readouterr().err and not out.exists()
