@@ -29,11 +29,21 @@ __all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_t
            "summary_tables", "format_summary", "write_markdown", "trust_table", "claims_table"]
 
 
-def pivot_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None) -> dict[str, pd.DataFrame]:
+def pivot_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None,
+                 order: list[str] | None = None) -> dict[str, pd.DataFrame]:
     """Pivot ``out/runs.csv`` into each spec's tables (its kind decides which):
-    ``{file name: DataFrame}``. Messages of the pivots (a skipped system) go to ``notes``."""
+    ``{file name: DataFrame}``. Messages of the pivots (a skipped system) go to ``notes``.
+
+    ``order``: cell ids in the order the pivots see their rows (a cell's rows stay in
+    their order, cells not listed follow in runs.csv's order); runs.csv lists cells as the
+    executor finished them, so without it a pool's tables may list rows in another order
+    than a run in one process (the same rows)."""
     out = Path(out)
     runs = pd.read_csv(out / "runs.csv")
+    if order:
+        rank = {cid: i for i, cid in enumerate(order)}
+        pos = runs["cell_id"].map(rank).fillna(len(rank)).to_numpy()
+        runs = runs.iloc[np.argsort(pos, kind="stable")].reset_index(drop=True)
     context = {"runs": runs, "specs": specs, "notes": [] if notes is None else notes}
     tables = {}
     for name, spec in specs.items():
@@ -596,7 +606,7 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     computed, skipped = runner.run_experiments(specs, ests, executor=executor, jobs=jobs, scheduler=scheduler,
                                                progress=progress)
     out = Path(out)
-    tables = pivot_tables(out, specs, notes)
+    tables = pivot_tables(out, specs, notes, order=runner.cell_order)
     written = write_tables(out, specs, tables=tables)
     runner.record_outputs(written)
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"

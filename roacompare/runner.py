@@ -592,6 +592,10 @@ class Runner:
     def __init__(self, out, *, profile: str, seed: int, fresh: bool = False):
         self.out = Path(out)
         self.profile, self.seed = profile, seed
+        #: Every cell id of the experiments run, in the order their kinds expand them
+        #: (stage by stage): the order of the tables' rows, whatever order the executor
+        #: finished the cells in (runs.csv keeps that one).
+        self.cell_order: list[str] = []
         self.manifest_path = self.out / "manifest.json"
         self.runs_path = self.out / "runs.csv"
         if self.out.exists() and not self.out.is_dir():
@@ -684,6 +688,7 @@ class Runner:
                 return computed, skipped
             stage += 1
             seen.update(c["cell_id"] for c in cells)
+            self.cell_order += list(dict.fromkeys(c["cell_id"] for c in cells))   # none seen before
             c, s = self.run(cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress,
                             stage=f"stage {stage}")
             computed, skipped = computed + c, skipped + s

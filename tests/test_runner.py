@@ -669,3 +669,32 @@ certifier_modes = { quadratic = ["grid"] }
     out = tmp_path / "o"
     assert main(["--experiment", spec, "--quiet", "--no-plots", "--out", str(out)]) == 2
     assert "no value for 'sampling'" in capsys.readouterr().err and not out.exists()
+
+
+def test_tables_list_rows_in_the_cells_order_whatever_order_they_finished_in(tmp_path):
+    # a pool appends cells to runs.csv as they finish: the tables follow the cells' order
+    from roacompare.report import pivot_tables
+    out = tmp_path / "cmp"
+    assert main(["--experiment", "comparison", "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out),
+                 "--estimator", "quadratic"]) == 0
+    written = {n: pd.read_csv(out / n) for n in ("comparison_tightness.csv", "audit.csv")}
+    runs = pd.read_csv(out / "runs.csv")
+    order = list(dict.fromkeys(runs["cell_id"]))            # one process: finished in order
+    assert runs.loc[runs["kind"] == "evaluation", "cell_id"].nunique() >= 2
+    # the cells finished in reverse order, each cell's rows together (as a pool writes them)
+    blocks = [runs[runs["cell_id"] == c] for c in reversed(order)]
+    pd.concat(blocks).to_csv(out / "runs.csv", index=False)
+    specs, _ = runner.plan(["comparison"], "smoke", estimators=["quadratic"])
+    shuffled = pivot_tables(out, specs)
+    assert not shuffled["comparison_tightness.csv"].equals(written["comparison_tightness.csv"])
+    ordered = pivot_tables(out, specs, order=order)
+    for name, df in written.items():
+        pd.testing.assert_frame_equal(ordered[name].reset_index(drop=True), df, check_dtype=False)
+    # and a run on a pool writes the tables of a run in one process (timings apart)
+    pool = tmp_path / "pool"
+    assert main(["--experiment", "comparison", "--profile", "smoke", "--quiet", "--no-plots", "--out", str(pool),
+                 "--estimator", "quadratic", "--jobs", "2"]) == 0
+    for name, df in written.items():
+        other = pd.read_csv(pool / name)
+        keep = [c for c in df.columns if not c.endswith("_s")]
+        pd.testing.assert_frame_equal(other[keep], df[keep])
