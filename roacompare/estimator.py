@@ -13,6 +13,7 @@ from __future__ import annotations
 import abc
 import inspect
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -68,7 +69,8 @@ class RoaEstimate(GridSet):
     status : str
         One of :class:`Status`.
     inside : bool array (N^n,)
-        Membership of each grid point.
+        Membership of each grid point: a flat mask with one entry per point of the grid
+        of ``grid_shape`` (refused otherwise).
     certified : bool
         True when the set is a certified (Lyapunov sublevel) set.
     level : float or None
@@ -82,7 +84,14 @@ class RoaEstimate(GridSet):
     diagnostics : mapping
         Estimator-specific scalars (solver levels, iterations, ...).
     grid_shape : tuple of int
-        Shape of the grid the mask refers to.
+        Shape of the grid the mask refers to (:meth:`RoaEstimator.make_estimate` sets it
+        from the grid; empty: not given, the mask's size is then not checked).
+
+    Raises
+    ------
+    ValueError
+        An unknown status, or an ``inside`` mask that is not flat or whose size is not
+        the number of points of ``grid_shape``.
     """
 
     estimator: str
@@ -103,7 +112,16 @@ class RoaEstimate(GridSet):
     def __post_init__(self):
         if self.status not in Status.ALL:
             raise ValueError(f"unknown status {self.status!r}; use one of {Status.ALL}")
-        object.__setattr__(self, "inside", _freeze(np.asarray(self.inside, dtype=bool)))
+        inside = np.asarray(self.inside, dtype=bool)
+        shape = tuple(int(k) for k in self.grid_shape)
+        if inside.ndim != 1:
+            raise ValueError(f"estimate of {self.estimator!r}: inside must be a flat mask (N^n,) over the grid "
+                             f"points, got shape {inside.shape}")
+        if shape and inside.size != math.prod(shape):
+            raise ValueError(f"estimate of {self.estimator!r}: inside has {inside.size} entries but the grid "
+                             f"{shape} has {math.prod(shape)} points")
+        object.__setattr__(self, "inside", _freeze(inside))
+        object.__setattr__(self, "grid_shape", shape)
         object.__setattr__(self, "K", _freeze(np.array(self.K, dtype=float)))
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
         object.__setattr__(self, "diagnostics", MappingProxyType(dict(self.diagnostics)))
@@ -223,7 +241,11 @@ class RoaEstimator(abc.ABC):
         Raises
         ------
         ValueError
-            A malformed gain (shape, NaN/inf) or a grid of another system.
+            A malformed gain (shape, NaN/inf) or a grid of another system; an estimate
+            whose mask is not over the grid's points.
+        TypeError
+            ``_estimate`` (``_estimate_batch``) returned something that is not a
+            :class:`RoaEstimate` (a list of one per gain).
         """
         return self.estimate_batch(system, as_gain(system, K)[None], grid)[0]
 
@@ -231,7 +253,9 @@ class RoaEstimator(abc.ABC):
         """Estimates for a batch of gains ``(G, m, n)``: a list of G :class:`RoaEstimate`.
 
         Unstable gains are answered without calling the estimator; the rest go to
-        ``_estimate_batch`` in one call.
+        ``_estimate_batch`` in one call, which must return a list of one
+        :class:`RoaEstimate` per gain over ``grid`` (else TypeError, or ValueError for an
+        estimate over another grid, naming the estimator class; see :meth:`estimate`).
         """
         Ks = as_gains(system, Ks)
         grid = self._check_grid(system, grid)
@@ -255,14 +279,12 @@ class RoaEstimator(abc.ABC):
                     dt = time.perf_counter() - t0
                     results[todo[0]] = self._empty(system, loops[todo[0]].K, grid, Status.FAILED,
                                                    f"{type(exc).__name__}: {exc}", dt)
-                    out = None
+                    todo = []
                 else:  # isolate the failing gains: estimate one by one
                     out = [self.estimate(system, loops[i].K, grid) for i in todo]
-            if out is not None:
+            if todo:
                 dt = (time.perf_counter() - t0) / len(todo)
-                if len(out) != len(todo):
-                    raise RuntimeError(f"{type(self).__name__}._estimate_batch returned {len(out)} "
-                                       f"estimates for {len(todo)} gains")
+                self._check_batch(out, len(todo), grid)
                 for i, est in zip(todo, out):
                     if est.wall_time == 0.0:
                         est = _replace(est, wall_time=dt)
@@ -284,6 +306,7 @@ class RoaEstimator(abc.ABC):
                 est = self._estimate(system, loop, grid)
             except (EstimationError, np.linalg.LinAlgError, FloatingPointError) as exc:
                 est = self._empty(system, loop.K, grid, Status.FAILED, f"{type(exc).__name__}: {exc}", 0.0)
+            self._check_result(est, "_estimate", grid)
             if est.wall_time == 0.0:
                 est = _replace(est, wall_time=time.perf_counter() - t0)
             out.append(est)
@@ -310,6 +333,34 @@ class RoaEstimator(abc.ABC):
     def _empty(self, system, K, grid, status, message, wall_time) -> RoaEstimate:
         return self.make_estimate(system, K, grid, inside=np.zeros(grid.n_points, bool), status=status,
                                   message=message, wall_time=wall_time)
+
+    def _check_result(self, est, method: str, grid: StateGrid) -> None:
+        """An estimate returned by ``method`` must be a :class:`RoaEstimate` over ``grid``.
+
+        Raises
+        ------
+        TypeError
+            ``est`` is not a RoaEstimate (a ``_estimate`` that forgot to return).
+        ValueError
+            Its mask is over another number of grid points.
+        """
+        cls = type(self).__name__
+        if not isinstance(est, RoaEstimate):
+            raise TypeError(f"{cls}.{method} returned {type(est).__name__}, not a RoaEstimate "
+                            f"(build it with make_estimate)")
+        if est.n_points != grid.n_points:
+            raise ValueError(f"{cls}.{method} returned an estimate over {est.n_points} grid points for a grid "
+                             f"{grid.shape} of {grid.n_points} points")
+
+    def _check_batch(self, out, n: int, grid: StateGrid) -> None:
+        """``_estimate_batch``'s result must be a list (or tuple) of ``n`` RoaEstimate."""
+        cls = type(self).__name__
+        if not isinstance(out, (list, tuple)):
+            raise TypeError(f"{cls}._estimate_batch returned {type(out).__name__}, not a list of {n} RoaEstimate")
+        if len(out) != n:
+            raise TypeError(f"{cls}._estimate_batch returned {len(out)} estimates for {n} gains")
+        for est in out:
+            self._check_result(est, "_estimate_batch", grid)
 
     def _check_grid(self, system: ControlSystem, grid: StateGrid | None) -> StateGrid:
         if grid is None:
@@ -392,10 +443,16 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     ``V.gradient_enclose(lo, hi)`` -> ``(M, n)`` bounds of ``2 P x``;
     ``V.hessian_enclose(lo, hi)`` -> ``(M, n, n)`` bounds, ``2 P`` exactly. ``V.convex``
     is True when P is positive definite (checked rigorously): ``{V < c}`` is then
-    connected and the verified certifier reports all of it."""
+    connected and the verified certifier reports all of it. A P that is not symmetric
+    is replaced by its symmetric part ``(P + P^T) / 2`` (the same form; ``V.P`` is that
+    part), so that the gradient and the enclosures are those of V."""
     from .interval import Interval, is_positive_definite, mat_vec, quadratic_range
 
     P = np.array(P, dtype=float)
+    if P.ndim != 2 or P.shape[0] != P.shape[1]:
+        raise ValueError(f"quadratic_form needs a square matrix P, got shape {P.shape}")
+    if not np.array_equal(P, P.T):
+        P = 0.5 * (P + P.T)
     P.setflags(write=False)
 
     def V(x):

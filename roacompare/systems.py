@@ -37,7 +37,10 @@ TAU = 0.01
 SYSTEM_ENTRY_POINT_GROUP = "roacompare.systems"
 
 #: Named per-system hints that estimators and the reference read, with the fallback a
-#: system without the hint gets and what it means.
+#: system without the hint gets and what it means. A system may set only these (values
+#: checked by :data:`_HINT_VALUES`) and a plug-in estimator's own hints, whose names are
+#: namespaced ``"<estimator>.<name>"`` (e.g. ``"my_estimator.depth"``, read with
+#: ``system.hint("my_estimator.depth", default)``; their values are the plug-in's to check).
 HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType({
     "horizon": (1000, "steps of tau the reference ROA simulates a grid point before calling it undecided "
                       "(and re-simulating it with a doubling horizon)"),
@@ -46,6 +49,52 @@ HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType({
     "neural_horizon": (100, "steps the neural estimator simulates its gap states (the reference code's 100; "
                             "slow closed loops need more)"),
 })
+
+
+def _steps(v):
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+        raise ValueError("a positive integer (steps of tau)")
+    return int(v)
+
+
+def _radius(v):
+    if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (math.isfinite(v) and v > 0):
+        raise ValueError("a positive finite number")
+    return float(v)
+
+
+#: The admissible values of each hint of :data:`HINTS`: ``name -> check(value)``, the
+#: value as stored or a ValueError saying what the hint must be.
+_HINT_VALUES: Mapping[str, Callable[[Any], Any]] = MappingProxyType({
+    "horizon": _steps, "converge_radius": _radius, "neural_horizon": _steps})
+
+
+def _namespaced(name) -> bool:
+    """``"<estimator>.<name>"``: a plug-in estimator's own hint."""
+    head, dot, tail = name.partition(".") if isinstance(name, str) else ("", "", "")
+    return bool(head.strip() and dot and tail.strip())
+
+
+def _check_hints(hints) -> tuple[dict[str, Any], list[str]]:
+    """The hints of a system as stored, and its problems: an unknown name (neither in
+    :data:`HINTS` nor namespaced ``"<estimator>.<name>"``) or a value a known hint does
+    not admit."""
+    if not isinstance(hints, Mapping):
+        return {}, [f"hints must be a mapping of hint name to value, got {type(hints).__name__}"]
+    out, problems = {}, []
+    for k, v in hints.items():
+        if k in _HINT_VALUES:
+            try:
+                out[k] = _HINT_VALUES[k](v)
+            except ValueError as exc:
+                problems.append(f"hint {k!r} must be {exc}, got {v!r}")
+        elif _namespaced(k):
+            out[k] = v
+        else:
+            problems.append(f"unknown hint {k!r}; known hints: {', '.join(HINTS)} (a plug-in estimator's "
+                            f"own hint is named '<estimator>.<name>')")
+    return out, problems
+
 
 #: Grid points per axis by state dimension when a system sets none.
 POINTS_PER_DIM = {1: 201, 2: 251, 3: 41, 4: 15}
@@ -128,9 +177,12 @@ class ControlSystem:
         Default grid resolution per axis; default by state dimension (251 for 2 states,
         41 for 3, 201 for 1, 15 for 4, else 7).
     hints : mapping, optional
-        Per-system values estimators may read (:data:`HINTS`: ``horizon``,
-        ``converge_radius``, ``neural_horizon``); :meth:`hint` returns the documented
-        fallback for a hint the system does not set.
+        Per-system values estimators may read (:data:`HINTS`: ``horizon`` and
+        ``neural_horizon``, positive integers of steps; ``converge_radius``, a positive
+        finite number); :meth:`hint` returns the documented fallback for a hint the
+        system does not set. Any other name is refused (a typo would be ignored
+        silently) unless namespaced ``"<estimator>.<name>"``: a plug-in estimator's own
+        hint, stored unchecked.
     polynomial : bool
         Declared once: True when ``f`` is polynomial in ``x`` for inputs inside the
         limits (SOS programs then use the dynamics exactly instead of a Taylor model).
@@ -212,6 +264,8 @@ class ControlSystem:
             problems.append(f"points_per_dim must be an integer >= 2, got {ppd!r}")
         if not (isinstance(self.tau, numbers.Real) and self.tau > 0):
             problems.append(f"tau must be positive, got {self.tau!r}")
+        hints, hint_problems = _check_hints(self.hints)
+        problems += hint_problems
         if problems:
             raise ValueError(f"system {self.name!r}: " + "; ".join(problems))
         specs = {}
@@ -224,7 +278,7 @@ class ControlSystem:
             object.__setattr__(self, k, v)
         object.__setattr__(self, "param_specs", MappingProxyType(specs))
         object.__setattr__(self, "params", MappingProxyType({k: p.default for k, p in specs.items()}))
-        object.__setattr__(self, "hints", MappingProxyType(dict(self.hints)))
+        object.__setattr__(self, "hints", MappingProxyType(hints))
         # f as given stays in _model; self.f is always the two-argument dynamics
         object.__setattr__(self, "_model", self.f)
         if specs:
@@ -322,7 +376,8 @@ class ControlSystem:
 
     def hint(self, key: str, default=None):
         """The system's value of a hint (:data:`HINTS`), else its documented fallback
-        (else ``default`` for a hint :data:`HINTS` does not know)."""
+        (else ``default`` for a hint :data:`HINTS` does not know, such as a plug-in
+        estimator's own ``"<estimator>.<name>"``)."""
         if key in self.hints:
             return self.hints[key]
         if key in HINTS:

@@ -15,6 +15,11 @@ reference systems with known answers:
 ``cubic``
     x' = -x + x^3 + u on [-1.5, 1.5]; with K = 0 the ROA is exactly (-1, 1) (x = +-1
     are equilibria, and RK4 preserves them).
+``skewed``
+    x' = -x + x^2 + u on the asymmetric domain [-0.4, 1.6]; with K = 0 the ROA in the
+    domain is exactly [-0.4, 1) (x = 1 is an equilibrium). Neither the dynamics are odd
+    nor the grid symmetric, so an estimator that assumes either (mirrors its mask,
+    ``inside[::-1]``) claims states beyond x = 1 that the reference finds outside.
 ``van_der_pol``
     the reversed-time oscillator; with K = 0 the ROA is the inside of the limit cycle.
 """
@@ -35,7 +40,7 @@ from .reference import reference_roa
 from .registry import missing_modules
 from .systems import ControlSystem, benchmark
 
-__all__ = ["check_estimator", "parametrize_with_checks", "checks_for", "cubic_system",
+__all__ = ["check_estimator", "parametrize_with_checks", "checks_for", "cubic_system", "skewed_system",
            "assert_sound", "sample_inside"]
 
 
@@ -50,6 +55,22 @@ def cubic_system() -> ControlSystem:
         state_names=("x",), input_names=("u",), points_per_dim=61,
         hints={"horizon": 2000, "converge_radius": 0.01}, polynomial=True,
         description="Scalar reference system with the closed-form ROA (-1, 1) at K = 0.")
+
+
+def _skewed_rhs(x, u):
+    return -x + x ** 2 + u
+
+
+def skewed_system() -> ControlSystem:
+    """x' = -x + x^2 + u on the asymmetric domain [-0.4, 1.6], |u| <= 1: with K = 0 the
+    ROA in the domain is [-0.4, 1) (x = 1 is an unstable equilibrium, states beyond it
+    leave the domain)."""
+    return ControlSystem(
+        "skewed", _skewed_rhs, ([-0.4], [1.6]), [1.0], gain_range=([[-1.0]], [[1.0]]),
+        state_names=("x",), input_names=("u",), points_per_dim=61,
+        hints={"horizon": 2000, "converge_radius": 0.01}, polynomial=True,
+        description="Scalar reference system, neither odd nor on a symmetric domain, with the "
+                    "closed-form ROA [-0.4, 1) at K = 0.")
 
 
 def _vdp():
@@ -150,6 +171,17 @@ def check_known_roa(estimator: RoaEstimator) -> None:
     off = np.array([[-1.2], [-0.999], [0.999], [1.05], [0.3]])
     got = est.contains(off)
     assert not got[0] and not got[3], "contains() accepts states outside the ROA"
+    # the same on an asymmetric domain with non-odd dynamics (ROA [-0.4, 1))
+    system = skewed_system()
+    grid = StateGrid(system, 61)
+    est = estimator.estimate(system, np.zeros((1, 1)), grid)
+    assert est.ok, f"{system.name}: status {est.status} ({est.message})"
+    x = grid.points[:, 0]
+    assert not est.inside[x >= 1.0].any(), \
+        f"{system.name}: states with x >= 1, outside its ROA [-0.4, 1), marked inside: " \
+        f"{x[est.inside & (x >= 1.0)].tolist()} (a mask mirrored as if the grid were symmetric?)"
+    assert not est.contains(np.array([[1.05], [1.5]])).any(), \
+        f"{system.name}: contains() accepts states outside the ROA [-0.4, 1)"
 
 
 def check_certified_sound(estimator: RoaEstimator) -> None:
@@ -164,15 +196,17 @@ def check_certified_sound(estimator: RoaEstimator) -> None:
 
 def check_subset_of_reference(estimator: RoaEstimator) -> None:
     """A certified estimate contains no grid point that the simulated reference ROA
-    (:func:`roacompare.reference.reference_roa`) finds outside."""
-    system = _vdp()
-    grid = _vdp_grid(system)
-    K = lqr_gain(system)
-    est = estimator.estimate(system, K, grid)
-    ref = reference_roa(system, K, grid)
-    extra = est.inside & ref.outside
-    assert not extra.any(), f"{int(extra.sum())} certified grid points fail in simulation, " \
-                            f"e.g. {grid.points[np.flatnonzero(extra)[0]].tolist()}"
+    (:func:`roacompare.reference.reference_roa`) finds outside: on van_der_pol at K_LQR
+    and on the asymmetric, non-odd ``skewed`` system at K = 0."""
+    vdp, skewed = _vdp(), skewed_system()
+    for system, grid, K in ((vdp, _vdp_grid(vdp), lqr_gain(vdp)),
+                            (skewed, StateGrid(skewed, 61), np.zeros((1, 1)))):
+        est = estimator.estimate(system, K, grid)
+        ref = reference_roa(system, K, grid)
+        extra = est.inside & ref.outside
+        assert not extra.any(), \
+            f"{system.name}: {int(extra.sum())} certified grid points are outside the simulated reference " \
+            f"ROA, e.g. {grid.points[np.flatnonzero(extra)[0]].tolist()}"
 
 
 def check_deterministic(estimator: RoaEstimator) -> None:

@@ -3,6 +3,7 @@
 import inspect
 import pathlib
 
+import numpy as np
 import pytest
 
 import roacompare as rc
@@ -91,3 +92,65 @@ def test_provenance_inside_another_git_repository(tmp_path):
     head = subprocess.run(["git", "-C", str(pathlib.Path(roacompare.__file__).parents[1]), "rev-parse", "HEAD"],
                           capture_output=True, text=True).stdout.strip()
     assert mine["git_commit"].startswith(head) and mine["source"].startswith("checkout")
+
+
+class _Contract(rc.RoaEstimator):
+    """An estimator returning whatever ``_estimate`` is given to return (``what``)."""
+
+    name = "contract"
+
+    def __init__(self, *, what: str = "ok"):
+        self.what = what
+
+    def _estimate(self, system, loop, grid):
+        if self.what == "none":
+            return None
+        if self.what == "fail":
+            raise rc.EstimationError("solver gave up")
+        if self.what == "other_grid":
+            grid = rc.StateGrid(system, 11)
+        return self.make_estimate(system, loop.K, grid, inside=np.ones(grid.n_points, bool),
+                                  membership=lambda x: np.ones(len(x), bool))
+
+
+class _BatchOf(_Contract):
+    def _estimate_batch(self, system, loops, grid):
+        one = self._estimate(system, loops[0], grid)
+        return {"none": None, "short": [one] * (len(loops) - 1), "tuple": (one,) * len(loops)}[self.what]
+
+
+def _vdp_and_grid():
+    s = rc.benchmark("van_der_pol")
+    return s, rc.StateGrid(s, 21), rc.lqr_gain(s)
+
+
+def test_estimate_mask_must_match_the_grid():
+    s, grid, K = _vdp_and_grid()
+    est = _Contract()
+    with pytest.raises(ValueError, match=r"inside has 5 entries but the grid \(21, 21\) has 441 points"):
+        est.make_estimate(s, K, grid, inside=np.ones(5))
+    with pytest.raises(ValueError, match=r"flat mask .* got shape \(21, 21\)"):
+        est.make_estimate(s, K, grid, inside=np.ones((21, 21), bool))
+    # the legitimate paths: a full mask, a failed estimate's empty one, dataclasses.replace
+    ok = est.make_estimate(s, K, grid, inside=np.ones(441, bool))
+    assert ok.n_points == 441 and ok.grid_shape == (21, 21)
+    failed = _Contract(what="fail").estimate(s, K, grid)
+    assert failed.status == rc.Status.FAILED and failed.count == 0 and failed.n_points == 441
+    assert "solver gave up" in failed.message
+    unstable = est.estimate(s, -10 * np.ones((1, 2)), grid)
+    assert unstable.status == rc.Status.UNSTABLE and unstable.n_points == 441
+
+
+def test_estimate_refuses_what_is_not_an_estimate_naming_the_class():
+    s, grid, K = _vdp_and_grid()
+    with pytest.raises(TypeError, match=r"_Contract\._estimate returned NoneType, not a RoaEstimate"):
+        _Contract(what="none").estimate(s, K, grid)
+    with pytest.raises(ValueError, match=r"_Contract\._estimate returned an estimate over 121 grid points for a "
+                                         r"grid \(21, 21\) of 441 points"):
+        _Contract(what="other_grid").estimate(s, K, grid)
+    with pytest.raises(TypeError, match=r"_BatchOf\._estimate_batch returned NoneType, not a list of 1"):
+        _BatchOf(what="none").estimate(s, K, grid)
+    with pytest.raises(TypeError, match=r"_BatchOf\._estimate_batch returned 1 estimates for 2 gains"):
+        _BatchOf(what="short").estimate_batch(s, [K, 0.9 * K], grid)
+    out = _BatchOf(what="tuple").estimate_batch(s, [K, 0.9 * K], grid)
+    assert len(out) == 2 and all(e.count == 441 and e.wall_time > 0 for e in out)

@@ -1,4 +1,5 @@
 import math
+import re
 
 import numpy as np
 import pytest
@@ -248,3 +249,41 @@ def test_lqr_weights_must_define_a_cost(kw, word):
     with pytest.raises(ValueError, match=word):
         rc.ControlSystem("double_integrator", f, ([-1, -1], [1, 1]), [1.0], **kw)
     rc.ControlSystem("double_integrator", f, ([-1, -1], [1, 1]), [1.0], Q=[[1.0, 0.0], [0.0, 0.0]])  # PSD Q is fine
+
+
+def _decay(x, u):
+    return -x + u
+
+
+@pytest.mark.parametrize("hints, word", [
+    ({"horizn": 10}, "unknown hint 'horizn'; known hints: horizon, converge_radius, neural_horizon"),
+    ({"horizon": 2.5}, "hint 'horizon' must be a positive integer (steps of tau), got 2.5"),
+    ({"horizon": True}, "hint 'horizon' must be a positive integer (steps of tau), got True"),
+    ({"horizon": 0}, "hint 'horizon' must be a positive integer"),
+    ({"horizon": "500"}, "hint 'horizon' must be a positive integer"),
+    ({"neural_horizon": -3}, "hint 'neural_horizon' must be a positive integer"),
+    ({"converge_radius": -1.0}, "hint 'converge_radius' must be a positive finite number, got -1.0"),
+    ({"converge_radius": 0.0}, "hint 'converge_radius' must be a positive finite number"),
+    ({"converge_radius": math.inf}, "hint 'converge_radius' must be a positive finite number"),
+    ({"converge_radius": False}, "hint 'converge_radius' must be a positive finite number"),
+    ({".depth": 3}, "unknown hint '.depth'"),
+    ({"my_estimator.": 3}, "unknown hint 'my_estimator.'"),
+    ([("horizon", 10)], "hints must be a mapping"),
+])
+def test_bad_hints_are_refused_with_their_name(hints, word):
+    with pytest.raises(ValueError, match=re.escape(f"system 'decay': {word}")):
+        rc.ControlSystem("decay", _decay, ([-1.0], [1.0]), [1.0], hints=hints)
+
+
+def test_hints_known_checked_and_plugin_namespaced():
+    assert set(rc.systems._HINT_VALUES) == set(rc.systems.HINTS)
+    s = rc.ControlSystem("decay", _decay, ([-1.0], [1.0]), [1.0],
+                         hints={"horizon": np.int64(700), "converge_radius": 1, "my_estimator.depth": [1, 2]})
+    assert s.hint("horizon") == 700 and type(s.hint("horizon")) is int
+    assert s.hint("converge_radius") == 1.0 and type(s.hint("converge_radius")) is float
+    assert s.hint("neural_horizon") == rc.systems.HINTS["neural_horizon"][0]
+    # a plug-in estimator's own hint: stored as given, read with its own fallback
+    assert s.hint("my_estimator.depth", 5) == [1, 2] and s.hint("other.depth", 5) == 5
+    assert s.with_params().hints == s.hints
+    for name in rc.benchmarks():  # the built-in benchmarks' hints are all valid
+        assert set(rc.benchmark(name).hints) <= set(rc.systems.HINTS)

@@ -5,6 +5,7 @@ import pytest
 
 import roacompare as rc
 from roacompare import testing
+from roacompare.reference import reference_roa
 
 
 class _Base(rc.RoaEstimator):
@@ -72,3 +73,35 @@ def test_parametrize_ids():
 
 def test_check_estimator_passes_builtin():
     testing.check_estimator(rc.get_estimator("quadratic"))
+
+
+class Mirrored(rc.estimator_class("quadratic")):
+    """quadratic with its certified mask mirrored, ``inside | inside[::-1]``: right on a
+    symmetric grid with odd dynamics, wrong anywhere else."""
+
+    def _estimate(self, system, loop, grid):
+        est = super()._estimate(system, loop, grid)
+        return self.make_estimate(system, loop.K, grid, inside=est.inside | est.inside[::-1], level=est.level,
+                                  lyapunov=est.lyapunov, diagnostics=est.diagnostics)
+
+
+def test_mirrored_mask_on_an_asymmetric_domain_fails_the_kit():
+    # every kit system but skewed is symmetric and odd: the mirror changes nothing there
+    bad = Mirrored()
+    testing.check_certified_sound(bad)
+    with pytest.raises(AssertionError, match=r"skewed: \d+ certified grid points are outside the simulated "
+                                             r"reference ROA"):
+        testing.check_subset_of_reference(bad)
+    with pytest.raises(AssertionError, match=r"skewed: states with x >= 1, outside its ROA"):
+        testing.check_known_roa(bad)
+    with pytest.raises(AssertionError):
+        testing.check_estimator(bad)
+
+
+def test_skewed_system_has_its_closed_form_roa():
+    s = testing.skewed_system()
+    grid = rc.StateGrid(s, 61)
+    assert not grid.symmetric
+    x = grid.points[:, 0]
+    ref = reference_roa(s, np.zeros((1, 1)), grid)
+    assert np.array_equal(ref.inside, x < 1.0 - 1e-9) and np.array_equal(ref.outside, x > 1.0 + 1e-9)
