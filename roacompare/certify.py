@@ -316,28 +316,67 @@ def _origin_hessian(grid: StateGrid, a: np.ndarray) -> np.ndarray:
     return H
 
 
+def _fitted_hessian(grid: StateGrid, a: np.ndarray):
+    """The Hessian at an origin between grid points of ``a`` (lead..., N), a function with
+    a(0) = 0 and grad a(0) = 0 (dV), fitted by least squares to ``a(x) = x^T H x / 2`` on
+    the grid points around the origin (per axis two on each side of 0, or 0 and one on
+    each side where 0 is a grid coordinate); returns (lead..., n, n), or None where the
+    origin lies outside such a block of the grid."""
+    n = grid.ndim
+    blocks = []
+    for ax in grid.axes:
+        k = int(np.searchsorted(ax, 0.0))          # ax[k - 1] < 0 <= ax[k]
+        if k < len(ax) and ax[k] == 0.0:
+            lo, hi = k - 1, k + 2
+        else:
+            lo, hi = k - 2, k + 2
+        if lo < 0 or hi > len(ax):
+            return None
+        blocks.append(np.arange(lo, hi))
+    idx = np.stack([b.ravel() for b in np.meshgrid(*blocks, indexing="ij")], axis=-1)   # (4^n, n)
+    flat = np.ravel_multi_index(tuple(idx.T), grid.shape)
+    X = grid.points[flat]
+    pairs = [(i, j) for i in range(n) for j in range(i + 1)]
+    # x^T H x / 2 = sum_i H_ii x_i^2 / 2 + sum_{i>j} H_ij x_i x_j
+    M = np.stack([X[:, i] * X[:, j] * (0.5 if i == j else 1.0) for i, j in pairs], axis=-1)
+    coef = np.linalg.lstsq(M, np.moveaxis(a[..., flat], -1, 0).reshape(len(flat), -1), rcond=None)[0]
+    H = np.empty((int(np.prod(a.shape[:-1], dtype=int)), n, n))
+    for c, (i, j) in zip(coef, pairs):
+        H[:, i, j] = H[:, j, i] = c
+    return H.reshape(a.shape[:-1] + (n, n))
+
+
 def _ratio_test(V, dV, grid, r):
     """Cells where the decrease holds by covering the ratio ``rho = dV / q`` instead of dV
     (q = 0.5 x^T H x, H the Hessian of dV at the origin by central differences): where q
     is negative definite, dV(x) < 0 exactly where rho(x) > 0, and rho, unlike dV, does not
     vanish at the origin (it tends to 1), so its covering ``rho(x_i) - L_rho,i r > 0``
     (L_rho the local maximum of |grad rho| over the 3^n neighbourhood) decides the cells
-    at and around the origin, where every dV margin fails. False everywhere when H is not
-    negative definite or the grid lacks an interior origin."""
+    at and around the origin, where every dV margin fails. An origin between grid points
+    (an asymmetric domain, an even number of points per axis) gets H fitted to dV on the
+    grid points around it (:func:`_fitted_hessian`), and the coverings of the points
+    around it decide its cell. False everywhere when H is not negative definite or the
+    origin is not inside the grid (a grid point of its own, or two on each side per axis)."""
     lead = V.shape[:-1]
     none = np.zeros(V.shape, bool)
-    if grid.origin_index is None or min(grid.shape) < 3:
+    if min(grid.shape) < 3:
         return none
-    o = np.unravel_index(grid.origin_index, grid.shape)
-    if any(oi == 0 or oi == s - 1 for oi, s in zip(o, grid.shape)):
-        return none
-    H = _origin_hessian(grid, dV)
+    if grid.origin_index is not None:
+        o = np.unravel_index(grid.origin_index, grid.shape)
+        if any(oi == 0 or oi == s - 1 for oi, s in zip(o, grid.shape)):
+            return none
+        H = _origin_hessian(grid, dV)
+    else:
+        H = _fitted_hessian(grid, dV)
+        if H is None:
+            return none
     neg_def = np.linalg.eigvalsh(H)[..., -1] < 0
     X = grid.points
     q = 0.5 * np.einsum("ni,...ij,nj->...n", X, H, X)
     with np.errstate(divide="ignore", invalid="ignore"):
         rho = np.where(q < 0, dV / np.where(q < 0, q, -1.0), -np.inf)
-    rho[..., grid.origin_index] = 1.0
+    if grid.origin_index is not None:
+        rho[..., grid.origin_index] = 1.0
     with np.errstate(invalid="ignore"):
         g = _grid_gradient(grid, grid.reshape(np.where(np.isfinite(rho), rho, np.nan)), len(lead))
     L_rho = _local_max(grid, np.linalg.norm(g.reshape(lead + (grid.n_points, grid.ndim)), axis=-1))
@@ -589,8 +628,12 @@ class _Prover:
         return out
 
     def enclose(self, lo, hi):
+        """V's enclosure over the boxes, a NaN bound read as no bound (-inf, +inf): an
+        undecided enclosure (an overflow, a function of a range it is not defined on)
+        proves nothing, where a NaN would pass every comparison as false."""
         vlo, vhi = self.V.enclose(lo, hi)
-        return np.asarray(vlo, float), np.asarray(vhi, float)
+        vlo, vhi = np.asarray(vlo, float), np.asarray(vhi, float)
+        return np.where(np.isnan(vlo), -np.inf, vlo), np.where(np.isnan(vhi), np.inf, vhi)
 
     def decrease_bound(self, lo, hi):
         """Upper bound of dV over each box (mean-value form), and lower bound of dV and
@@ -799,7 +842,8 @@ def _enclosed_max(V, lo, hi) -> np.ndarray:
     """Rigorous upper bounds (M,) of V over the boxes: ``V.enclose_upper`` where V has
     it, else the upper half of ``V.enclose``."""
     upper = getattr(V, "enclose_upper", None)
-    return np.asarray(upper(lo, hi) if callable(upper) else V.enclose(lo, hi)[1], float)
+    vhi = np.asarray(upper(lo, hi) if callable(upper) else V.enclose(lo, hi)[1], float)
+    return np.where(np.isnan(vhi), np.inf, vhi)       # an undecided bound is no bound
 
 
 def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):

@@ -57,12 +57,19 @@ def _up(x):
     return np.nextafter(x, np.inf)
 
 
+_MAX = np.finfo(float).max
+
+
 def _wdn(x):
-    return x - (np.abs(x) * REL + _TINY)
+    # an overflowed lower bound (+inf: the real value exceeds the largest float) widens
+    # from the largest float, not to inf - inf = NaN
+    m = np.minimum(x, _MAX)
+    return m - (np.abs(m) * REL + _TINY)
 
 
 def _wup(x):
-    return x + (np.abs(x) * REL + _TINY)
+    m = np.maximum(x, -_MAX)
+    return m + (np.abs(m) * REL + _TINY)
 
 
 def _bounds(x):
@@ -305,7 +312,9 @@ def _hits(lo, hi, phase, period):
     """True where [lo, hi] may contain phase + k * period (conservatively)."""
     t_lo = (lo - phase) / period
     t_hi = (hi - phase) / period
-    tol = 1e-9
+    # the quotients' rounding (and that of the stored phase and period) grows with |t|:
+    # a few ulps of t, far above 1e-9 periods for arguments beyond about 1e7
+    tol = 1e-9 + 16 * np.finfo(float).eps * np.maximum(np.abs(t_lo), np.abs(t_hi))
     return np.floor(t_hi + tol) >= np.ceil(t_lo - tol)
 
 
@@ -734,8 +743,13 @@ def quadratic_range(P, lo, hi):
     convexity: ``V(x) >= V(x*) + grad V(x*) . (x - x*)`` for any x*, minimized over the
     box in interval arithmetic at the computed minimizer x*. For a P that is not
     positive definite the natural interval extension is returned (valid, not exact).
+    P must be symmetric (ValueError otherwise: x^T P x is that of its symmetric part,
+    whose rounding these bounds would not cover).
     """
     P = np.asarray(P, float)
+    if P.ndim != 2 or P.shape[0] != P.shape[1] or not np.array_equal(P, P.T):
+        raise ValueError(f"quadratic_range needs a symmetric square P, got {P.tolist()!r}; "
+                         f"pass its symmetric part (P + P.T) / 2")
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     n = P.shape[0]

@@ -168,6 +168,32 @@ def test_front_end_names_malformed_closed_loop_input():
     assert ok.level == rc.certify_lyapunov(V, loop.step, g).level > 0
 
 
+@pytest.mark.parametrize("domain, points", [(([-1.0, -4.0], [2.0, 4.0]), 41), (([-2.0, -4.0], [2.0, 4.0]), 40)])
+def test_lipschitz_mode_with_the_origin_between_grid_points(domain, points):
+    # An asymmetric domain or an even number of points per axis leaves the origin off the
+    # grid: the mode certified nothing there (its ratio test needed an origin grid point),
+    # where the grid mode certifies most of the set. H is now fitted around the origin.
+    def f(x, u):
+        return np.stack([x[..., 1], 4.0 * np.sin(x[..., 0]) - x[..., 1] + u[..., 0]], axis=-1)
+
+    s = rc.ControlSystem("offgrid", f, domain, [3.0])
+    loop = rc.ClosedLoop(s, rc.lqr_gain(s))
+    V = rc.quadratic_form(rc.cost_matrix(s, loop.K))
+    grid = rc.StateGrid(s, points)
+    assert grid.origin_index is None
+    c = rc.certify_lyapunov(V, loop.step, grid, mode="lipschitz", gradient=V.gradient)
+    g = rc.certify_lyapunov(V, loop.step, grid, mode="grid")
+    assert 0.25 * g.inside.sum() < c.inside.sum() <= g.inside.sum()
+    X = np.random.default_rng(1).uniform(*s.domain, (200000, 2))
+    X = X[V(X) < float(c.level)][:500]
+    assert len(X) == 500 and (V(loop.step(X)) < V(X)).all()
+    x, ok = X.copy(), np.ones(len(X), bool)
+    for _ in range(3000):
+        x = loop.step(x)
+        ok &= s.in_domain(x)
+    assert (ok & (np.linalg.norm(x, axis=1) < 1e-3)).all()
+
+
 def test_lipschitz_mode_covers_the_cells_near_the_origin_too():
     # The review's counterexample: the mode's old "linear region" was checked at grid
     # points only, and on 11 points per axis held the grid mode's whole set (level 25813),

@@ -396,3 +396,75 @@ def test_convex_quadratic_is_reported_whole_and_others_restricted():
     # box from a state to its cell's corner may poke out of the ellipse)
     assert not m[plain(xs) >= float(cert.level)].any()
     assert m[inner].mean() > 0.99
+
+
+def test_an_undecided_enclosure_proves_nothing():
+    # V = sqrt(1 + x^T P x) - 1 whose hooks enclose sqrt of a range reaching below -1 as NaN
+    # on the faces x2 = +-1: NaN compared false everywhere, so the containment check was
+    # skipped (level 2.298 claimed, above min V = 2.248 on the face) and 198 cells were
+    # dropped without a proof. A NaN bound is no bound now.
+    from roacompare.interval import mat_vec
+    s = rc.benchmark("pendulum_a")
+    loop = rc.ClosedLoop(s, rc.lqr_gain(s))
+    P = np.asarray(rc.cost_matrix(s, loop.K), float)
+
+    def V(x):
+        x = np.asarray(x, float)
+        return np.sqrt(1 + np.sum((x @ P) * x, -1)) - 1
+
+    def parts(lo, hi):
+        X = Interval(lo, hi)
+        q = X[..., 0] * X[..., 0] * P[0, 0] + X[..., 0] * X[..., 1] * (2 * P[0, 1]) + X[..., 1] * X[..., 1] * P[1, 1]
+        return X, np.sqrt(q + 1.0)
+
+    def enclose(lo, hi):
+        _, r = parts(lo, hi)
+        v = r - 1.0
+        return v.lo, v.hi
+
+    def gradient_enclose(lo, hi):
+        X, r = parts(lo, hi)
+        G = mat_vec(Interval(P), X) / Interval(r.lo[..., None], r.hi[..., None])
+        return G.lo, G.hi
+
+    def hessian_enclose(lo, hi):
+        X, r = parts(lo, hi)
+        PX = mat_vec(Interval(P), X)
+        r3 = r * r * r
+        H = [[P[i, j] / r - PX[..., i] * PX[..., j] / r3 for j in range(2)] for i in range(2)]
+        return tuple(np.stack([np.stack([getattr(H[i][j], b) for j in range(2)], -1) for i in range(2)], -2)
+                     for b in ("lo", "hi"))
+
+    V.enclose, V.gradient_enclose, V.hessian_enclose = enclose, gradient_enclose, hessian_enclose
+    with np.errstate(all="ignore"):
+        assert np.isnan(enclose(np.array([[-1.0, 0.95]]), np.array([[1.0, 1.0]]))[0]).any()
+        c = rc.certify_lyapunov(V, loop.step, rc.StateGrid(s, 41), mode="verified")
+    t = np.linspace(-1, 1, 20001)
+    face_min = min(V(np.stack([t, np.full_like(t, y)], -1)).min() for y in (-1.0, 1.0))
+    assert float(c.level) <= face_min
+
+
+def test_interval_overflow_far_arguments_and_asymmetric_forms():
+    with np.errstate(all="ignore"):
+        # an overflowing bound is the largest float, never NaN
+        e = np.exp(Interval(710.0, 711.0))
+        cube, neg = Interval(1e103, 2e103) ** 3, Interval(-2e103, -1e103) ** 3
+    big = np.finfo(float).max
+    assert big * 0.99 < e.lo < big and e.hi == np.inf
+    assert big * 0.99 < cube.lo < big and -big < neg.hi < -big * 0.99
+    # sin of an interval around a trough -pi/2 + 2 pi k, k = 1592012753 (checked at 300
+    # bits): its lower bound is -1 (the quotient by 2 pi rounds by more than 1e-9 periods)
+    r = np.sin(Interval(np.array([10002911136.921328]), np.array([10002911136.92133])))
+    assert r.lo[0] == -1.0
+    # a non-symmetric P: quadratic_form's hooks are those of its symmetric part
+    P = np.array([[2.0, 1.0], [0.0, 2.0]])
+    V = rc.quadratic_form(P)
+    x = np.array([[1.0, 1.0]])
+    assert V(x)[0] == 5.0 and np.array_equal(V.P, [[2.0, 0.5], [0.5, 2.0]])
+    lo, hi = V.enclose(x, x)
+    assert lo[0] <= 5.0 <= hi[0]
+    glo, ghi = V.gradient_enclose(x, x)
+    assert np.all(glo <= [5.0, 5.0]) and np.all([5.0, 5.0] <= ghi)
+    assert np.array_equal(V.hessian_enclose(x, x)[0][0], [[4.0, 1.0], [1.0, 4.0]])
+    with pytest.raises(ValueError, match="symmetric"):
+        quadratic_range(P, x, x)
