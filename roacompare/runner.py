@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import hashlib
+import inspect
 import io
 import json
 import os
@@ -42,7 +43,8 @@ from .registry import available_estimators, estimator_class, get_estimator, miss
 from .systems import benchmark, benchmarks
 
 __all__ = ["calibrate", "project", "SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
-           "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version"]
+           "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version",
+           "input_fingerprints"]
 
 PROFILES = ("smoke", "quick", "paper")
 
@@ -384,6 +386,64 @@ def code_version() -> str:
     return _CODE_VERSION
 
 
+def _system_fingerprint(system) -> str:
+    """A hash of what a system's results depend on: its limits, weights, step, gain range,
+    parameters, hints, grid resolution and its dynamics, evaluated at fixed probe states
+    and inputs in its domain (a changed constant inside ``f`` changes them)."""
+    h = hashlib.sha256()
+    lo, hi = (np.asarray(a, float) for a in system.domain)
+    glo, ghi = (np.asarray(a, float) for a in system.gain_range)
+    for a in (lo, hi, np.ravel(system.u_max), system.Q, system.R, glo, ghi):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    h.update(json.dumps([system.name, float(system.tau), sorted((k, float(v)) for k, v in system.params.items()),
+                         sorted((k, repr(v)) for k, v in system.hints.items()), system.points_per_dim,
+                         bool(system.polynomial)]).encode())
+    rng = np.random.default_rng(20261220)
+    X = lo + (hi - lo) * rng.random((64, len(lo)))
+    U = np.ravel(system.u_max) * (2.0 * rng.random((64, system.n_inputs)) - 1.0)
+    try:
+        with np.errstate(all="ignore"):
+            # in float32: another machine's libm may differ in the last bits of f's float64
+            # values, and moving a results directory there must not look like a change
+            h.update(np.ascontiguousarray(system.f(X, U), dtype=np.float32).tobytes())
+    except Exception as exc:  # the run will name it; the fingerprint only needs to be stable
+        h.update(type(exc).__name__.encode())
+    return h.hexdigest()[:16]
+
+
+def _estimator_fingerprint(name: str) -> str | None:
+    """A hash of a plug-in estimator's module source (None for roacompare's own
+    estimators, which :func:`code_version` covers, and for classes without a source file)."""
+    cls = estimator_class(name)
+    module = sys.modules.get(cls.__module__)
+    if cls.__module__.split(".")[0] == "roacompare" or module is None:
+        return None
+    try:
+        src = Path(inspect.getsourcefile(module) or "").read_bytes()
+    except (TypeError, OSError):
+        try:
+            src = inspect.getsource(cls).encode()
+        except (TypeError, OSError):
+            return None
+    return hashlib.sha256(src).hexdigest()[:16]
+
+
+def input_fingerprints(specs: dict[str, dict], estimators: dict[str, list[str]]) -> dict[str, str]:
+    """What the results of a run depend on besides the specs, the seed and roacompare's own
+    code (:func:`code_version`): ``"system:<name>"`` for every system the specs run on
+    (:func:`_system_fingerprint`) and ``"estimator:<name>"`` for every plug-in estimator
+    they use (its module's source). :meth:`Runner.check_inputs` refuses to mix results of
+    a system or plug-in that changed since they were written."""
+    out = {}
+    for name in dict.fromkeys(b for spec in specs.values() for b in spec["benchmarks"]):
+        out[f"system:{name}"] = _system_fingerprint(benchmark(name))
+    for name in dict.fromkeys(e for ests in estimators.values() for e in ests):
+        fp = _estimator_fingerprint(name)
+        if fp is not None:
+            out[f"estimator:{name}"] = fp
+    return out
+
+
 # ----------------------------------------------------------------------------- storage
 class RunsFile:
     """Append-only CSV of rows: one complete line per ``os.write``, fsynced."""
@@ -637,6 +697,7 @@ class Runner:
                 raise RunnerError(f"{self.out} holds results of another {key.replace('_', ' ')} "
                                   f"({old.get(key)!r}, now {mine[key]!r}); use --fresh or another --out")
         mine["experiments"] = dict(old.get("experiments", {}))
+        mine["inputs"] = dict(old.get("inputs", {}))
         mine["files"] = list(dict.fromkeys(old.get("files", []) + mine["files"]))
         return mine
 
@@ -651,6 +712,21 @@ class Runner:
         new = [n for n in names if n not in self.manifest["files"]]
         if new or not self.manifest_path.exists():
             self.manifest["files"] += new
+            self._write_manifest()
+
+    def check_inputs(self, fingerprints: dict[str, str]) -> None:
+        """Refuse results of a system or plug-in estimator that changed since they were
+        written (:func:`input_fingerprints`: a user's own system with another constant in
+        its dynamics read the old rows back as done); record the new ones."""
+        old = self.manifest.setdefault("inputs", {})
+        changed = [k for k, v in fingerprints.items() if k in old and old[k] != v]
+        if changed:
+            what = ", ".join(f"{k.split(':', 1)[0]} {k.split(':', 1)[1]!r}" for k in changed)
+            raise RunnerError(f"{self.out} holds results computed with another definition of {what} (its "
+                              f"dynamics, limits, parameters, hints or source changed since); use --fresh or "
+                              f"another --out")
+        if any(old.get(k) != v for k, v in fingerprints.items()):
+            old.update(fingerprints)
             self._write_manifest()
 
     def register(self, spec: dict) -> None:

@@ -698,3 +698,43 @@ def test_tables_list_rows_in_the_cells_order_whatever_order_they_finished_in(tmp
         other = pd.read_csv(pool / name)
         keep = [c for c in df.columns if not c.endswith("_s")]
         pd.testing.assert_frame_equal(other[keep], df[keep])
+
+
+def test_a_changed_user_system_or_plugin_is_not_read_back(tmp_path, monkeypatch):
+    # resuming read the old rows back as done after a constant inside the user's own
+    # dynamics changed (the README promises results are never mixed)
+    import roacompare as rc
+    from roacompare import registry, systems
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+    gravity = {"g": 4.0}
+
+    def f(x, u):
+        return np.stack([x[..., 1], gravity["g"] * np.sin(x[..., 0]) - x[..., 1] + u[..., 0]], axis=-1)
+
+    rc.register_system("fp_pendulum", lambda **p: rc.ControlSystem("fp_pendulum", f, ([-2, -4], [2, 4]), [3.0]))
+    out = tmp_path / "o"
+    run = dict(profile="smoke", estimators=["quadratic"], systems=["fp_pendulum"], out=out)
+    first = rc.run_experiment("table2", **run)["runs"]
+    again = rc.run_experiment("table2", **run)["runs"]          # unchanged: resumed
+    pd.testing.assert_frame_equal(first, again)
+    gravity["g"] = 8.0
+    with pytest.raises(runner.RunnerError, match="another definition of system 'fp_pendulum'"):
+        rc.run_experiment("table2", **run)
+    assert len(pd.read_csv(out / "runs.csv")) == len(first)      # nothing lost
+    assert rc.run_experiment("table2", **{**run, "out": tmp_path / "p"})["runs"]["fitness"].notna().all()
+    # a plug-in estimator's module source is part of what results depend on
+    mod = tmp_path / "fp_plugin_mod.py"
+    mod.write_text("from roacompare.estimators.quadratic import QuadraticEstimator\n"
+                   "class FpEstimator(QuadraticEstimator):\n    name = 'fp_est'\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    import fp_plugin_mod
+    registry.register_estimator(fp_plugin_mod.FpEstimator)
+    specs = {"x": {"benchmarks": ["pendulum_a"]}}
+    fp = runner.input_fingerprints(specs, {"x": ["quadratic", "fp_est"]})
+    assert set(fp) == {"system:pendulum_a", "estimator:fp_est"}       # built-ins: code_version's
+    mod.write_text(mod.read_text() + "# changed\n")
+    assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["estimator:fp_est"] != fp["estimator:fp_est"]
+    assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["system:pendulum_a"] == fp["system:pendulum_a"]
