@@ -127,6 +127,28 @@ def per_key(value, key):
     return value
 
 
+def grid_points(value, name: str):
+    """Points per axis of a grid key (``points_per_dim``, ``search_grid``, ``report_grid``;
+    ``points``, a list, entry by entry) for benchmark ``name``. A value listed under the
+    benchmark's own name is used as given; one given once for every benchmark or under
+    'default' is a 2-state resolution, and a system with n states gets about as many grid
+    points in all: ``v^(2/n)`` per axis, rounded to an odd number when v is odd (a
+    symmetric domain keeps the origin on the grid), at least 3 (``--system`` with a
+    4-state system asked the quick profile's 251 points per axis, 4e9 states, before)."""
+    listed = isinstance(value, dict) and name in value
+    v = per_key(value, name)
+    n = benchmark(name).n_states
+    if listed or n == 2:
+        return v
+
+    def scale(p):
+        x = float(p) ** (2.0 / n)
+        q = 2 * int(round((x - 1.0) / 2.0)) + 1 if p % 2 else int(round(x))
+        return max(3, q)
+
+    return list(dict.fromkeys(scale(p) for p in v)) if isinstance(v, list) else scale(v)
+
+
 def cell_seed(global_seed: int, cell_id: str) -> int:
     """The seed of a cell: a hash of the run seed and the cell id (executor-independent)."""
     return int(hashlib.sha256(f"{global_seed}:{cell_id}".encode()).hexdigest()[:8], 16)
@@ -294,8 +316,8 @@ class SynthesisKind(ExperimentKind):
         report = spec.get("report_grid")
         return self._cell(spec, cell_id, seed, kind="synthesis", benchmark=b, estimator=est,
                           estimator_params=params, objective=objective, weights=weights, particles=particles,
-                          run=run, points_per_dim=per_key(s.get("search_grid", s.get("points_per_dim")), b),
-                          report_points_per_dim=None if report is None else per_key(report, b),
+                          run=run, points_per_dim=grid_points(s.get("search_grid", s.get("points_per_dim")), b),
+                          report_points_per_dim=None if report is None else grid_points(report, b),
                           max_iter=s["max_iter"], gbest_update=s.get("gbest_update", "iteration"),
                           patience=s["patience"], variant=s.get("variant", "trelea"),
                           sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
@@ -559,7 +581,7 @@ class GridSweepKind(ExperimentKind):
         cells = []
         for est, s, params in self._per_estimator_specs(spec, estimators):
             for b in s["benchmarks"]:
-                for n in per_key(s["points"], b):
+                for n in grid_points(s["points"], b):
                     cells.append(self._cell(spec, f"{spec['name']}/{b}/{est}/N{n}", seed, benchmark=b, estimator=est,
                                             estimator_params=params, points_per_dim=n))
         return cells
@@ -764,7 +786,7 @@ class ComparisonKind(SynthesisKind):
             for gid, source, K in self._gains(spec, seed, b, synthesized):
                 cells.append(self._cell(
                     spec, f"{spec['name']}/{b}/eval/{gid}", seed, kind="evaluation", benchmark=b, gain_id=gid,
-                    gain_source=source, K=K, evaluators=scorers, points_per_dim=per_key(spec["points_per_dim"], b),
+                    gain_source=source, K=K, evaluators=scorers, points_per_dim=grid_points(spec["points_per_dim"], b),
                     audit_samples=spec.get("audit_samples", 100), audit_steps=spec.get("audit_steps", 1000),
                     audit_substeps=spec.get("audit_substeps", 10),
                     reference_horizon=spec.get("reference_horizon", 4), estimator="", estimator_params={}))

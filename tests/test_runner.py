@@ -738,3 +738,24 @@ def test_a_changed_user_system_or_plugin_is_not_read_back(tmp_path, monkeypatch)
     mod.write_text(mod.read_text() + "# changed\n")
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["estimator:fp_est"] != fp["estimator:fp_est"]
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["system:pendulum_a"] == fp["system:pendulum_a"]
+
+
+def test_a_grid_value_for_every_benchmark_keeps_the_point_count_on_other_dimensions(monkeypatch):
+    # the quick profile's 251 report points per axis, given for every benchmark, asked
+    # 251^4 = 4e9 states of a 4-state system run with --system
+    import roacompare as rc
+    from roacompare import systems
+    from roacompare.kinds import grid_points
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+    for n in (1, 3, 4):
+        rc.register_system(f"lin{n}", lambda n=n, **p: rc.ControlSystem(
+            f"lin{n}", lambda x, u: -x + u[..., :1], ([-1.0] * n, [1.0] * n), [1.0]))
+    assert grid_points({"default": 251, "aircraft_pitch": 41}, "aircraft_pitch") == 41   # listed: as given
+    assert grid_points({"default": 251}, "pendulum_a") == 251
+    assert [grid_points(251, f"lin{n}") for n in (1, 3, 4)] == [63001, 39, 15]
+    assert grid_points({"default": 101}, "lin4") == 11 and grid_points(40, "lin3") == 12   # odd stays odd
+    assert grid_points([11, 21, 41], "lin4") == [3, 5, 7]
+    specs, ests = runner.plan(["table1"], "quick", estimators=["quadratic"], systems=["lin4"])
+    cells = runner.expand(specs["table1"], ests["table1"], 0)
+    assert {(c["points_per_dim"], c["report_points_per_dim"]) for c in cells} == {(11, 15)}
