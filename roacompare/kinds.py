@@ -676,10 +676,13 @@ class TrajectoriesKind(ExperimentKind):
                     for r in range(0, spec["steps"] + 1, every):
                         u = cl.control(traj[r])
                         for i, label in enumerate(spec["labels"]):
-                            row = dict(benchmark=b, estimator=est, controller=ctrl, K=_gain_json(np.ravel(K), 6),
+                            row = dict(benchmark=b, estimator=est, controller=ctrl, K=_gain_json(K, 6),
                                        initial=label, step=r, t=r * system.tau)
                             row.update({f"x{j}": traj[r, i, j] for j in range(system.n_states)})
-                            row["u"] = u[i, 0]
+                            if system.n_inputs == 1:
+                                row["u"] = u[i, 0]
+                            else:   # one column per input (u0, u1, ...), as the states
+                                row.update({f"u{j}": u[i, j] for j in range(system.n_inputs)})
                             out.append(row)
         return {f"{self.output(spec)}.csv": pd.DataFrame(out)}
 
@@ -948,8 +951,16 @@ def _evaluation_tables(stem, ev, syn):
 
 def _pareto_tables(syn):
     out = {}
+    shapes = {}
+
+    def gain(b, flat):     # a visited front point stores K flat: as the runs' (m, n) JSON
+        if b not in shapes:
+            system = benchmark(b)
+            shapes[b] = (system.n_inputs, system.n_states)
+        return json.dumps(np.reshape(flat, shapes[b]).tolist())
+
     for est, d in syn.groupby("estimator"):
-        pts = [dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=json.dumps(p[2:]))
+        pts = [dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=gain(r["benchmark"], p[2:]))
                for _, r in d.iterrows() if isinstance(r["front"], str) and r["front"] for p in json.loads(r["front"])]
         rows_out = []
         P = pd.DataFrame(pts)

@@ -759,3 +759,30 @@ def test_a_grid_value_for_every_benchmark_keeps_the_point_count_on_other_dimensi
     specs, ests = runner.plan(["table1"], "quick", estimators=["quadratic"], systems=["lin4"])
     cells = runner.expand(specs["table1"], ests["table1"], 0)
     assert {(c["points_per_dim"], c["report_points_per_dim"]) for c in cells} == {(11, 15)}
+
+
+def test_multi_input_gains_keep_their_shape_in_every_table(tmp_path, monkeypatch):
+    # fig1 wrote K flattened (K_0_2 was K[1, 0]) and only input 0; the Pareto table mixed
+    # flat (visited) and nested (weights) gains, so it had no K_i_j columns at all
+    import roacompare as rc
+    from roacompare import systems
+
+    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+
+    def f(x, u):
+        return np.stack([x[..., 1] + u[..., 0], np.sin(x[..., 0]) - x[..., 1] + u[..., 1]], axis=-1)
+
+    rc.register_system("twoin", lambda **p: rc.ControlSystem("twoin", f, ([-1.0, -1.0], [1.0, 1.0]), [1.0, 1.0]))
+    res = rc.run_experiment(["fig1", "comparison"], profile="smoke", estimators=["quadratic"], systems=["twoin"],
+                            out=tmp_path / "o")
+    tr = res["fig1_trajectories"]
+    assert {"u0", "u1", "K_1_0", "K_1_1"} <= set(tr.columns) and "K_0_2" not in tr.columns
+    lqr = tr[tr["controller"] == "K_LQR"].iloc[0]
+    K = rc.lqr_gain(rc.benchmark("twoin"))
+    assert np.allclose(json.loads(lqr["K"]), np.round(K, 6)) and lqr["K_1_0"] == pytest.approx(K[1, 0], abs=1e-6)
+    first = tr[(tr["controller"] == "K_LQR") & (tr["step"] == 0)].iloc[0]
+    u = rc.ClosedLoop(rc.benchmark("twoin"), K).control(np.array([[first["x0"], first["x1"]]]))[0]
+    assert [first["u0"], first["u1"]] == pytest.approx(u.tolist())
+    front = res["pareto_quadratic"]
+    assert len(front) and {"K_0_0", "K_1_1"} <= set(front.columns)
+    assert all(np.shape(json.loads(k)) == (2, 2) for k in front["K"])
