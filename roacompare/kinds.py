@@ -149,6 +149,14 @@ def grid_points(value, name: str):
     return list(dict.fromkeys(scale(p) for p in v)) if isinstance(v, list) else scale(v)
 
 
+def _check_params(spec: dict, est: str, params: dict) -> None:
+    """The estimator accepts the hyperparameters (it validates them when constructed)."""
+    try:
+        get_estimator(est, **params)
+    except (TypeError, ValueError) as exc:
+        raise SpecError(f"{spec.get('source', spec['name'])}: key 'estimator_params.{est}': {exc}") from None
+
+
 def cell_seed(global_seed: int, cell_id: str) -> int:
     """The seed of a cell: a hash of the run seed and the cell id (executor-independent)."""
     return int(hashlib.sha256(f"{global_seed}:{cell_id}".encode()).hexdigest()[:8], 16)
@@ -197,7 +205,11 @@ class ExperimentKind:
 
     def check_estimators(self, spec: dict, estimators: list[str]) -> None:
         """Checks of a resolved spec against the estimators it will run (known once the
-        command line has chosen them, before any cell runs); raises :class:`SpecError`."""
+        command line has chosen them, before any cell runs); raises :class:`SpecError`.
+        Here: every estimator accepts its ``estimator_params`` (a misspelt hyperparameter
+        failed each cell at run time)."""
+        for est, _, params in self._per_estimator_specs(spec, estimators):
+            _check_params(spec, est, params)
 
     def dependencies(self, spec: dict) -> list[str]:
         """Experiments whose rows this one's pivot reads."""
@@ -727,10 +739,13 @@ class ComparisonKind(SynthesisKind):
         """Every scorer has its certifier modes: a ``certifier_modes`` table without a
         'default' must name every estimator the comparison scores with (else stage 2,
         after every synthesis, would be the first to find out)."""
+        super().check_estimators(spec, estimators)
         try:
-            self._scorers(spec, estimators)
+            scorers = self._scorers(spec, estimators)
         except SpecError as exc:
             raise SpecError(f"{spec.get('source', spec['name'])}: key 'certifier_modes': {exc}") from None
+        for est, params in scorers:
+            _check_params(spec, est, params)
 
     def _syntheses(self, spec, estimators, seed):
         cells = []

@@ -786,3 +786,18 @@ def test_multi_input_gains_keep_their_shape_in_every_table(tmp_path, monkeypatch
     front = res["pareto_quadratic"]
     assert len(front) and {"K_0_0", "K_1_1"} <= set(front.columns)
     assert all(np.shape(json.loads(k)) == (2, 2) for k in front["K"])
+
+
+def test_misspelt_hyperparameters_are_refused_when_the_run_is_planned(tmp_path, capsys):
+    # each cell failed at run time with the estimator's message; now nothing runs
+    spec = _write(tmp_path, GOOD + "estimator_params = { quadratic = { certifer = 'grid' } }\n")
+    with pytest.raises(SpecError, match="key 'estimator_params.quadratic'.*certifer") as info:
+        runner.plan([spec], "quick", estimators=["quadratic"])
+    assert "spec.toml" in str(info.value)
+    bad = _write(tmp_path, GOOD + "estimator_params = { quadratic = { certifier = 'nope' } }\n", "bad.toml")
+    out = tmp_path / "o"
+    assert main(["--experiment", bad, "--quiet", "--no-plots", "--out", str(out), "--estimator", "quadratic"]) == 2
+    assert "'nope'" in capsys.readouterr().err and not out.exists()
+    # an estimator the command line leaves out is not checked
+    specs, ests = runner.plan([spec], "quick", estimators=["sampling"])
+    assert ests["mini"] == ["sampling"]
