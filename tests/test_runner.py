@@ -645,20 +645,8 @@ def _alive(pid):
 
 
 def test_a_certifier_modes_table_must_cover_every_scorer_before_anything_runs(tmp_path, capsys):
-    text = """
-name = "cmp"
-kind = "comparison"
-benchmarks = ["pendulum_a"]
-objectives = ["K_O"]
-particles = [3]
-weights = [1.0, 1.0]
-max_iter = 1
-patience = 1
-points_per_dim = 11
-sample_gains = 1
-estimators = ["quadratic", "sampling"]
-certifier_modes = { quadratic = ["grid"] }
-"""
+    text = GOOD.replace('name = "mini"', 'name = "cmp"').replace('kind = "synthesis"', 'kind = "comparison"') + \
+        'sample_gains = 1\nestimators = ["quadratic", "sampling"]\ncertifier_modes = { quadratic = ["grid"] }\n'
     spec = _write(tmp_path, text)
     with pytest.raises(SpecError, match="key 'certifier_modes': no value for 'sampling' and no 'default'") as info:
         runner.plan([spec], "quick")
