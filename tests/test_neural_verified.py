@@ -217,3 +217,18 @@ def test_verify_budget_lowers_the_level_never_claims_more():
     assert small.level < ver.level and not (small.inside & ~ver.inside).any()
     with pytest.raises(ValueError, match="verify_budget"):
         rc.get_estimator("neural", verify_budget=0)
+
+
+def test_enclosure_of_boxes_too_wide_to_cut_is_the_trivial_one():
+    # a box wider than MAX_PIECES pieces overflowed the piece count (no piece: the
+    # enclosure came back inverted, (inf, -inf)), and so did boxes reaching infinity
+    from roacompare.estimators.neural.network import _Enclosure
+    rng = np.random.default_rng(0)
+    enc = _Enclosure([rng.normal(size=(8, 2)), rng.normal(size=(8, 8)) / 3], np.ones(2))
+    with np.errstate(all="ignore"):
+        for lo, hi in [([-1e18, -1e18], [1e18, 1e18]), ([1e300, 1e300], [1e300, 1e300]),
+                       ([-np.inf, -1.0], [1.0, 1.0]), ([-1e4, -1e4], [1e4, 1e4])]:
+            vlo, vhi = enc.enclose(np.array([lo]), np.array([hi]))
+            assert 0.0 <= vlo[0] <= vhi[0] <= 8.0, (lo, hi, vlo, vhi)
+    vlo, vhi = enc.enclose(np.array([[-1.0, -1.0]]), np.array([[1.0, 1.0]]))
+    assert 0.0 <= vlo[0] < vhi[0] < 8.0           # an ordinary wide box keeps its bound

@@ -639,6 +639,9 @@ class _Enclosure:
     MAX_WIDTH = 1.0 / 16
     #: Pieces of the bisection of wide boxes (at most), and its rounds.
     MAX_PIECES = 1 << 15
+    #: A box that would be cut into more pieces of MAX_WIDTH than this gets the trivial
+    #: enclosure [0, d_out] (a face of a 5-state domain is 32^4 pieces: still cut).
+    MAX_CUT = 1 << 22
     ROUNDS = 24
     #: Boxes narrower than this (relative) are enclosed by the natural extension alone.
     POINT = 2.0 ** -40
@@ -903,11 +906,21 @@ class _Enclosure:
         lo, hi, shape = self.boxes(lo, hi)
         zc, zr, zlo, zhi = self.z_cr(lo, hi)
         vlo, vhi = np.empty(len(lo)), np.empty(len(lo))
-        wide = np.max(zhi - zlo, axis=-1) > self.MAX_WIDTH if len(lo) else np.zeros(0, bool)
-        if (~wide).any():
-            vlo[~wide], vhi[~wide], _ = self._small(zc[~wide], zr[~wide])
+        with np.errstate(over="ignore", invalid="ignore"):
+            width = zhi - zlo
+            wide = np.max(width, axis=-1) > self.MAX_WIDTH if len(lo) else np.zeros(0, bool)
+            # boxes too wide to cut into MAX_CUT pieces (or reaching infinity): V =
+            # |phi|^2 with |tanh| < 1 lies in [0, d_out] everywhere
+            pieces = np.prod(np.ceil(np.minimum(width, 1e300) / self.MAX_WIDTH), axis=-1)
+            huge = ~(np.isfinite(zlo) & np.isfinite(zhi) & np.isfinite(zc) & np.isfinite(zr)).all(axis=-1) \
+                | ~(pieces <= self.MAX_CUT)
+        wide &= ~huge
+        small = ~wide & ~huge
+        if small.any():
+            vlo[small], vhi[small], _ = self._small(zc[small], zr[small])
         if wide.any():
             vlo[wide], vhi[wide] = self._wide(zlo[wide], zhi[wide])
+        vlo[huge], vhi[huge] = 0.0, float(self.Wt[-1].shape[1])
         origin = np.all((lo == 0) & (hi == 0), axis=-1)
         vlo[origin], vhi[origin] = 0.0, 0.0  # V(0) = |phi(0)|^2 = 0 exactly (phi odd)
         return vlo.reshape(shape), vhi.reshape(shape)
