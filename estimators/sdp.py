@@ -395,9 +395,10 @@ class QuadraticSdpEstimator(RoaEstimator):
         and the verified mode refutes V at the origin. The strict candidate's decrease
         is ``-delta V`` for the model, which dominates the O(tau^5) ZOH-RK4 difference.
         It is reported when it certifies more grid points (``candidate="strict"``,
-        diagnostic ``decrease_margin``), or in verified mode when its proof is the
-        largest; so no count is lower than without it. 0: no strict candidate.
-        Costs one solve and one certification.
+        diagnostic ``decrease_margin``). In verified mode it is proved in addition to
+        the candidates the run without it proves, and reported when it proves strictly
+        more; so no count is lower than without it. 0: no strict candidate.
+        Costs one solve and one certification (verified mode: at most one more proof).
     verify_budget : int
         Verified mode: the most boxes whose decrease bound is evaluated per proof
         (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
@@ -428,12 +429,13 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise ValueError(f"unknown secant {secant!r}; use one of {SECANTS}")
         for key, val, least in (("region_candidates", region_candidates, 1),
                                 ("region_refine", region_refine, 0), ("ldi_points", ldi_points, 3)):
-            if isinstance(val, bool) or int(val) != val or val < least:
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
                 raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
         if not isinstance(lqr_candidate, (bool, np.bool_)):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
-        if isinstance(decrease_margin, bool) or not (0.0 <= float(decrease_margin) < 1.0):
-            raise ValueError(f"decrease_margin must be in [0, 1), got {decrease_margin!r}")
+        if isinstance(decrease_margin, (bool, np.bool_)) or not isinstance(
+                decrease_margin, (int, float, np.integer, np.floating)) or not 0.0 <= decrease_margin < 1.0:
+            raise ValueError(f"decrease_margin must be a number in [0, 1), got {decrease_margin!r}")
         check_budget(verify_budget)
         self._store_params(locals())
         self._models = weakref.WeakKeyDictionary()
@@ -501,7 +503,8 @@ class QuadraticSdpEstimator(RoaEstimator):
         return float(self.decrease_margin) * max(1.0 - rho * rho, 0.0)
 
     # -- estimation ------------------------------------------------------------------
-    #: Verified mode: the most candidates (in decreasing grid-mode count) given a proof.
+    #: Verified mode: the most candidates (in decreasing grid-mode count) given a proof,
+    #: besides the strict candidate's (see :meth:`_verified_choice`).
     VERIFY_CANDIDATES = 3
 
     def _search_mode(self):
@@ -516,14 +519,15 @@ class QuadraticSdpEstimator(RoaEstimator):
         return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient,
                                 budget=self.verify_budget), None
 
-    def _verify(self, system, loop, grid, ranked):
-        """Verified mode: prove the grid-best candidate; while a proof comes out smaller
+    def _verify(self, system, loop, grid, ranked, beat=None):
+        """Verified mode: prove the grid-best candidate; while the best proof so far (or
+        ``beat``, a proved record (P, certificate, key, grid count) to beat) is smaller
         than the next candidate's grid count (a proved level never exceeds the grid level
         of the same V, so only such a candidate can prove more), prove that one too, up to
         ``VERIFY_CANDIDATES`` proofs. ``ranked``: (grid count, P, key) in decreasing
-        count. Returns (P, certificate, key, proofs)."""
-        best = None
-        proofs = 0
+        count. Returns the best proved record (``beat`` when none proves more; None when
+        nothing was proved) and the number of proofs."""
+        best, proofs = beat, 0
         for count, P, key in ranked:
             if proofs >= self.VERIFY_CANDIDATES or (best is not None and count <= int(best[1].inside.sum())):
                 break
@@ -531,10 +535,60 @@ class QuadraticSdpEstimator(RoaEstimator):
             # a refutation at the origin costs no cell bounds: it does not count
             proofs += str(cert.limited_by) != "origin"
             if best is None or int(cert.inside.sum()) > int(best[1].inside.sum()):
-                best = (P, cert, key)
-        return best + (proofs,)
+                best = (P, cert, key, count)
+        return best, proofs
 
-    def _estimate(self, system, loop, grid):
+    def _verified_choice(self, system, loop, grid, found, beat=None):
+        """Verified mode on the candidates of :meth:`_search`: the proofs of the run
+        without the strict candidate (``decrease_margin=0``: the SDP candidates and the
+        LQR ellipsoid, its grid-mode choice first, :meth:`_verify`) and, in addition, the
+        strict candidate's. The grid-mode choice goes first: when it is the strict
+        candidate, its proof is the one the margin-free proofs must beat (a candidate
+        they skip has a grid count no larger, so it could not prove more); otherwise the
+        strict candidate is proved last, when its grid count exceeds the largest proved
+        count. Either way the proved count is the larger of the margin-free run's and
+        the strict candidate's, so never lower than without the strict candidate, at
+        most one proof more. ``beat``: a proved record (P, certificate, key, grid count)
+        to beat, or None (the caller's proofs: candidates that cannot beat it are not
+        proved).
+
+        Returns
+        -------
+        (P, cert, key, grid_count) or None, proofs
+            The best proved record (``beat`` when nothing proves more; None when nothing
+            was proved): its P and proof, its key (a region scale, ``"strict"`` or
+            ``"lqr"``) and its grid-mode count; and the number of proofs made.
+        """
+        ranked = [(v[0], v[1], r) for r, v in found["ok"].items()]
+        if found["cert_lqr"] is not None:
+            ranked.append((int(found["cert_lqr"].inside.sum()), found["P_lqr"], "lqr"))
+        # the margin-free grid-mode choice first (ties as the search broke them), then by count
+        first = found["best"] if found["plain"] == "sdp" else found["plain"]
+        ranked.sort(key=lambda t: (t[2] != first, -t[0]))
+        strict = found["strict"]
+        strict = [] if strict is None else [(strict[0], strict[1], "strict")]
+        if found["candidate"] == "strict":
+            best, proofs = self._verify(system, loop, grid, strict, beat)
+            best, more = self._verify(system, loop, grid, ranked, best)
+        else:
+            best, proofs = self._verify(system, loop, grid, ranked, beat)
+            best, more = self._verify(system, loop, grid, strict, best)
+        return best, proofs + more
+
+    def _search(self, system, loop, grid):
+        """The candidates, certified in the search mode (:meth:`_search_mode`), and the
+        search-mode choice among them.
+
+        Returns
+        -------
+        dict
+            ``ok`` (region scale -> (count, P, info, (cert, None)) of the solved SDPs),
+            ``tried``, ``errors``, ``best`` (the best region scale, NaN when none
+            solved), ``strict`` ((count, P, info, (cert, None)) or None), ``delta``,
+            ``P_lqr`` / ``cert_lqr`` (None without ``lqr_candidate``), ``plain`` (the
+            choice without the strict candidate: ``"sdp"`` or ``"lqr"``), and the
+            choice: ``candidate``, ``P``, ``cert``, ``info``.
+        """
         n_c, n_ref = int(self.region_candidates), int(self.region_refine)
         if not self._model(system).active.any():  # linear but for saturation: r is moot
             n_c, n_ref = 1, 0
@@ -579,6 +633,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             best, count, P, cert = float("nan"), -1, None, None
             info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid",
                         alpha=float("nan"))
+        sdp_count = count
         candidate = "sdp"
         strict, delta = None, 0.0
         if self.decrease_margin > 0 and ok:
@@ -593,23 +648,27 @@ class QuadraticSdpEstimator(RoaEstimator):
             if strict is not None and strict[0] > count:
                 count, P, info, (cert, _) = strict
                 candidate = "strict"
-        cert_lqr = None
+        cert_lqr = P_lqr = None
+        plain = "sdp"
         if self.lqr_candidate:
             # the LQR-cost ellipsoid, certified the same way: never less than `quadratic`
             P_lqr = strict_cost_matrix(system, loop.K)[0]
             cert_lqr, _ = self._certify(system, loop, grid, P_lqr)
+            if int(cert_lqr.inside.sum()) > sdp_count:
+                plain = "lqr"
             if int(cert_lqr.inside.sum()) > count:
                 P, cert, candidate = P_lqr, cert_lqr, "lqr"
+        return dict(ok=ok, tried=tried, errors=errors, best=best, strict=strict, delta=delta,
+                    P_lqr=P_lqr, cert_lqr=cert_lqr, plain=plain, candidate=candidate, P=P, cert=cert,
+                    info=info)
+
+    def _estimate(self, system, loop, grid):
+        found = self._search(system, loop, grid)
+        ok, best, strict, delta = found["ok"], found["best"], found["strict"], found["delta"]
+        candidate, P, cert, info = found["candidate"], found["P"], found["cert"], found["info"]
         proofs = 0
         if self.certifier == "verified":
-            ranked = [(v[0], v[1], r) for r, v in ok.items()]
-            if strict is not None:
-                ranked.append((strict[0], strict[1], "strict"))
-            if cert_lqr is not None:
-                ranked.append((int(cert_lqr.inside.sum()), P_lqr, "lqr"))
-            # the grid-mode choice first (ties as the search broke them), then by count
-            ranked.sort(key=lambda t: (t[2] != (best if candidate == "sdp" else candidate), -t[0]))
-            P, cert, key, proofs = self._verify(system, loop, grid, ranked)
+            (P, cert, key, _), proofs = self._verified_choice(system, loop, grid, found)
             candidate = key if key in ("lqr", "strict") else "sdp"
             if candidate == "sdp":
                 best, info = key, ok[key][2]
@@ -621,7 +680,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
             "region_scale": float(best),
             "level_over_sdp_level": float(cert.level),
-            "n_solves": len(tried) + (strict is not None), "n_failed_solves": len(errors),
+            "n_solves": len(found["tried"]) + (strict is not None), "n_failed_solves": len(found["errors"]),
             "decrease_margin": float(delta) if candidate == "strict" else 0.0,
             "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
         if cert.verified is not None:

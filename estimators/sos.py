@@ -13,7 +13,8 @@ import weakref
 
 import numpy as np
 
-from roacompare import EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, rk4_held
+from roacompare import (EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, quadratic_form,
+                         rk4_held)
 from roacompare.certify import MODES, check_budget
 from roacompare.lqr import strict_cost_matrix
 
@@ -415,6 +416,19 @@ class SosEstimator(RoaEstimator):
     aircraft gains), the starting V's certificate is reported, ``sos_level`` NaN and
     the message saying so; a solver failure is a failed estimate.
 
+    Verified mode (``certifier="verified"``): the search is the grid mode's; the best
+    records by grid count are proved at each degree of the continuation, from
+    ``degree`` down, and then the start: with ``initial="quadratic_sdp"`` the proofs
+    ``quadratic_sdp`` itself makes in verified mode (this estimator's solvers and
+    ``verify_budget``, its other hyperparameters default), otherwise the starting V's
+    (:meth:`_verify_all`). The largest proved set is reported, so the promise holds for
+    the proved sets too: never smaller than ``quadratic_sdp``'s verified estimate (or
+    the starting V's proof), nor than the verified estimate of a lower degree. Diagnostic
+    ``proved_candidate``: ``"sos"`` for a record of the SOS programs, else the
+    ``quadratic_sdp`` candidate proved (``"sdp"``, ``"strict"``, ``"lqr"``), whose
+    quadratic form is then the estimate's V; ``proofs``: the proofs made (at most
+    ``VERIFY_CANDIDATES`` per degree, besides ``quadratic_sdp``'s).
+
     Assumptions: ``f(0, 0) = 0``; for non-polynomial dynamics the SOS conditions hold
     for the Taylor model only, and for ``"discrete"`` for the truncated RK4 model; the
     SOS level (``sos_level``, recorded) is a design quantity. Soundness rests on the
@@ -452,8 +466,8 @@ class SosEstimator(RoaEstimator):
         ``degree``, each degree started from the best certified V of the degrees below
         (feasible for the higher-degree programs with zero higher coefficients), and
         report the best certified iterate over all of them. So raising the degree never
-        shrinks the set at the same gain (degree 4 reports at least what degree 2 does),
-        at the cost of the lower-degree programs (about +25 % time at degree 4).
+        shrinks the set at the same gain (degree 4 reports at least what degree 2 does, in
+        verified mode too), at the cost of the lower-degree programs (about +25 % time at degree 4).
         Diagnostics: ``degree_of_best`` (the degree whose program produced the reported
         V; the V may have lower degree), ``best_so_far`` (the best count after each
         degree, ``"2:15930 4:18209"``). False: degree ``degree`` only, from the quadratic.
@@ -500,6 +514,7 @@ class SosEstimator(RoaEstimator):
         self._store_params(locals())
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None
+        self._sdp_settings = None
 
     # -- building blocks -------------------------------------------------------------
     def _structure(self, system, discrete: bool, degree: int) -> _Structure:
@@ -518,20 +533,30 @@ class SosEstimator(RoaEstimator):
                                   int(self.multiplier_degree), discrete, max(mdeg, 1), symmetric)
         return per[key]
 
+    def _start_estimator(self) -> QuadraticSdpEstimator:
+        """The ``quadratic_sdp`` of the start, in the search mode (the verified mode proves
+        its candidates later), with this estimator's solvers and ``verify_budget``."""
+        settings = (self._search_mode(), self.solver, self.fallback_solver, self.verify_budget)
+        if self._sdp is None or self._sdp_settings != settings:
+            self._sdp = QuadraticSdpEstimator(certifier=settings[0], solver=self.solver,
+                                              fallback_solver=self.fallback_solver,
+                                              verify_budget=self.verify_budget)
+            self._sdp_settings = settings
+        return self._sdp
+
     def _initial_P(self, system, loop, grid):
+        """The starting P, its name (``"quadratic_sdp"`` or ``"lqr"``) and the search of
+        ``quadratic_sdp`` it came from (None for the LQR start), whose candidates the
+        verified mode proves as ``quadratic_sdp`` does (:meth:`_verify_all`)."""
         if self.initial == "quadratic_sdp":
-            if self._sdp is None or self._sdp.solver != self.solver:
-                # the start only needs P: a verified start would prove a V that is not reported
-                self._sdp = QuadraticSdpEstimator(certifier=self._search_mode(), solver=self.solver,
-                                                  fallback_solver=self.fallback_solver)
             try:
-                est = self._sdp._estimate(system, loop, grid)
+                found = self._start_estimator()._search(system, loop, grid)
                 # quadratic_sdp reports the LQR-cost ellipsoid where it certifies more
                 # ("sdp" or its strict candidate: an SDP solution either way)
-                return est.lyapunov.P, "lqr" if est.diagnostics["candidate"] == "lqr" else "quadratic_sdp"
+                return found["P"], "lqr" if found["candidate"] == "lqr" else "quadratic_sdp", found
             except EstimationError:
                 pass
-        return strict_cost_matrix(system, loop.K)[0], "lqr"
+        return strict_cost_matrix(system, loop.K)[0], "lqr", None
 
     def _level(self, st, gd, coefs, cap):
         """Level program for V = coefs on st.vbasis, rho <= cap.
@@ -578,31 +603,79 @@ class SosEstimator(RoaEstimator):
         on_grid = _GridTerms.of(self, grid).bind(V)
         return certify_lyapunov(on_grid, loop.step, grid, mode=self._search_mode(), gradient=V.gradient), V
 
-    #: Verified mode: the most iterates (in decreasing grid-mode count) given a proof.
+    #: Verified mode: the most records (in decreasing grid-mode count) given a proof per
+    #: degree of the continuation (see :meth:`_verify_all`).
     VERIFY_CANDIDATES = 2
 
-    def _verify(self, system, loop, grid, ranked):
-        """Verified mode: prove the grid-best record; while a proof comes out smaller than
-        the next record's grid count (a proved level never exceeds the grid level of the
-        same V, so only such a record can prove more), prove that one too, up to
-        ``VERIFY_CANDIDATES`` proofs. The proved set is the connected component of
-        ``{V < c}`` holding the origin, which the certifier front end reports for a V
-        that is not declared convex (``cert.inside`` and ``cert.membership``, see
-        :mod:`roacompare.certify`). Returns the record with ``cert`` the proof and
-        ``count`` the proved component's grid count, and the number of proofs."""
-        best, proofs = None, 0
+    def _verify(self, system, loop, grid, ranked, best=None, proved=None):
+        """Verified mode: prove the grid-best record; while the best proof so far (``best``,
+        a proved record to beat, or None) is smaller than the next record's grid count (a
+        proved level never exceeds the grid level of the same V, so only such a record
+        can prove more), prove that one too, up to ``VERIFY_CANDIDATES`` proofs. The
+        proved set is the connected component of ``{V < c}`` holding the origin, which
+        the certifier front end reports for a V that is not declared convex
+        (``cert.inside`` and ``cert.membership``, see :mod:`roacompare.certify`).
+        ``proved``: proofs already made (id of V -> proof), reused and extended.
+
+        Returns the best record with ``cert`` the proof and ``count`` the proved
+        component's grid count, and the number of proofs made (a reused one counts
+        toward ``VERIFY_CANDIDATES`` but is not made again)."""
+        proved = {} if proved is None else proved
+        tried, made = 0, 0
         for rec in ranked:
-            if proofs >= self.VERIFY_CANDIDATES or (best is not None and rec["count"] <= best["count"]):
+            if tried >= self.VERIFY_CANDIDATES or (best is not None and rec["count"] <= best["count"]):
                 break
             V = rec["V"]
-            cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
-                                    values=rec["cert"].values, budget=self.verify_budget)
+            cert = proved.get(id(V))
+            if cert is None:
+                cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
+                                        values=rec["cert"].values, budget=self.verify_budget)
+                proved[id(V)] = cert
+                made += str(cert.limited_by) != "origin"
             # a refutation at the origin costs no cell bounds: it does not count
-            proofs += str(cert.limited_by) != "origin"
+            tried += str(cert.limited_by) != "origin"
             count = int(cert.inside.sum())
             if best is None or count > best["count"]:
                 best = dict(rec, cert=cert, count=count, grid_count=rec["count"])
-        return best, proofs
+        return best, made
+
+    def _verify_all(self, system, loop, grid, results, sdp_found):
+        """Verified mode over the records of every degree and the start, keeping the
+        promises of the class docstring for the proved sets: never smaller than the
+        starting quadratic's, nor than a lower degree's.
+
+        For each degree d of :meth:`_degrees`, from ``degree`` down, :meth:`_verify` on
+        the records of the programs of degree <= d (those the run at degree d has),
+        ranked as that run ranks them (the grid-mode choice first, then by grid count),
+        to beat the best proof so far; then the start: with the ``quadratic_sdp`` start
+        the proofs ``quadratic_sdp`` makes in verified mode on its own candidates,
+        otherwise the starting V's. A record skipped for the best proof so far has a
+        grid count no larger (so it could not prove more): the proved count is the
+        largest of what the run at each degree and the start's ``quadratic_sdp`` would
+        prove alone. At the top degree the proofs are exactly the run's without these
+        additions, and a record is proved at most once: at most ``VERIFY_CANDIDATES``
+        proofs per degree and the start's. Returns the proved record and the number of
+        proofs made."""
+        records = [r for res in results for r in res["pool"]]
+        best, proofs, proved = None, 0, {}
+        for d in reversed(self._degrees()):
+            ranked = sorted((r for r in records if r["degree_of_best"] <= d), key=lambda r: -r["count"])
+            best, made = self._verify(system, loop, grid, ranked, best, proved)
+            proofs += made
+        if sdp_found is None:  # the starting V (each pool opens with it)
+            best, made = self._verify(system, loop, grid, [results[0]["pool"][0]], best, proved)
+            return dict(best, proved_candidate="sos"), proofs + made
+        beat = (None, best["cert"], None, None)
+        start, made = self._start_estimator()._verified_choice(system, loop, grid, sdp_found, beat)
+        if start is beat:
+            return dict(best, proved_candidate="sos"), proofs + made
+        P, cert, key, grid_count = start
+        V = quadratic_form(P)
+        V.degree = 2
+        return dict(V=V, cert=cert, count=int(cert.inside.sum()), grid_count=grid_count,
+                    sos_level=float("nan"), sos_level_over_cap=float("nan"), iteration=0,
+                    degree_of_best=self._degrees()[0],
+                    proved_candidate=key if key in ("lqr", "strict") else "sdp"), proofs + made
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):
@@ -612,14 +685,11 @@ class SosEstimator(RoaEstimator):
         if found is None:
             found = self._search(system, loop, grid)
             _SEARCHES.put(key, self.certifier, found)
-        results, start = found
+        results, start, sdp_found = found
         best = max(results, key=lambda res: res["count"])
         extra = {}
         if self.certifier == "verified":
-            # the grid-mode choice first, then every other certified iterate by grid count
-            pool = [best] + sorted((r for res in results for r in res["pool"] if r["V"] is not best["V"]),
-                                   key=lambda r: -r["count"])
-            proved, proofs = self._verify(system, loop, grid, pool)
+            proved, proofs = self._verify_all(system, loop, grid, results, sdp_found)
             best = dict(best, **{k: proved[k] for k in proved if k not in best or k in (
                 "cert", "V", "count", "sos_level", "sos_level_over_cap", "iteration", "degree_of_best")})
             cert = proved["cert"]
@@ -638,9 +708,10 @@ class SosEstimator(RoaEstimator):
                                   message=best["message"], diagnostics=diagnostics)
 
     def _search(self, system, loop, grid):
-        """The certified records of every decrease condition tried, and the start's name."""
+        """The certified records of every decrease condition tried, the start's name and
+        the ``quadratic_sdp`` search of the start (None for the LQR start)."""
         modes = {"continuous": (False,), "discrete": (True,), "best": (False, True)}[self.decrease]
-        P, start = self._initial_P(system, loop, grid)
+        P, start, sdp_found = self._initial_P(system, loop, grid)
         results, errors = [], []
         for discrete in modes:
             try:
@@ -649,7 +720,7 @@ class SosEstimator(RoaEstimator):
                 errors.append(f"{'discrete' if discrete else 'continuous'}: {exc}")
         if not results:
             raise EstimationError("sos: " + "; ".join(errors))
-        return results, start
+        return results, start, sdp_found
 
     def _degrees(self):
         """Degrees of V solved in turn: 2, 4, ..., degree with the continuation."""

@@ -160,10 +160,22 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     (dict(region_candidates=0), "region_candidates"), (dict(ldi_points=2.5), "ldi_points"),
     (dict(lqr_candidate="yes"), "lqr_candidate"), (dict(decrease_margin=1.0), "decrease_margin"),
     (dict(decrease_margin=-0.1), "decrease_margin"),
+    # of the wrong type: refused naming the hyperparameter, not a TypeError later
+    (dict(decrease_margin="0.1"), "decrease_margin"), (dict(decrease_margin=float("nan")), "decrease_margin"),
+    (dict(decrease_margin=True), "decrease_margin"), (dict(region_candidates=None), "region_candidates"),
+    (dict(region_refine="2"), "region_refine"), (dict(ldi_points=float("inf")), "ldi_points"),
+    (dict(region_candidates=5.0), "region_candidates"),
 ])
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
         QuadraticSdpEstimator(**kwargs)
+    with pytest.raises(ValueError, match=word):
+        rc.get_estimator("quadratic_sdp", **kwargs)
+
+
+def test_good_hyperparameters_of_numpy_types():
+    est = QuadraticSdpEstimator(region_candidates=np.int64(3), decrease_margin=np.float64(0.1))
+    assert est.decrease_margin == 0.1 and QuadraticSdpEstimator(decrease_margin=0).decrease_margin == 0
 
 
 @pytest.mark.parametrize("shape", ["box", "ball"])
@@ -185,6 +197,23 @@ def test_lipschitz_certifier_is_stricter(pendulum, sdp_pendulum):
     system, grid, K, _ = pendulum
     est = QuadraticSdpEstimator(certifier="lipschitz").estimate(system, K, grid)
     assert est.ok and 0 < est.count <= sdp_pendulum.count
+
+
+@pytest.mark.parametrize("K", [[[1.96992095, 3.52848298]], [[1.10048454, 3.44568708]]])
+def test_verified_strict_candidate_never_proves_less(K):
+    # vehicle_steering: with the strict candidate among the ranked ones, a region-scale
+    # candidate that the margin-free run proves was never tried (73 vs 83, 141 vs 155
+    # points); the strict candidate's proof comes in addition
+    system = rc.benchmark("vehicle_steering")
+    grid = rc.StateGrid(system, 21)
+    K = np.array(K)
+    est = {dm: QuadraticSdpEstimator(certifier="verified", decrease_margin=dm).estimate(system, K, grid)
+           for dm in (0.05, 0.0)}
+    assert all(e.ok and e.diagnostics["verified"] for e in est.values())
+    assert est[0.05].count >= est[0.0].count > 0
+    assert est[0.05].diagnostics["proofs"] <= est[0.0].diagnostics["proofs"] + 1
+    if est[0.05].diagnostics["candidate"] != "strict":
+        assert np.array_equal(est[0.05].inside, est[0.0].inside)
 
 
 # ----------------------------------------------------------------------------- vs quadratic

@@ -311,6 +311,35 @@ def test_without_continuation_only_the_asked_degree():
     assert est.diagnostics["best_so_far"] == f"4:{est.count}" and est.diagnostics["degree_of_best"] == 4
 
 
+# ----------------------------------------------------------------------------- verified mode
+@pytest.mark.parametrize("name, K, points, degrees, candidate", [
+    # degree 4's grid-best iterates prove 13 points: its degree-2 records and the start
+    # must be proved too (degree 2 proves 227)
+    ("vehicle_steering", [[0.32276134, 1.24800086]], 21, (2, 4), "sos"),
+    # every iterate is refuted at the origin (a decrease only semidefinite there), the
+    # start's quadratic_sdp proves its strict candidate (55 points)
+    ("pendulum_b", [[13.37571839, 15.32136363]], 31, (2,), "strict"),
+])
+def test_verified_mode_keeps_the_promises(name, K, points, degrees, candidate):
+    """In verified mode too the proved count is never below the starting quadratic_sdp's
+    proved count, nor below a lower degree's."""
+    system = rc.benchmark(name)
+    grid = rc.StateGrid(system, points)
+    K = np.array(K)
+    sdp = rc.get_estimator("quadratic_sdp", certifier="verified").estimate(system, K, grid)
+    counts = [sdp.count]
+    for d in degrees:
+        est = SosEstimator(degree=d, certifier="verified").estimate(system, K, grid)
+        assert est.ok and est.diagnostics["verified"] is True, est.message
+        assert est.level <= est.diagnostics["grid_level"]
+        assert np.array_equal(est.contains(grid.points), est.inside)
+        counts.append(est.count)
+    assert sdp.count > 0 and counts == sorted(counts), counts
+    assert est.diagnostics["proved_candidate"] == candidate
+    if candidate != "sos":  # the start's own proof: quadratic_sdp's V and set
+        assert np.array_equal(est.inside, sdp.inside) and np.allclose(est.lyapunov.P, sdp.lyapunov.P)
+
+
 @pytest.mark.parametrize("kwargs, word", [
     (dict(degree=3), "degree must be even"), (dict(degree=0), "degree must be an integer >= 2"),
     (dict(degree=4.0), "degree must be an integer"), (dict(decrease="both"), "unknown decrease"),
