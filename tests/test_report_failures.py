@@ -8,18 +8,37 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from roacompare import EstimationError, registry
+from roacompare.estimators.quadratic import QuadraticEstimator
 from roacompare.kinds import KINDS
 from roacompare.report import claims_table, format_summary, load_results, summary_tables, trust_table
 from roacompare.runner import plan
 from roacompare.tables import main
 
-BOGUS = "TypeError: estimator 'quadratic' has no hyperparameter(s) ['bogus']"
+BOGUS = "broken_quadratic breaks at run time"
 
 
-def _bogus_table1(tmp_path, estimators='["quadratic"]'):
-    """table1.toml with an unknown hyperparameter for quadratic: every quadratic run fails."""
+class _Broken(QuadraticEstimator):
+    """Constructs (the plan accepts it) and fails every estimate."""
+
+    name = "broken_quadratic"
+
+    def _estimate(self, system, loop, grid):
+        raise EstimationError(BOGUS)
+
+
+@pytest.fixture
+def broken(monkeypatch):
+    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
+    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    registry.register_estimator(_Broken)
+
+
+def _bogus_table1(tmp_path, estimators='["broken_quadratic"]'):
+    """table1.toml with an estimator whose every run fails at run time (a misspelt
+    hyperparameter is refused before anything runs, so it cannot serve here)."""
     text = resources.files("roacompare.experiments").joinpath("table1.toml").read_text()
-    text = text.replace('name = "table1"', 'name = "table1_bogus"\nestimator_params = { quadratic = { bogus = 1 } }', 1)
+    text = text.replace('name = "table1"', 'name = "table1_bogus"', 1)
     text = text.replace('estimators = ["quadratic", "sampling"]', f"estimators = {estimators}")
     path = tmp_path / "table1_bogus.toml"
     path.write_text(text)
@@ -43,7 +62,7 @@ def test_sweep_of_a_parameter_the_system_lacks(tmp_path, capsys):
     assert res["fig2_mass_quadratic"].empty and len(res["runs"]) == 2
 
 
-def test_unknown_hyperparameter_in_a_user_spec(tmp_path, capsys):
+def test_every_run_of_an_estimator_fails(tmp_path, capsys, broken):
     pytest.importorskip("matplotlib")
     out = tmp_path / "o"
     assert main(["--experiment", _bogus_table1(tmp_path), "--profile", "smoke", "--quiet", "--out", str(out)]) == 0
@@ -52,9 +71,9 @@ def test_unknown_hyperparameter_in_a_user_spec(tmp_path, capsys):
     assert "no successful rows" in md and BOGUS in md
 
 
-def test_one_estimator_fails_the_other_is_summarized(tmp_path, capsys):
+def test_one_estimator_fails_the_other_is_summarized(tmp_path, capsys, broken):
     out = tmp_path / "o"
-    spec = _bogus_table1(tmp_path, '["quadratic", "sampling"]')
+    spec = _bogus_table1(tmp_path, '["broken_quadratic", "sampling"]')
     assert main(["--experiment", spec, "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out)]) == 0
     text = capsys.readouterr().out
     table, failed = text.split("no successful rows")
