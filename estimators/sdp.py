@@ -567,12 +567,10 @@ class QuadraticSdpEstimator(RoaEstimator):
         ranked.sort(key=lambda t: (t[2] != first, -t[0]))
         strict = found["strict"]
         strict = [] if strict is None else [(strict[0], strict[1], "strict")]
-        if found["candidate"] == "strict":
-            best, proofs = self._verify(system, loop, grid, strict, beat)
-            best, more = self._verify(system, loop, grid, ranked, best)
-        else:
-            best, proofs = self._verify(system, loop, grid, ranked, beat)
-            best, more = self._verify(system, loop, grid, strict, best)
+        # the grid-mode choice's group is proved first, the other must beat it
+        first, second = (strict, ranked) if found["candidate"] == "strict" else (ranked, strict)
+        best, proofs = self._verify(system, loop, grid, first, beat)
+        best, more = self._verify(system, loop, grid, second, best)
         return best, proofs + more
 
     def _search(self, system, loop, grid):

@@ -370,8 +370,8 @@ class SynthesisKind(ExperimentKind):
             if res.visited is not None:
                 v = res.visited
                 idx = pareto_front(v["J"], v["count"])[:64]
-                row["front"] = json.dumps([[float(v["J"][i]), int(v["count"][i])]
-                                           + np.round(v["K"][i], 8).ravel().tolist() for i in idx])
+                row["front"] = json.dumps([[float(v["J"][i]), int(v["count"][i]), np.round(v["K"][i], 8).tolist()]
+                                           for i in idx])
             row.update(level="" if res.estimate.level is None else res.estimate.level,
                        certified=res.estimate.certified)
             if cell.get("report_points_per_dim"):
@@ -966,16 +966,9 @@ def _evaluation_tables(stem, ev, syn):
 
 def _pareto_tables(syn):
     out = {}
-    shapes = {}
-
-    def gain(b, flat):     # a visited front point stores K flat: as the runs' (m, n) JSON
-        if b not in shapes:
-            system = benchmark(b)
-            shapes[b] = (system.n_inputs, system.n_states)
-        return json.dumps(np.reshape(flat, shapes[b]).tolist())
-
     for est, d in syn.groupby("estimator"):
-        pts = [dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=gain(r["benchmark"], p[2:]))
+        # a visited front point is [J, count, K] with K as the runs' (m, n) JSON
+        pts = [dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=json.dumps(p[2]))
                for _, r in d.iterrows() if isinstance(r["front"], str) and r["front"] for p in json.loads(r["front"])]
         rows_out = []
         P = pd.DataFrame(pts)

@@ -22,7 +22,7 @@ import pandas as pd
 from ._version import __version__
 from .estimator import Status
 from .kinds import KINDS
-from .runner import Runner, code_version, input_fingerprints, plan
+from .runner import Runner, code_version, plan
 from .systems import benchmark
 
 __all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
@@ -602,7 +602,6 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     executor = executor or ("processes" if jobs > 1 else "inprocess")
     specs, ests = plan(names, profile, estimators=estimators, systems=systems)
     runner = Runner(out, profile=profile, seed=seed, fresh=fresh)
-    runner.check_inputs(input_fingerprints(specs, ests))
     t0 = time.perf_counter()
     computed, skipped = runner.run_experiments(specs, ests, executor=executor, jobs=jobs, scheduler=scheduler,
                                                progress=progress)

@@ -387,17 +387,18 @@ def code_version() -> str:
 
 
 def _system_fingerprint(system) -> str:
-    """A hash of what a system's results depend on: its limits, weights, step, gain range,
-    parameters, hints, grid resolution and its dynamics, evaluated at fixed probe states
+    """A hash of what a system's results depend on: its :meth:`~ControlSystem.key` but the
+    dynamics function's identity (name, parameters, limits, weights, step), its gain
+    range, hints and grid resolution, and its dynamics evaluated at fixed probe states
     and inputs in its domain (a changed constant inside ``f`` changes them)."""
     h = hashlib.sha256()
-    lo, hi = (np.asarray(a, float) for a in system.domain)
-    glo, ghi = (np.asarray(a, float) for a in system.gain_range)
-    for a in (lo, hi, np.ravel(system.u_max), system.Q, system.R, glo, ghi):
+    key = system.key()
+    h.update(repr(key[:1] + key[2:]).encode())
+    for a in system.gain_range:
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
-    h.update(json.dumps([system.name, float(system.tau), sorted((k, float(v)) for k, v in system.params.items()),
-                         sorted((k, repr(v)) for k, v in system.hints.items()), system.points_per_dim,
+    h.update(json.dumps([sorted((k, repr(v)) for k, v in system.hints.items()), system.points_per_dim,
                          bool(system.polynomial)]).encode())
+    lo, hi = (np.asarray(a, float) for a in system.domain)
     rng = np.random.default_rng(20261220)
     X = lo + (hi - lo) * rng.random((64, len(lo)))
     U = np.ravel(system.u_max) * (2.0 * rng.random((64, system.n_inputs)) - 1.0)
@@ -751,6 +752,7 @@ class Runner:
 
         Returns (computed, skipped) over all stages.
         """
+        self.check_inputs(input_fingerprints(specs, estimators))
         for spec in specs.values():
             self.register(spec)
         seen: set[str] = set()
