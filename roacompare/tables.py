@@ -8,6 +8,11 @@ tables its kind writes (``table1_<estimator>.csv``, ``table2_<estimator>.csv``,
 (the reproducibility report: section, key, value), the figures (PNG, when matplotlib is
 installed) and ``report.md``, and prints a compact summary of every table.
 
+Exit status: 0 when every table asked for has a successful row (a failed run beside
+successful ones is reported, not fatal), 1 when every run of some estimator in some table
+failed (everything else is still written), 2 for a refused spec, option or input, 130
+when interrupted (finished rows kept).
+
 Tables only pivot runs.csv: rerunning with the same options recomputes nothing. This
 module only parses arguments and prints; :mod:`roacompare.runner` runs,
 :mod:`roacompare.kinds` pivots, :mod:`roacompare.report` writes.
@@ -185,11 +190,20 @@ def main(argv=None) -> int:
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
     runs = pd.read_csv(out / "runs.csv")
-    print(format_summary(summary_tables(tables, specs, runs)))
+    summary = summary_tables(tables, specs, runs)
+    print(format_summary(summary))
     n_failed = int((runs["status"] == Status.FAILED).sum())
     print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
           f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
     print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")
+    # a table asked for and not produced (every run of an estimator failed) is the run's
+    # failure: exit 1, after everything else is written (a failed row beside ok ones is data)
+    lost = [f"{title.split(':')[0]} ({', '.join(map(str, df['estimator']))})"
+            for title, df in summary if title.endswith(": no successful rows")]
+    if lost:
+        print(f"error: every run failed for {'; '.join(lost)}: see the first failures above and "
+              f"{out / 'report.md'}", file=sys.stderr)
+        return 1
     return 0
 
 

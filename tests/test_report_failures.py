@@ -49,13 +49,13 @@ def test_sweep_of_a_parameter_the_system_lacks(tmp_path, capsys):
     out = tmp_path / "o"
     argv = ["--experiment", "fig2", "--estimator", "quadratic", "--profile", "smoke", "--system", "vehicle_steering",
             "--quiet", "--no-plots", "--out", str(out)]
-    assert main(argv) == 0
+    assert main(argv) == 1
     text = capsys.readouterr().out
     assert "no successful rows" in text and "2 failed (see the message column)" in text
     md = (out / "report.md").read_text()
     assert "no successful rows" in md and "system 'vehicle_steering' has no parameter 'mass'" in md
     before = (out / "runs.csv").read_bytes()
-    assert main(argv) == 0                      # the failed rows are read back: no crash, nothing recomputed
+    assert main(argv) == 1                      # the failed rows are read back: no crash, nothing recomputed
     assert "0 cells computed, 2 read back" in capsys.readouterr().out
     assert (out / "runs.csv").read_bytes() == before
     res = load_results(out)
@@ -65,7 +65,7 @@ def test_sweep_of_a_parameter_the_system_lacks(tmp_path, capsys):
 def test_every_run_of_an_estimator_fails(tmp_path, capsys, broken):
     pytest.importorskip("matplotlib")
     out = tmp_path / "o"
-    assert main(["--experiment", _bogus_table1(tmp_path), "--profile", "smoke", "--quiet", "--out", str(out)]) == 0
+    assert main(["--experiment", _bogus_table1(tmp_path), "--profile", "smoke", "--quiet", "--out", str(out)]) == 1
     assert "no successful rows" in capsys.readouterr().out
     md = (out / "report.md").read_text()
     assert "no successful rows" in md and BOGUS in md
@@ -74,11 +74,39 @@ def test_every_run_of_an_estimator_fails(tmp_path, capsys, broken):
 def test_one_estimator_fails_the_other_is_summarized(tmp_path, capsys, broken):
     out = tmp_path / "o"
     spec = _bogus_table1(tmp_path, '["broken_quadratic", "sampling"]')
-    assert main(["--experiment", spec, "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out)]) == 0
-    text = capsys.readouterr().out
+    assert main(["--experiment", spec, "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out)]) == 1
+    text, err = capsys.readouterr()
     table, failed = text.split("no successful rows")
     assert "sampling" in table and "K_O dJ/dR/dR_true %" in table
     assert "quadratic" in failed and "sampling" not in failed
+    # the exit status names the lost table; everything else was written
+    assert "every run failed for table1_bogus (broken_quadratic)" in err and "sampling" not in err
+    assert not load_results(out)["table1_bogus_sampling"].empty
+
+
+class _BrokenOnVehicle(QuadraticEstimator):
+    """Fails on one benchmark only."""
+
+    name = "vehicle_shy_quadratic"
+
+    def _estimate(self, system, loop, grid):
+        if system.name == "vehicle_steering":
+            raise EstimationError("no vehicles")
+        return super()._estimate(system, loop, grid)
+
+
+def test_failed_runs_beside_successful_ones_exit_0(tmp_path, capsys, broken):
+    registry.register_estimator(_BrokenOnVehicle)
+    out = tmp_path / "o"
+    spec = _bogus_table1(tmp_path, '["vehicle_shy_quadratic"]')
+    args = ["--experiment", spec, "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out),
+            "--system", "pendulum_a", "--system", "vehicle_steering"]
+    assert main(args) == 0
+    text, err = capsys.readouterr()
+    assert "failed (see the message column)" in text and "every run failed" not in err
+    runs = load_results(out)["runs"]
+    assert set(runs.loc[runs["status"] == "failed", "benchmark"]) == {"vehicle_steering"}
+    assert (runs.loc[runs["benchmark"] == "pendulum_a", "status"] == "ok").all()
 
 
 def _runs(name, spec, message="ValueError: it broke"):
