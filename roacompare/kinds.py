@@ -491,6 +491,13 @@ def _single(d, col):
     return vals[0] if len(vals) == 1 else None
 
 
+#: Table 1's columns (a table whose every run failed keeps them: its CSV reads back).
+_POLICIES_COLUMNS = [
+    "policy", "n_runs", "n_failed", "pct_cost", "pct_cost_std", "pct_roa", "pct_roa_std", "J_mean", "J_lqr",
+    "count_mean", "count_lqr", "n_points", "time_median_s", "pct_true_roa", "pct_true_roa_std", "pct_roa_search",
+    "paper_pct_cost", "paper_pct_roa"]
+
+
 def policies_table(df: pd.DataFrame) -> pd.DataFrame:
     """Table 1's layout: one row per policy (K_max, K_O) of one estimator's runs.
 
@@ -517,7 +524,7 @@ def policies_table(df: pd.DataFrame) -> pd.DataFrame:
         paper = _paper("table1", benchmark=b, particles=p, policy=obj) if b is not None and p is not None else {}
         row.update(paper_pct_cost=paper.get("pct_cost", np.nan), paper_pct_roa=paper.get("pct_roa", np.nan))
         rows.append(row)
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=_POLICIES_COLUMNS)
 
 
 def _gain_range(name):
@@ -553,6 +560,11 @@ def benchmarks_table(df: pd.DataFrame) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=_BENCHMARKS_COLUMNS)
 
 
+_SWEEP_COLUMNS = [
+    "parameter", "value", "n_runs", "n_stabilized", "count", "count_std", "fraction", "count_lqr", "pct_roa",
+    "pct_cost", "K_first_run", "n_points", "count_true", "pct_true_roa", "paper_count", "paper_fraction"]
+
+
 def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
     """Fig. 2's layout: one row per value of the swept parameter (own and reference ROA
     of K_O, the paper's count where it has one)."""
@@ -577,7 +589,7 @@ def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
                          pct_true_roa=_mean_std(ok, "pct_true_roa")[0],
                          paper_count=paper.get("count", np.nan),
                          paper_fraction=paper.get("count", np.nan) / 251 ** 2))
-    return pd.DataFrame(rows)
+    return pd.DataFrame(rows, columns=_SWEEP_COLUMNS)
 
 
 # ----------------------------------------------------------------------------- grid sweep
@@ -696,6 +708,10 @@ class TrajectoriesKind(ExperimentKind):
                             else:   # one column per input (u0, u1, ...), as the states
                                 row.update({f"u{j}": u[i, j] for j in range(system.n_inputs)})
                             out.append(row)
+        if not out:   # every benchmark skipped: the columns of the spec's states, without rows
+            return {f"{self.output(spec)}.csv": pd.DataFrame(columns=[
+                "benchmark", "estimator", "controller", "K", "initial", "step", "t",
+                *(f"x{j}" for j in range(x0.shape[1])), "u"])}
         return {f"{self.output(spec)}.csv": pd.DataFrame(out)}
 
 

@@ -482,7 +482,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
     facts = _pendulum_facts()
     _, t1 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "policies")
     for est, d in (t1 or {}).items():
-        if "policy" not in d:                       # every run failed: no rows
+        if "policy" not in d:                       # no columns: a table written before 0.2 without rows
             continue
         r = d.set_index("policy")
         if not {"K_O", "K_max"} <= set(r.index):
@@ -511,7 +511,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             f"swarm can only help through more evaluations")
     s2, f2 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "sweep")
     for est, d in (f2 or {}).items():
-        if "value" not in d:                        # every run failed: no rows
+        if "value" not in d:                        # no columns: a table written before 0.2 without rows
             continue
         d = d.sort_values("value")
         if len(d) < 2 or d["parameter"].iloc[0] != "mass":
@@ -661,9 +661,8 @@ def run_experiment(name, *, profile: str = "quick", estimators=None, systems=Non
 
 
 def read_table(path: Path) -> pd.DataFrame:
-    """A table written by :func:`write_tables`; one without rows or columns (every run of
-    its estimator failed, or no benchmark of its spec had a figure's dimension) is an
-    empty DataFrame."""
+    """A table written by :func:`write_tables` (a table without rows keeps its columns;
+    one written before 0.2 without rows is an empty file: an empty DataFrame)."""
     try:
         return pd.read_csv(path)
     except pd.errors.EmptyDataError:

@@ -64,6 +64,10 @@ def test_system_option(tmp_path, capsys):
     assert set(fig1["benchmark"]) == {"van_der_pol"} and {"x0", "x1", "u"} <= set(fig1.columns)
     t1 = pd.read_csv(out / "table1_quadratic.csv")
     assert len(t1) == 2
+    # every benchmark skipped: a table without rows, with the columns of the spec's states
+    assert main(args + ["--experiment", "fig1", "--system", "aircraft_pitch", "--fresh"]) == 0
+    fig1 = pd.read_csv(out / "fig1_trajectories.csv")
+    assert fig1.empty and {"benchmark", "controller", "x0", "x1", "u"} <= set(fig1.columns)
     assert main(args + ["--experiment", "table1", "--system", "nowhere"]) == 2
     err = capsys.readouterr().err
     assert "unknown benchmark" in err and "pendulum_a" in err

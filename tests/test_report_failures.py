@@ -60,6 +60,8 @@ def test_sweep_of_a_parameter_the_system_lacks(tmp_path, capsys):
     assert (out / "runs.csv").read_bytes() == before
     res = load_results(out)
     assert res["fig2_mass_quadratic"].empty and len(res["runs"]) == 2
+    # a table without rows keeps its columns: pandas reads it without options
+    assert "count_true" in pd.read_csv(out / "fig2_mass_quadratic.csv").columns
 
 
 def test_every_run_of_an_estimator_fails(tmp_path, capsys, broken):
@@ -69,6 +71,8 @@ def test_every_run_of_an_estimator_fails(tmp_path, capsys, broken):
     assert "no successful rows" in capsys.readouterr().out
     md = (out / "report.md").read_text()
     assert "no successful rows" in md and BOGUS in md
+    empty = pd.read_csv(out / "table1_bogus_broken_quadratic.csv")
+    assert empty.empty and {"policy", "pct_roa", "pct_true_roa"} <= set(empty.columns)
 
 
 def test_one_estimator_fails_the_other_is_summarized(tmp_path, capsys, broken):
