@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import EstimationError, RoaEstimator, certify_lyapunov, quadratic_form
-from roacompare.certify import MODES, check_budget
+from roacompare import EstimationError, RoaEstimator, certify_lyapunov, check_count, quadratic_form
+from roacompare.certify import MODES
 from roacompare.lqr import strict_cost_matrix
 
 
@@ -56,7 +56,7 @@ class QuadraticEstimator(RoaEstimator):
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         if isinstance(regularize, bool) or not float(regularize) >= 0:
             raise ValueError(f"regularize must be a number >= 0, got {regularize!r}")
-        check_budget(verify_budget)
+        check_count("verify_budget", verify_budget)
         self._store_params(locals())
 
     def _estimate(self, system, loop, grid):

@@ -18,8 +18,8 @@ import weakref
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, quadratic_form
-from roacompare.certify import MODES, check_budget
+from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, check_count, quadratic_form
+from roacompare.certify import MODES
 from roacompare.lqr import strict_cost_matrix
 
 __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
@@ -429,14 +429,13 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise ValueError(f"unknown secant {secant!r}; use one of {SECANTS}")
         for key, val, least in (("region_candidates", region_candidates, 1),
                                 ("region_refine", region_refine, 0), ("ldi_points", ldi_points, 3)):
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
-                raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
+            check_count(key, val, least)
         if not isinstance(lqr_candidate, (bool, np.bool_)):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
         if isinstance(decrease_margin, (bool, np.bool_)) or not isinstance(
                 decrease_margin, (int, float, np.integer, np.floating)) or not 0.0 <= decrease_margin < 1.0:
             raise ValueError(f"decrease_margin must be a number in [0, 1), got {decrease_margin!r}")
-        check_budget(verify_budget)
+        check_count("verify_budget", verify_budget)
         self._store_params(locals())
         self._models = weakref.WeakKeyDictionary()
 

@@ -13,9 +13,9 @@ import weakref
 
 import numpy as np
 
-from roacompare import (EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, quadratic_form,
-                         rk4_held)
-from roacompare.certify import MODES, check_budget
+from roacompare import (EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, check_count,
+                         quadratic_form, rk4_held)
+from roacompare.certify import MODES
 from roacompare.lqr import strict_cost_matrix
 
 from ._poly import (MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials,
@@ -493,8 +493,7 @@ class SosEstimator(RoaEstimator):
                  verify_budget: int = 400_000):
         for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
                                 ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < least:
-                raise ValueError(f"{key} must be an integer >= {least}, got {val!r}")
+            check_count(key, val, least)
         if degree % 2:
             raise ValueError(f"degree must be even (a Lyapunov function of odd degree cannot be "
                              f"positive definite), got {degree!r}")
@@ -510,7 +509,7 @@ class SosEstimator(RoaEstimator):
         check_solver(fallback_solver, "fallback_solver", allow_none=True)
         if not isinstance(continuation, (bool, np.bool_)):
             raise ValueError(f"continuation must be a bool, got {continuation!r}")
-        check_budget(verify_budget)
+        check_count("verify_budget", verify_budget)
         self._store_params(locals())
         self._structures = weakref.WeakKeyDictionary()
         self._sdp = None

@@ -14,7 +14,8 @@ from .systems import ControlSystem, Param, benchmark, benchmarks, register_syste
 from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
 from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
 from .grid import StateGrid
-from .estimator import EstimationError, ModeHandoff, RoaEstimate, RoaEstimator, Status, quadratic_form
+from .estimator import (EstimationError, ModeHandoff, RoaEstimate, RoaEstimator, Status, check_count,
+                        quadratic_form)
 from .certify import Certificate, certify, certify_lyapunov
 from .registry import (PluginWarning, available_estimators, estimator_class, get_estimator,
                        register_estimator)
@@ -26,7 +27,7 @@ __all__ = [
     "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_held", "rk4_step",
     "cost_matrix", "lqr_cost", "lqr_costs", "lqr_gain",
     "StateGrid",
-    "EstimationError", "ModeHandoff", "RoaEstimate", "RoaEstimator", "Status", "quadratic_form",
+    "EstimationError", "ModeHandoff", "RoaEstimate", "RoaEstimator", "Status", "check_count", "quadratic_form",
     "Certificate", "certify", "certify_lyapunov",
     "PluginWarning", "available_estimators", "estimator_class", "get_estimator", "register_estimator",
 ]

@@ -128,11 +128,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.ndimage
 
-from .estimator import EstimationError
+from .estimator import EstimationError, check_count
 from .grid import StateGrid
 
 __all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex",
-           "check_budget", "odd_successors"]
+           "odd_successors"]
 
 MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -493,9 +493,8 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
         raise ValueError("certify_lyapunov needs the closed loop: a callable step, or the successors of the "
                          f"grid points; got step={step!r} and no successors")
     if mode == "verified":
-        check_budget(budget, "budget")
-        if isinstance(max_depth, (bool, np.bool_)) or not isinstance(max_depth, numbers.Integral) or max_depth < 0:
-            raise ValueError(f"max_depth must be an integer >= 0, got {max_depth!r}")
+        check_count("budget", budget)
+        check_count("max_depth", max_depth, 0)
         _verification_hooks(V)
         base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
                                 even=even, odd=odd, rtol=rtol)
@@ -820,15 +819,6 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
                        verified=bool(level > 0), grid_level=c_grid, cells_evaluated=int(prover.evaluated),
                        cells_split=int(split), verify_time=time.perf_counter() - t0,
                        origin_box=None if B0 is None else np.stack(B0), membership=membership)
-
-
-def check_budget(budget, name: str = "verify_budget") -> int:
-    """The verified mode's budget (the most boxes whose decrease bound is evaluated),
-    validated for an estimator's hyperparameter of that name: an integer >= 1."""
-    if isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1:
-        raise ValueError(f"{name} must be an integer >= 1 (the most boxes the verified certifier "
-                         f"evaluates), got {budget!r}")
-    return int(budget)
 
 
 def declares_convex(V) -> bool:

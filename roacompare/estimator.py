@@ -14,6 +14,7 @@ import abc
 import inspect
 import json
 import math
+import numbers
 import time
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -25,7 +26,8 @@ from .closedloop import ClosedLoop, as_gain, as_gains, as_states
 from .grid import GridSet, StateGrid
 from .systems import ControlSystem
 
-__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff"]
+__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff",
+           "check_count"]
 
 
 class Status:
@@ -44,6 +46,16 @@ class Status:
 class EstimationError(RuntimeError):
     """Raised inside an estimator for an expected failure (solver failure, infeasible
     program); :meth:`RoaEstimator.estimate` turns it into a ``failed`` estimate."""
+
+
+def check_count(name: str, value, minimum: int = 1) -> int:
+    """A count setting (iterations, points, a budget, a seed) checked where it is given:
+    an integer (a numpy one too, not a bool) of at least ``minimum``. Returns it as an
+    int; raises ValueError naming the setting otherwise (a float or string count used to
+    pass until it failed deep inside with a TypeError)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def _freeze(a: np.ndarray) -> np.ndarray:

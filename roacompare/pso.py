@@ -18,12 +18,13 @@ of control.
 
 from __future__ import annotations
 
-import numbers
 import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
+
+from .estimator import check_count
 
 __all__ = ["pso", "PsoResult", "TRELEA_PARAMETER_SETS", "check_settings"]
 
@@ -94,8 +95,7 @@ def check_settings(*, particles=20, max_iter=15000, patience=100, variant="trele
     """
     for name, value, least in (("particles", particles, 1), ("max_iter", max_iter, 0), ("patience", patience, 1),
                                ("seed", seed, 0)):
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral) or value < least:
-            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+        check_count(name, value, least)
     if variant not in ("trelea", "classic"):
         raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
     if gbest_update not in ("iteration", "particle"):

@@ -154,3 +154,18 @@ def test_estimate_refuses_what_is_not_an_estimate_naming_the_class():
         _BatchOf(what="short").estimate_batch(s, [K, 0.9 * K], grid)
     out = _BatchOf(what="tuple").estimate_batch(s, [K, 0.9 * K], grid)
     assert len(out) == 2 and all(e.count == 441 and e.wall_time > 0 for e in out)
+
+
+def test_check_count_is_the_one_count_check():
+    assert rc.check_count("runs", np.int64(3)) == 3 and type(rc.check_count("runs", np.int64(3))) is int
+    assert rc.check_count("seed", 0, 0) == 0
+    for bad in (True, 3.0, "3", None, 0, -2):
+        with pytest.raises(ValueError, match=rf"runs must be an integer >= 1, got {bad!r}"):
+            rc.check_count("runs", bad)
+    # the estimators', the PSO's and the verified certifier's counts go through it
+    for name, key in (("quadratic", "verify_budget"), ("quadratic_sdp", "region_candidates"), ("sos", "iterations"),
+                      ("neural", "outer_iters")):
+        with pytest.raises(ValueError, match=rf"{key} must be an integer >= \d+, got 2.0"):
+            rc.get_estimator(name, **{key: 2.0})
+    with pytest.raises(ValueError, match="patience must be an integer >= 1, got 2.5"):
+        rc.pso(lambda X: X.sum(axis=1), np.zeros(2), np.ones(2), patience=2.5)

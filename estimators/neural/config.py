@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from roacompare import check_count
 from roacompare.certify import MODES
 
 __all__ = ["NeuralConfig", "ACTIVATIONS", "DTYPES", "PRETRAIN_TARGETS"]
@@ -80,19 +81,19 @@ class NeuralConfig:
         _positive("initial_radius", self.initial_radius)
         if self.pretrain_target not in PRETRAIN_TARGETS:
             raise ValueError(f"unknown pretrain_target {self.pretrain_target!r}; use one of {list(PRETRAIN_TARGETS)}")
-        _count("pretrain_steps", self.pretrain_steps, minimum=0)
+        check_count("pretrain_steps", self.pretrain_steps, minimum=0)
         _positive("pretrain_lr", self.pretrain_lr)
-        _count("pretrain_batch", self.pretrain_batch)
-        _count("outer_iters", self.outer_iters, minimum=0)
-        _count("inner_steps", self.inner_steps, minimum=0)
+        check_count("pretrain_batch", self.pretrain_batch)
+        check_count("outer_iters", self.outer_iters, minimum=0)
+        check_count("inner_steps", self.inner_steps, minimum=0)
         _positive("lr", self.lr)
-        _count("batch_size", self.batch_size)
+        check_count("batch_size", self.batch_size)
         _positive("level_multiplier", self.level_multiplier)
         if not self.level_multiplier > 1.0:
             raise ValueError(f"level_multiplier must be > 1 (the gap c_k < V <= alpha c_k is empty "
                              f"otherwise), got {self.level_multiplier!r}")
         if self.horizon is not None:
-            _count("horizon", self.horizon)
+            check_count("horizon", self.horizon)
         _positive("decrease_weight", self.decrease_weight, allow_zero=True)
         c = self.classifier_level
         if not (c == "current" or _is_real(c) and c > 0):
@@ -104,19 +105,18 @@ class NeuralConfig:
             raise ValueError(f"keep must be 'best' or 'last', got {self.keep!r}")
         _flag("warm_start", self.warm_start)
         _positive("warm_radius", self.warm_radius, allow_zero=True)
-        _count("warm_iters", self.warm_iters, minimum=0)
+        check_count("warm_iters", self.warm_iters, minimum=0)
         if self.warm_patience is not None:
-            _count("warm_patience", self.warm_patience)
-        _count("cache_size", self.cache_size, minimum=0)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
-            raise ValueError(f"seed must be a non-negative integer, got {self.seed!r}")
+            check_count("warm_patience", self.warm_patience)
+        check_count("cache_size", self.cache_size, minimum=0)
+        check_count("seed", self.seed, 0)
         _check_device_name(self.device)
         if self.threads is not None and self.threads != "auto":
             if isinstance(self.threads, str):
                 raise ValueError(f"threads must be a positive integer, 'auto' or None, got {self.threads!r}")
-            _count("threads", self.threads)
-        _count("eval_chunk", self.eval_chunk)
-        _count("verify_budget", self.verify_budget)
+            check_count("threads", self.threads)
+        check_count("eval_chunk", self.eval_chunk)
+        check_count("verify_budget", self.verify_budget)
 
 
 def _layers(layers) -> tuple[int, ...]:
@@ -140,11 +140,6 @@ def _positive(name, v, allow_zero=False):
     if not _is_real(v) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         what = "non-negative" if allow_zero else "positive"
         raise ValueError(f"{name} must be a {what} finite number, got {v!r}")
-
-
-def _count(name, v, minimum=1):
-    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {v!r}")
 
 
 def _flag(name, v):
