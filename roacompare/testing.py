@@ -28,6 +28,12 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+import warnings
 from typing import Callable, Iterable
 
 import numpy as np
@@ -220,6 +226,63 @@ def check_deterministic(estimator: RoaEstimator) -> None:
     assert (a.level is None and b.level is None) or a.level == b.level
 
 
+def _probe(estimator: RoaEstimator) -> tuple[np.ndarray, float | None]:
+    """The estimate the determinism checks compare: van_der_pol at K_LQR."""
+    system = _vdp()
+    e = estimator.estimate(system, lqr_gain(system), _vdp_grid(system))
+    return np.asarray(e.inside), e.level
+
+
+#: The other process of :func:`check_deterministic_across_processes`: the class by its
+#: module path, built from the pickled hyperparameters, its probe pickled to a file.
+_CHILD = """
+import importlib, pickle, sys
+with open(sys.argv[1], "rb") as f:
+    module, qualname, params = pickle.load(f)
+obj = importlib.import_module(module)
+for part in qualname.split("."):
+    obj = getattr(obj, part)
+from roacompare.testing import _probe
+with open(sys.argv[2], "wb") as f:
+    pickle.dump(_probe(obj(**params)), f)
+"""
+
+
+def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
+    """Another Python process gives the same estimate as this one: the runner's workers
+    are other processes, whose ``PYTHONHASHSEED`` differs (an estimator seeded from
+    ``hash(name)`` or iterating a set of strings passes :func:`check_deterministic` and
+    differs between workers). The other process imports the class by its module path;
+    a class it cannot import (defined in ``__main__`` or a function) is not checked, with
+    a warning."""
+    cls = type(estimator)
+    if cls.__module__ == "__main__" or "<locals>" in cls.__qualname__:
+        warnings.warn(f"{cls.__qualname__} is not importable by its module path: its determinism across "
+                      f"processes was not checked", stacklevel=2)
+        return
+    mine = _probe(_fresh(estimator))
+    env = dict(os.environ, PYTHONHASHSEED="2" if os.environ.get("PYTHONHASHSEED") == "1" else "1",
+               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    with tempfile.TemporaryDirectory() as tmp:
+        args, result = os.path.join(tmp, "args.pkl"), os.path.join(tmp, "result.pkl")
+        with open(args, "wb") as f:
+            pickle.dump((cls.__module__, cls.__qualname__, estimator.get_params()), f)
+        proc = subprocess.run([sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True,
+                              text=True, timeout=900)
+        if proc.returncode != 0 and f"No module named {cls.__module__.split('.')[0]!r}" in proc.stderr:
+            warnings.warn(f"{cls.__module__} is not importable in another process: the determinism of "
+                          f"{cls.__qualname__} across processes was not checked", stacklevel=2)
+            return
+        assert proc.returncode == 0, f"the estimate failed in another process:\n{proc.stderr[-2000:]}"
+        with open(result, "rb") as f:
+            inside, level = pickle.load(f)
+    assert np.array_equal(inside, mine[0]), \
+        (f"same hyperparameters, another process (another PYTHONHASHSEED): different sets "
+         f"({int(np.sum(inside))} against {int(np.sum(mine[0]))} grid points)")
+    assert (level is None and mine[1] is None) or level == mine[1], \
+        f"same hyperparameters, another process: level {level} against {mine[1]}"
+
+
 def check_record(estimator: RoaEstimator) -> None:
     """to_record() is flat (scalars only), complete, and JSON-decodable where it is JSON."""
     system = _vdp()
@@ -291,6 +354,7 @@ _ALL: list[tuple[Callable[[RoaEstimator], None], Callable[[type], bool]]] = [
     (check_certified_sound, lambda c: c.certified),
     (check_subset_of_reference, lambda c: c.certified),
     (check_deterministic, lambda c: True),
+    (check_deterministic_across_processes, lambda c: True),
     (check_record, lambda c: True),
     (check_bad_gains, lambda c: True),
     (check_unstable_gain, lambda c: True),

@@ -36,6 +36,19 @@ class Random(_Base):
         return self.make_estimate(system, loop.K, grid, inside=inside, membership=lambda x: np.ones(len(x), bool))
 
 
+class HashSeeded(_Base):
+    """Seeded from hash(system name): the same in one process, another set in the next
+    (str hashes follow PYTHONHASHSEED)."""
+
+    certified = False
+
+    def _estimate(self, system, loop, grid):
+        rng = np.random.default_rng(hash(system.name) % 2 ** 32)
+        inside = rng.random(grid.n_points) < 0.5
+        inside[grid.origin_index] = True
+        return self.make_estimate(system, loop.K, grid, inside=inside, membership=lambda x: np.ones(len(x), bool))
+
+
 class RenamesParams(_Base):
     def __init__(self, *, scale: float = 1.0):
         self.scale = scale * 2  # does not store unchanged
@@ -56,6 +69,21 @@ class RenamesParams(_Base):
 def test_checks_catch_broken_estimators(estimator, check):
     with pytest.raises(AssertionError):
         check(estimator)
+
+
+def test_determinism_across_processes_is_its_own_check():
+    testing.check_deterministic(HashSeeded())   # one process cannot see it
+    with pytest.raises(AssertionError, match="another process .another PYTHONHASHSEED.: different sets"):
+        testing.check_deterministic_across_processes(HashSeeded())
+    testing.check_deterministic_across_processes(rc.get_estimator("quadratic"))
+
+
+def test_a_class_another_process_cannot_import_is_not_checked_with_a_warning():
+    class Local(HashSeeded):
+        pass
+
+    with pytest.warns(UserWarning, match="not importable"):
+        testing.check_deterministic_across_processes(Local())
 
 
 def test_checks_chosen_by_capabilities():
