@@ -26,6 +26,7 @@ reference systems with known answers:
 
 from __future__ import annotations
 
+import importlib
 import json
 import math
 import os
@@ -248,15 +249,26 @@ with open(sys.argv[2], "wb") as f:
 """
 
 
+def _by_path(module: str, qualname: str):
+    """The object at ``module``.``qualname`` (None where there is none)."""
+    try:
+        obj = importlib.import_module(module)
+        for part in qualname.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError):
+        return None
+    return obj
+
+
 def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
     """Another Python process gives the same estimate as this one: the runner's workers
     are other processes, whose ``PYTHONHASHSEED`` differs (an estimator seeded from
     ``hash(name)`` or iterating a set of strings passes :func:`check_deterministic` and
     differs between workers). The other process imports the class by its module path;
-    a class it cannot import (defined in ``__main__`` or a function) is not checked, with
-    a warning."""
+    a class it cannot import (defined in ``__main__``, a function or an ``exec``) is not
+    checked, with a warning."""
     cls = type(estimator)
-    if cls.__module__ == "__main__" or "<locals>" in cls.__qualname__:
+    if cls.__module__ == "__main__" or _by_path(cls.__module__, cls.__qualname__) is not cls:
         warnings.warn(f"{cls.__qualname__} is not importable by its module path: its determinism across "
                       f"processes was not checked", stacklevel=2)
         return

@@ -4,6 +4,7 @@ import pathlib
 import re
 
 import numpy as np
+import pytest
 
 README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
 
@@ -31,7 +32,8 @@ def test_plugin_example_passes_conformance():
     from roacompare.testing import check_estimator
 
     est = ns["BallEstimator"]()
-    check_estimator(est)
+    with pytest.warns(UserWarning, match="not importable"):  # exec'd: another process cannot import it
+        check_estimator(est)
     assert est.get_params() == {"certifier": "grid"}
     assert np.isfinite(est.estimate(__import__("roacompare").benchmark("van_der_pol"),
                                     [[0.0, 0.0]]).level)
