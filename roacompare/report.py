@@ -609,9 +609,27 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     tables = pivot_tables(out, specs, notes, order=runner.cell_order)
     written = write_tables(out, specs, tables=tables)
     runner.record_outputs(written)
+    # the reports describe the whole directory: the experiments of earlier commands too,
+    # with their tables as those commands wrote them (read back, not pivoted again)
+    earlier, unknown = runner.earlier_specs(specs)
+    mine = {p.name for p in written}
+    earlier_tables = {n: with_gain_columns(read_table(out / n)) for n in runner.manifest["files"]
+                      if n.endswith(".csv") and n not in mine and n not in ("runs.csv", "report.csv")
+                      and (out / n).exists()}
+    runs = pd.read_csv(out / "runs.csv")
+    earlier_ests = {n: sorted(set(runs.loc[runs["experiment"] == n, "estimator"].dropna()) - {""}) for n in earlier}
+    if earlier or unknown:
+        notes.append("this report describes every experiment in the directory: "
+                     + ", ".join(f"{n} (an earlier command)" for n in earlier)
+                     + (", " if earlier else "") + ", ".join(f"{n} (this command)" for n in specs)
+                     + (f"; {', '.join(unknown)} from an earlier roacompare that did not record its spec: only "
+                        f"its tables are listed" if unknown else ""))
+    all_specs = {**earlier, **specs}
+    all_tables = {**earlier_tables, **tables}
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
     ended = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    written.append(write_report(out, specs, ests, command, started, ended, computed, skipped))
+    written.append(write_report(out, all_specs, {**earlier_ests, **ests}, command, started, ended, computed,
+                                skipped))
     figures = []
     if plots:
         try:
@@ -621,7 +639,7 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
         except ImportError as exc:
             notes.append(f"no figures: {exc}")
     written += figures
-    written.append(write_markdown(out, specs, tables, figures, command, seed, notes))
+    written.append(write_markdown(out, all_specs, all_tables, figures, command, seed, notes))
     runner.record_outputs(written)
     return tables, specs, written, computed, skipped, time.perf_counter() - t0
 

@@ -699,6 +699,7 @@ class Runner:
                                   f"({old.get(key)!r}, now {mine[key]!r}); use --fresh or another --out")
         mine["experiments"] = dict(old.get("experiments", {}))
         mine["inputs"] = dict(old.get("inputs", {}))
+        mine["specs"] = dict(old.get("specs", {}))
         mine["files"] = list(dict.fromkeys(old.get("files", []) + mine["files"]))
         return mine
 
@@ -737,7 +738,25 @@ class Runner:
             raise RunnerError(f"{self.out} holds results of experiment {spec['name']!r} from a different spec "
                               f"(hash {old}, now {spec['spec_hash']}); use --fresh or another --out")
         self.manifest["experiments"][spec["name"]] = spec["spec_hash"]
+        # the resolved spec too: a later command's report describes this experiment from it
+        self.manifest.setdefault("specs", {})[spec["name"]] = json.loads(json.dumps(spec))
         self._write_manifest()
+
+    def earlier_specs(self, specs: dict[str, dict]) -> tuple[dict[str, dict], list[str]]:
+        """The experiments an earlier command ran into ``out`` that ``specs`` (this
+        command's) does not hold: ``(name -> resolved spec, names without a recorded spec)``
+        (a manifest written before roacompare recorded specs)."""
+        recorded = self.manifest.get("specs", {})
+        earlier, unknown = {}, []
+        for name, h in self.manifest["experiments"].items():
+            if name in specs:
+                continue
+            spec = recorded.get(name)
+            if isinstance(spec, dict) and spec.get("spec_hash") == h:
+                earlier[name] = spec
+            else:
+                unknown.append(name)
+        return earlier, unknown
 
     def done(self) -> dict[str, dict]:
         return {r["cell_id"]: r for r in self.runs.rows()}

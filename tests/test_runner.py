@@ -115,6 +115,31 @@ def test_every_output_file(tmp_path):
     assert (out / "runs.csv").read_bytes() == before
 
 
+def test_reports_describe_every_experiment_in_the_directory(tmp_path, capsys):
+    # two commands into one --out: the second's report.md and report.csv describe both
+    out = tmp_path / "o"
+    args = ["--profile", "smoke", "--quiet", "--no-plots", "--out", str(out), "--estimator", "quadratic"]
+    assert main(args + ["--experiment", "table1"]) == 0
+    table1 = (out / "table1_quadratic.csv").read_bytes()
+    capsys.readouterr()
+    assert main(args + ["--experiment", "fig3"]) == 0
+    assert "table1 (an earlier command), fig3 (this command)" in capsys.readouterr().err
+    md = (out / "report.md").read_text()
+    assert "### table1: " in md and "### fig3: " in md and "### table1_quadratic.csv" in md
+    assert "(a) K_O's ROA close to K_max's" in md                 # table1's claim, checked from its table
+    report = pd.read_csv(out / "report.csv")
+    assert set(report.loc[report["section"] == "spec", "key"]) == {"table1", "fig3"}
+    assert (out / "table1_quadratic.csv").read_bytes() == table1    # read back, not written again
+    # a manifest of an earlier roacompare (no recorded specs): its experiments' tables only
+    manifest = json.loads((out / "manifest.json").read_text())
+    del manifest["specs"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    assert main(args + ["--experiment", "fig3"]) == 0
+    assert "table1 from an earlier roacompare that did not record its spec" in capsys.readouterr().err
+    md = (out / "report.md").read_text()
+    assert "### table1: " not in md and "### table1_quadratic.csv" in md
+
+
 def test_changed_spec_or_seed_is_refused(tmp_path, capsys):
     spec = _write(tmp_path, GOOD)
     out = str(tmp_path / "o")
