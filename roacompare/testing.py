@@ -237,15 +237,12 @@ def _probe(estimator: RoaEstimator) -> tuple[np.ndarray, float | None]:
 #: The other process of :func:`check_deterministic_across_processes`: the class by its
 #: module path, built from the pickled hyperparameters, its probe pickled to a file.
 _CHILD = """
-import importlib, pickle, sys
+import pickle, sys
+from roacompare.testing import _by_path, _probe
 with open(sys.argv[1], "rb") as f:
     module, qualname, params = pickle.load(f)
-obj = importlib.import_module(module)
-for part in qualname.split("."):
-    obj = getattr(obj, part)
-from roacompare.testing import _probe
 with open(sys.argv[2], "wb") as f:
-    pickle.dump(_probe(obj(**params)), f)
+    pickle.dump(_probe(_by_path(module, qualname)(**params)), f)
 """
 
 
@@ -265,12 +262,16 @@ def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
     are other processes, whose ``PYTHONHASHSEED`` differs (an estimator seeded from
     ``hash(name)`` or iterating a set of strings passes :func:`check_deterministic` and
     differs between workers). The other process imports the class by its module path;
-    a class it cannot import (defined in ``__main__``, a function or an ``exec``) is not
-    checked, with a warning."""
+    a class it cannot import (defined in ``__main__``, a function or an ``exec``) or
+    hyperparameters that do not pickle are not checked, with a warning."""
     cls = type(estimator)
-    if cls.__module__ == "__main__" or _by_path(cls.__module__, cls.__qualname__) is not cls:
-        warnings.warn(f"{cls.__qualname__} is not importable by its module path: its determinism across "
-                      f"processes was not checked", stacklevel=2)
+    try:
+        if cls.__module__ == "__main__" or _by_path(cls.__module__, cls.__qualname__) is not cls:
+            raise ValueError(f"{cls.__qualname__} is not importable by its module path")
+        payload = pickle.dumps((cls.__module__, cls.__qualname__, estimator.get_params()))
+    except (ValueError, pickle.PicklingError, TypeError, AttributeError) as exc:
+        warnings.warn(f"{exc}: the determinism of {cls.__qualname__} across processes was not checked",
+                      stacklevel=2)
         return
     mine = _probe(_fresh(estimator))
     env = dict(os.environ, PYTHONHASHSEED="2" if os.environ.get("PYTHONHASHSEED") == "1" else "1",
@@ -278,7 +279,7 @@ def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         args, result = os.path.join(tmp, "args.pkl"), os.path.join(tmp, "result.pkl")
         with open(args, "wb") as f:
-            pickle.dump((cls.__module__, cls.__qualname__, estimator.get_params()), f)
+            f.write(payload)
         proc = subprocess.run([sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True,
                               text=True, timeout=900)
         if proc.returncode != 0 and f"No module named {cls.__module__.split('.')[0]!r}" in proc.stderr:

@@ -82,8 +82,10 @@ def test_a_class_another_process_cannot_import_is_not_checked_with_a_warning():
     class Local(HashSeeded):
         pass
 
-    with pytest.warns(UserWarning, match="not importable"):
+    with pytest.warns(UserWarning, match="not importable by its module path"):
         testing.check_deterministic_across_processes(Local())
+    with pytest.warns(UserWarning, match="across processes was not checked"):   # a lambda does not pickle
+        testing.check_deterministic_across_processes(HashSeeded(scale=lambda: 1.0))
 
 
 def test_checks_chosen_by_capabilities():
