@@ -620,12 +620,12 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     earlier_ests = {n: sorted(set(runs.loc[runs["experiment"] == n, "estimator"].dropna()) - {""}) for n in earlier}
     if earlier or unknown:
         notes.append("this report describes every experiment in the directory: "
-                     + ", ".join(f"{n} (an earlier command)" for n in earlier)
-                     + (", " if earlier else "") + ", ".join(f"{n} (this command)" for n in specs)
+                     + ", ".join([f"{n} (this command)" for n in specs] + [f"{n} (an earlier command)" for n in earlier])
                      + (f"; {', '.join(unknown)} from an earlier roacompare that did not record its spec: only "
                         f"its tables are listed" if unknown else ""))
-    all_specs = {**earlier, **specs}
-    all_tables = {**earlier_tables, **tables}
+    # this command's experiments first: the claims are checked on the first spec of a kind
+    all_specs = {**specs, **earlier}
+    all_tables = {**tables, **earlier_tables}
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
     ended = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     written.append(write_report(out, all_specs, {**earlier_ests, **ests}, command, started, ended, computed,

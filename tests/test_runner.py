@@ -123,7 +123,7 @@ def test_reports_describe_every_experiment_in_the_directory(tmp_path, capsys):
     table1 = (out / "table1_quadratic.csv").read_bytes()
     capsys.readouterr()
     assert main(args + ["--experiment", "fig3"]) == 0
-    assert "table1 (an earlier command), fig3 (this command)" in capsys.readouterr().err
+    assert "fig3 (this command), table1 (an earlier command)" in capsys.readouterr().err
     md = (out / "report.md").read_text()
     assert "### table1: " in md and "### fig3: " in md and "### table1_quadratic.csv" in md
     assert "(a) K_O's ROA close to K_max's" in md                 # table1's claim, checked from its table
