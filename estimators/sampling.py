@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import RoaEstimator, as_states
+from roacompare import RoaEstimator, as_states, check_count
 from roacompare.reference import reference_roas, simulate_membership
 
 
@@ -44,14 +44,13 @@ class SamplingEstimator(RoaEstimator):
     def __init__(self, *, horizon: int | None = None, max_horizon: int | None = None,
                  radius: float | None = None, terminal_fraction: float = 0.5, check_every: int = 10):
         for key, val in (("horizon", horizon), ("max_horizon", max_horizon)):
-            if val is not None and (isinstance(val, bool) or int(val) != val or val < 1):
-                raise ValueError(f"{key} must be a positive integer or None, got {val!r}")
+            if val is not None:
+                check_count(key, val)
         if radius is not None and not (np.isfinite(radius) and radius > 0):
             raise ValueError(f"radius must be positive or None, got {radius!r}")
         if not (0.0 <= terminal_fraction < 1.0):
             raise ValueError(f"terminal_fraction must be in [0, 1), got {terminal_fraction!r}")
-        if int(check_every) != check_every or check_every < 1:
-            raise ValueError(f"check_every must be a positive integer, got {check_every!r}")
+        check_count("check_every", check_every)
         self._store_params(locals())
 
     def _estimate(self, system, loop, grid):

@@ -164,7 +164,7 @@ def test_check_count_is_the_one_count_check():
             rc.check_count("runs", bad)
     # the estimators', the PSO's and the verified certifier's counts go through it
     for name, key in (("quadratic", "verify_budget"), ("quadratic_sdp", "region_candidates"), ("sos", "iterations"),
-                      ("neural", "outer_iters")):
+                      ("neural", "outer_iters"), ("sampling", "check_every"), ("sampling", "horizon")):
         with pytest.raises(ValueError, match=rf"{key} must be an integer >= \d+, got 2.0"):
             rc.get_estimator(name, **{key: 2.0})
     with pytest.raises(ValueError, match="patience must be an integer >= 1, got 2.5"):
