@@ -708,7 +708,7 @@ class TrajectoriesKind(ExperimentKind):
                             else:   # one column per input (u0, u1, ...), as the states
                                 row.update({f"u{j}": u[i, j] for j in range(system.n_inputs)})
                             out.append(row)
-        if not out:   # every benchmark skipped: the columns of the spec's states, without rows
+        if not out:   # every benchmark skipped or without runs: the spec's columns, without rows
             return {f"{self.output(spec)}.csv": pd.DataFrame(columns=[
                 "benchmark", "estimator", "controller", "K", "initial", "step", "t",
                 *(f"x{j}" for j in range(x0.shape[1])), "u"])}

@@ -26,7 +26,7 @@ from .runner import Runner, code_version, plan
 from .systems import benchmark
 
 __all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
-           "summary_tables", "format_summary", "write_markdown", "trust_table", "claims_table"]
+           "summary_tables", "failed_tables", "format_summary", "write_markdown", "trust_table", "claims_table"]
 
 
 def pivot_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None,
@@ -207,9 +207,15 @@ def _num(v, digits=1):
     return "-" if not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def _per_estimator(tables: dict, stem: str) -> dict[str, pd.DataFrame]:
+def _per_estimator(tables: dict, stem: str, specs: dict | None = None) -> dict[str, pd.DataFrame]:
+    """The tables ``<stem>_<estimator>.csv`` by estimator; with ``specs``, not those of
+    another spec whose stem extends this one (``table1_clipped_quadratic.csv`` is
+    table1_clipped's, not table1's table of an estimator ``clipped_quadratic``)."""
     pre = f"{stem}_"
-    return {k[len(pre):-4]: v for k, v in tables.items() if k.startswith(pre) and k.endswith(".csv")}
+    longer = [f"{s}_" for s in (KINDS[sp["kind"]].output(sp) for sp in (specs or {}).values())
+              if s.startswith(pre)]
+    return {k[len(pre):-4]: v for k, v in tables.items()
+            if k.startswith(pre) and k.endswith(".csv") and not any(k.startswith(o) for o in longer)}
 
 
 def _triple(row, obj):
@@ -257,6 +263,21 @@ def _no_rows(title: str, name: str, spec: dict, labels, runs: pd.DataFrame | Non
     return f"{title}: no successful rows", pd.DataFrame({"estimator": list(labels), "first failure": first})
 
 
+def failed_tables(summary: list[tuple[str, pd.DataFrame]]) -> list[str]:
+    """The entries "<experiment> (<estimators>)" of a summary (:func:`summary_tables`, given
+    runs.csv's rows) whose estimators have no successful row because their runs failed;
+    not a comparison mode without rows because the reference decided none of its gains
+    (its runs ok: no failure message, "-")."""
+    out = []
+    for title, df in summary:
+        if not title.endswith(": no successful rows") or "first failure" not in df:
+            continue
+        failed = [str(e) for e, m in zip(df["estimator"], df["first failure"]) if m != "-"]
+        if failed:
+            out.append(f"{title.split(':')[0]} ({', '.join(failed)})")
+    return out
+
+
 def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
                    runs: pd.DataFrame | None = None) -> list[tuple[str, pd.DataFrame]]:
     """Compact tables of a run, every estimator side by side, rounded: one per spec
@@ -272,7 +293,7 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
     for name, spec in specs.items():
         kind = KINDS[spec["kind"]]
         stem = kind.output(spec)
-        per = _per_estimator(tables, stem)
+        per = _per_estimator(tables, stem, specs)
         title = f"{name}: {spec.get('description', '')}".rstrip(": ")
         empty = ([est for est, d in per.items() if not _has_rows(d)]
                  if spec["kind"] in ("synthesis", "grid_sweep") else [])
@@ -464,7 +485,7 @@ def _find(specs, tables, pred):
         if pred(spec):
             kind = KINDS[spec["kind"]]
             stem = kind.output(spec)
-            return spec, (_per_estimator(tables, stem) if spec["kind"] != "trajectories"
+            return spec, (_per_estimator(tables, stem, specs) if spec["kind"] != "trajectories"
                           else tables.get(f"{stem}.csv"))
     return None, None
 
@@ -611,25 +632,29 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     runner.record_outputs(written)
     # the reports describe the whole directory: the experiments of earlier commands too,
     # with their tables as those commands wrote them (read back, not pivoted again)
-    earlier, unknown = runner.earlier_specs(specs)
+    earlier = runner.earlier_specs(specs)
     mine = {p.name for p in written}
     earlier_tables = {n: with_gain_columns(read_table(out / n)) for n in runner.manifest["files"]
                       if n.endswith(".csv") and n not in mine and n not in ("runs.csv", "report.csv")
                       and (out / n).exists()}
-    runs = pd.read_csv(out / "runs.csv")
-    earlier_ests = {n: sorted(set(runs.loc[runs["experiment"] == n, "estimator"].dropna()) - {""}) for n in earlier}
-    if earlier or unknown:
+    if earlier:
         notes.append("this report describes every experiment in the directory: "
                      + ", ".join([f"{n} (this command)" for n in specs] + [f"{n} (an earlier command)" for n in earlier])
-                     + (f"; {', '.join(unknown)} from an earlier roacompare that did not record its spec: only "
-                        f"its tables are listed" if unknown else ""))
+                     + "; its command, times and cell counts are this command's")
     # this command's experiments first: the claims are checked on the first spec of a kind
     all_specs = {**specs, **earlier}
     all_tables = {**tables, **earlier_tables}
+    # the estimators of every spec's rows (the tables pivot them all: an earlier command
+    # may have run the same spec with other --estimator)
+    runs = pd.read_csv(out / "runs.csv")
+    all_ests = {n: list(dict.fromkeys(
+        list(ests.get(n, []))
+        + sorted(set(runs.loc[(runs["experiment"] == n) & (runs["spec_hash"] == s["spec_hash"]), "estimator"]
+                     .dropna().astype(str)) - {""})))
+        for n, s in all_specs.items()}
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
     ended = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    written.append(write_report(out, all_specs, {**earlier_ests, **ests}, command, started, ended, computed,
-                                skipped))
+    written.append(write_report(out, all_specs, all_ests, command, started, ended, computed, skipped))
     figures = []
     if plots:
         try:

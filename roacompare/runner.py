@@ -742,21 +742,13 @@ class Runner:
         self.manifest.setdefault("specs", {})[spec["name"]] = json.loads(json.dumps(spec))
         self._write_manifest()
 
-    def earlier_specs(self, specs: dict[str, dict]) -> tuple[dict[str, dict], list[str]]:
+    def earlier_specs(self, specs: dict[str, dict]) -> dict[str, dict]:
         """The experiments an earlier command ran into ``out`` that ``specs`` (this
-        command's) does not hold: ``(name -> resolved spec, names without a recorded spec)``
-        (a manifest written before roacompare recorded specs)."""
+        command's) does not hold: name -> resolved spec, as the manifest recorded it (a
+        manifest of other code is refused before this, so every experiment has one)."""
         recorded = self.manifest.get("specs", {})
-        earlier, unknown = {}, []
-        for name, h in self.manifest["experiments"].items():
-            if name in specs:
-                continue
-            spec = recorded.get(name)
-            if isinstance(spec, dict) and spec.get("spec_hash") == h:
-                earlier[name] = spec
-            else:
-                unknown.append(name)
-        return earlier, unknown
+        return {name: recorded[name] for name, h in self.manifest["experiments"].items()
+                if name not in specs and recorded.get(name, {}).get("spec_hash") == h}
 
     def done(self) -> dict[str, dict]:
         return {r["cell_id"]: r for r in self.runs.rows()}

@@ -30,7 +30,7 @@ import pandas as pd
 from ._version import __version__
 from .estimator import Status
 from .registry import available_estimators, estimator_class, missing_modules
-from .report import execute, format_summary, summary_tables, write_tables
+from .report import execute, failed_tables, format_summary, summary_tables, write_tables
 from .runner import PROFILES, RunnerError, SpecError, available_experiments, load_spec, plan, project
 from .systems import benchmark, benchmarks
 
@@ -196,10 +196,10 @@ def main(argv=None) -> int:
     print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
           f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
     print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")
-    # a table asked for and not produced (every run of an estimator failed) is the run's
-    # failure: exit 1, after everything else is written (a failed row beside ok ones is data)
-    lost = [f"{title.split(':')[0]} ({', '.join(map(str, df['estimator']))})"
-            for title, df in summary if title.endswith(": no successful rows")]
+    # a table asked for and not produced because every run of an estimator failed is the
+    # run's failure: exit 1, after everything else is written (a failed row beside ok ones
+    # is data)
+    lost = failed_tables(summary)
     if lost:
         print(f"error: every run failed for {'; '.join(lost)}: see the first failures above and "
               f"{out / 'report.md'}", file=sys.stderr)

@@ -258,10 +258,12 @@ def _by_path(module: str, qualname: str):
 
 
 def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
-    """Another Python process gives the same estimate as this one: the runner's workers
-    are other processes, whose ``PYTHONHASHSEED`` differs (an estimator seeded from
-    ``hash(name)`` or iterating a set of strings passes :func:`check_deterministic` and
-    differs between workers). The other process imports the class by its module path;
+    """Another Python process gives the same estimate as this one. A resumed run (a later
+    command), Dask workers and worker processes started by spawn (macOS, Windows) each have
+    another ``PYTHONHASHSEED``: an estimator seeded from ``hash(name)`` or iterating a set
+    of strings passes :func:`check_deterministic` and differs between them (forked workers
+    inherit the parent's seed and would not show it). The other process imports the class
+    by its module path;
     a class it cannot import (defined in ``__main__``, a function or an ``exec``) or
     hyperparameters that do not pickle are not checked, with a warning."""
     cls = type(estimator)
@@ -280,8 +282,11 @@ def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
         args, result = os.path.join(tmp, "args.pkl"), os.path.join(tmp, "result.pkl")
         with open(args, "wb") as f:
             f.write(payload)
-        proc = subprocess.run([sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True,
-                              text=True, timeout=900)
+        try:
+            proc = subprocess.run([sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True,
+                                  text=True, timeout=900)
+        except subprocess.TimeoutExpired:
+            raise AssertionError("the estimate in another process took more than 900 s") from None
         if proc.returncode != 0 and f"No module named {cls.__module__.split('.')[0]!r}" in proc.stderr:
             warnings.warn(f"{cls.__module__} is not importable in another process: the determinism of "
                           f"{cls.__qualname__} across processes was not checked", stacklevel=2)

@@ -11,7 +11,7 @@ import pytest
 from roacompare import EstimationError, registry
 from roacompare.estimators.quadratic import QuadraticEstimator
 from roacompare.kinds import KINDS
-from roacompare.report import claims_table, format_summary, load_results, summary_tables, trust_table
+from roacompare.report import claims_table, failed_tables, format_summary, load_results, summary_tables, trust_table
 from roacompare.runner import plan
 from roacompare.tables import main
 
@@ -156,6 +156,11 @@ def test_comparison_without_rows():
     assert list(summary[0][1]["estimator"]) == ["quadratic[grid]", "quadratic[verified]"]
     summary = summary_tables(tables, specs, _runs("comparison", spec))
     assert set(summary[0][1]["first failure"]) == {"ValueError: it broke"}
+    assert failed_tables(summary) == ["comparison (quadratic[grid], quadratic[verified])"]   # the CLI exits 1
+    # every run ok, no gain decided by the reference: no rows, but nothing failed (exit 0)
+    ok = _runs("comparison", spec).assign(status="ok", message="")
+    summary = summary_tables(tables, specs, ok)
+    assert summary[0][0].endswith("no successful rows") and failed_tables(summary) == []
     trust_table(tables)
     claims_table(tables, specs)
     # one mode scored a gain: its column stays, the other is listed as without rows

@@ -130,14 +130,18 @@ def test_reports_describe_every_experiment_in_the_directory(tmp_path, capsys):
     report = pd.read_csv(out / "report.csv")
     assert set(report.loc[report["section"] == "spec", "key"]) == {"table1", "fig3"}
     assert (out / "table1_quadratic.csv").read_bytes() == table1    # read back, not written again
-    # a manifest of an earlier roacompare (no recorded specs): its experiments' tables only
-    manifest = json.loads((out / "manifest.json").read_text())
-    del manifest["specs"]
-    (out / "manifest.json").write_text(json.dumps(manifest))
-    assert main(args + ["--experiment", "fig3"]) == 0
-    assert "table1 from an earlier roacompare that did not record its spec" in capsys.readouterr().err
+    # an experiment whose name extends table1's: its tables are its own, not table1's
+    # tables of an estimator "clipped_quadratic"
+    assert main(args + ["--experiment", "table1_clipped"]) == 0
+    capsys.readouterr()
     md = (out / "report.md").read_text()
-    assert "### table1: " not in md and "### table1_quadratic.csv" in md
+    summary = md.split("## Summary")[1].split("## The paper")[0]
+    assert "### table1_clipped: " in summary and "clipped_quadratic" not in summary
+    # the same spec with another estimator: report.csv names both, as the tables show both
+    assert main(args[:-1] + ["sampling", "--experiment", "table1"]) == 0
+    report = pd.read_csv(out / "report.csv")
+    assert report.loc[(report["section"] == "estimators") & (report["key"] == "table1"), "value"].item() \
+        == "sampling quadratic"
 
 
 def test_changed_spec_or_seed_is_refused(tmp_path, capsys):
