@@ -606,7 +606,7 @@ class SosEstimator(RoaEstimator):
     #: degree of the continuation (see :meth:`_verify_all`).
     VERIFY_CANDIDATES = 2
 
-    def _verify(self, system, loop, grid, ranked, best=None, proved=None):
+    def _verify(self, system, loop, grid, ranked, best, proved):
         """Verified mode: prove the grid-best record; while the best proof so far (``best``,
         a proved record to beat, or None) is smaller than the next record's grid count (a
         proved level never exceeds the grid level of the same V, so only such a record
@@ -614,22 +614,24 @@ class SosEstimator(RoaEstimator):
         proved set is the connected component of ``{V < c}`` holding the origin, which
         the certifier front end reports for a V that is not declared convex
         (``cert.inside`` and ``cert.membership``, see :mod:`roacompare.certify`).
-        ``proved``: proofs already made (id of V -> proof), reused and extended.
+        ``proved``: proofs already made (:meth:`_proof_key` of V -> proof), reused and
+        extended: the two chains of ``decrease="best"`` each open with their own copy of
+        the starting V, proved once.
 
         Returns the best record with ``cert`` the proof and ``count`` the proved
         component's grid count, and the number of proofs made (a reused one counts
         toward ``VERIFY_CANDIDATES`` but is not made again)."""
-        proved = {} if proved is None else proved
         tried, made = 0, 0
         for rec in ranked:
             if tried >= self.VERIFY_CANDIDATES or (best is not None and rec["count"] <= best["count"]):
                 break
             V = rec["V"]
-            cert = proved.get(id(V))
+            key = self._proof_key(V)
+            cert = proved.get(key)
             if cert is None:
                 cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
                                         values=rec["cert"].values, budget=self.verify_budget)
-                proved[id(V)] = cert
+                proved[key] = cert
                 made += str(cert.limited_by) != "origin"
             # a refutation at the origin costs no cell bounds: it does not count
             tried += str(cert.limited_by) != "origin"
@@ -637,6 +639,13 @@ class SosEstimator(RoaEstimator):
             if best is None or count > best["count"]:
                 best = dict(rec, cert=cert, count=count, grid_count=rec["count"])
         return best, made
+
+    @staticmethod
+    def _proof_key(V):
+        """What a proof of ``V`` is a function of: its polynomial and scaling (records of
+        one gain share the grid and the closed loop)."""
+        p = V.poly
+        return (p.exps.tobytes(), p.coefs.tobytes(), p.exps.shape, V.scale.tobytes())
 
     def _verify_all(self, system, loop, grid, results, sdp_found):
         """Verified mode over the records of every degree and the start, keeping the
