@@ -127,17 +127,19 @@ def per_key(value, key):
     return value
 
 
-def grid_points(value, name: str):
+def grid_points(value, name: str, n_states: int | None = None):
     """Points per axis of a grid key (``points_per_dim``, ``search_grid``, ``report_grid``;
     ``points``, a list, entry by entry) for benchmark ``name``. A value listed under the
     benchmark's own name is used as given; one given once for every benchmark or under
     'default' is a 2-state resolution, and a system with n states gets about as many grid
     points in all: ``v^(2/n)`` per axis, rounded to an odd number when v is odd (a
     symmetric domain keeps the origin on the grid), at least 3 (``--system`` with a
-    4-state system asked the quick profile's 251 points per axis, 4e9 states, before)."""
+    4-state system asked the quick profile's 251 points per axis, 4e9 states, before).
+    ``n_states``: the system's, where the caller has it (building the system to read it
+    costs more than the rest; a loop over cells passes it)."""
     listed = isinstance(value, dict) and name in value
     v = per_key(value, name)
-    n = benchmark(name).n_states
+    n = benchmark(name).n_states if n_states is None else n_states
     if listed or n == 2:
         return v
 
@@ -323,13 +325,20 @@ class SynthesisKind(ExperimentKind):
             raise SpecError(f"{where}: key 'table': 'sweep' goes with a 'sweep' key and only with one "
                             f"(table {self.table(spec)!r}, sweep {'given' if 'sweep' in spec else 'missing'})")
 
-    def _synthesis_cell(self, spec, s, seed, cell_id, b, est, params, objective, weights, particles, run, *,
-                        sweep=None, value=None, record_front=False):
+    @staticmethod
+    def _grids(spec, s, b):
+        """(search grid, report grid or None) of benchmark b's cells: one system built per
+        benchmark, not per cell."""
+        n = benchmark(b).n_states
         report = spec.get("report_grid")
+        return (grid_points(s.get("search_grid", s.get("points_per_dim")), b, n),
+                None if report is None else grid_points(report, b, n))
+
+    def _synthesis_cell(self, spec, s, seed, cell_id, b, est, params, objective, weights, particles, run, grids, *,
+                        sweep=None, value=None, record_front=False):
         return self._cell(spec, cell_id, seed, kind="synthesis", benchmark=b, estimator=est,
                           estimator_params=params, objective=objective, weights=weights, particles=particles,
-                          run=run, points_per_dim=grid_points(s.get("search_grid", s.get("points_per_dim")), b),
-                          report_points_per_dim=None if report is None else grid_points(report, b),
+                          run=run, points_per_dim=grids[0], report_points_per_dim=grids[1],
                           max_iter=s["max_iter"], gbest_update=s.get("gbest_update", "iteration"),
                           patience=s["patience"], variant=s.get("variant", "trelea"),
                           sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
@@ -341,6 +350,7 @@ class SynthesisKind(ExperimentKind):
             sweep = s.get("sweep")
             values = [None] if sweep is None else sweep["values"]
             for b in s["benchmarks"]:
+                grids = self._grids(spec, s, b)
                 for value in values:
                     sw = "" if value is None else f"/{sweep['parameter']}={value:g}"
                     for p in s["particles"]:
@@ -349,7 +359,7 @@ class SynthesisKind(ExperimentKind):
                             for r in range(s["runs"]):
                                 cid = f"{spec['name']}/{b}{sw}/{est}/{obj}/p{p}/r{r}"
                                 cells.append(self._synthesis_cell(spec, s, seed, cid, b, est, params, obj, weights,
-                                                                  p, r, sweep=sweep, value=value))
+                                                                  p, r, grids, sweep=sweep, value=value))
         return cells
 
     def run(self, cell):
@@ -771,10 +781,11 @@ class ComparisonKind(SynthesisKind):
                 jobs += [(f"w={w[0]:g},{w[1]:g}", list(w)) for w in spec.get("pareto_weights", [])]
             p = s["particles"][0]
             for b in s["benchmarks"]:
+                grids = self._grids(spec, s, b)
                 for obj, w in jobs:
                     cells.append(self._synthesis_cell(
                         spec, s, seed, f"{spec['name']}/{b}/{est}/{obj}/p{p}", b, est, params,
-                        obj if obj in ("K_O", "K_max") else None, w, p, 0, record_front=True))
+                        obj if obj in ("K_O", "K_max") else None, w, p, 0, grids, record_front=True))
         return cells
 
     def _scorers(self, spec, estimators):
