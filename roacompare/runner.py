@@ -25,6 +25,7 @@ import inspect
 import io
 import json
 import os
+import re
 import sys
 import time
 import tomllib
@@ -396,8 +397,10 @@ def _system_fingerprint(system) -> str:
     h.update(repr(key[:1] + key[2:]).encode())
     for a in system.gain_range:
         h.update(np.ascontiguousarray(a, dtype=float).tobytes())
-    h.update(json.dumps([sorted((k, repr(v)) for k, v in system.hints.items()), system.points_per_dim,
-                         bool(system.polynomial)]).encode())
+    # a plug-in's own hint may be any object: its repr without the memory address of the
+    # default object repr (which differs between processes and would refuse every resume)
+    hints = sorted((k, re.sub(r" at 0x[0-9a-fA-F]+", "", repr(v))) for k, v in system.hints.items())
+    h.update(json.dumps([hints, system.points_per_dim, bool(system.polynomial)]).encode())
     lo, hi = (np.asarray(a, float) for a in system.domain)
     rng = np.random.default_rng(20261220)
     X = lo + (hi - lo) * rng.random((64, len(lo)))

@@ -755,6 +755,16 @@ def test_a_changed_user_system_or_plugin_is_not_read_back(tmp_path, monkeypatch)
     mod.write_text(mod.read_text() + "# changed\n")
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["estimator:fp_est"] != fp["estimator:fp_est"]
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["system:pendulum_a"] == fp["system:pendulum_a"]
+    # a plug-in's hint that is a plain object: the same definition, the same fingerprint
+    # (its default repr holds the object's address, which differs between processes)
+
+    class Cfg:
+        pass
+
+    built = [rc.ControlSystem("fp_hinted", f, ([-2, -4], [2, 4]), [3.0], hints={"fp_est.cfg": Cfg()})
+             for _ in range(2)]
+    assert " at 0x" in repr(built[0].hints["fp_est.cfg"])
+    assert runner._system_fingerprint(built[0]) == runner._system_fingerprint(built[1])
 
 
 def test_a_grid_value_for_every_benchmark_keeps_the_point_count_on_other_dimensions(monkeypatch):
