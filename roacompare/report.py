@@ -207,15 +207,15 @@ def _num(v, digits=1):
     return "-" if not np.isfinite(v) else f"{v:.{digits}f}"
 
 
-def _per_estimator(tables: dict, stem: str, specs: dict | None = None) -> dict[str, pd.DataFrame]:
-    """The tables ``<stem>_<estimator>.csv`` by estimator; with ``specs``, not those of
-    another spec whose stem extends this one (``table1_clipped_quadratic.csv`` is
-    table1_clipped's, not table1's table of an estimator ``clipped_quadratic``)."""
+def _per_estimator(tables: dict, stem: str, specs: dict) -> dict[str, pd.DataFrame]:
+    """The tables ``<stem>_<estimator>.csv`` by estimator, not those of another of the
+    ``specs`` whose stem extends this one (``table1_clipped_quadratic.csv`` and
+    ``table1_clipped.csv`` are table1_clipped's, not table1's tables of an estimator)."""
     pre = f"{stem}_"
-    longer = [f"{s}_" for s in (KINDS[sp["kind"]].output(sp) for sp in (specs or {}).values())
-              if s.startswith(pre)]
+    longer = [s for s in (KINDS[sp["kind"]].output(sp) for sp in specs.values()) if s.startswith(pre)]
     return {k[len(pre):-4]: v for k, v in tables.items()
-            if k.startswith(pre) and k.endswith(".csv") and not any(k.startswith(o) for o in longer)}
+            if k.startswith(pre) and k.endswith(".csv")
+            and not any(k.startswith(f"{o}_") or k == f"{o}.csv" for o in longer)}
 
 
 def _triple(row, obj):
@@ -634,9 +634,7 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     # with their tables as those commands wrote them (read back, not pivoted again)
     earlier = runner.earlier_specs(specs)
     mine = {p.name for p in written}
-    earlier_tables = {n: with_gain_columns(read_table(out / n)) for n in runner.manifest["files"]
-                      if n.endswith(".csv") and n not in mine and n not in ("runs.csv", "report.csv")
-                      and (out / n).exists()}
+    earlier_tables = _listed_tables(out, [n for n in runner.manifest["files"] if n not in mine])
     if earlier:
         notes.append("this report describes every experiment in the directory: "
                      + ", ".join([f"{n} (this command)" for n in specs] + [f"{n} (an earlier command)" for n in earlier])
@@ -712,6 +710,13 @@ def read_table(path: Path) -> pd.DataFrame:
         return pd.DataFrame()
 
 
+def _listed_tables(out: Path, names) -> dict[str, pd.DataFrame]:
+    """The tables among ``names`` (files a manifest lists) that exist in ``out``, read back
+    with their gain columns (not runs.csv or report.csv)."""
+    return {n: with_gain_columns(read_table(out / n)) for n in names
+            if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
+
+
 def load_results(out="results") -> dict[str, pd.DataFrame]:
     """Read a results directory written by roacompare back into the objects
     :func:`run_experiment` returns (tables by name and ``"runs"``)."""
@@ -719,7 +724,5 @@ def load_results(out="results") -> dict[str, pd.DataFrame]:
     manifest = out / "manifest.json"
     if not manifest.exists():
         raise FileNotFoundError(f"{out} is not a results directory of roacompare (no manifest.json)")
-    listed = json.loads(manifest.read_text()).get("files", [])
-    tables = {n: with_gain_columns(read_table(out / n)) for n in listed
-              if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
+    tables = _listed_tables(out, json.loads(manifest.read_text()).get("files", []))
     return _frames(tables, pd.read_csv(out / "runs.csv"))

@@ -173,3 +173,15 @@ def test_comparison_without_rows():
 def test_format_summary_of_an_empty_table():
     assert format_summary([]) == ""
     assert format_summary([("t", pd.DataFrame())]) == "t\n(no rows)"
+
+
+def test_tables_of_a_spec_whose_name_extends_another_are_its_own():
+    from roacompare.report import _per_estimator
+
+    specs = {"table1": {"kind": "synthesis", "name": "table1"},
+             "table1_clipped": {"kind": "synthesis", "name": "table1_clipped"},
+             "table1_traj": {"kind": "trajectories", "name": "table1_traj"}}
+    tables = {f"{n}.csv": pd.DataFrame() for n in ("table1_quadratic", "table1_clipped_quadratic", "table1_traj",
+                                                   "table1_sampling")}
+    assert sorted(_per_estimator(tables, "table1", specs)) == ["quadratic", "sampling"]
+    assert sorted(_per_estimator(tables, "table1_clipped", specs)) == ["quadratic"]
