@@ -218,17 +218,13 @@ def check_subset_of_reference(estimator: RoaEstimator) -> None:
 
 def check_deterministic(estimator: RoaEstimator) -> None:
     """Two instances with the same hyperparameters (same seed) give the same estimate."""
-    system = _vdp()
-    grid = _vdp_grid(system)
-    K = lqr_gain(system)
-    a = _fresh(estimator).estimate(system, K, grid)
-    b = _fresh(estimator).estimate(system, K, grid)
-    assert np.array_equal(a.inside, b.inside), "same hyperparameters, different sets"
-    assert (a.level is None and b.level is None) or a.level == b.level
+    (a, level_a), (b, level_b) = _probe(_fresh(estimator)), _probe(_fresh(estimator))
+    assert np.array_equal(a, b), "same hyperparameters, different sets"
+    assert (level_a is None and level_b is None) or level_a == level_b
 
 
 def _probe(estimator: RoaEstimator) -> tuple[np.ndarray, float | None]:
-    """The estimate the determinism checks compare: van_der_pol at K_LQR."""
+    """What the determinism checks compare: the set and level of van_der_pol at K_LQR."""
     system = _vdp()
     e = estimator.estimate(system, lqr_gain(system), _vdp_grid(system))
     return np.asarray(e.inside), e.level
