@@ -531,21 +531,25 @@ def _worker_threads(threads: int) -> None:
     threadpool_limits(limits=threads)
 
 
-def _worker_init(threads: int) -> None:
+def _worker_init(threads: int, runner: int) -> None:
     """A pool worker's initializer: its threads (``_worker_threads``), and it exits when
-    the runner that started it dies (``_exit_with_parent``)."""
+    the runner ``runner`` (a pid) that started it dies (``_exit_with_parent``)."""
     _worker_threads(threads)
-    _exit_with_parent()
+    _exit_with_parent(runner)
 
 
-def _exit_with_parent(interval: float = 1.0) -> None:
-    """Exit this process once its parent is gone (a daemon thread checks every
-    ``interval`` seconds). A runner killed with SIGKILL left its pool's workers alive and
-    idle for good, each blocked on a queue whose writers it holds itself; a cell they are
-    running has nobody to write its rows."""
+def _exit_with_parent(parent: int, interval: float = 1.0) -> None:
+    """Exit this process once its parent, the process ``parent``, is gone (a daemon
+    thread checks every ``interval`` seconds, and this call checks at once). A runner
+    killed with SIGKILL left its pool's workers alive and idle for good, each blocked on
+    a queue whose writers it holds itself; a cell they are running has nobody to write its
+    rows. The parent's pid comes from the parent: a worker that read ``os.getppid()``
+    itself and started slowly (a loaded machine) read it after a runner killed in the
+    meantime, got its adopter's pid, and watched that for good."""
     import threading
 
-    parent = os.getppid()
+    if os.getppid() != parent:
+        os._exit(1)
 
     def watch():
         while True:
@@ -562,7 +566,8 @@ def process_pool(jobs: int):
     runner dies."""
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, initargs=(worker_share(jobs),))
+    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init,
+                               initargs=(worker_share(jobs), os.getpid()))
 
 
 def worker_share(jobs: int) -> int:

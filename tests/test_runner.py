@@ -665,6 +665,36 @@ def test_workers_exit_when_the_runner_is_killed(tmp_path):
     assert not alive, f"workers {alive} outlived the runner"
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux") or shutil.which("pgrep") is None,
+                    reason="reads /proc and uses pgrep")
+def test_a_worker_that_starts_after_the_runner_was_killed_exits(tmp_path):
+    # a worker read its parent's pid itself, in its initializer: one that got there after a
+    # SIGKILL (a loaded CI machine) read its adopter's pid and stayed for good
+    script = tmp_path / "slow_pool.py"
+    script.write_text(
+        "import time\n"
+        "from roacompare import runner\n"
+        "runner._worker_threads = lambda threads: time.sleep(3)   # a slow start, inherited by fork\n"
+        "pool = runner.process_pool(2)\n"
+        "futures = [pool.submit(time.sleep, 60) for _ in range(2)]\n"
+        "time.sleep(60)\n")
+    proc = subprocess.Popen([sys.executable, str(script)])
+    kids = []
+    deadline = time.monotonic() + 30
+    while len(kids) < 2 and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+        kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    assert len(kids) >= 2, "the pool's workers did not start"
+    proc.send_signal(signal.SIGKILL)           # before either worker's initializer ran
+    proc.wait()
+    deadline = time.monotonic() + 20
+    alive = [int(k) for k in kids]
+    while alive and time.monotonic() < deadline:
+        time.sleep(0.2)
+        alive = [k for k in alive if _alive(k)]
+    assert not alive, f"workers {alive} outlived the runner"
+
+
 def _alive(pid):
     try:
         with open(f"/proc/{pid}/stat") as fh:
