@@ -61,8 +61,9 @@ Modes (``mode=``):
       is a second-order form on a box B0 = [-r, r] (the largest r = 2^k grid spacings that
       passes): with Phi(0) = 0 and grad V(0) = 0 checked exactly on intervals,
       ``dV(x) = x^T N(x) x`` with N in ``H_V(B0) D(B0) + 0.5 D^T H_V(hull) D``; the
-      interval matrix's symmetric part is negative definite (centre's largest eigenvalue
-      plus the Frobenius norm of the radius below 0), so dV < 0 on B0 minus the origin.
+      interval matrix's symmetric part S is negative definite (centre's largest eigenvalue
+      plus the Frobenius norm of the radius below 0, for S or for its congruence
+      ``T^T S T`` that makes the centre about -I), so dV < 0 on B0 minus the origin.
       Without that proof nothing is proved (``limited_by="origin"``);
     * rounding: every interval operation rounds outward (see :mod:`roacompare.interval`).
 
@@ -693,22 +694,51 @@ class _Prover:
         H2 = Interval(*self.V.hessian_enclose(hull_lo, hull_hi))
         Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
         N = mat_mul(H1, D) + mat_mul(mat_mul(Dt, H2), D) * 0.5
-        S = (N + Interval(np.swapaxes(N.lo, -1, -2), np.swapaxes(N.hi, -1, -2))) * 0.5
+        S = _symmetric_part(N)
+        ok = _negative_definite(S)
+        # the same test after a congruence T^T S T (Sylvester: the same inertia for a
+        # nonsingular T; a passing test proves T nonsingular too, since T^T S T is then
+        # definite), T = the centre's eigenvectors scaled by |lambda|^-1/2 so that the
+        # centre becomes about -I: where the centre's eigenvalues spread (the aircraft's
+        # -271 / -0.068 / -0.0042), the plain test compares the radius with the smallest
+        # |lambda| alone and passed on a box 16x narrower (1/64 of a grid spacing against
+        # 1/4), which cost the branch and bound four more rounds of cells around it
         C = 0.5 * (S.lo + S.hi)
-        R = np.nextafter(np.maximum(S.hi - C, C - S.lo), np.inf)
-        with np.errstate(invalid="ignore"):
-            finite = np.all(np.isfinite(S.lo) & np.isfinite(S.hi), axis=(-1, -2))
-            Cs = np.where(finite[..., None, None], C, 0.0)
-            lam = np.linalg.eigvalsh(Cs)[..., -1]
-            # Weyl: lambda_max(C + E) <= lambda_max(C) + |E|_2 <= ... + |R|_F; eigvalsh's own
-            # error is far below 1e-12 |C|_F (backward stable)
-            bound = lam + np.sqrt(np.sum(R * R, axis=(-1, -2))) * (1 + 1e-12) \
-                + 1e-12 * np.sqrt(np.sum(Cs * Cs, axis=(-1, -2)))
-        ok = finite & (bound < 0)
+        with np.errstate(all="ignore"):
+            Cs = np.where(np.isfinite(C), C, 0.0)
+            lam, vec = np.linalg.eigh(Cs)
+            T = vec * np.where(lam < 0, 1.0 / np.sqrt(np.abs(lam)), 1.0)[..., None, :]
+            Tt = np.swapaxes(T, -1, -2)
+            ok |= _negative_definite(_symmetric_part(mat_mul(mat_mul(Interval(Tt), S), Interval(T))))
         if not ok.any():
             return None
         k = np.flatnonzero(ok)[-1]  # radii increase
         return lo[k], hi[k]
+
+
+def _symmetric_part(A):
+    """The interval matrix (A + A^T) / 2 of interval matrices (..., n, n): it holds the
+    symmetric part of every matrix of A, and its bounds are exactly symmetric (the sum
+    commutes), as the eigenvalue test below needs."""
+    from .interval import Interval
+
+    return (A + Interval(np.swapaxes(A.lo, -1, -2), np.swapaxes(A.hi, -1, -2))) * 0.5
+
+
+def _negative_definite(S) -> np.ndarray:
+    """Whether every symmetric matrix of the interval matrix S (..., n, n), with exactly
+    symmetric bounds, is negative definite: by Weyl, lambda_max(C + E) <= lambda_max(C) +
+    |E|_2 <= lambda_max(C) + |R|_F for the centre C and the radius R (rounded up);
+    eigvalsh's own error is far below 1e-12 |C|_F (backward stable)."""
+    C = 0.5 * (S.lo + S.hi)
+    R = np.nextafter(np.maximum(S.hi - C, C - S.lo), np.inf)
+    with np.errstate(invalid="ignore", over="ignore"):
+        finite = np.all(np.isfinite(S.lo) & np.isfinite(S.hi), axis=(-1, -2))
+        Cs = np.where(finite[..., None, None], C, 0.0)
+        lam = np.linalg.eigvalsh(Cs)[..., -1]
+        bound = lam + np.sqrt(np.sum(R * R, axis=(-1, -2))) * (1 + 1e-12) \
+            + 1e-12 * np.sqrt(np.sum(Cs * Cs, axis=(-1, -2)))
+    return finite & (bound < 0)
 
 
 def _intersect(a, b):

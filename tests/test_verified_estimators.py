@@ -155,6 +155,24 @@ def test_audit_of_the_proved_sets(estimator, name):
     assert _audit(ver, s, K) == (0, 0)
 
 
+def test_origin_box_is_proved_where_the_decrease_has_spread_eigenvalues():
+    """The aircraft's decrease form at the origin has eigenvalues about -271, -0.068 and
+    -0.0042 (sos, K_LQR): the negative-definiteness test of the interval matrix compared
+    its radius with the smallest |eigenvalue| and proved a box of 1/128 grid spacing,
+    where its congruence to about -I proves 1/4 (fewer cells around it to split). Every
+    sampled state of the box decreases."""
+    s, K, grid, _, ver = _estimates("sos", "aircraft_pitch")
+    step = rc.ClosedLoop(s, K).step
+    cert = rc.certify_lyapunov(ver.lyapunov, step, grid, mode="verified")
+    assert cert.level == ver.level and cert.origin_box is not None
+    lo, hi = cert.origin_box
+    assert np.array_equal(lo, -hi) and np.all(hi >= 0.25 * np.asarray(grid.spacing))
+    x = np.random.default_rng(3).uniform(-1.0, 1.0, (20_000, 3)) * hi
+    x[:8] = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T * hi   # the corners
+    V = ver.lyapunov
+    assert np.all(V(step(x)) - V(x) < 0)
+
+
 def test_strict_sdp_candidate_satisfies_its_margin():
     """decrease_margin: the strict SDP's P satisfies A_k^T P A_k <= (1 - delta) P at every
     LDI vertex (scaled coordinates, up to the solver's tolerance) where the non-strict
