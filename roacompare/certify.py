@@ -694,22 +694,7 @@ class _Prover:
         H2 = Interval(*self.V.hessian_enclose(hull_lo, hull_hi))
         Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
         N = mat_mul(H1, D) + mat_mul(mat_mul(Dt, H2), D) * 0.5
-        S = _symmetric_part(N)
-        ok = _negative_definite(S)
-        # the same test after a congruence T^T S T (Sylvester: the same inertia for a
-        # nonsingular T; a passing test proves T nonsingular too, since T^T S T is then
-        # definite), T = the centre's eigenvectors scaled by |lambda|^-1/2 so that the
-        # centre becomes about -I: where the centre's eigenvalues spread (the aircraft's
-        # -271 / -0.068 / -0.0042), the plain test compares the radius with the smallest
-        # |lambda| alone and passed on a box 16x narrower (1/64 of a grid spacing against
-        # 1/4), which cost the branch and bound four more rounds of cells around it
-        C = 0.5 * (S.lo + S.hi)
-        with np.errstate(all="ignore"):
-            Cs = np.where(np.isfinite(C), C, 0.0)
-            lam, vec = np.linalg.eigh(Cs)
-            T = vec * np.where(lam < 0, 1.0 / np.sqrt(np.abs(lam)), 1.0)[..., None, :]
-            Tt = np.swapaxes(T, -1, -2)
-            ok |= _negative_definite(_symmetric_part(mat_mul(mat_mul(Interval(Tt), S), Interval(T))))
+        ok = _negative_definite(_symmetric_part(N))
         if not ok.any():
             return None
         k = np.flatnonzero(ok)[-1]  # radii increase
@@ -727,12 +712,38 @@ def _symmetric_part(A):
 
 def _negative_definite(S) -> np.ndarray:
     """Whether every symmetric matrix of the interval matrix S (..., n, n), with exactly
-    symmetric bounds, is negative definite: by Weyl, lambda_max(C + E) <= lambda_max(C) +
-    |E|_2 <= lambda_max(C) + |R|_F for the centre C and the radius R (rounded up);
-    eigvalsh's own error is far below 1e-12 |C|_F (backward stable)."""
+    symmetric bounds, is negative definite (True proves it; False decides nothing): the
+    test of :func:`_weyl_negative` on S, or on its congruence ``T^T S T`` with T the
+    centre's eigenvectors scaled by |lambda|^-1/2, so that the centre becomes about -I
+    (Sylvester: the same inertia for a nonsingular T, and a passing test proves T
+    nonsingular too, since T^T S T is then definite). Where the centre's eigenvalues
+    spread (the aircraft's -271 / -0.068 / -0.0042) the test on S compares the radius
+    with the smallest |lambda| alone: the verified mode's origin box passed at 1/64 of a
+    grid spacing instead of 1/4, and the branch and bound split four more rounds of
+    cells around it."""
+    from .interval import Interval, mat_mul
+
+    ok = _weyl_negative(S)
     C = 0.5 * (S.lo + S.hi)
-    R = np.nextafter(np.maximum(S.hi - C, C - S.lo), np.inf)
+    with np.errstate(all="ignore"):
+        try:
+            lam, vec = np.linalg.eigh(np.where(np.isfinite(C), C, 0.0))
+        except np.linalg.LinAlgError:  # no decomposition: the test on S alone
+            return ok
+        T = vec * np.where(lam < 0, 1.0 / np.sqrt(np.abs(lam)), 1.0)[..., None, :]
+        Tt = np.swapaxes(T, -1, -2)
+        congruent = _symmetric_part(mat_mul(mat_mul(Interval(Tt), S), Interval(T)))
+    return ok | _weyl_negative(congruent)
+
+
+def _weyl_negative(S) -> np.ndarray:
+    """Whether every symmetric matrix of S is negative definite by Weyl's bound:
+    lambda_max(C + E) <= lambda_max(C) + |E|_2 <= lambda_max(C) + |R|_F for the centre C
+    and the radius R (rounded up); eigvalsh's own error is far below 1e-12 |C|_F
+    (backward stable)."""
     with np.errstate(invalid="ignore", over="ignore"):
+        C = 0.5 * (S.lo + S.hi)
+        R = np.nextafter(np.maximum(S.hi - C, C - S.lo), np.inf)
         finite = np.all(np.isfinite(S.lo) & np.isfinite(S.hi), axis=(-1, -2))
         Cs = np.where(finite[..., None, None], C, 0.0)
         lam = np.linalg.eigvalsh(Cs)[..., -1]

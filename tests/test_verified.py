@@ -195,6 +195,27 @@ def test_aircraft_lqr_cost_is_refuted_and_the_regularized_v_is_proved():
     assert _audit(s, K, est.lyapunov, est.level) == (0, 0)
 
 
+@pytest.mark.parametrize("e, definite", [(0.5, True), (0.7, True), (1.0, False), (1.5, False)])
+def test_negative_definiteness_of_an_interval_matrix_with_spread_eigenvalues(e, definite):
+    """[[-100, x], [x, -0.01]] for every |x| <= e: negative definite exactly when
+    e^2 < 1 (the determinant 1 - x^2). The test on the matrix itself compares the radius
+    with 0.01 and proves none of them; its congruence to a centre of -I proves those
+    with e < 1/sqrt(2) (Weyl's bound with the radius' Frobenius norm, sqrt(2) e) and never
+    one that holds an indefinite (or singular) matrix."""
+    from roacompare.certify import _negative_definite, _weyl_negative
+
+    C = np.array([[-100.0, 0.0], [0.0, -0.01]])
+    R = np.array([[0.0, e], [e, 0.0]])
+    S = Interval(C - R, C + R)
+    assert not _weyl_negative(S)
+    assert bool(_negative_definite(S)) is definite
+    # stacked with a definite well-conditioned one: decided per matrix
+    both = Interval(np.stack([C - R, -np.eye(2) - 0.1]), np.stack([C + R, -np.eye(2) + 0.1]))
+    assert _negative_definite(both).tolist() == [definite, True]
+    # a non-finite bound decides nothing
+    assert not _negative_definite(Interval(np.where(R > 0, -np.inf, C - R), C + R))
+
+
 def test_strict_cost_matrix():
     """Nonsingular Q + K^T R K: the LQR cost itself. Singular (the aircraft): the Lyapunov
     equation of the RK4 closed loop's Jacobian M at the origin with the documented
