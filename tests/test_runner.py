@@ -649,19 +649,7 @@ def test_workers_exit_when_the_runner_is_killed(tmp_path):
     cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick", "--quiet",
            "--no-plots", "--jobs", "2", "--out", str(out), "--estimator", "quadratic"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    kids = []
-    deadline = time.monotonic() + 60
-    while len(kids) < 2 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.2)
-        kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    assert len(kids) >= 2, "the pool's workers did not start"
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    deadline = time.monotonic() + 15
-    alive = [int(k) for k in kids]
-    while alive and time.monotonic() < deadline:
-        time.sleep(0.2)
-        alive = [k for k in alive if _alive(k)]
+    alive = _kill_once_the_workers_started(proc, start=60, poll=0.2)
     assert not alive, f"workers {alive} outlived the runner"
 
 
@@ -679,20 +667,27 @@ def test_a_worker_that_starts_after_the_runner_was_killed_exits(tmp_path):
         "futures = [pool.submit(time.sleep, 60) for _ in range(2)]\n"
         "time.sleep(60)\n")
     proc = subprocess.Popen([sys.executable, str(script)])
+    alive = _kill_once_the_workers_started(proc, start=30, poll=0.05)   # before their initializers ran
+    assert not alive, f"workers {alive} outlived the runner"
+
+
+def _kill_once_the_workers_started(proc, start, poll, grace=20):
+    """SIGKILL ``proc`` as soon as two children of it run (polled every ``poll`` s, for up
+    to ``start`` s), then wait up to ``grace`` s for them to exit; returns the survivors."""
     kids = []
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + start
     while len(kids) < 2 and time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.05)
+        time.sleep(poll)
         kids = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
     assert len(kids) >= 2, "the pool's workers did not start"
-    proc.send_signal(signal.SIGKILL)           # before either worker's initializer ran
+    proc.send_signal(signal.SIGKILL)
     proc.wait()
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + grace
     alive = [int(k) for k in kids]
     while alive and time.monotonic() < deadline:
         time.sleep(0.2)
         alive = [k for k in alive if _alive(k)]
-    assert not alive, f"workers {alive} outlived the runner"
+    return alive
 
 
 def _alive(pid):
