@@ -638,7 +638,7 @@ class _Prover:
     def decrease_bound(self, lo, hi):
         """Upper bound of dV over each box (mean-value form), and lower bound of dV and
         upper bound of V at its centre (a centre with dV >= 0 refutes any larger level)."""
-        from .interval import Dual, Interval, mat_vec
+        from .interval import Dual, Interval, mat_transpose, mat_vec
 
         self.evaluated += len(lo)
         n = self.n
@@ -660,7 +660,7 @@ class _Prover:
         hull = Interval(np.minimum(lo, phi.lo), np.maximum(hi, phi.hi))
         H = Interval(*self.V.hessian_enclose(hull.lo, hull.hi))
         gphi = Interval(*self.V.gradient_enclose(phi.lo, phi.hi))
-        Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
+        Dt = mat_transpose(D)
         # grad dV = J^T gradV(Phi) - gradV(x) = [gradV(Phi) - gradV(x)] + D^T gradV(Phi)
         G = mat_vec(H, delta) + mat_vec(Dt, gphi)
         rem = G[..., 0] * Interval(-r[..., 0], r[..., 0])
@@ -673,7 +673,7 @@ class _Prover:
         """The largest box [-r, r] (within the domain) on which dV(x) = x^T N(x) x with
         every N(x) in an interval matrix whose symmetric part is negative definite: there
         dV < 0 for x != 0. Returns ``(lo, hi)`` or None."""
-        from .interval import Dual, Interval, mat_mul
+        from .interval import Dual, Interval, mat_mul, mat_transpose
 
         n = self.n
         z = self.run_step(Interval(np.zeros((1, n))))
@@ -692,7 +692,7 @@ class _Prover:
         H1 = Interval(*self.V.hessian_enclose(lo, hi))
         hull_lo, hull_hi = np.minimum(lo, phi.lo), np.maximum(hi, phi.hi)
         H2 = Interval(*self.V.hessian_enclose(hull_lo, hull_hi))
-        Dt = Interval(np.swapaxes(D.lo, -1, -2), np.swapaxes(D.hi, -1, -2))
+        Dt = mat_transpose(D)
         N = mat_mul(H1, D) + mat_mul(mat_mul(Dt, H2), D) * 0.5
         ok = _negative_definite(_symmetric_part(N))
         if not ok.any():
@@ -705,9 +705,9 @@ def _symmetric_part(A):
     """The interval matrix (A + A^T) / 2 of interval matrices (..., n, n): it holds the
     symmetric part of every matrix of A, and its bounds are exactly symmetric (the sum
     commutes), as the eigenvalue test below needs."""
-    from .interval import Interval
+    from .interval import mat_transpose
 
-    return (A + Interval(np.swapaxes(A.lo, -1, -2), np.swapaxes(A.hi, -1, -2))) * 0.5
+    return (A + mat_transpose(A)) * 0.5
 
 
 def _negative_definite(S) -> np.ndarray:

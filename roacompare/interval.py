@@ -39,7 +39,7 @@ import numbers
 
 import numpy as np
 
-__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "quadratic_range", "is_positive_definite",
+__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "mat_transpose", "quadratic_range", "is_positive_definite",
            "bisect_widest"]
 
 #: Relative outward widening of transcendental results (16 ulps).
@@ -700,6 +700,11 @@ def mat_vec(A: Interval, x: Interval) -> Interval:
     """``A x`` for interval matrices (..., n, m) and vectors (..., m): (..., n)."""
     m = A.shape[-1]
     return _sum_axis([A[..., j] * x[..., None, j] for j in range(m)])
+
+
+def mat_transpose(A: Interval) -> Interval:
+    """The transposes of interval matrices (..., n, m): (..., m, n)."""
+    return Interval(np.swapaxes(A.lo, -1, -2), np.swapaxes(A.hi, -1, -2))
 
 
 def mat_mul(A: Interval, B: Interval) -> Interval:
