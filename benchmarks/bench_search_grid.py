@@ -26,8 +26,18 @@ from roacompare.kinds import per_key
 from roacompare.reference import reference_roa
 from roacompare.runner import load_spec
 
-FIELDS = ["estimator", "system", "seed", "search_grid", "report_grid", "fitness_report", "pct_cost", "pct_roa_report",
-          "pct_true_roa", "synthesis_s"]
+FIELDS = [
+    "estimator",
+    "system",
+    "seed",
+    "search_grid",
+    "report_grid",
+    "fitness_report",
+    "pct_cost",
+    "pct_roa_report",
+    "pct_true_roa",
+    "synthesis_s",
+]
 
 
 def _search_grid(est, system):
@@ -40,17 +50,27 @@ def one(est, name, seed, search, report, particles, max_iter):
     system = rc.benchmark(name)
     grid, rep = rc.StateGrid(system, search), rc.StateGrid(system, report)
     t0 = time.perf_counter()
-    r = rc.synthesize(system, est, objective="K_O", particles=particles, seed=seed, grid=grid, max_iter=max_iter,
-                      patience=max_iter)
+    r = rc.synthesize(
+        system, est, objective="K_O", particles=particles, seed=seed, grid=grid, max_iter=max_iter, patience=max_iter
+    )
     dt = time.perf_counter() - t0
     K0 = rc.lqr_gain(system)
     own = rc.get_estimator(est).estimate(system, r.K, rep).count
     own0 = rc.get_estimator(est).estimate(system, K0, rep).count
     true, true0 = reference_roa(system, r.K, rep).count, reference_roa(system, K0, rep).count
     fit = r.J / r.J_lqr - own / own0 if own0 else float("nan")
-    return dict(estimator=est, system=name, seed=seed, search_grid=search, report_grid=report, fitness_report=fit,
-                pct_cost=r.pct_cost, pct_roa_report=100 * (own / own0 - 1) if own0 else float("nan"),
-                pct_true_roa=100 * (true / true0 - 1) if true0 else float("nan"), synthesis_s=dt)
+    return dict(
+        estimator=est,
+        system=name,
+        seed=seed,
+        search_grid=search,
+        report_grid=report,
+        fitness_report=fit,
+        pct_cost=r.pct_cost,
+        pct_roa_report=100 * (own / own0 - 1) if own0 else float("nan"),
+        pct_true_roa=100 * (true / true0 - 1) if true0 else float("nan"),
+        synthesis_s=dt,
+    )
 
 
 def main(argv=None):
@@ -74,9 +94,12 @@ def main(argv=None):
                 rows += [a, b]
                 gaps.append(a["fitness_report"] - b["fitness_report"])
                 ratios.append(b["synthesis_s"] / a["synthesis_s"])
-            print(f"{est:14s} {name:17s} search {coarse:3d} vs {report}: median fitness gap "
-                  f"{statistics.median(gaps):+.4f} (coarse - fine), fine search {statistics.median(ratios):.1f}x "
-                  f"slower", flush=True)
+            print(
+                f"{est:14s} {name:17s} search {coarse:3d} vs {report}: median fitness gap "
+                f"{statistics.median(gaps):+.4f} (coarse - fine), fine search {statistics.median(ratios):.1f}x "
+                f"slower",
+                flush=True,
+            )
     write_csv(Path(args.out) / "bench_search_grid.csv", FIELDS, rows)
 
 

@@ -41,9 +41,25 @@ from roacompare.bench import write_csv
 from roacompare.estimators._poly import Poly
 from roacompare.estimators.sos import closed_loop_model, polynomial_level
 
-FIELDS = ["kind", "system", "estimator", "degree", "gain", "points_per_dim", "fraction", "count",
-          "status", "level", "time_first", "time", "time_drake", "level_drake", "time_ratio",
-          "level_ratio", "note"]
+FIELDS = [
+    "kind",
+    "system",
+    "estimator",
+    "degree",
+    "gain",
+    "points_per_dim",
+    "fraction",
+    "count",
+    "status",
+    "level",
+    "time_first",
+    "time",
+    "time_drake",
+    "level_drake",
+    "time_ratio",
+    "level_ratio",
+    "note",
+]
 
 
 REPEAT = 5
@@ -71,17 +87,30 @@ def per_gain(rows, quick):
         if name == "quadratic":
             continue
         est.estimate(system, K0, grid)  # first solve: builds and compiles the programs
-        for i, fac in enumerate(factors):
+        for fac in factors:
             K = K0 * np.array([[fac, 2.0 - fac]])
             t0 = time.perf_counter()
             e = est.estimate(system, K, grid)
             dt = time.perf_counter() - t0
-            rows.append(_row(kind="per_gain", system=system.name, estimator=name, degree=degree or "",
-                             gain=repr(np.round(K, 4).tolist()), points_per_dim=grid.shape[0],
-                             fraction=e.fraction, count=e.count, status=e.status, level=e.level,
-                             time=dt))
-            print(f"per_gain {name}{degree or ''} K={np.round(K, 3).tolist()} {dt:.2f}s "
-                  f"{e.fraction:.4f} {e.status}", flush=True)
+            rows.append(
+                _row(
+                    kind="per_gain",
+                    system=system.name,
+                    estimator=name,
+                    degree=degree or "",
+                    gain=repr(np.round(K, 4).tolist()),
+                    points_per_dim=grid.shape[0],
+                    fraction=e.fraction,
+                    count=e.count,
+                    status=e.status,
+                    level=e.level,
+                    time=dt,
+                )
+            )
+            print(
+                f"per_gain {name}{degree or ''} K={np.round(K, 3).tolist()} {dt:.2f}s {e.fraction:.4f} {e.status}",
+                flush=True,
+            )
 
 
 def fractions(rows, quick):
@@ -92,9 +121,19 @@ def fractions(rows, quick):
         K = rc.lqr_gain(system)
         t0 = time.perf_counter()
         samp = rc.get_estimator("sampling").estimate(system, K, grid)
-        rows.append(_row(kind="fraction", system=sname, estimator="sampling", points_per_dim=N,
-                         gain=repr(np.round(K, 4).tolist()), fraction=samp.fraction,
-                         count=samp.count, status=samp.status, time=time.perf_counter() - t0))
+        rows.append(
+            _row(
+                kind="fraction",
+                system=sname,
+                estimator="sampling",
+                points_per_dim=N,
+                gain=repr(np.round(K, 4).tolist()),
+                fraction=samp.fraction,
+                count=samp.count,
+                status=samp.status,
+                time=time.perf_counter() - t0,
+            )
+        )
         print(f"{sname} sampling {samp.fraction:.4f}", flush=True)
         for name, degree, est in _estimators():
             t0 = time.perf_counter()
@@ -104,13 +143,28 @@ def fractions(rows, quick):
             e = est.estimate(system, K, grid)
             t2 = time.perf_counter() - t0
             outside = int(np.count_nonzero(e.inside & ~samp.inside))
-            rows.append(_row(kind="fraction", system=sname, estimator=name, degree=degree or "",
-                             gain=repr(np.round(K, 4).tolist()), points_per_dim=N,
-                             fraction=e.fraction, count=e.count, status=e.status, level=e.level,
-                             time_first=t1, time=t2,
-                             note=f"outside sampling: {outside}; " + e.message[:80]))
-            print(f"{sname} {name}{degree or ''} {e.fraction:.4f} {e.status} first {t1:.2f}s "
-                  f"again {t2:.2f}s outside-sampling {outside}", flush=True)
+            rows.append(
+                _row(
+                    kind="fraction",
+                    system=sname,
+                    estimator=name,
+                    degree=degree or "",
+                    gain=repr(np.round(K, 4).tolist()),
+                    points_per_dim=N,
+                    fraction=e.fraction,
+                    count=e.count,
+                    status=e.status,
+                    level=e.level,
+                    time_first=t1,
+                    time=t2,
+                    note=f"outside sampling: {outside}; " + e.message[:80],
+                )
+            )
+            print(
+                f"{sname} {name}{degree or ''} {e.fraction:.4f} {e.status} first {t1:.2f}s "
+                f"again {t2:.2f}s outside-sampling {outside}",
+                flush=True,
+            )
 
 
 #: (larger, smaller): the count of the first must be at least the second's
@@ -151,16 +205,32 @@ def monotone(rows, quick):
                 e = est.estimate(system, K, grid)
                 dt = time.perf_counter() - t0
                 counts[key] = e.count
-                out.append(_row(kind="monotone", system=sname, estimator=name, degree=degree or "",
-                                gain=label, points_per_dim=N, fraction=e.fraction, count=e.count,
-                                status=e.status, level=e.level, time=dt))
+                out.append(
+                    _row(
+                        kind="monotone",
+                        system=sname,
+                        estimator=name,
+                        degree=degree or "",
+                        gain=label,
+                        points_per_dim=N,
+                        fraction=e.fraction,
+                        count=e.count,
+                        status=e.status,
+                        level=e.level,
+                        time=dt,
+                    )
+                )
             broken = [f"{a} {counts[a]} < {b} {counts[b]}" for a, b in ORDERINGS if counts[a] < counts[b]]
             for r in out:
                 r["note"] = "; ".join(broken) or "orderings hold"
             rows.extend(out)
             bad += [f"{sname} {label}: {b}" for b in broken]
-            print(f"monotone {sname} {label} " + " ".join(f"{k}={v}" for k, v in counts.items())
-                  + (f"  VIOLATED: {'; '.join(broken)}" if broken else ""), flush=True)
+            print(
+                f"monotone {sname} {label} "
+                + " ".join(f"{k}={v}" for k, v in counts.items())
+                + (f"  VIOLATED: {'; '.join(broken)}" if broken else ""),
+                flush=True,
+            )
     print("monotone: " + ("all orderings hold" if not bad else f"{len(bad)} violations: " + " | ".join(bad)))
 
 
@@ -180,15 +250,19 @@ def drake(rows):
     problems = []
     vdp = rc.benchmark("van_der_pol")
     pen = rc.benchmark("pendulum_a")
-    for system, K, label in ((vdp, np.zeros((1, 2)), "K=0, exact cubic model"),
-                             (pen, rc.lqr_gain(pen), "K_LQR, linear region, Taylor order 5")):
+    for system, K, label in (
+        (vdp, np.zeros((1, 2)), "K=0, exact cubic model"),
+        (pen, rc.lqr_gain(pen), "K_LQR, linear region, Taylor order 5"),
+    ):
         f = closed_loop_model(system, K, ("lin",), 5)
         sdp = rc.get_estimator("quadratic_sdp").estimate(system, K, rc.StateGrid(system, 101))
         S = np.diag(system.scale)
         Py = S @ sdp.lyapunov.P @ S
         y = Poly.variables(system.n_states)
-        V = sum((float(Py[i, j]) * y[i] * y[j] for i in range(system.n_states)
-                 for j in range(system.n_states)), Poly.constant(0.0, system.n_states))
+        V = sum(
+            (float(Py[i, j]) * y[i] * y[j] for i in range(system.n_states) for j in range(system.n_states)),
+            Poly.constant(0.0, system.n_states),
+        )
         problems.append((system, label, f, V))
     for system, label, f, V in problems:
         polynomial_level(f, V)  # import / first-call overhead out of the timing
@@ -197,20 +271,32 @@ def drake(rows):
             t0 = time.perf_counter()
             rho = polynomial_level(f, V)
             t_ours = min(t_ours, time.perf_counter() - t0)
-        row = dict(kind="drake", system=system.name, estimator="sos.polynomial_level", degree=2,
-                   level=rho, time=t_ours, note=label)
+        row = dict(
+            kind="drake",
+            system=system.name,
+            estimator="sos.polynomial_level",
+            degree=2,
+            level=rho,
+            time=t_ours,
+            note=label,
+        )
         if have:
-            from pydrake.all import (ClarabelSolver, RegionOfAttraction, RegionOfAttractionOptions,
-                                     SymbolicVectorSystem, Variable)
+            from pydrake.all import (
+                ClarabelSolver,
+                RegionOfAttraction,
+                RegionOfAttractionOptions,
+                SymbolicVectorSystem,
+                Variable,
+            )
 
             xs = [Variable(f"x{i}") for i in range(system.n_states)]
             dyn = [_to_drake(p, xs) for p in f]
             Vd = _to_drake(V, xs)
 
-            def run():
+            def run(xs=xs, dyn=dyn, Vd=Vd, n=system.n_states):
                 sys_ = SymbolicVectorSystem(state=xs, dynamics=dyn)
                 ctx = sys_.CreateDefaultContext()
-                ctx.SetContinuousState(np.zeros(system.n_states))
+                ctx.SetContinuousState(np.zeros(n))
                 opt = RegionOfAttractionOptions()
                 opt.lyapunov_candidate = Vd
                 opt.state_variables = np.array(xs)
@@ -225,10 +311,13 @@ def drake(rows):
                 t_drake = min(t_drake, time.perf_counter() - t0)
             env = {xs[i]: 0.3 + 0.1 * i for i in range(system.n_states)}
             level_drake = Vd.Evaluate(env) / Vout.Evaluate(env)  # Drake returns V / rho
-            row.update(time_drake=t_drake, level_drake=level_drake, time_ratio=t_ours / t_drake,
-                       level_ratio=rho / level_drake)
-            print(f"drake {system.name}: ours rho={rho:.6g} {t_ours:.3f}s, drake rho={level_drake:.6g} "
-                  f"{t_drake:.3f}s", flush=True)
+            row.update(
+                time_drake=t_drake, level_drake=level_drake, time_ratio=t_ours / t_drake, level_ratio=rho / level_drake
+            )
+            print(
+                f"drake {system.name}: ours rho={rho:.6g} {t_ours:.3f}s, drake rho={level_drake:.6g} {t_drake:.3f}s",
+                flush=True,
+            )
         else:
             row.update(note=label + "; pydrake not installed")
             print(f"drake {system.name}: pydrake not installed; ours rho={rho:.6g} {t_ours:.3f}s")
@@ -244,8 +333,9 @@ def main():
     rows = []
     parts = args.only or ["drake", "per_gain", "fraction", "monotone"]
     for part in parts:
-        {"per_gain": per_gain, "fraction": fractions, "monotone": monotone,
-         "drake": lambda r, q: drake(r)}[part](rows, args.quick)
+        {"per_gain": per_gain, "fraction": fractions, "monotone": monotone, "drake": lambda r, q: drake(r)}[part](
+            rows, args.quick
+        )
     write_csv(args.out, FIELDS, rows)
 
 

@@ -37,9 +37,27 @@ from roacompare.bench import write_csv
 from roacompare.registry import missing_modules
 
 ESTIMATORS = ("quadratic", "quadratic_sdp", "sos")
-FIELDS = ["estimator", "system", "points_per_dim", "level_verified", "level_grid", "ratio", "level_grid_same_v",
-          "verified", "limited_by", "candidate", "time_verified", "time_grid", "cells_evaluated", "cells_split",
-          "proof_time", "origin_box", "count_verified", "count_grid", "repeat"]
+FIELDS = [
+    "estimator",
+    "system",
+    "points_per_dim",
+    "level_verified",
+    "level_grid",
+    "ratio",
+    "level_grid_same_v",
+    "verified",
+    "limited_by",
+    "candidate",
+    "time_verified",
+    "time_grid",
+    "cells_evaluated",
+    "cells_split",
+    "proof_time",
+    "origin_box",
+    "count_verified",
+    "count_grid",
+    "repeat",
+]
 
 
 def neural_verifiable() -> bool:
@@ -78,14 +96,26 @@ def bench(name: str, repeat: int, estimator: str = "quadratic") -> dict:
         ob = None if cert.origin_box is None else cert.origin_box[1]
     else:
         ob = None
-    box = "" if ob is None or isinstance(ob, str) else " ".join(f"{r:.4g}" for r in np.ravel(ob)[-s.n_states:])
+    box = "" if ob is None or isinstance(ob, str) else " ".join(f"{r:.4g}" for r in np.ravel(ob)[-s.n_states :])
     return {
-        "estimator": estimator, "system": name, "points_per_dim": grid.shape[0], "level_verified": v.level, "level_grid": g.level,
-        "ratio": v.level / g.level if g.level else float("nan"), "level_grid_same_v": d.get("grid_level", float("nan")),
-        "verified": d.get("verified"), "candidate": d.get("candidate", ""),
-        "limited_by": d["limited_by"], "time_verified": times["verified"], "time_grid": times["grid"],
-        "cells_evaluated": d.get("cells_evaluated", 0), "cells_split": d.get("cells_split", 0),
-        "proof_time": d.get("verify_time", float("nan")), "origin_box": box, "count_verified": v.count, "count_grid": g.count,
+        "estimator": estimator,
+        "system": name,
+        "points_per_dim": grid.shape[0],
+        "level_verified": v.level,
+        "level_grid": g.level,
+        "ratio": v.level / g.level if g.level else float("nan"),
+        "level_grid_same_v": d.get("grid_level", float("nan")),
+        "verified": d.get("verified"),
+        "candidate": d.get("candidate", ""),
+        "limited_by": d["limited_by"],
+        "time_verified": times["verified"],
+        "time_grid": times["grid"],
+        "cells_evaluated": d.get("cells_evaluated", 0),
+        "cells_split": d.get("cells_split", 0),
+        "proof_time": d.get("verify_time", float("nan")),
+        "origin_box": box,
+        "count_verified": v.count,
+        "count_grid": g.count,
         "repeat": repeat,
     }
 
@@ -96,8 +126,12 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join("results", "bench_verified.csv"))
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--neural-repeat", type=int, default=1)
-    ap.add_argument("--estimators", nargs="*", default=None,
-                    help="default: quadratic quadratic_sdp sos, and neural where it offers the verified mode")
+    ap.add_argument(
+        "--estimators",
+        nargs="*",
+        default=None,
+        help="default: quadratic quadratic_sdp sos, and neural where it offers the verified mode",
+    )
     args = ap.parse_args(argv)
     if args.estimators is None:
         args.estimators = default_estimators()
@@ -107,10 +141,12 @@ def main(argv=None):
     for estimator, name in ((e, n) for e in args.estimators for n in names):
         row = bench(name, args.neural_repeat if estimator == "neural" else args.repeat, estimator)
         rows.append(row)
-        print(f"{estimator:14s} {name:18s} proved {row['level_verified']:.6g} / grid {row['level_grid']:.6g} "
-              f"(ratio {row['ratio']:.4f}, {row['limited_by']}), {row['time_verified']:.2f} s vs "
-              f"{row['time_grid']:.3f} s, cells {row['cells_evaluated']} evaluated / {row['cells_split']} split",
-              flush=True)
+        print(
+            f"{estimator:14s} {name:18s} proved {row['level_verified']:.6g} / grid {row['level_grid']:.6g} "
+            f"(ratio {row['ratio']:.4f}, {row['limited_by']}), {row['time_verified']:.2f} s vs "
+            f"{row['time_grid']:.3f} s, cells {row['cells_evaluated']} evaluated / {row['cells_split']} split",
+            flush=True,
+        )
     write_csv(args.out, FIELDS, rows)
 
 

@@ -25,8 +25,16 @@ import numbers
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Poly", "PolyEnclosure", "monomials", "MonomialIndex", "gram_map", "product_map",
-           "product_gram_map", "box_moments"]
+__all__ = [
+    "Poly",
+    "PolyEnclosure",
+    "monomials",
+    "MonomialIndex",
+    "gram_map",
+    "product_map",
+    "product_gram_map",
+    "box_moments",
+]
 
 
 def _combine(exps: np.ndarray, coefs: np.ndarray):
@@ -81,23 +89,23 @@ class Poly:
 
     # -- constructors -----------------------------------------------------------
     @classmethod
-    def constant(cls, c: float, nvars: int, order: int | None = None) -> "Poly":
+    def constant(cls, c: float, nvars: int, order: int | None = None) -> Poly:
         return cls(np.zeros((1, nvars), np.int64), [float(c)], order)
 
     @classmethod
-    def variables(cls, nvars: int, order: int | None = None) -> list["Poly"]:
+    def variables(cls, nvars: int, order: int | None = None) -> list[Poly]:
         eye = np.eye(nvars, dtype=np.int64)
-        return [cls(eye[i:i + 1], [1.0], order) for i in range(nvars)]
+        return [cls(eye[i : i + 1], [1.0], order) for i in range(nvars)]
 
     @classmethod
-    def from_coefs(cls, basis: np.ndarray, coefs, order: int | None = None) -> "Poly":
+    def from_coefs(cls, basis: np.ndarray, coefs, order: int | None = None) -> Poly:
         """The polynomial ``sum_j coefs[j] x^basis[j]``."""
         return cls(np.asarray(basis), np.asarray(coefs, float), order)
 
-    def _like(self, exps, coefs, order=None) -> "Poly":
+    def _like(self, exps, coefs, order=None) -> Poly:
         return Poly(exps, coefs, order, nvars=self.nvars)
 
-    def _lift(self, other) -> "Poly":
+    def _lift(self, other) -> Poly:
         if isinstance(other, Poly):
             if other.nvars != self.nvars:
                 raise ValueError(f"polynomials in {self.nvars} and {other.nvars} variables")
@@ -133,10 +141,10 @@ class Poly:
         out[rows] = self.coefs
         return out
 
-    def truncate(self, order: int | None) -> "Poly":
+    def truncate(self, order: int | None) -> Poly:
         return self._like(self.exps, self.coefs, order)
 
-    def exact(self) -> "Poly":
+    def exact(self) -> Poly:
         """The same polynomial with truncation switched off."""
         return self._like(self.exps, self.coefs, None)
 
@@ -152,8 +160,11 @@ class Poly:
         other = self._lift(other)
         if other is NotImplemented:
             return other
-        return self._like(np.vstack([self.exps, other.exps]), np.concatenate([self.coefs, other.coefs]),
-                          _min_order(self.order, other.order))
+        return self._like(
+            np.vstack([self.exps, other.exps]),
+            np.concatenate([self.coefs, other.coefs]),
+            _min_order(self.order, other.order),
+        )
 
     __radd__ = __add__
 
@@ -228,7 +239,7 @@ class Poly:
             raise ValueError(f"{what} of a non-constant polynomial needs a truncation order")
         return a0, h
 
-    def _series(self, h: "Poly", coefs) -> "Poly":
+    def _series(self, h: Poly, coefs) -> Poly:
         """sum_k coefs[k] h^k for a polynomial h without constant term, up to the order."""
         out = Poly.constant(coefs[0], self.nvars, self.order)
         if h.exps.shape[0] == 0:
@@ -245,35 +256,35 @@ class Poly:
     def _nterms(self) -> int:
         return (self.order if self.order is not None else 0) + 1
 
-    def reciprocal(self) -> "Poly":
+    def reciprocal(self) -> Poly:
         a0, h = self._split("1/p")
         if a0 == 0.0:
             raise ZeroDivisionError("reciprocal of a polynomial without constant term")
         # 1/(a0 + h) = (1/a0) sum_k (-h/a0)^k
         return self._series(h, [(1.0 / a0) * (-1.0 / a0) ** k for k in range(self._nterms())])
 
-    def sin(self) -> "Poly":
+    def sin(self) -> Poly:
         a0, h = self._split("sin")
         s, c = math.sin(a0), math.cos(a0)
         # derivatives of sin at a0 cycle through s, c, -s, -c
         cyc = (s, c, -s, -c)
         return self._series(h, [cyc[k % 4] / math.factorial(k) for k in range(self._nterms())])
 
-    def cos(self) -> "Poly":
+    def cos(self) -> Poly:
         a0, h = self._split("cos")
         s, c = math.sin(a0), math.cos(a0)
         cyc = (c, -s, -c, s)
         return self._series(h, [cyc[k % 4] / math.factorial(k) for k in range(self._nterms())])
 
-    def exp(self) -> "Poly":
+    def exp(self) -> Poly:
         a0, h = self._split("exp")
         e = math.exp(a0)
         return self._series(h, [e / math.factorial(k) for k in range(self._nterms())])
 
-    def tan(self) -> "Poly":
+    def tan(self) -> Poly:
         return self.sin() * self.cos().reciprocal()
 
-    def arctan(self) -> "Poly":
+    def arctan(self) -> Poly:
         a0, h = self._split("arctan")
         # arctan(a) - arctan(a0) = arctan(h / (1 + a0 a)); the argument has no constant term.
         z = h * (1.0 + a0 * self).reciprocal() if a0 != 0.0 else h
@@ -281,16 +292,16 @@ class Poly:
         return self._series(z, coefs) + math.atan(a0)
 
     # -- calculus and composition ----------------------------------------------
-    def diff(self, i: int) -> "Poly":
+    def diff(self, i: int) -> Poly:
         e = self.exps.copy()
         c = self.coefs * e[:, i]
         e[:, i] = np.maximum(e[:, i] - 1, 0)
         return self._like(e, c, self.order)
 
-    def grad(self) -> list["Poly"]:
+    def grad(self) -> list[Poly]:
         return [self.diff(i) for i in range(self.nvars)]
 
-    def substitute(self, polys) -> "Poly":
+    def substitute(self, polys) -> Poly:
         """``p(q_1, ..., q_nvars)`` for polynomials ``q_i`` (all in the same variables)."""
         polys = list(polys)
         if len(polys) != self.nvars:
@@ -337,13 +348,13 @@ class Poly:
         maxe = int(self.exps.max()) if self.exps.size else 0
         terms = np.ones((x2.shape[0], self.exps.shape[0]))
         for i in range(self.nvars):
-            pw = x2[:, i:i + 1] ** np.arange(maxe + 1)
+            pw = x2[:, i : i + 1] ** np.arange(maxe + 1)
             terms *= pw[:, self.exps[:, i]]
         return terms
 
 
 _TINY = np.finfo(float).tiny
-_U = 2.0 ** -53
+_U = 2.0**-53
 
 
 def _mm(a, b):
@@ -468,6 +479,7 @@ class PolyEnclosure:
 # Monomial bases and the linear maps of the Gram-matrix formulation
 # ------------------------------------------------------------------------------------
 
+
 def monomials(nvars: int, lo: int, hi: int) -> np.ndarray:
     """All exponents with ``lo <= total degree <= hi``, graded (by degree, then lexicographic).
 
@@ -524,8 +536,9 @@ class MonomialIndex:
 def _rows(index: MonomialIndex, e, what):
     rows = index.find(e)
     if np.any(rows < 0):
-        raise ValueError(f"{what}: product has monomials outside the target basis "
-                         f"(e.g. {np.asarray(e)[rows < 0][0].tolist()})")
+        raise ValueError(
+            f"{what}: product has monomials outside the target basis (e.g. {np.asarray(e)[rows < 0][0].tolist()})"
+        )
     return rows
 
 
@@ -565,4 +578,4 @@ def box_moments(basis: np.ndarray, lo, hi) -> np.ndarray:
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     e1 = basis + 1
-    return np.prod((hi ** e1 - lo ** e1) / e1, axis=1)
+    return np.prod((hi**e1 - lo**e1) / e1, axis=1)

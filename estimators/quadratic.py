@@ -61,17 +61,27 @@ class QuadraticEstimator(RoaEstimator):
 
     def _estimate(self, system, loop, grid):
         P, regularized = strict_cost_matrix(system, loop.K, float(self.regularize))
-        if P is None:   # a stable loop whose cost matrix the solve could not give
-            raise EstimationError(f"no positive semidefinite LQR cost matrix at K = {loop.K.tolist()} "
-                                  f"(spectral radius {loop.spectral_radius:.17g})")
+        if P is None:  # a stable loop whose cost matrix the solve could not give
+            raise EstimationError(
+                f"no positive semidefinite LQR cost matrix at K = {loop.K.tolist()} "
+                f"(spectral radius {loop.spectral_radius:.17g})"
+            )
         V = quadratic_form(P)  # convex where P is positive definite: {V < c} connected
-        cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient,
-                                budget=self.verify_budget)
-        diagnostics = {"limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                       "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]), "regularized": regularized}
+        cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient, budget=self.verify_budget)
+        diagnostics = {
+            "limited_by": str(cert.limited_by),
+            "margin": float(cert.margin),
+            "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]),
+            "regularized": regularized,
+        }
         if cert.verified is not None:
-            diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,
-                               cells_evaluated=cert.cells_evaluated, cells_split=cert.cells_split,
-                               verify_time=cert.verify_time)
-        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=cert.level, lyapunov=V,
-                                  diagnostics=diagnostics)
+            diagnostics.update(
+                verified=cert.verified,
+                grid_level=cert.grid_level,
+                cells_evaluated=cert.cells_evaluated,
+                cells_split=cert.cells_split,
+                verify_time=cert.verify_time,
+            )
+        return self.make_estimate(
+            system, loop.K, grid, inside=cert.inside, level=cert.level, lyapunov=V, diagnostics=diagnostics
+        )

@@ -41,8 +41,15 @@ class SamplingEstimator(RoaEstimator):
     certified = False
     supports_batch = True
 
-    def __init__(self, *, horizon: int | None = None, max_horizon: int | None = None,
-                 radius: float | None = None, terminal_fraction: float = 0.5, check_every: int = 10):
+    def __init__(
+        self,
+        *,
+        horizon: int | None = None,
+        max_horizon: int | None = None,
+        radius: float | None = None,
+        terminal_fraction: float = 0.5,
+        check_every: int = 10,
+    ):
         for key, val in (("horizon", horizon), ("max_horizon", max_horizon)):
             if val is not None:
                 check_count(key, val)
@@ -60,20 +67,34 @@ class SamplingEstimator(RoaEstimator):
         horizon = int(system.hint("horizon") if self.horizon is None else self.horizon)
         radius = float(system.hint("converge_radius") if self.radius is None else self.radius)
         max_horizon = horizon if self.max_horizon is None else max(int(self.max_horizon), horizon)
-        kw = dict(horizon=horizon, radius=radius, terminal_fraction=self.terminal_fraction,
-                  check_every=self.check_every)
+        kw = dict(
+            horizon=horizon, radius=radius, terminal_fraction=self.terminal_fraction, check_every=self.check_every
+        )
         refs = reference_roas(system, np.stack([lp.K for lp in loops]), grid, max_horizon=max_horizon, **kw)
         out = []
         for loop, ref in zip(loops, refs):
-            def membership(x, _ref=ref):
-                return simulate_membership(system, _ref, as_states(system, x), horizon=horizon, radius=radius,
-                                           check_every=self.check_every)
 
-            out.append(self.make_estimate(
-                system, loop.K, grid, inside=ref.inside, membership=membership,
-                diagnostics={"horizon": horizon, "max_horizon": ref.max_horizon, "radius": radius,
-                             "terminal_level": ref.terminal_level,
-                             "spurious_attractors": ref.spurious_attractors,
-                             "steps_simulated": ref.steps,
-                             "undecided_fraction": ref.n_undecided / grid.n_points}))
+            def membership(x, _ref=ref):
+                return simulate_membership(
+                    system, _ref, as_states(system, x), horizon=horizon, radius=radius, check_every=self.check_every
+                )
+
+            out.append(
+                self.make_estimate(
+                    system,
+                    loop.K,
+                    grid,
+                    inside=ref.inside,
+                    membership=membership,
+                    diagnostics={
+                        "horizon": horizon,
+                        "max_horizon": ref.max_horizon,
+                        "radius": radius,
+                        "terminal_level": ref.terminal_level,
+                        "spurious_attractors": ref.spurious_attractors,
+                        "steps_simulated": ref.steps,
+                        "undecided_fraction": ref.n_undecided / grid.n_points,
+                    },
+                )
+            )
         return out

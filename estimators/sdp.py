@@ -27,8 +27,10 @@ __all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", 
 #: Solvers the SDP/SOS estimators accept (cvxpy names).
 SOLVERS = ("CLARABEL", "SCS")
 SHAPES = ("box", "ball", "volume")
-_SOLVER_OPTIONS = {"SCS": {"max_iters": 20000, "eps": 1e-7},
-                   "CLARABEL": {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7}}
+_SOLVER_OPTIONS = {
+    "SCS": {"max_iters": 20000, "eps": 1e-7},
+    "CLARABEL": {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7},
+}
 #: A second try with the same solver before the fallback: Clarabel's numerical failures
 #: on the SOS V step (a feasible set with little interior) mostly go away with 10x its
 #: default static regularization.
@@ -49,9 +51,12 @@ def _solver_options(name):
 def _clarabel_has_threads():
     try:
         import clarabel
+
         return hasattr(clarabel.DefaultSettings(), "max_threads")
     except Exception:  # pragma: no cover - clarabel missing or too old
         return False
+
+
 SECANTS = ("staircase", "segment")
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
@@ -63,8 +68,7 @@ def check_solver(name, what="solver", allow_none=False):
     if allow_none and name is None:
         return
     if not isinstance(name, str) or name.upper() != name or name not in SOLVERS:
-        raise ValueError(f"unknown {what} {name!r}; use one of {SOLVERS}"
-                         + (" or None" if allow_none else ""))
+        raise ValueError(f"unknown {what} {name!r}; use one of {SOLVERS}" + (" or None" if allow_none else ""))
 
 
 class SolverBreakdown(EstimationError):
@@ -73,7 +77,8 @@ class SolverBreakdown(EstimationError):
 
 def solve_status(problem, solver, fallback):
     """Solve a cvxpy problem with ``solver``, retrying (Clarabel: once more with stronger
-    regularization, then ``fallback``) on a solver error or a non-optimal status. Returns ``(status_word, message)`` with status_word one of
+    regularization, then ``fallback``) on a solver error or a non-optimal status. Returns
+    ``(status_word, message)`` with status_word one of
     ``ok`` / ``inaccurate``; raises :class:`EstimationError` when no solve succeeded."""
     import cvxpy as cp
 
@@ -141,17 +146,21 @@ def secant_ldi(system, active_scale, *, points: int = 9, entries=None, kind: str
     n = system.n_states
     lo, hi = system.domain
     half = np.minimum(np.asarray(active_scale, float) * system.scale, np.maximum(-lo, hi))
-    axes = [np.linspace(-h, h, points) for h in half] + \
-        [np.linspace(-u, u, points) for u in system.u_max]
+    axes = [np.linspace(-h, h, points) for h in half] + [np.linspace(-u, u, points) for u in system.u_max]
     z = np.stack([a.ravel() for a in np.meshgrid(*axes, indexing="ij")], axis=-1)  # (S, n+m)
     M = _secants(system, z, kind)  # (S, n, n+m)
     mlo, mhi = M.min(axis=0), M.max(axis=0)
     tol = 1e-7 * (1.0 + np.abs(M).max())
-    varying = [tuple(int(i) for i in ix) for ix in np.argwhere(mhi - mlo > tol)] \
-        if entries is None else [tuple(e) for e in entries]
+    varying = (
+        [tuple(int(i) for i in ix) for ix in np.argwhere(mhi - mlo > tol)]
+        if entries is None
+        else [tuple(e) for e in entries]
+    )
     if len(varying) > 8:
-        raise EstimationError(f"system {system.name!r}: {len(varying)} secant entries vary over the "
-                              f"domain; more than 8 gives too many LDI vertices")
+        raise EstimationError(
+            f"system {system.name!r}: {len(varying)} secant entries vary over the "
+            f"domain; more than 8 gives too many LDI vertices"
+        )
     mid = 0.5 * (mlo + mhi)
     vertices = []
     for corner in itertools.product((0, 1), repeat=len(varying)):
@@ -169,7 +178,7 @@ def _secants(system, z, kind="staircase"):
     straight segment from the origin.
 
     ``kind="staircase"`` (default): column i is
-    ``int_0^1 df/dz_i(z_1..z_{i-1}, s z_i, 0, ..., 0) ds``.: column i is int_0^1 df/dz_i(z_1..z_{i-1}, s z_i, 0, ..., 0) ds.
+    ``int_0^1 df/dz_i(z_1..z_{i-1}, s z_i, 0, ..., 0) ds``.
 
     Moving along the axes one at a time (states, then inputs) telescopes to
     ``f(z) - f(0) = sum_i M_i(z) z_i`` exactly, and gives the textbook sector forms with
@@ -203,8 +212,10 @@ def active_coordinates(system, *, points: int = 7, kind: str = "staircase") -> n
     lo, hi = system.domain
     half = np.maximum(-lo, hi)
     rng = np.random.default_rng(0)
-    z = np.concatenate([rng.uniform(-1, 1, (points ** 2, n)) * half,
-                        rng.uniform(-1, 1, (points ** 2, system.n_inputs)) * system.u_max], axis=1)
+    z = np.concatenate(
+        [rng.uniform(-1, 1, (points**2, n)) * half, rng.uniform(-1, 1, (points**2, system.n_inputs)) * system.u_max],
+        axis=1,
+    )
     M0 = _secants(system, z, kind)
     tol = 1e-7 * (1.0 + np.abs(M0).max())
     active = np.zeros(n, bool)
@@ -246,7 +257,7 @@ class _SdpProgram:
             top = (1.0 - self.margin) * Q if strict else Q
             cons.append(cp.bmat([[top, M.T], [M, Q]]) >> 0)
         for j in range(m):  # E(P) inside L(H) = {|h_j x| <= 1} (inputs normalized)
-            zj = Z[j:j + 1, :]
+            zj = Z[j : j + 1, :]
             cons.append(cp.bmat([[np.ones((1, 1)), zj], [zj.T, Q]]) >> 0)
         cons.append(cp.diag(Q) <= self.bound)
         if shape == "box":  # alpha * box inside E(P), gamma = 1 / alpha^2
@@ -310,8 +321,7 @@ class _SystemModel:
         r = float(r)
         if r not in self._ldi:
             scale = np.where(self.active, r, 1.0)
-            verts, _ = secant_ldi(self.system, scale, points=self.ldi_points, entries=self.varying,
-                                  kind=self.secant)
+            verts, _ = secant_ldi(self.system, scale, points=self.ldi_points, entries=self.varying, kind=self.secant)
             tau = self.system.tau
             disc = []
             for A, B in verts:
@@ -379,7 +389,8 @@ class QuadraticSdpEstimator(RoaEstimator):
     lqr_candidate : bool
         Also certify the LQR-cost ellipsoid ``P(K)`` (the V of ``quadratic``:
         :func:`roacompare.lqr.strict_cost_matrix` with its default regularization, which
-        is :func:`roacompare.cost_matrix` unless ``Q + K^T R K`` is singular) and report it when it certifies more grid points than the
+        is :func:`roacompare.cost_matrix` unless ``Q + K^T R K`` is singular) and report it when it
+        certifies more grid points than the
         SDP's best P (diagnostic ``candidate``: ``"sdp"`` or ``"lqr"``), so the estimate
         is never smaller than ``quadratic``'s at the same gain; also when the LMIs have
         no solution at any region scale (the message says so). A solver breakdown (every
@@ -414,11 +425,21 @@ class QuadraticSdpEstimator(RoaEstimator):
     stochastic = False
     certifier_modes = MODES
 
-    def __init__(self, *, certifier: str = "grid", solver: str = "CLARABEL",
-                 fallback_solver: str | None = "SCS", shape: str = "volume",
-                 secant: str = "staircase", region_candidates: int = 5, region_refine: int = 2,
-                 ldi_points: int = 9, lqr_candidate: bool = True, decrease_margin: float = 0.05,
-                 verify_budget: int = 400_000):
+    def __init__(
+        self,
+        *,
+        certifier: str = "grid",
+        solver: str = "CLARABEL",
+        fallback_solver: str | None = "SCS",
+        shape: str = "volume",
+        secant: str = "staircase",
+        region_candidates: int = 5,
+        region_refine: int = 2,
+        ldi_points: int = 9,
+        lqr_candidate: bool = True,
+        decrease_margin: float = 0.05,
+        verify_budget: int = 400_000,
+    ):
         if certifier not in MODES:
             raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         check_solver(solver)
@@ -427,13 +448,19 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise ValueError(f"unknown shape {shape!r}; use one of {SHAPES}")
         if secant not in SECANTS:
             raise ValueError(f"unknown secant {secant!r}; use one of {SECANTS}")
-        for key, val, least in (("region_candidates", region_candidates, 1),
-                                ("region_refine", region_refine, 0), ("ldi_points", ldi_points, 3)):
+        for key, val, least in (
+            ("region_candidates", region_candidates, 1),
+            ("region_refine", region_refine, 0),
+            ("ldi_points", ldi_points, 3),
+        ):
             check_count(key, val, least)
         if not isinstance(lqr_candidate, (bool, np.bool_)):
             raise ValueError(f"lqr_candidate must be a bool, got {lqr_candidate!r}")
-        if isinstance(decrease_margin, (bool, np.bool_)) or not isinstance(
-                decrease_margin, (int, float, np.integer, np.floating)) or not 0.0 <= decrease_margin < 1.0:
+        if (
+            isinstance(decrease_margin, (bool, np.bool_))
+            or not isinstance(decrease_margin, (int, float, np.integer, np.floating))
+            or not 0.0 <= decrease_margin < 1.0
+        ):
             raise ValueError(f"decrease_margin must be a number in [0, 1), got {decrease_margin!r}")
         check_count("verify_budget", verify_budget)
         self._store_params(locals())
@@ -489,8 +516,9 @@ class QuadraticSdpEstimator(RoaEstimator):
             raise EstimationError(f"SDP solution Q is singular (eigenvalues {w.tolist()}; {message})")
         Py = np.linalg.inv(Qy)
         P = model.Sinv @ Py @ model.Sinv
-        return 0.5 * (P + P.T), dict(status=status, message=message, alpha=prog.size(),
-                                     solve_time=time.perf_counter() - t0)
+        return 0.5 * (P + P.T), dict(
+            status=status, message=message, alpha=prog.size(), solve_time=time.perf_counter() - t0
+        )
 
     def margin_of(self, system, K) -> float:
         """The strict candidate's decrease margin at gain K: ``decrease_margin`` times
@@ -515,8 +543,7 @@ class QuadraticSdpEstimator(RoaEstimator):
     def _certify(self, system, loop, grid, P, mode=None):
         V = quadratic_form(P)
         mode = self._search_mode() if mode is None else mode
-        return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient,
-                                budget=self.verify_budget), None
+        return certify_lyapunov(V, loop.step, grid, mode=mode, gradient=V.gradient, budget=self.verify_budget), None
 
     def _verify(self, system, loop, grid, ranked, beat=None):
         """Verified mode: prove the grid-best candidate; while the best proof so far (or
@@ -628,8 +655,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             count, P, info, (cert, _) = ok[best]
         else:  # the LMIs have no (nonsingular) solution at this gain: the LQR candidate only
             best, count, P, cert = float("nan"), -1, None, None
-            info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid",
-                        alpha=float("nan"))
+            info = dict(status=Status.OK, message=failed + "; reported the LQR-cost ellipsoid", alpha=float("nan"))
         sdp_count = count
         candidate = "sdp"
         strict, delta = None, 0.0
@@ -655,9 +681,21 @@ class QuadraticSdpEstimator(RoaEstimator):
                 plain = "lqr"
             if int(cert_lqr.inside.sum()) > count:
                 P, cert, candidate = P_lqr, cert_lqr, "lqr"
-        return dict(ok=ok, tried=tried, errors=errors, best=best, strict=strict, delta=delta,
-                    P_lqr=P_lqr, cert_lqr=cert_lqr, plain=plain, candidate=candidate, P=P, cert=cert,
-                    info=info)
+        return dict(
+            ok=ok,
+            tried=tried,
+            errors=errors,
+            best=best,
+            strict=strict,
+            delta=delta,
+            P_lqr=P_lqr,
+            cert_lqr=cert_lqr,
+            plain=plain,
+            candidate=candidate,
+            P=P,
+            cert=cert,
+            info=info,
+        )
 
     def _estimate(self, system, loop, grid):
         found = self._search(system, loop, grid)
@@ -673,18 +711,35 @@ class QuadraticSdpEstimator(RoaEstimator):
                 info = strict[2]
         V = quadratic_form(P)
         diagnostics = {
-            "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-            "candidate": candidate, "sdp_level": 1.0, "sdp_alpha": info["alpha"],
+            "limited_by": str(cert.limited_by),
+            "margin": float(cert.margin),
+            "candidate": candidate,
+            "sdp_level": 1.0,
+            "sdp_alpha": info["alpha"],
             "region_scale": float(best),
             "level_over_sdp_level": float(cert.level),
-            "n_solves": len(found["tried"]) + (strict is not None), "n_failed_solves": len(found["errors"]),
+            "n_solves": len(found["tried"]) + (strict is not None),
+            "n_failed_solves": len(found["errors"]),
             "decrease_margin": float(delta) if candidate == "strict" else 0.0,
-            "lambda_max_P": float(np.linalg.eigvalsh(P)[-1])}
+            "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]),
+        }
         if cert.verified is not None:
-            diagnostics.update(verified=cert.verified, grid_level=cert.grid_level,
-                               cells_evaluated=cert.cells_evaluated, cells_split=cert.cells_split,
-                               verify_time=cert.verify_time, proofs=proofs)
+            diagnostics.update(
+                verified=cert.verified,
+                grid_level=cert.grid_level,
+                cells_evaluated=cert.cells_evaluated,
+                cells_split=cert.cells_split,
+                verify_time=cert.verify_time,
+                proofs=proofs,
+            )
         return self.make_estimate(
-            system, loop.K, grid, inside=cert.inside, level=float(cert.level),
-            lyapunov=V, status=info["status"], message=info["message"],
-            diagnostics=diagnostics)
+            system,
+            loop.K,
+            grid,
+            inside=cert.inside,
+            level=float(cert.level),
+            lyapunov=V,
+            status=info["status"],
+            message=info["message"],
+            diagnostics=diagnostics,
+        )

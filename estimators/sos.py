@@ -13,17 +13,31 @@ import weakref
 
 import numpy as np
 
-from roacompare import (EstimationError, ModeHandoff, RoaEstimator, Status, certify_lyapunov, check_count,
-                         quadratic_form, rk4_held)
+from roacompare import (
+    EstimationError,
+    ModeHandoff,
+    RoaEstimator,
+    Status,
+    certify_lyapunov,
+    check_count,
+    quadratic_form,
+    rk4_held,
+)
 from roacompare.certify import MODES
 from roacompare.lqr import strict_cost_matrix
 
-from ._poly import (MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials,
-                    product_gram_map, product_map)
+from ._poly import MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials, product_gram_map, product_map
 from .sdp import QuadraticSdpEstimator, check_solver, solve_status
 
-__all__ = ["SosEstimator", "closed_loop_model", "is_odd_symmetric", "polynomial_level", "DECREASES",
-           "INITIALS", "SYMMETRIES"]
+__all__ = [
+    "SosEstimator",
+    "closed_loop_model",
+    "is_odd_symmetric",
+    "polynomial_level",
+    "DECREASES",
+    "INITIALS",
+    "SYMMETRIES",
+]
 
 DECREASES = ("continuous", "discrete", "best")
 INITIALS = ("quadratic_sdp", "lqr")
@@ -39,6 +53,7 @@ class _NoLevel(EstimationError):
 # --------------------------------------------------------------------------------------
 # Polynomial model of the closed loop
 # --------------------------------------------------------------------------------------
+
 
 def _regions(m):
     """Saturation regions: one of "lin", "hi", "lo" per input (3^m regions)."""
@@ -87,14 +102,14 @@ def is_odd_symmetric(system, *, taylor_order: int = 5, discrete: bool = False, r
     if not np.allclose(lo, -hi, rtol=rtol, atol=0.0):
         return False
     probe = np.linspace(0.7, 1.3, system.n_inputs * system.n_states).reshape(system.n_inputs, system.n_states)
-    models = {r: closed_loop_model(system, probe, r, taylor_order, discrete=discrete)
-              for r in _regions(system.n_inputs)}
+    models = {
+        r: closed_loop_model(system, probe, r, taylor_order, discrete=discrete) for r in _regions(system.n_inputs)
+    }
     for r, F in models.items():
         G = models[_mirror(r)]
         for p, q in zip(F, G):
             # q(y) must equal -p(-y): coefficient -(-1)^|e| c_e of p
-            flipped = Poly(p.exps, -p.coefs * (-1.0) ** p.exps.sum(axis=1), nvars=p.nvars) if len(p.coefs) \
-                else p
+            flipped = Poly(p.exps, -p.coefs * (-1.0) ** p.exps.sum(axis=1), nvars=p.nvars) if len(p.coefs) else p
             diff = (q - flipped).exact()
             scale = max(p.max_abs_coef(), q.max_abs_coef(), 1e-300)
             if diff.exps.shape[0] and diff.max_abs_coef() > rtol * scale:
@@ -131,12 +146,19 @@ def _taylor(system, X, U):
     except (TypeError, AttributeError) as exc:
         text = str(exc)
         hit = re.search(r"no callable (\w+) method", text)
-        what = f"the function np.{hit.group(1)}" if hit else \
-            ("a comparison or branch on the state (np.clip, np.where, abs, ...)" if "not supported between" in text
-             or "abs()" in text else f"an operation ({text})")
+        what = (
+            f"the function np.{hit.group(1)}"
+            if hit
+            else (
+                "a comparison or branch on the state (np.clip, np.where, abs, ...)"
+                if "not supported between" in text or "abs()" in text
+                else f"an operation ({text})"
+            )
+        )
         raise EstimationError(
             f"the dynamics of {system.name!r} use {what}, which the polynomial (Taylor) model does not support "
-            f"(supported: + - * /, integer powers, sin, cos, tan, exp, arctan)") from None
+            f"(supported: + - * /, integer powers, sin, cos, tan, exp, arctan)"
+        ) from None
 
 
 def _model_order(system, order):
@@ -184,6 +206,7 @@ def closed_loop_model(system, K, region, order, *, discrete=False):
 # The two SOS programs (built once per system and settings, DPP)
 # --------------------------------------------------------------------------------------
 
+
 def _gram(blocks):
     """vec(G_b) of a new PSD Gram variable G_b per block (column-major, as gram_map)."""
     import cvxpy as cp
@@ -223,8 +246,7 @@ class _Structure:
     reduced programs have the same optimum as the full ones.
     """
 
-    def __init__(self, system, degree, taylor_order, multiplier_degree, discrete, model_degree,
-                 symmetric=False):
+    def __init__(self, system, degree, taylor_order, multiplier_degree, discrete, model_degree, symmetric=False):
         import cvxpy as cp
 
         n, m = system.n_states, system.n_inputs
@@ -251,7 +273,7 @@ class _Structure:
         y = Poly.variables(n)
         self.y = y
         yy = sum((yi * yi for yi in y), Poly.constant(0.0, n))
-        self.xxd = yy ** self.d
+        self.xxd = yy**self.d
         self.c_xxd = self.xxd.coefficients(self.target)
         self.Cxx = product_map(self.xxd, self.vbasis, self.tindex)
         # Gram bases: without the constant monomial where the polynomial vanishes at 0;
@@ -279,8 +301,9 @@ class _Structure:
         for r in self.regions:
             lam = cp.Variable(len(self.lam_basis[r]))
             Ml = cp.Parameter((nT, len(self.lam_basis[r])))
-            expr, Ms = _minus_multipliers(self.L_cV - self.L_rho * self.c_xxd + Ml @ lam,
-                                          [b for _, b in self.sig_blocks[r]], nT)
+            expr, Ms = _minus_multipliers(
+                self.L_cV - self.L_rho * self.c_xxd + Ml @ lam, [b for _, b in self.sig_blocks[r]], nT
+            )
             cons.append(_sos_equal(expr, self.main_blocks[r], self.tindex, self.rows[r]))
             self.L_lam[r], self.L_Ml[r], self.L_Ms[r] = lam, Ml, Ms
         self.level = cp.Problem(cp.Maximize(self.L_rho), cons)
@@ -293,8 +316,7 @@ class _Structure:
         cons = []
         for r in self.regions:
             L = cp.Parameter((nT, nv))
-            expr, Ms = _minus_multipliers(self.Cxx @ c - self.c_xxd + L @ c,
-                                          [b for _, b in self.sig_blocks[r]], nT)
+            expr, Ms = _minus_multipliers(self.Cxx @ c - self.c_xxd + L @ c, [b for _, b in self.sig_blocks[r]], nT)
             cons.append(_sos_equal(expr, self.main_blocks[r], self.tindex, self.rows[r]))
             self.V_L[r], self.V_Ms[r] = L, Ms
         # positivity: V - eps |y|^2 SOS
@@ -302,8 +324,9 @@ class _Structure:
         i0 = MonomialIndex(t0)
         r0 = np.flatnonzero(t0.sum(axis=1) % 2 == 0) if sym else np.arange(len(t0))
         E0 = product_map(Poly.constant(1.0, n), self.vbasis, i0)
-        cons.append(_sos_equal(E0 @ c - POSITIVITY * yy.coefficients(t0),
-                               _parity_blocks(monomials(n, 1, v), sym), i0, r0))
+        cons.append(
+            _sos_equal(E0 @ c - POSITIVITY * yy.coefficients(t0), _parity_blocks(monomials(n, 1, v), sym), i0, r0)
+        )
         # containment of {V < 1} in the domain: outside slab i, V >= 1 (the slab's
         # polynomial is even when the box is symmetric, so the multiplier is too)
         one = Poly.constant(1.0, n).coefficients(t0)
@@ -360,8 +383,7 @@ class _GainData:
             self.D[r] = np.stack(cols, axis=1)  # (n_dec, nv)
         KS = np.asarray(K, float) * system.scale[None, :] / system.u_max[:, None]  # w = KS y
         yv = st.y
-        w = [sum((float(KS[j, i]) * yv[i] for i in range(st.n)), Poly.constant(0.0, st.n))
-             for j in range(st.m)]
+        w = [sum((float(KS[j, i]) * yv[i] for i in range(st.n)), Poly.constant(0.0, st.n)) for j in range(st.m)]
         self.Ms = {}
         for r in st.regions:
             mats = []
@@ -486,17 +508,33 @@ class SosEstimator(RoaEstimator):
     stochastic = False
     certifier_modes = MODES
 
-    def __init__(self, *, degree: int = 4, taylor_order: int = 5, decrease: str = "continuous",
-                 iterations: int = 2, initial: str = "quadratic_sdp", multiplier_degree: int = 2,
-                 certifier: str = "grid", solver: str = "CLARABEL", fallback_solver: str | None = "SCS",
-                 symmetry: str = "auto", continuation: bool = True,
-                 verify_budget: int = 400_000):
-        for key, val, least in (("degree", degree, 2), ("taylor_order", taylor_order, 1),
-                                ("iterations", iterations, 0), ("multiplier_degree", multiplier_degree, 0)):
+    def __init__(
+        self,
+        *,
+        degree: int = 4,
+        taylor_order: int = 5,
+        decrease: str = "continuous",
+        iterations: int = 2,
+        initial: str = "quadratic_sdp",
+        multiplier_degree: int = 2,
+        certifier: str = "grid",
+        solver: str = "CLARABEL",
+        fallback_solver: str | None = "SCS",
+        symmetry: str = "auto",
+        continuation: bool = True,
+        verify_budget: int = 400_000,
+    ):
+        for key, val, least in (
+            ("degree", degree, 2),
+            ("taylor_order", taylor_order, 1),
+            ("iterations", iterations, 0),
+            ("multiplier_degree", multiplier_degree, 0),
+        ):
             check_count(key, val, least)
         if degree % 2:
-            raise ValueError(f"degree must be even (a Lyapunov function of odd degree cannot be "
-                             f"positive definite), got {degree!r}")
+            raise ValueError(
+                f"degree must be even (a Lyapunov function of odd degree cannot be positive definite), got {degree!r}"
+            )
         if decrease not in DECREASES:
             raise ValueError(f"unknown decrease {decrease!r}; use one of {DECREASES}")
         if initial not in INITIALS:
@@ -517,19 +555,28 @@ class SosEstimator(RoaEstimator):
 
     # -- building blocks -------------------------------------------------------------
     def _structure(self, system, discrete: bool, degree: int) -> _Structure:
-        key = (int(degree), int(self.taylor_order), int(self.multiplier_degree), discrete,
-               self.symmetry)
+        key = (int(degree), int(self.taylor_order), int(self.multiplier_degree), discrete, self.symmetry)
         per = self._structures.setdefault(system, {})
         if key not in per:
             symmetric = self.symmetry == "auto" and is_odd_symmetric(
-                system, taylor_order=int(self.taylor_order), discrete=discrete)
+                system, taylor_order=int(self.taylor_order), discrete=discrete
+            )
             # model degree from a probe gain (the degree does not depend on the gain)
             probe = np.ones((system.n_inputs, system.n_states))
-            mdeg = max(p.degree for r in _regions(system.n_inputs)
-                       for p in closed_loop_model(system, probe, r, int(self.taylor_order),
-                                                  discrete=discrete))
-            per[key] = _Structure(system, int(degree), int(self.taylor_order),
-                                  int(self.multiplier_degree), discrete, max(mdeg, 1), symmetric)
+            mdeg = max(
+                p.degree
+                for r in _regions(system.n_inputs)
+                for p in closed_loop_model(system, probe, r, int(self.taylor_order), discrete=discrete)
+            )
+            per[key] = _Structure(
+                system,
+                int(degree),
+                int(self.taylor_order),
+                int(self.multiplier_degree),
+                discrete,
+                max(mdeg, 1),
+                symmetric,
+            )
         return per[key]
 
     def _start_estimator(self) -> QuadraticSdpEstimator:
@@ -537,9 +584,12 @@ class SosEstimator(RoaEstimator):
         its candidates later), with this estimator's solvers and ``verify_budget``."""
         settings = (self._search_mode(), self.solver, self.fallback_solver, self.verify_budget)
         if self._sdp is None or self._sdp_settings != settings:
-            self._sdp = QuadraticSdpEstimator(certifier=settings[0], solver=self.solver,
-                                              fallback_solver=self.fallback_solver,
-                                              verify_budget=self.verify_budget)
+            self._sdp = QuadraticSdpEstimator(
+                certifier=settings[0],
+                solver=self.solver,
+                fallback_solver=self.fallback_solver,
+                verify_budget=self.verify_budget,
+            )
             self._sdp_settings = settings
         return self._sdp
 
@@ -629,8 +679,15 @@ class SosEstimator(RoaEstimator):
             key = self._proof_key(V)
             cert = proved.get(key)
             if cert is None:
-                cert = certify_lyapunov(V, loop.step, grid, mode="verified", gradient=V.gradient,
-                                        values=rec["cert"].values, budget=self.verify_budget)
+                cert = certify_lyapunov(
+                    V,
+                    loop.step,
+                    grid,
+                    mode="verified",
+                    gradient=V.gradient,
+                    values=rec["cert"].values,
+                    budget=self.verify_budget,
+                )
                 proved[key] = cert
                 made += str(cert.limited_by) != "origin"
             # a refutation at the origin costs no cell bounds: it does not count
@@ -680,10 +737,17 @@ class SosEstimator(RoaEstimator):
         P, cert, key, grid_count = start
         V = quadratic_form(P)
         V.degree = 2
-        return dict(V=V, cert=cert, count=int(cert.inside.sum()), grid_count=grid_count,
-                    sos_level=float("nan"), sos_level_over_cap=float("nan"), iteration=0,
-                    degree_of_best=self._degrees()[0],
-                    proved_candidate=key if key in ("lqr", "strict") else "sdp"), proofs + made
+        return dict(
+            V=V,
+            cert=cert,
+            count=int(cert.inside.sum()),
+            grid_count=grid_count,
+            sos_level=float("nan"),
+            sos_level_over_cap=float("nan"),
+            iteration=0,
+            degree_of_best=self._degrees()[0],
+            proved_candidate=key if key in ("lqr", "strict") else "sdp",
+        ), proofs + made
 
     # -- estimation ------------------------------------------------------------------
     def _estimate(self, system, loop, grid):
@@ -698,22 +762,45 @@ class SosEstimator(RoaEstimator):
         extra = {}
         if self.certifier == "verified":
             proved, proofs = self._verify_all(system, loop, grid, results, sdp_found)
-            best = dict(best, **{k: proved[k] for k in proved if k not in best or k in (
-                "cert", "V", "count", "sos_level", "sos_level_over_cap", "iteration", "degree_of_best")})
+            best = dict(
+                best,
+                **{
+                    k: proved[k]
+                    for k in proved
+                    if k not in best
+                    or k in ("cert", "V", "count", "sos_level", "sos_level_over_cap", "iteration", "degree_of_best")
+                },
+            )
             cert = proved["cert"]
             # grid points below the proved level that are not in the origin's component
             below = int(np.count_nonzero(cert.values < cert.level))
-            extra = dict(verified=cert.verified, grid_level=cert.grid_level, cells_evaluated=cert.cells_evaluated,
-                         cells_split=cert.cells_split, verify_time=cert.verify_time, proofs=proofs,
-                         grid_count=proved["grid_count"], proved_component=int(proved["count"]),
-                         other_components=below - int(proved["count"]))
+            extra = dict(
+                verified=cert.verified,
+                grid_level=cert.grid_level,
+                cells_evaluated=cert.cells_evaluated,
+                cells_split=cert.cells_split,
+                verify_time=cert.verify_time,
+                proofs=proofs,
+                grid_count=proved["grid_count"],
+                proved_component=int(proved["count"]),
+                other_components=below - int(proved["count"]),
+            )
         cert = best["cert"]
         skip = ("cert", "V", "count", "status", "message", "pool", "grid_count")
         diagnostics = {k: v for k, v in best.items() if k not in skip}
         diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start, **extra)
-        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level),
-                                  lyapunov=best["V"], membership=cert.membership, status=best["status"],
-                                  message=best["message"], diagnostics=diagnostics)
+        return self.make_estimate(
+            system,
+            loop.K,
+            grid,
+            inside=cert.inside,
+            level=float(cert.level),
+            lyapunov=best["V"],
+            membership=cert.membership,
+            status=best["status"],
+            message=best["message"],
+            diagnostics=diagnostics,
+        )
 
     def _search(self, system, loop, grid):
         """The certified records of every decrease condition tried, the start's name and
@@ -758,14 +845,21 @@ class SosEstimator(RoaEstimator):
         if best is None:
             raise EstimationError("; ".join(errors))
         best = dict(best)
-        best.update(decrease="discrete" if discrete else "continuous", iterations_run=it_done,
-                    model_time=t_model, gram_size=max(len(b) for bs in st.main_blocks.values() for b in bs),
-                    symmetric=st.symmetric,
-                    program_degree=st.D, model_degree=st.dd - st.degree + 1,
-                    model_exact=bool(system.polynomial), continuation=bool(self.continuation),
-                    best_so_far=" ".join(chains), pool=pool,
-                    status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
-                    message="; ".join(dict.fromkeys(messages + errors)))
+        best.update(
+            decrease="discrete" if discrete else "continuous",
+            iterations_run=it_done,
+            model_time=t_model,
+            gram_size=max(len(b) for bs in st.main_blocks.values() for b in bs),
+            symmetric=st.symmetric,
+            program_degree=st.D,
+            model_degree=st.dd - st.degree + 1,
+            model_exact=bool(system.polynomial),
+            continuation=bool(self.continuation),
+            best_so_far=" ".join(chains),
+            pool=pool,
+            status=Status.INACCURATE if Status.INACCURATE in statuses else Status.OK,
+            message="; ".join(dict.fromkeys(messages + errors)),
+        )
         return best
 
     def _chain(self, system, loop, grid, st, gd, coefs, start, statuses, messages, pool):
@@ -788,9 +882,17 @@ class SosEstimator(RoaEstimator):
                     # decrease that is only semidefinite near the origin): report the
                     # starting V's own certificate on the true closed loop.
                     cert, V = self._certify(system, loop, grid, st, coefs)
-                    best = dict(count=int(cert.inside.sum()), cert=cert, V=V, sos_level=float("nan"),
-                                sos_level_over_cap=float("nan"), iteration=0, degree_of_best=st.degree,
-                                status=Status.OK, message="")
+                    best = dict(
+                        count=int(cert.inside.sum()),
+                        cert=cert,
+                        V=V,
+                        sos_level=float("nan"),
+                        sos_level_over_cap=float("nan"),
+                        iteration=0,
+                        degree_of_best=st.degree,
+                        status=Status.OK,
+                        message="",
+                    )
                     pool.append(best)
                     messages.append(f"{exc}; reported the starting V's certificate")
                     statuses.append(Status.OK)
@@ -807,8 +909,17 @@ class SosEstimator(RoaEstimator):
             if it > 0 or start is None:  # the previous degree's best is certified already
                 cert, V = self._certify(system, loop, grid, st, coefs)
                 count = int(cert.inside.sum())
-                rec = dict(count=count, cert=cert, V=V, sos_level=rho, sos_level_over_cap=rho / cap,
-                           iteration=it, degree_of_best=st.degree, status=status, message=message)
+                rec = dict(
+                    count=count,
+                    cert=cert,
+                    V=V,
+                    sos_level=rho,
+                    sos_level_over_cap=rho / cap,
+                    iteration=it,
+                    degree_of_best=st.degree,
+                    status=status,
+                    message=message,
+                )
                 pool.append(rec)
                 if best is None or count > best["count"]:
                     best = rec
@@ -932,12 +1043,12 @@ class _PolyLyapunov:
         enc = self._enc_h if hessian else self._enc_g
         parts = enc.enclose(Y)
         val = parts[0]
-        G = Interval(np.stack([q.lo for q in parts[1:n + 1]], -1), np.stack([q.hi for q in parts[1:n + 1]], -1))
+        G = Interval(np.stack([q.lo for q in parts[1 : n + 1]], -1), np.stack([q.hi for q in parts[1 : n + 1]], -1))
         if not hessian:
             return val, G, None
         lead = Y.shape[:-1]
         lo, hi = np.empty(lead + (n, n)), np.empty(lead + (n, n))
-        for q, (i, j) in zip(parts[n + 1:], self._pairs):
+        for q, (i, j) in zip(parts[n + 1 :], self._pairs):
             lo[..., i, j] = lo[..., j, i] = q.lo
             hi[..., i, j] = hi[..., j, i] = q.hi
         return val, G, Interval(lo, hi)
@@ -1073,8 +1184,9 @@ class _GridTerms:
             owner._grid_terms = cached
         return cached
 
-    def bind(self, V: "_PolyLyapunov"):
+    def bind(self, V: _PolyLyapunov):
         """V as a callable that answers from the kept monomials on the grid's points."""
+
         def call(x):
             if x is not self.points or V.poly.exps.shape[0] == 0:
                 return V(x)
@@ -1086,6 +1198,7 @@ class _GridTerms:
                     self.terms.pop(next(iter(self.terms)))
                 self.terms[key] = V.poly.terms(self.y)
             return self.terms[key] @ V.poly.coefs
+
         return call
 
 
@@ -1126,8 +1239,7 @@ def polynomial_level(f, V, *, multiplier_degree: int = 2, solver: str = "CLARABE
     rho = cp.Variable()
     lam = cp.Variable(len(lam_basis))
     G = cp.Variable((len(z), len(z)), PSD=True)
-    lhs = (xxd * V).coefficients(target) - rho * xxd.coefficients(target) \
-        + product_map(vdot, lam_basis, index) @ lam
+    lhs = (xxd * V).coefficients(target) - rho * xxd.coefficients(target) + product_map(vdot, lam_basis, index) @ lam
     prob = cp.Problem(cp.Maximize(rho), [lhs == gram_map(z, index) @ cp.vec(G, order="F")])
     solve_status(prob, solver, None)
     return float(rho.value)

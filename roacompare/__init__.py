@@ -10,26 +10,47 @@ rows of shape ``(N, n)``), *u* (inputs ``(N, m)``), *K* (a feedback gain ``(m, n
 V, the estimate being ``{V < c}``), *estimate* (a :class:`RoaEstimate`).
 """
 
-from .systems import ControlSystem, Param, benchmark, benchmarks, register_system
-from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
-from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
-from .grid import StateGrid
-from .estimator import (EstimationError, ModeHandoff, RoaEstimate, RoaEstimator, Status, check_count,
-                        quadratic_form)
+from ._version import __version__  # noqa: F401  (one source: pyproject reads it too)
 from .certify import Certificate, certify, certify_lyapunov
-from .registry import (PluginWarning, available_estimators, estimator_class, get_estimator,
-                       register_estimator)
-
-from ._version import __version__  # noqa: E402  (one source: pyproject reads it too)
+from .closedloop import ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
+from .estimator import EstimationError, ModeHandoff, RoaEstimate, RoaEstimator, Status, check_count, quadratic_form
+from .grid import StateGrid
+from .lqr import cost_matrix, lqr_cost, lqr_costs, lqr_gain
+from .registry import PluginWarning, available_estimators, estimator_class, get_estimator, register_estimator
+from .systems import ControlSystem, Param, benchmark, benchmarks, register_system
 
 __all__ = [
-    "ControlSystem", "Param", "benchmark", "benchmarks", "register_system",
-    "ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_held", "rk4_step",
-    "cost_matrix", "lqr_cost", "lqr_costs", "lqr_gain",
+    "ControlSystem",
+    "Param",
+    "benchmark",
+    "benchmarks",
+    "register_system",
+    "ClosedLoop",
+    "as_gain",
+    "as_gains",
+    "as_states",
+    "rk4_held",
+    "rk4_step",
+    "cost_matrix",
+    "lqr_cost",
+    "lqr_costs",
+    "lqr_gain",
     "StateGrid",
-    "EstimationError", "ModeHandoff", "RoaEstimate", "RoaEstimator", "Status", "check_count", "quadratic_form",
-    "Certificate", "certify", "certify_lyapunov",
-    "PluginWarning", "available_estimators", "estimator_class", "get_estimator", "register_estimator",
+    "EstimationError",
+    "ModeHandoff",
+    "RoaEstimate",
+    "RoaEstimator",
+    "Status",
+    "check_count",
+    "quadratic_form",
+    "Certificate",
+    "certify",
+    "certify_lyapunov",
+    "PluginWarning",
+    "available_estimators",
+    "estimator_class",
+    "get_estimator",
+    "register_estimator",
 ]
 
 from .pso import PsoResult, pso  # noqa: E402

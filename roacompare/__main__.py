@@ -17,8 +17,9 @@ from .reference import reference_roa
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roacompare", description=__doc__.splitlines()[0])
-    parser.add_argument("--estimator", action="append", help="estimator name (repeatable); default: "
-                        "every installed one")
+    parser.add_argument(
+        "--estimator", action="append", help="estimator name (repeatable); default: every installed one"
+    )
     parser.add_argument("--benchmark", action="append", choices=benchmarks())
     parser.add_argument("--points", type=int, default=None, help="grid points per axis")
     args = parser.parse_args(argv)
@@ -27,8 +28,10 @@ def main(argv=None) -> int:
         estimators = [get_estimator(n) for n in names]
     except (ValueError, ImportError) as exc:
         parser.error(str(exc))
-    print(f"{'benchmark':18s} {'K_LQR':34s} {'J(K_LQR)':>12s}  {'reference':>18s}  " +
-          "  ".join(f"{n:>18s}" for n in names))
+    print(
+        f"{'benchmark':18s} {'K_LQR':34s} {'J(K_LQR)':>12s}  {'reference':>18s}  "
+        + "  ".join(f"{n:>18s}" for n in names)
+    )
     for b in args.benchmark or benchmarks():
         system = benchmark(b)
         K = lqr_gain(system)

@@ -29,8 +29,8 @@ import csv
 import datetime
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -40,8 +40,20 @@ __all__ = ["PROVENANCE", "check_appendable", "provenance", "register_case", "tim
 
 _CASES: dict[str, Callable[[int], list[dict]]] = {}
 
-FIELDS = ["case", "variant", "system", "points_per_dim", "repeats", "median_s", "min_s", "max_s",
-          "target", "ratio", "meets_target", "note"]
+FIELDS = [
+    "case",
+    "variant",
+    "system",
+    "points_per_dim",
+    "repeats",
+    "median_s",
+    "min_s",
+    "max_s",
+    "target",
+    "ratio",
+    "meets_target",
+    "note",
+]
 
 
 def register_case(name: str):
@@ -66,8 +78,11 @@ def provenance() -> dict[str, str]:
     from .report import code_provenance, machine_description
 
     code = code_provenance()
-    return {"machine": machine_description(), "code": code["git_commit"] or code["version"],
-            "measured_at": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+    return {
+        "machine": machine_description(),
+        "code": code["git_commit"] or code["version"],
+        "measured_at": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+    }
 
 
 def _columns(fields) -> list[str]:
@@ -84,8 +99,10 @@ def check_appendable(path, fields) -> bool:
     with path.open(newline="") as fh:
         header = next(csv.reader(fh), [])
     if header != _columns(fields):
-        raise ValueError(f"{path} has the columns {header}, not this benchmark's {_columns(fields)}: "
-                         "write to another --out, or without --append")
+        raise ValueError(
+            f"{path} has the columns {header}, not this benchmark's {_columns(fields)}: "
+            "write to another --out, or without --append"
+        )
     return True
 
 
@@ -120,9 +137,20 @@ def time_it(fn: Callable[[], object], repeats: int) -> list[float]:
 
 
 def _row(case, variant, system, ppd, times, target="", ratio="", meets="", note=""):
-    return dict(case=case, variant=variant, system=system, points_per_dim=ppd, repeats=len(times),
-                median_s=statistics.median(times), min_s=min(times), max_s=max(times),
-                target=target, ratio=ratio, meets_target=meets, note=note)
+    return dict(
+        case=case,
+        variant=variant,
+        system=system,
+        points_per_dim=ppd,
+        repeats=len(times),
+        median_s=statistics.median(times),
+        min_s=min(times),
+        max_s=max(times),
+        target=target,
+        ratio=ratio,
+        meets_target=meets,
+        note=note,
+    )
 
 
 def _setup(estimator):
@@ -134,7 +162,7 @@ def _setup(estimator):
 @register_case("quadratic")
 def _quadratic(repeats):
     s, g, K, est = _setup("quadratic")
-    g.points, g.boundary  # build the grid outside the timing
+    _ = g.points, g.boundary  # build the grid outside the timing
     t = time_it(lambda: est.estimate(s, K, g), repeats)
     med = statistics.median(t)
     return [_row("quadratic", "single gain", s.name, 251, t, "<= 0.020 s", "", med <= 0.020)]
@@ -176,9 +204,20 @@ def _sampling(repeats):
         _plain_rk4(s, K, g.points, s.hint("horizon"))
         t_p.append(time.perf_counter() - t0)
     ratio = statistics.median(t_p) / statistics.median(t_s)
-    return [_row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.hint('horizon')}"),
-            _row("sampling", "sampling estimator", s.name, 251, t_s, ">= 4x faster than plain", ratio,
-                 ratio >= 4.0, f"horizon {s.hint('horizon')}")]
+    return [
+        _row("sampling", "plain numpy RK4 loop", s.name, 251, t_p, note=f"horizon {s.hint('horizon')}"),
+        _row(
+            "sampling",
+            "sampling estimator",
+            s.name,
+            251,
+            t_s,
+            ">= 4x faster than plain",
+            ratio,
+            ratio >= 4.0,
+            f"horizon {s.hint('horizon')}",
+        ),
+    ]
 
 
 #: table2's quick-profile vehicle K_max synthesized with sampling (its report score is
@@ -192,20 +231,28 @@ def _reference(repeats):
 
     s = benchmark("vehicle_steering")
     g = StateGrid(s, 251)
-    g.points
+    _ = g.points  # built outside the timing
     horizon = int(s.hint("horizon"))
     out = []
 
     def run():
-        reference._PHASES.clear()    # no continuation from an earlier call's simulation
+        reference._PHASES.clear()  # no continuation from an earlier call's simulation
         out.append(reference.reference_roa(s, _VEHICLE_K, g, max_horizon=2 * horizon))
 
     t = time_it(run, repeats)
     r = out[-1]
     rate = r.steps / statistics.median(t)
-    return [_row("reference", "report true ROA", s.name, 251, t,
-                 note=f"K {_VEHICLE_K[0]}, horizon {horizon} doubled once; {r.count} inside, {r.n_undecided} "
-                      f"undecided; {r.steps} point-steps, {rate / 1e6:.2f} M/s")]
+    return [
+        _row(
+            "reference",
+            "report true ROA",
+            s.name,
+            251,
+            t,
+            note=f"K {_VEHICLE_K[0]}, horizon {horizon} doubled once; {r.count} inside, {r.n_undecided} "
+            f"undecided; {r.steps} point-steps, {rate / 1e6:.2f} M/s",
+        )
+    ]
 
 
 @register_case("synthesis")
@@ -217,16 +264,27 @@ def _synthesis(repeats):
     rows = []
     times, split = [], []
     for seed in range(repeats):  # one synthesis per seed: the PSO parameter set varies too
-        r = synthesize(s, "quadratic", objective="K_O", particles=30, seed=seed, grid=g, max_iter=15000,
-                       patience=100)
+        r = synthesize(s, "quadratic", objective="K_O", particles=30, seed=seed, grid=g, max_iter=15000, patience=100)
         times.append(r.wall_time)
-        split.append((r.evaluations / r.wall_time, r.estimate_time / r.wall_time, r.cost_time / r.wall_time,
-                      r.iterations))
+        split.append(
+            (r.evaluations / r.wall_time, r.estimate_time / r.wall_time, r.cost_time / r.wall_time, r.iterations)
+        )
     med = statistics.median(times)
     ev, est, cost, it = (statistics.median(x) for x in zip(*split))
-    rows.append(_row("synthesis", "K_O quadratic 30 particles", s.name, 251, times, "< 60 s", "", med < 60.0,
-                     f"paper stopping rule; median {ev:.0f} evaluations/s, {it:.0f} iterations; time in "
-                     f"estimator {100 * est:.0f} %, LQR costs {100 * cost:.0f} %, PSO {100 * (1 - est - cost):.0f} %"))
+    rows.append(
+        _row(
+            "synthesis",
+            "K_O quadratic 30 particles",
+            s.name,
+            251,
+            times,
+            "< 60 s",
+            "",
+            med < 60.0,
+            f"paper stopping rule; median {ev:.0f} evaluations/s, {it:.0f} iterations; time in "
+            f"estimator {100 * est:.0f} %, LQR costs {100 * cost:.0f} %, PSO {100 * (1 - est - cost):.0f} %",
+        )
+    )
     return rows
 
 
@@ -253,12 +311,13 @@ def main(argv=None) -> int:
     for c in cases:
         for row in _CASES[c](args.repeats):
             rows.append(row)
-            print(f"{row['case']:18s} {row['variant']:24s} median {row['median_s']:.4f}s "
-                  f"(min {row['min_s']:.4f}, max {row['max_s']:.4f})"
-                  + (f" ratio {row['ratio']:.2f}" if row["ratio"] != "" else "")
-                  + (f" target {row['target']}: {'met' if row['meets_target'] else 'MISSED'}"
-                     if row["target"] else "")
-                  + (f"\n    {row['note']}" if row.get("note") else ""))
+            print(
+                f"{row['case']:18s} {row['variant']:24s} median {row['median_s']:.4f}s "
+                f"(min {row['min_s']:.4f}, max {row['max_s']:.4f})"
+                + (f" ratio {row['ratio']:.2f}" if row["ratio"] != "" else "")
+                + (f" target {row['target']}: {'met' if row['meets_target'] else 'MISSED'}" if row["target"] else "")
+                + (f"\n    {row['note']}" if row.get("note") else "")
+            )
     write_csv(path, FIELDS, rows, append=args.append)
     return 0
 

@@ -132,8 +132,15 @@ import scipy.ndimage
 from .estimator import EstimationError, check_count
 from .grid import StateGrid
 
-__all__ = ["certify", "certify_lyapunov", "Certificate", "MODES", "VerificationUnavailable", "declares_convex",
-           "odd_successors"]
+__all__ = [
+    "certify",
+    "certify_lyapunov",
+    "Certificate",
+    "MODES",
+    "VerificationUnavailable",
+    "declares_convex",
+    "odd_successors",
+]
 
 MODES = ("grid", "lipschitz", "clipped", "verified")
 #: Relative decrease a grid point must exceed in the grid and clipped modes: far above
@@ -207,8 +214,7 @@ def _masked_min(values, mask):
     return np.where(mask, values, np.inf).min(axis=-1)
 
 
-def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
-            gradients=None) -> Certificate:
+def certify(values, next_values, grid: StateGrid, *, mode: str = "grid", gradients=None) -> Certificate:
     """Certified level of V on ``grid``, vectorized over leading (gain) dimensions.
 
     Parameters
@@ -229,14 +235,15 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
     if mode not in MODES:
         raise ValueError(f"unknown certifier mode {mode!r}; use one of {MODES}")
     if mode == "verified":
-        raise ValueError("the verified mode proves the decrease between grid points: it needs V and the "
-                         "closed loop, not values on the grid; use certify_lyapunov(V, step, grid, "
-                         "mode='verified')")
+        raise ValueError(
+            "the verified mode proves the decrease between grid points: it needs V and the "
+            "closed loop, not values on the grid; use certify_lyapunov(V, step, grid, "
+            "mode='verified')"
+        )
     V = np.asarray(values, dtype=float)
     Vn = np.asarray(next_values, dtype=float)
     if V.shape != Vn.shape or V.shape[-1] != grid.n_points:
-        raise ValueError(f"values {V.shape} and next_values {Vn.shape} must both end in the "
-                         f"grid size {grid.n_points}")
+        raise ValueError(f"values {V.shape} and next_values {Vn.shape} must both end in the grid size {grid.n_points}")
     if np.isnan(V).any():
         raise ValueError("V is NaN at some grid points")
     dV = Vn - V  # NaN (overflowing trajectories) compares False below: a violation
@@ -261,8 +268,14 @@ def certify(values, next_values, grid: StateGrid, *, mode: str = "grid",
         limited = np.where(none, "none", limited)
     level = np.where(nonpos.any(axis=-1), 0.0, level)
     nan = np.full(lead, np.nan)
-    return Certificate(level=level, inside=(V < level[..., None]) & ~nonpos, limited_by=limited,
-                       margin=np.zeros(lead), lipschitz_v=nan, lipschitz_dv=nan)
+    return Certificate(
+        level=level,
+        inside=(V < level[..., None]) & ~nonpos,
+        limited_by=limited,
+        margin=np.zeros(lead),
+        lipschitz_v=nan,
+        lipschitz_dv=nan,
+    )
 
 
 def _nonpositive(V, positive, grid):
@@ -312,8 +325,9 @@ def _origin_hessian(grid: StateGrid, a: np.ndarray) -> np.ndarray:
     for i in range(n):
         H[..., i, i] = (at(e[i]) - 2 * at(0 * e[i]) + at(-e[i])) / h[i] ** 2
         for j in range(i):
-            H[..., i, j] = H[..., j, i] = (at(e[i] + e[j]) - at(e[i] - e[j]) - at(e[j] - e[i])
-                                           + at(-e[i] - e[j])) / (4 * h[i] * h[j])
+            H[..., i, j] = H[..., j, i] = (at(e[i] + e[j]) - at(e[i] - e[j]) - at(e[j] - e[i]) + at(-e[i] - e[j])) / (
+                4 * h[i] * h[j]
+            )
     return H
 
 
@@ -326,7 +340,7 @@ def _fitted_hessian(grid: StateGrid, a: np.ndarray):
     n = grid.ndim
     blocks = []
     for ax in grid.axes:
-        k = int(np.searchsorted(ax, 0.0))          # ax[k - 1] < 0 <= ax[k]
+        k = int(np.searchsorted(ax, 0.0))  # ax[k - 1] < 0 <= ax[k]
         if k < len(ax) and ax[k] == 0.0:
             lo, hi = k - 1, k + 2
         else:
@@ -334,7 +348,7 @@ def _fitted_hessian(grid: StateGrid, a: np.ndarray):
         if lo < 0 or hi > len(ax):
             return None
         blocks.append(np.arange(lo, hi))
-    idx = np.stack([b.ravel() for b in np.meshgrid(*blocks, indexing="ij")], axis=-1)   # (4^n, n)
+    idx = np.stack([b.ravel() for b in np.meshgrid(*blocks, indexing="ij")], axis=-1)  # (4^n, n)
     flat = np.ravel_multi_index(tuple(idx.T), grid.shape)
     X = grid.points[flat]
     pairs = [(i, j) for i in range(n) for j in range(i + 1)]
@@ -402,7 +416,7 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     passes = (dV < -margin) | _ratio_test(V, dV, grid, r)
     check = positive.copy()
     if grid.origin_index is not None:
-        check[..., grid.origin_index] = True     # the origin's cell must pass too
+        check[..., grid.origin_index] = True  # the origin's cell must pass too
     nonpos = _nonpositive(V, positive, grid)
     fails = check & ~passes | nonpos
     # A state x with V(x) < c lies within r of a grid point x_i with V(x_i) < c + L_V,i r:
@@ -415,9 +429,14 @@ def _certify_lipschitz(V, dV, positive, grid, gradients):
     level = np.where(nonpos.any(axis=-1), 0.0, level)
     inside = (V < level[..., None]) & ~nonpos
     worst = np.where(inside, margin, 0.0).max(axis=-1)
-    return Certificate(level=level, inside=inside, limited_by=limited, margin=worst,
-                       lipschitz_v=np.where(inside, L_V, 0.0).max(axis=-1),
-                       lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1))
+    return Certificate(
+        level=level,
+        inside=inside,
+        limited_by=limited,
+        margin=worst,
+        lipschitz_v=np.where(inside, L_V, 0.0).max(axis=-1),
+        lipschitz_dv=np.where(inside, L_dV, 0.0).max(axis=-1),
+    )
 
 
 def odd_successors(successors) -> bool:
@@ -427,9 +446,21 @@ def odd_successors(successors) -> bool:
     return bool(np.array_equal(successors[::-1], -successors, equal_nan=True))
 
 
-def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=None, values=None,
-                     successors=None, even: bool = False, odd: bool | None = None, rtol: float = 1e-9,
-                     budget: int = 400_000, max_depth: int = 12) -> Certificate:
+def certify_lyapunov(
+    V,
+    step,
+    grid: StateGrid,
+    *,
+    mode: str = "grid",
+    gradient=None,
+    values=None,
+    successors=None,
+    even: bool = False,
+    odd: bool | None = None,
+    rtol: float = 1e-9,
+    budget: int = 400_000,
+    max_depth: int = 12,
+) -> Certificate:
     """The certifier front end: the certified level of one Lyapunov function V for one
     closed loop on ``grid``.
 
@@ -460,7 +491,8 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     odd : bool, optional
         With ``even`` on a symmetric grid: whether ``successors`` is odd bit for bit,
         ``successors[N-1-i] == -successors[i]`` (NaN equal to NaN,
-        :func:`odd_successors`); tested here when omitted. A caller certifying many V with the same successors tests once and
+        :func:`odd_successors`); tested here when omitted. A caller certifying many V with the same
+        successors tests once and
         passes the answer (a wrong True would mirror values that are not V's).
     budget, max_depth : int
         Verified mode: the most boxes whose decrease bound is evaluated, and the most
@@ -488,17 +520,22 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
     if successors is not None:
         successors = np.asarray(successors, dtype=float)
         if successors.shape != (grid.n_points, grid.ndim):
-            raise ValueError(f"successors must be Phi(x_i) for every grid point, shape "
-                             f"({grid.n_points}, {grid.ndim}); got {successors.shape}")
+            raise ValueError(
+                f"successors must be Phi(x_i) for every grid point, shape "
+                f"({grid.n_points}, {grid.ndim}); got {successors.shape}"
+            )
     elif not callable(step):
-        raise ValueError("certify_lyapunov needs the closed loop: a callable step, or the successors of the "
-                         f"grid points; got step={step!r} and no successors")
+        raise ValueError(
+            "certify_lyapunov needs the closed loop: a callable step, or the successors of the "
+            f"grid points; got step={step!r} and no successors"
+        )
     if mode == "verified":
         check_count("budget", budget)
         check_count("max_depth", max_depth, 0)
         _verification_hooks(V)
-        base = certify_lyapunov(V, step, grid, mode="grid", values=values, successors=successors,
-                                even=even, odd=odd, rtol=rtol)
+        base = certify_lyapunov(
+            V, step, grid, mode="grid", values=values, successors=successors, even=even, odd=odd, rtol=rtol
+        )
         return _certify_verified(V, step, grid, base, budget=budget, max_depth=max_depth)
     X = grid.points
     N = len(X)
@@ -524,8 +561,9 @@ def certify_lyapunov(V, step, grid: StateGrid, *, mode: str = "grid", gradient=N
             Vn = np.asarray(V(Xn), float)
         grads = None if gradient is None else np.asarray(gradient(X), float)
         if grads is not None and grads.shape != X.shape:
-            raise ValueError(f"gradient must return grad V, one row per state: got shape {grads.shape} for "
-                             f"states {X.shape}")
+            raise ValueError(
+                f"gradient must return grad V, one row per state: got shape {grads.shape} for states {X.shape}"
+            )
         cert = certify(Vx, Vn, grid, mode="lipschitz", gradients=grads)
         return _with_values(cert, Vx, Vn)
 
@@ -567,7 +605,7 @@ def _lazy_successors(V, succ, Vx, Vn, cand):
     order = cand[np.argsort(Vx[cand], kind="stable")]
     start, size = 0, 4096
     while start < len(order):
-        idx = order[start:start + size]
+        idx = order[start : start + size]
         with np.errstate(invalid="ignore", over="ignore"):
             Vn[idx] = np.asarray(V(succ(idx)), float)
             if np.any((Vx[idx] > 0) & ~(Vn[idx] - Vx[idx] < -ROUNDING * Vx[idx])):
@@ -586,6 +624,7 @@ def _with_values(cert: Certificate, V, Vn) -> Certificate:
 # The verified mode: a proof for every state, not only the grid points
 # ======================================================================================
 
+
 class VerificationUnavailable(EstimationError, ValueError):
     """The verified mode cannot run: V lacks a rigorous enclosure hook, or the closed
     loop does not run on interval arrays. An estimator turns it into a failed estimate
@@ -602,7 +641,8 @@ def _verification_hooks(V):
         raise VerificationUnavailable(
             "certifier mode 'verified' needs rigorous enclosures of V over boxes (lo, hi) of shape (M, n): "
             f"V has no {', '.join(f'V.{m}(lo, hi)' for m in missing)} (see roacompare.certify, 'verified'; "
-            "quadratic_form provides them)")
+            "quadratic_form provides them)"
+        )
 
 
 class _Prover:
@@ -614,17 +654,19 @@ class _Prover:
         self.evaluated = 0
 
     def run_step(self, x):
-        from .interval import Interval
 
         try:
             out = self.step(x)
         except TypeError as exc:
-            raise VerificationUnavailable(f"certifier mode 'verified': the closed loop does not run on "
-                                          f"interval arrays: {exc}") from exc
+            raise VerificationUnavailable(
+                f"certifier mode 'verified': the closed loop does not run on interval arrays: {exc}"
+            ) from exc
         if not isinstance(out, type(x)) or out.shape != x.shape:
-            raise VerificationUnavailable("certifier mode 'verified': the closed loop returned "
-                                          f"{type(out).__name__} {getattr(out, 'shape', '')} for interval "
-                                          f"states {x.shape}")
+            raise VerificationUnavailable(
+                "certifier mode 'verified': the closed loop returned "
+                f"{type(out).__name__} {getattr(out, 'shape', '')} for interval "
+                f"states {x.shape}"
+            )
         return out
 
     def enclose(self, lo, hi):
@@ -678,8 +720,9 @@ class _Prover:
         n = self.n
         z = self.run_step(Interval(np.zeros((1, n))))
         g0lo, g0hi = self.V.gradient_enclose(np.zeros((1, n)), np.zeros((1, n)))
-        if not (np.all(z.lo == 0) and np.all(z.hi == 0) and np.all(np.asarray(g0lo) == 0)
-                and np.all(np.asarray(g0hi) == 0)):
+        if not (
+            np.all(z.lo == 0) and np.all(z.hi == 0) and np.all(np.asarray(g0lo) == 0) and np.all(np.asarray(g0hi) == 0)
+        ):
             return None  # the origin is not exactly an equilibrium / minimum of V
         lo = np.maximum(-radii, dom_lo)
         hi = np.minimum(radii, dom_hi)
@@ -747,8 +790,9 @@ def _weyl_negative(S) -> np.ndarray:
         finite = np.all(np.isfinite(S.lo) & np.isfinite(S.hi), axis=(-1, -2))
         Cs = np.where(finite[..., None, None], C, 0.0)
         lam = np.linalg.eigvalsh(Cs)[..., -1]
-        bound = lam + np.sqrt(np.sum(R * R, axis=(-1, -2))) * (1 + 1e-12) \
-            + 1e-12 * np.sqrt(np.sum(Cs * Cs, axis=(-1, -2)))
+        bound = (
+            lam + np.sqrt(np.sum(R * R, axis=(-1, -2))) * (1 + 1e-12) + 1e-12 * np.sqrt(np.sum(Cs * Cs, axis=(-1, -2)))
+        )
     return finite & (bound < 0)
 
 
@@ -778,8 +822,7 @@ def _grid_cells(grid: StateGrid):
     return (np.stack([m.ravel() for m in lows], axis=-1), np.stack([m.ravel() for m in highs], axis=-1))
 
 
-def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: int,
-                      max_depth: int) -> Certificate:
+def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: int, max_depth: int) -> Certificate:
     """The verified level (see :func:`certify_lyapunov`, mode "verified")."""
     import time
 
@@ -825,13 +868,16 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
         if not todo.any():
             break
         lo, hi, vmin = lo[todo], hi[todo], vmin[todo]
-        room = (budget - prover.evaluated) // 2 ** n
+        room = (budget - prover.evaluated) // 2**n
         if depth >= max_depth or room <= 0:
             c = float(vmin.min())
             if c < level:
                 level = c
-                limited = "origin" if B0 is None and np.all((lo <= 0) & (hi >= 0), axis=-1)[
-                    np.argmin(vmin)] else ("budget" if depth < max_depth else "depth")
+                limited = (
+                    "origin"
+                    if B0 is None and np.all((lo <= 0) & (hi >= 0), axis=-1)[np.argmin(vmin)]
+                    else ("budget" if depth < max_depth else "depth")
+                )
             break
         if len(lo) > room:
             order = np.argsort(vmin, kind="stable")
@@ -855,11 +901,23 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
         inside, membership = _origin_component(V, grid, level, inside)
     lev = np.asarray(level)
     nan = np.asarray(np.nan)
-    return Certificate(level=lev, inside=inside, limited_by=np.asarray(limited), margin=np.asarray(0.0),
-                       lipschitz_v=nan, lipschitz_dv=nan, values=Vx, next_values=base.next_values,
-                       verified=bool(level > 0), grid_level=c_grid, cells_evaluated=int(prover.evaluated),
-                       cells_split=int(split), verify_time=time.perf_counter() - t0,
-                       origin_box=None if B0 is None else np.stack(B0), membership=membership)
+    return Certificate(
+        level=lev,
+        inside=inside,
+        limited_by=np.asarray(limited),
+        margin=np.asarray(0.0),
+        lipschitz_v=nan,
+        lipschitz_dv=nan,
+        values=Vx,
+        next_values=base.next_values,
+        verified=bool(level > 0),
+        grid_level=c_grid,
+        cells_evaluated=int(prover.evaluated),
+        cells_split=int(split),
+        verify_time=time.perf_counter() - t0,
+        origin_box=None if B0 is None else np.stack(B0),
+        membership=membership,
+    )
 
 
 def declares_convex(V) -> bool:
@@ -874,7 +932,7 @@ def _enclosed_max(V, lo, hi) -> np.ndarray:
     it, else the upper half of ``V.enclose``."""
     upper = getattr(V, "enclose_upper", None)
     vhi = np.asarray(upper(lo, hi) if callable(upper) else V.enclose(lo, hi)[1], float)
-    return np.where(np.isnan(vhi), np.inf, vhi)       # an undecided bound is no bound
+    return np.where(np.isnan(vhi), np.inf, vhi)  # an undecided bound is no bound
 
 
 def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
@@ -919,7 +977,7 @@ def _origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
         if grid.origin_index is not None:
             near = np.array([grid.origin_index])
         else:
-            near = np.argsort(np.abs(X).max(axis=1), kind="stable")[:2 ** n]
+            near = np.argsort(np.abs(X).max(axis=1), kind="stable")[: 2**n]
         near = near[below[near]]
         if len(near):
             z = np.zeros_like(X[near])

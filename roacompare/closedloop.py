@@ -38,8 +38,7 @@ def as_gain(system: ControlSystem, K) -> np.ndarray:
     if arr.shape == (n,) and m == 1:
         arr = arr.reshape(1, n)
     if arr.shape != (m, n):
-        raise ValueError(
-            f"gain for {system.name!r} must have shape ({m}, {n}), got {np.shape(K)}")
+        raise ValueError(f"gain for {system.name!r} must have shape ({m}, {n}), got {np.shape(K)}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"gain for {system.name!r} has non-finite entries: {arr.tolist()}")
     return arr
@@ -55,12 +54,10 @@ def as_gains(system: ControlSystem, Ks) -> np.ndarray:
     if arr.ndim == 2 and m == 1 and arr.shape[1] == n:
         arr = arr[:, None, :]
     if arr.ndim != 3 or arr.shape[1:] != (m, n):
-        raise ValueError(
-            f"gains for {system.name!r} must have shape (G, {m}, {n}), got {np.shape(Ks)}")
+        raise ValueError(f"gains for {system.name!r} must have shape (G, {m}, {n}), got {np.shape(Ks)}")
     bad = ~np.all(np.isfinite(arr), axis=(1, 2))
     if bad.any():
-        raise ValueError(
-            f"gains for {system.name!r} have non-finite entries at indices {np.flatnonzero(bad).tolist()}")
+        raise ValueError(f"gains for {system.name!r} have non-finite entries at indices {np.flatnonzero(bad).tolist()}")
     return arr
 
 
@@ -70,8 +67,7 @@ def as_states(system: ControlSystem, x) -> np.ndarray:
     if arr.ndim == 1:
         arr = arr[None, :]
     if arr.ndim != 2 or arr.shape[1] != system.n_states:
-        raise ValueError(
-            f"states for {system.name!r} must have shape (N, {system.n_states}), got {np.shape(x)}")
+        raise ValueError(f"states for {system.name!r} must have shape (N, {system.n_states}), got {np.shape(x)}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"states for {system.name!r} contain NaN or inf")
     return arr
@@ -109,8 +105,9 @@ def rk4_held(f, x, u, h: float, substeps: int = 1):
     return x
 
 
-def rk4_step(system: ControlSystem, x: np.ndarray, K: np.ndarray, dt: float | None = None,
-             substeps: int = 1) -> np.ndarray:
+def rk4_step(
+    system: ControlSystem, x: np.ndarray, K: np.ndarray, dt: float | None = None, substeps: int = 1
+) -> np.ndarray:
     """One step of length ``dt`` (default ``system.tau``) of the closed loop, input held.
 
     Parameters

@@ -12,8 +12,16 @@ from .estimator import RoaEstimate
 from .reference import ReferenceRoa
 from .systems import ControlSystem
 
-__all__ = ["tightness", "ranking_agreement", "discordant_pairs", "audit", "audits", "invariance", "pareto_front",
-           "sample_inside"]
+__all__ = [
+    "tightness",
+    "ranking_agreement",
+    "discordant_pairs",
+    "audit",
+    "audits",
+    "invariance",
+    "pareto_front",
+    "sample_inside",
+]
 
 
 def tightness(estimate: RoaEstimate, reference) -> dict:
@@ -40,10 +48,12 @@ def tightness(estimate: RoaEstimate, reference) -> dict:
     out_mask = reference.outside if isinstance(reference, ReferenceRoa) else ~reference.inside
     s = reference.count
     both = int(np.count_nonzero(estimate.inside & reference.inside))
-    return {"ratio": estimate.count / s if s else float("nan"),
-            "coverage": both / s if s else float("nan"),
-            "outside": int(np.count_nonzero(estimate.inside & out_mask)),
-            "undecided": int(np.count_nonzero(estimate.inside & ~reference.inside & ~out_mask))}
+    return {
+        "ratio": estimate.count / s if s else float("nan"),
+        "coverage": both / s if s else float("nan"),
+        "outside": int(np.count_nonzero(estimate.inside & out_mask)),
+        "undecided": int(np.count_nonzero(estimate.inside & ~reference.inside & ~out_mask)),
+    }
 
 
 def discordant_pairs(a, b) -> tuple[int, int, int]:
@@ -83,13 +93,19 @@ def ranking_agreement(sizes, reference_sizes) -> dict:
     else:
         res = scipy.stats.kendalltau(a, b)
         tau, p = float(res.statistic), float(res.pvalue)
-    return {"kendall_tau": tau, "p_value": p, "n_gains": n, "n_pairs": pairs,
-            "wrong_fraction": dis / pairs if pairs else float("nan"),
-            "tied_fraction": tie / pairs if pairs else float("nan")}
+    return {
+        "kendall_tau": tau,
+        "p_value": p,
+        "n_gains": n,
+        "n_pairs": pairs,
+        "wrong_fraction": dis / pairs if pairs else float("nan"),
+        "tied_fraction": tie / pairs if pairs else float("nan"),
+    }
 
 
-def sample_inside(estimate: RoaEstimate, system: ControlSystem, n: int = 200, seed: int = 0,
-                  tries: int = 50, oversample: int = 20) -> np.ndarray:
+def sample_inside(
+    estimate: RoaEstimate, system: ControlSystem, n: int = 200, seed: int = 0, tries: int = 50, oversample: int = 20
+) -> np.ndarray:
     """Up to ``n`` states drawn uniformly from the domain box and kept when inside the
     estimate (rejection sampling on ``estimate.contains``, ``oversample * n`` draws per
     try, at most ``tries`` tries): not grid points."""
@@ -106,8 +122,16 @@ def sample_inside(estimate: RoaEstimate, system: ControlSystem, n: int = 200, se
     return np.concatenate(kept)[:n] if kept else np.zeros((0, system.n_states))
 
 
-def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: int = 3000,
-          substeps: int = 10, tol: float = 0.02, seed: int = 0) -> dict:
+def audit(
+    estimate: RoaEstimate,
+    system: ControlSystem,
+    *,
+    n: int = 200,
+    steps: int = 3000,
+    substeps: int = 10,
+    tol: float = 0.02,
+    seed: int = 0,
+) -> dict:
     """Soundness audit: simulate states sampled inside the estimate with a finer
     integrator (RK4 at tau / substeps, input held over tau) for ``steps`` steps.
 
@@ -130,8 +154,16 @@ def audit(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: 
     return audits([estimate], system, n=n, steps=steps, substeps=substeps, tol=tol, seed=seed)[0]
 
 
-def audits(estimates, system: ControlSystem, *, n: int = 200, steps: int = 3000, substeps: int = 10,
-           tol: float = 0.02, seed: int = 0) -> list[dict]:
+def audits(
+    estimates,
+    system: ControlSystem,
+    *,
+    n: int = 200,
+    steps: int = 3000,
+    substeps: int = 10,
+    tol: float = 0.02,
+    seed: int = 0,
+) -> list[dict]:
     """:func:`audit` of several estimates of one system: the same dicts, in order.
 
     The states sampled inside the estimates of one gain are simulated as one array, one
@@ -144,8 +176,16 @@ def audits(estimates, system: ControlSystem, *, n: int = 200, steps: int = 3000,
     groups: dict = {}
     for i, e in enumerate(estimates):
         x0 = sample_inside(e, system, n=n, seed=seed)
-        out[i] = {"n_sampled": len(x0), "n_left_domain": 0, "n_left_set": 0, "n_failed": 0, "n_undecided": 0,
-                  "n_not_converged": 0, "worst_state": None, "worst_unconverged": None}
+        out[i] = {
+            "n_sampled": len(x0),
+            "n_left_domain": 0,
+            "n_left_set": 0,
+            "n_failed": 0,
+            "n_undecided": 0,
+            "n_not_converged": 0,
+            "worst_state": None,
+            "worst_unconverged": None,
+        }
         if len(x0):
             K = np.asarray(e.K, float)
             groups.setdefault((K.shape, K.tobytes()), (K, []))[1].append((i, x0))
@@ -164,9 +204,13 @@ def audits(estimates, system: ControlSystem, *, n: int = 200, steps: int = 3000,
             violated = ~stayed | ~in_set
             not_conv = stayed & ~conv
             res = out[i]
-            res.update(n_left_domain=int(np.count_nonzero(~stayed)), n_left_set=int(np.count_nonzero(stayed & ~in_set)),
-                       n_failed=int(np.count_nonzero(violated)), n_undecided=int(np.count_nonzero(~violated & ~conv)),
-                       n_not_converged=int(np.count_nonzero(not_conv)))
+            res.update(
+                n_left_domain=int(np.count_nonzero(~stayed)),
+                n_left_set=int(np.count_nonzero(stayed & ~in_set)),
+                n_failed=int(np.count_nonzero(violated)),
+                n_undecided=int(np.count_nonzero(~violated & ~conv)),
+                n_not_converged=int(np.count_nonzero(not_conv)),
+            )
             if violated.any():
                 res["worst_state"] = x0_i[np.flatnonzero(violated)[0]].tolist()
             if not_conv.any():

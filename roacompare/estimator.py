@@ -16,9 +16,10 @@ import json
 import math
 import numbers
 import time
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Callable, ClassVar, Mapping, Sequence
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -26,8 +27,7 @@ from .closedloop import ClosedLoop, as_gain, as_gains, as_states
 from .grid import GridSet, StateGrid
 from .systems import ControlSystem
 
-__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff",
-           "check_count"]
+__all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff", "check_count"]
 
 
 class Status:
@@ -127,11 +127,15 @@ class RoaEstimate(GridSet):
         inside = np.asarray(self.inside, dtype=bool)
         shape = tuple(int(k) for k in self.grid_shape)
         if inside.ndim != 1:
-            raise ValueError(f"estimate of {self.estimator!r}: inside must be a flat mask (N^n,) over the grid "
-                             f"points, got shape {inside.shape}")
+            raise ValueError(
+                f"estimate of {self.estimator!r}: inside must be a flat mask (N^n,) over the grid "
+                f"points, got shape {inside.shape}"
+            )
         if shape and inside.size != math.prod(shape):
-            raise ValueError(f"estimate of {self.estimator!r}: inside has {inside.size} entries but the grid "
-                             f"{shape} has {math.prod(shape)} points")
+            raise ValueError(
+                f"estimate of {self.estimator!r}: inside has {inside.size} entries but the grid "
+                f"{shape} has {math.prod(shape)} points"
+            )
         object.__setattr__(self, "inside", _freeze(inside))
         object.__setattr__(self, "grid_shape", shape)
         object.__setattr__(self, "K", _freeze(np.array(self.K, dtype=float)))
@@ -277,9 +281,14 @@ class RoaEstimator(abc.ABC):
         todo = []
         for i, cl in enumerate(loops):
             if not cl.is_stable:
-                results[i] = self._empty(system, cl.K, grid, Status.UNSTABLE,
-                                         f"A - B K not Schur stable (spectral radius "
-                                         f"{cl.spectral_radius:.6g})", 0.0)
+                results[i] = self._empty(
+                    system,
+                    cl.K,
+                    grid,
+                    Status.UNSTABLE,
+                    f"A - B K not Schur stable (spectral radius {cl.spectral_radius:.6g})",
+                    0.0,
+                )
             else:
                 todo.append(i)
         if todo:
@@ -289,8 +298,9 @@ class RoaEstimator(abc.ABC):
             except (EstimationError, np.linalg.LinAlgError, FloatingPointError) as exc:
                 if len(todo) == 1:
                     dt = time.perf_counter() - t0
-                    results[todo[0]] = self._empty(system, loops[todo[0]].K, grid, Status.FAILED,
-                                                   f"{type(exc).__name__}: {exc}", dt)
+                    results[todo[0]] = self._empty(
+                        system, loops[todo[0]].K, grid, Status.FAILED, f"{type(exc).__name__}: {exc}", dt
+                    )
                     todo = []
                 else:  # isolate the failing gains: estimate one by one
                     out = [self.estimate(system, loops[i].K, grid) for i in todo]
@@ -308,8 +318,7 @@ class RoaEstimator(abc.ABC):
     def _estimate(self, system: ControlSystem, loop: ClosedLoop, grid: StateGrid) -> RoaEstimate:
         """Estimate for one stable closed loop. Raise :class:`EstimationError` on failure."""
 
-    def _estimate_batch(self, system: ControlSystem, loops: Sequence[ClosedLoop],
-                        grid: StateGrid) -> list[RoaEstimate]:
+    def _estimate_batch(self, system: ControlSystem, loops: Sequence[ClosedLoop], grid: StateGrid) -> list[RoaEstimate]:
         """Estimates for stable closed loops; the default loops over :meth:`_estimate`."""
         out = []
         for loop in loops:
@@ -325,9 +334,21 @@ class RoaEstimator(abc.ABC):
         return out
 
     # -- helpers for subclasses -------------------------------------------------
-    def make_estimate(self, system: ControlSystem, K, grid: StateGrid, *, inside, status=Status.OK,
-                      level=None, lyapunov=None, membership=None, message="", diagnostics=None,
-                      wall_time=0.0) -> RoaEstimate:
+    def make_estimate(
+        self,
+        system: ControlSystem,
+        K,
+        grid: StateGrid,
+        *,
+        inside,
+        status=Status.OK,
+        level=None,
+        lyapunov=None,
+        membership=None,
+        message="",
+        diagnostics=None,
+        wall_time=0.0,
+    ) -> RoaEstimate:
         """Build a :class:`RoaEstimate` carrying this estimator's name and parameters.
 
         For a Lyapunov estimate (``lyapunov`` and ``level`` given) the default membership
@@ -336,15 +357,26 @@ class RoaEstimator(abc.ABC):
         if membership is None and lyapunov is not None and level is not None:
             membership = _sublevel_membership(system, lyapunov, float(level))
         return RoaEstimate(
-            estimator=self.name, params=self.get_params(), system=system.name, K=K,
-            status=status, inside=inside, certified=self.certified and status in (Status.OK, Status.INACCURATE),
-            level=None if level is None else float(level), lyapunov=lyapunov, message=message,
-            wall_time=wall_time, diagnostics=diagnostics or {}, grid_shape=grid.shape,
-            membership=membership)
+            estimator=self.name,
+            params=self.get_params(),
+            system=system.name,
+            K=K,
+            status=status,
+            inside=inside,
+            certified=self.certified and status in (Status.OK, Status.INACCURATE),
+            level=None if level is None else float(level),
+            lyapunov=lyapunov,
+            message=message,
+            wall_time=wall_time,
+            diagnostics=diagnostics or {},
+            grid_shape=grid.shape,
+            membership=membership,
+        )
 
     def _empty(self, system, K, grid, status, message, wall_time) -> RoaEstimate:
-        return self.make_estimate(system, K, grid, inside=np.zeros(grid.n_points, bool), status=status,
-                                  message=message, wall_time=wall_time)
+        return self.make_estimate(
+            system, K, grid, inside=np.zeros(grid.n_points, bool), status=status, message=message, wall_time=wall_time
+        )
 
     def _check_result(self, est, method: str, grid: StateGrid) -> None:
         """An estimate returned by ``method`` must be a :class:`RoaEstimate` over ``grid``.
@@ -358,11 +390,14 @@ class RoaEstimator(abc.ABC):
         """
         cls = type(self).__name__
         if not isinstance(est, RoaEstimate):
-            raise TypeError(f"{cls}.{method} returned {type(est).__name__}, not a RoaEstimate "
-                            f"(build it with make_estimate)")
+            raise TypeError(
+                f"{cls}.{method} returned {type(est).__name__}, not a RoaEstimate (build it with make_estimate)"
+            )
         if est.n_points != grid.n_points:
-            raise ValueError(f"{cls}.{method} returned an estimate over {est.n_points} grid points for a grid "
-                             f"{grid.shape} of {grid.n_points} points")
+            raise ValueError(
+                f"{cls}.{method} returned an estimate over {est.n_points} grid points for a grid "
+                f"{grid.shape} of {grid.n_points} points"
+            )
 
     def _check_batch(self, out, n: int, grid: StateGrid) -> None:
         """``_estimate_batch``'s result must be a list (or tuple) of ``n`` RoaEstimate."""
@@ -379,8 +414,11 @@ class RoaEstimator(abc.ABC):
             return StateGrid(system)
         if not isinstance(grid, StateGrid):
             raise TypeError(f"grid must be a StateGrid, got {type(grid).__name__}")
-        if grid.system_name != system.name or grid.ndim != system.n_states \
-                or not (np.array_equal(grid.lo, system.domain[0]) and np.array_equal(grid.hi, system.domain[1])):
+        if (
+            grid.system_name != system.name
+            or grid.ndim != system.n_states
+            or not (np.array_equal(grid.lo, system.domain[0]) and np.array_equal(grid.hi, system.domain[1]))
+        ):
             raise ValueError(f"grid {grid!r} does not cover the domain of {system.name!r}")
         return grid
 
@@ -408,17 +446,28 @@ class ModeHandoff:
     def __init__(self, limit: int = 8):
         from collections import OrderedDict
 
-        self._store: "OrderedDict[tuple, tuple]" = OrderedDict()
+        self._store: OrderedDict[tuple, tuple] = OrderedDict()
         self.limit = int(limit)
 
     @staticmethod
-    def key(estimator: "RoaEstimator", system: ControlSystem, K, grid: StateGrid, *,
-            ignore: Sequence[str] = ("certifier", "verify_budget")) -> tuple:
+    def key(
+        estimator: RoaEstimator,
+        system: ControlSystem,
+        K,
+        grid: StateGrid,
+        *,
+        ignore: Sequence[str] = ("certifier", "verify_budget"),
+    ) -> tuple:
         """The key of one search: the estimator's name and hyperparameters but ``ignore``,
         the system (:meth:`ControlSystem.key`), the gain and the grid."""
         params = {k: v for k, v in estimator.get_params().items() if k not in ignore}
-        return (estimator.name, json.dumps(params, sort_keys=True, default=str), system.key(),
-                np.asarray(K, float).tobytes(), tuple(grid.shape))
+        return (
+            estimator.name,
+            json.dumps(params, sort_keys=True, default=str),
+            system.key(),
+            np.asarray(K, float).tobytes(),
+            tuple(grid.shape),
+        )
 
     def get(self, key: tuple, mode: str):
         """The stored search for ``key`` when another of :attr:`MODES` stored it, else None."""

@@ -47,12 +47,9 @@ class StateGrid:
             try:
                 shape = tuple(points_per_dim)
             except TypeError:
-                raise ValueError(f"points_per_dim must be an integer or {n} integers, "
-                                 f"got {points_per_dim!r}") from None
-            if len(shape) != n or not all(isinstance(s, numbers.Integral) and not isinstance(s, bool)
-                                          for s in shape):
-                raise ValueError(f"points_per_dim must be an integer or {n} integers, "
-                                 f"got {points_per_dim!r}")
+                raise ValueError(f"points_per_dim must be an integer or {n} integers, got {points_per_dim!r}") from None
+            if len(shape) != n or not all(isinstance(s, numbers.Integral) and not isinstance(s, bool) for s in shape):
+                raise ValueError(f"points_per_dim must be an integer or {n} integers, got {points_per_dim!r}")
             shape = tuple(int(s) for s in shape)
         if min(shape) < 2:
             raise ValueError(f"a grid needs at least 2 points per axis, got {shape}")
@@ -122,7 +119,6 @@ def _axis(lo, hi, n):
     if lo == -hi:
         a = 0.5 * (a - a[::-1])
     return a
-
 
 
 class GridSet:

@@ -39,11 +39,20 @@ import numbers
 
 import numpy as np
 
-__all__ = ["Interval", "Dual", "REL", "mat_mul", "mat_vec", "mat_transpose", "quadratic_range", "is_positive_definite",
-           "bisect_widest"]
+__all__ = [
+    "Interval",
+    "Dual",
+    "REL",
+    "mat_mul",
+    "mat_vec",
+    "mat_transpose",
+    "quadratic_range",
+    "is_positive_definite",
+    "bisect_widest",
+]
 
 #: Relative outward widening of transcendental results (16 ulps).
-REL = 2.0 ** -48
+REL = 2.0**-48
 _TINY = np.finfo(float).tiny
 _PI = np.pi
 _TWO_PI = 2 * np.pi
@@ -105,8 +114,10 @@ class _Dispatch:
             return NotImplemented
         impl = self._UFUNCS.get(ufunc)
         if method != "__call__" or impl is None or kwargs.get("out") is not None:
-            raise TypeError(f"{type(self).__name__} arithmetic does not support numpy.{ufunc.__name__}"
-                            f"{'' if method == '__call__' else '.' + method}")
+            raise TypeError(
+                f"{type(self).__name__} arithmetic does not support numpy.{ufunc.__name__}"
+                f"{'' if method == '__call__' else '.' + method}"
+            )
         return impl(*inputs)
 
     def __array_function__(self, func, types, args, kwargs):
@@ -123,26 +134,53 @@ class _Dispatch:
             return NotImplemented
         return self._UFUNCS[ufunc](*args)
 
-    def __add__(self, o): return self._op(np.add, self, o)
-    def __radd__(self, o): return self._op(np.add, o, self)
-    def __sub__(self, o): return self._op(np.subtract, self, o)
-    def __rsub__(self, o): return self._op(np.subtract, o, self)
-    def __mul__(self, o): return self._op(np.multiply, self, o)
-    def __rmul__(self, o): return self._op(np.multiply, o, self)
-    def __truediv__(self, o): return self._op(np.true_divide, self, o)
-    def __rtruediv__(self, o): return self._op(np.true_divide, o, self)
-    def __neg__(self): return self._op(np.negative, self)
-    def __pos__(self): return self
-    def __pow__(self, p): return self._op(np.power, self, p)
-    def __matmul__(self, o): return self._op(np.matmul, self, o)
-    def __rmatmul__(self, o): return self._op(np.matmul, o, self)
+    def __add__(self, o):
+        return self._op(np.add, self, o)
+
+    def __radd__(self, o):
+        return self._op(np.add, o, self)
+
+    def __sub__(self, o):
+        return self._op(np.subtract, self, o)
+
+    def __rsub__(self, o):
+        return self._op(np.subtract, o, self)
+
+    def __mul__(self, o):
+        return self._op(np.multiply, self, o)
+
+    def __rmul__(self, o):
+        return self._op(np.multiply, o, self)
+
+    def __truediv__(self, o):
+        return self._op(np.true_divide, self, o)
+
+    def __rtruediv__(self, o):
+        return self._op(np.true_divide, o, self)
+
+    def __neg__(self):
+        return self._op(np.negative, self)
+
+    def __pos__(self):
+        return self
+
+    def __pow__(self, p):
+        return self._op(np.power, self, p)
+
+    def __matmul__(self, o):
+        return self._op(np.matmul, self, o)
+
+    def __rmatmul__(self, o):
+        return self._op(np.matmul, o, self)
 
     def __bool__(self):
         raise TypeError(f"the truth value of an {type(self).__name__} is undecided")
 
     def _cmp(self, o):
-        raise TypeError(f"comparisons of {type(self).__name__} arrays are undecided; "
-                        "write the model with np.minimum / np.maximum / np.clip")
+        raise TypeError(
+            f"comparisons of {type(self).__name__} arrays are undecided; "
+            "write the model with np.minimum / np.maximum / np.clip"
+        )
 
     __lt__ = __le__ = __gt__ = __ge__ = _cmp
 
@@ -156,6 +194,7 @@ class _Dispatch:
 # ======================================================================================
 # Interval
 # ======================================================================================
+
 
 class Interval(_Dispatch):
     """Arrays of real intervals ``[lo, hi]`` (see the module docstring).
@@ -227,8 +266,9 @@ def _i_mul(a, b):
     blo, bhi = _bounds(b)
     exact = _zero(alo, ahi) | _zero(blo, bhi)
     if not isinstance(b, Interval) or not isinstance(a, Interval):
-        c, (lo_, hi_) = ((np.asarray(b, float), (alo, ahi)) if not isinstance(b, Interval)
-                         else (np.asarray(a, float), (blo, bhi)))
+        c, (lo_, hi_) = (
+            (np.asarray(b, float), (alo, ahi)) if not isinstance(b, Interval) else (np.asarray(a, float), (blo, bhi))
+        )
         p, q = lo_ * c, hi_ * c
         lo, hi = np.minimum(p, q), np.maximum(p, q)
     else:
@@ -285,26 +325,29 @@ def _i_power(a, p):
     lo, hi = _bounds(a)
     exact = _zero(lo, hi)
     if k % 2:  # odd: monotone (a lower bound that underflows to -0.0 is widened like any other)
-        rlo, rhi = lo ** k, hi ** k
+        rlo, rhi = lo**k, hi**k
         exact_lo = exact
-    else:      # even: the lower bound is exactly 0 where the interval holds 0
+    else:  # even: the lower bound is exactly 0 where the interval holds 0
         m = np.maximum(np.abs(lo), np.abs(hi))
         holds0 = (lo <= 0) & (hi >= 0)
         rlo = np.where(holds0, 0.0, np.minimum(np.abs(lo), np.abs(hi)) ** k)
-        rhi = m ** k
+        rhi = m**k
         exact_lo = exact | holds0
     return Interval(_keep0(_wdn(rlo), rlo, exact_lo), _keep0(_wup(rhi), rhi, exact))
 
 
 def _monotone(fn, lower=-np.inf, upper=np.inf, odd=True):
     """An increasing elementary function, widened for its rounding."""
+
     def impl(a):
         lo, hi = _bounds(a)
         with np.errstate(over="ignore", invalid="ignore"):
             rlo, rhi = fn(lo), fn(hi)
         exact = _zero(lo, hi) if odd else None
-        return Interval(np.maximum(_keep0(_wdn(rlo), rlo, exact), lower),
-                        np.minimum(_keep0(_wup(rhi), rhi, exact), upper))
+        return Interval(
+            np.maximum(_keep0(_wdn(rlo), rlo, exact), lower), np.minimum(_keep0(_wup(rhi), rhi, exact), upper)
+        )
+
     return impl
 
 
@@ -432,8 +475,7 @@ def _i_stack(arrays, axis=0, **kw):
 
 def _i_concatenate(arrays, axis=0, **kw):
     arrs = [x if isinstance(x, Interval) else Interval(x) for x in arrays]
-    return Interval(np.concatenate([x.lo for x in arrs], axis=axis),
-                    np.concatenate([x.hi for x in arrs], axis=axis))
+    return Interval(np.concatenate([x.lo for x in arrs], axis=axis), np.concatenate([x.hi for x in arrs], axis=axis))
 
 
 def _i_broadcast_to(a, shape, **kw):
@@ -455,23 +497,41 @@ def _i_where(cond, a, b):
 
 
 Interval._UFUNCS = {
-    np.add: _i_add, np.subtract: _i_sub, np.multiply: _i_mul, np.true_divide: _i_div,
-    np.negative: _i_neg, np.positive: lambda a: a, np.square: _i_square, np.power: _i_power,
-    np.sin: _i_sin, np.cos: _i_cos, np.tan: _i_tan,
-    np.tanh: _monotone(np.tanh, -1.0, 1.0), np.exp: _monotone(np.exp, 0.0, np.inf, odd=False),
+    np.add: _i_add,
+    np.subtract: _i_sub,
+    np.multiply: _i_mul,
+    np.true_divide: _i_div,
+    np.negative: _i_neg,
+    np.positive: lambda a: a,
+    np.square: _i_square,
+    np.power: _i_power,
+    np.sin: _i_sin,
+    np.cos: _i_cos,
+    np.tan: _i_tan,
+    np.tanh: _monotone(np.tanh, -1.0, 1.0),
+    np.exp: _monotone(np.exp, 0.0, np.inf, odd=False),
     np.arctan: _monotone(np.arctan, -_PI / 2 - 1e-15, _PI / 2 + 1e-15),
-    np.sqrt: _i_sqrt, np.absolute: _i_abs, np.minimum: _i_minimum, np.maximum: _i_maximum,
+    np.sqrt: _i_sqrt,
+    np.absolute: _i_abs,
+    np.minimum: _i_minimum,
+    np.maximum: _i_maximum,
     np.matmul: _i_matmul,
 }
 Interval._FUNCS = {
-    np.clip: _i_clip, np.sum: _i_sum, np.stack: _i_stack, np.concatenate: _i_concatenate,
-    np.broadcast_to: _i_broadcast_to, np.broadcast_arrays: _i_broadcast_arrays, np.where: _i_where,
+    np.clip: _i_clip,
+    np.sum: _i_sum,
+    np.stack: _i_stack,
+    np.concatenate: _i_concatenate,
+    np.broadcast_to: _i_broadcast_to,
+    np.broadcast_arrays: _i_broadcast_arrays,
+    np.where: _i_where,
 }
 
 
 # ======================================================================================
 # Dual: interval value and interval derivatives
 # ======================================================================================
+
 
 class Dual(_Dispatch):
     """An interval value ``v`` (shape S) with interval partial derivatives ``d`` (S + (k,)).
@@ -486,7 +546,7 @@ class Dual(_Dispatch):
         self.v, self.d = v, d
 
     @classmethod
-    def variables(cls, lo, hi) -> "Dual":
+    def variables(cls, lo, hi) -> Dual:
         """The identity over boxes ``[lo, hi]`` (M, n): derivatives ``d[..., i, j] = delta_ij``."""
         lo = np.asarray(lo, float)
         hi = np.asarray(hi, float)
@@ -566,6 +626,7 @@ def _d_unary(f, df):
     def impl(a):
         fv = f(a.v)
         return _chain(fv, df(a.v, fv), a)
+
     return impl
 
 
@@ -655,8 +716,7 @@ def _d_broadcast_to(a, shape, **kw):
 
 def _d_broadcast_arrays(*arrays, **kw):
     k = _k_of(arrays)
-    shape = np.broadcast_shapes(*(x.shape if isinstance(x, (Dual, Interval)) else np.shape(x)
-                                  for x in arrays))
+    shape = np.broadcast_shapes(*(x.shape if isinstance(x, (Dual, Interval)) else np.shape(x) for x in arrays))
     return [_d_broadcast_to(_as_dual(x, k), shape) for x in arrays]
 
 
@@ -674,8 +734,13 @@ def _d_where(cond, a, b):
 
 
 Dual._UFUNCS = {
-    np.add: _d_add, np.subtract: _d_sub, np.multiply: _d_mul, np.true_divide: _d_div,
-    np.negative: _d_neg, np.positive: lambda a: a, np.power: _d_power,
+    np.add: _d_add,
+    np.subtract: _d_sub,
+    np.multiply: _d_mul,
+    np.true_divide: _d_div,
+    np.negative: _d_neg,
+    np.positive: lambda a: a,
+    np.power: _d_power,
     np.square: _d_unary(_i_square, lambda v, fv: v * 2.0),
     np.sin: _d_unary(_i_sin, lambda v, fv: _i_cos(v)),
     np.cos: _d_unary(_i_cos, lambda v, fv: -_i_sin(v)),
@@ -684,17 +749,25 @@ Dual._UFUNCS = {
     np.exp: _d_unary(Interval._UFUNCS[np.exp], lambda v, fv: fv),
     np.arctan: _d_unary(Interval._UFUNCS[np.arctan], lambda v, fv: 1.0 / (_i_square(v) + 1.0)),
     np.sqrt: _d_unary(_i_sqrt, lambda v, fv: 0.5 / fv),
-    np.minimum: _d_minimum, np.maximum: _d_maximum, np.matmul: _d_matmul,
+    np.minimum: _d_minimum,
+    np.maximum: _d_maximum,
+    np.matmul: _d_matmul,
 }
 Dual._FUNCS = {
-    np.clip: _d_clip, np.sum: _d_sum, np.stack: _d_stack, np.concatenate: _d_concatenate,
-    np.broadcast_to: _d_broadcast_to, np.broadcast_arrays: _d_broadcast_arrays, np.where: _d_where,
+    np.clip: _d_clip,
+    np.sum: _d_sum,
+    np.stack: _d_stack,
+    np.concatenate: _d_concatenate,
+    np.broadcast_to: _d_broadcast_to,
+    np.broadcast_arrays: _d_broadcast_arrays,
+    np.where: _d_where,
 }
 
 
 # ======================================================================================
 # Small interval linear algebra (the certifier's mean-value and origin forms)
 # ======================================================================================
+
 
 def mat_vec(A: Interval, x: Interval) -> Interval:
     """``A x`` for interval matrices (..., n, m) and vectors (..., m): (..., n)."""
@@ -710,12 +783,13 @@ def mat_transpose(A: Interval) -> Interval:
 def mat_mul(A: Interval, B: Interval) -> Interval:
     """``A B`` for interval matrices (..., n, k) and (..., k, m)."""
     k = A.shape[-1]
-    return _sum_axis([A[..., :, j:j + 1] * B[..., j:j + 1, :] for j in range(k)])
+    return _sum_axis([A[..., :, j : j + 1] * B[..., j : j + 1, :] for j in range(k)])
 
 
 # ======================================================================================
 # Quadratic forms: exact ranges over boxes
 # ======================================================================================
+
 
 def bisect_widest(lo, hi):
     """Each box ``[lo, hi]`` (M, n) halved along its widest axis: returns ``(lo, hi)`` of
@@ -753,8 +827,9 @@ def quadratic_range(P, lo, hi):
     """
     P = np.asarray(P, float)
     if P.ndim != 2 or P.shape[0] != P.shape[1] or not np.array_equal(P, P.T):
-        raise ValueError(f"quadratic_range needs a symmetric square P, got {P.tolist()!r}; "
-                         f"pass its symmetric part (P + P.T) / 2")
+        raise ValueError(
+            f"quadratic_range needs a symmetric square P, got {P.tolist()!r}; pass its symmetric part (P + P.T) / 2"
+        )
     lo = np.asarray(lo, float)
     hi = np.asarray(hi, float)
     n = P.shape[0]

@@ -23,7 +23,7 @@ import hashlib
 import json
 import math
 import time
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 import pandas as pd
@@ -38,8 +38,21 @@ from .registry import available_estimators, estimator_class, get_estimator
 from .synthesis import synthesize
 from .systems import benchmark
 
-__all__ = ["SpecError", "ExperimentKind", "SynthesisKind", "GridSweepKind", "TrajectoriesKind", "ComparisonKind",
-           "KINDS", "cell_seed", "per_key", "policies_table", "benchmarks_table", "sweep_table", "paper_values"]
+__all__ = [
+    "SpecError",
+    "ExperimentKind",
+    "SynthesisKind",
+    "GridSweepKind",
+    "TrajectoriesKind",
+    "ComparisonKind",
+    "KINDS",
+    "cell_seed",
+    "per_key",
+    "policies_table",
+    "benchmarks_table",
+    "sweep_table",
+    "paper_values",
+]
 
 
 class SpecError(ValueError):
@@ -84,8 +97,14 @@ def _per_benchmark(check_value, what):
 
 
 def _sweep(v):
-    if not isinstance(v, dict) or set(v) != {"parameter", "values"} or not isinstance(v["parameter"], str) \
-            or not isinstance(v["values"], list) or not v["values"] or not all(_is_num(x) for x in v["values"]):
+    if (
+        not isinstance(v, dict)
+        or set(v) != {"parameter", "values"}
+        or not isinstance(v["parameter"], str)
+        or not isinstance(v["values"], list)
+        or not v["values"]
+        or not all(_is_num(x) for x in v["values"])
+    ):
         return "a table {parameter = NAME, values = [numbers, ...]} with a non-empty list"
     return None
 
@@ -110,8 +129,13 @@ _PPD = _per_benchmark(_scalar(lambda v: _is_int(v) and v >= 2, "an integer >= 2"
 #: Keys every kind accepts. ``output``: the stem of the output file names (default: the
 #: spec's name); ``run_by_default = false``: run only when named with ``--experiment``.
 COMMON_SCHEMA: dict[str, Callable] = {
-    "name": _STR, "kind": _STR, "description": _STR, "benchmarks": _STRS, "estimators": _STRS,
-    "estimator_params": _estimator_params, "output": _STR,
+    "name": _STR,
+    "kind": _STR,
+    "description": _STR,
+    "benchmarks": _STRS,
+    "estimators": _STRS,
+    "estimator_params": _estimator_params,
+    "output": _STR,
     "run_by_default": _scalar(lambda v: isinstance(v, bool), "true or false"),
 }
 
@@ -178,8 +202,14 @@ def _failed(exc: Exception) -> dict:
 
 def _estimate_fields(e) -> dict:
     """The row fields of one RoaEstimate."""
-    return dict(status=e.status, count=e.count, fraction=e.fraction, certified=e.certified,
-                level="" if e.level is None else e.level, message=e.message)
+    return dict(
+        status=e.status,
+        count=e.count,
+        fraction=e.fraction,
+        certified=e.certified,
+        level="" if e.level is None else e.level,
+        message=e.message,
+    )
 
 
 # ----------------------------------------------------------------------------- base
@@ -247,8 +277,15 @@ class ExperimentKind:
     # -- helpers for subclasses
     def _cell(self, spec: dict, cell_id: str, seed: int, **fields) -> dict:
         fields.setdefault("kind", self.name)
-        return dict(cell_id=cell_id, unit=self.name, experiment=spec["name"], seed=cell_seed(seed, cell_id),
-                    profile=spec["profile"], spec_hash=spec["spec_hash"], **fields)
+        return dict(
+            cell_id=cell_id,
+            unit=self.name,
+            experiment=spec["name"],
+            seed=cell_seed(seed, cell_id),
+            profile=spec["profile"],
+            spec_hash=spec["spec_hash"],
+            **fields,
+        )
 
     @staticmethod
     def _per_estimator_specs(spec: dict, estimators: list[str]):
@@ -270,8 +307,12 @@ _SYNTHESIS_SCHEMA = {
     "weights": _scalar(_weight_pair, "two non-negative numbers [w1, w2], not both 0"),
     "variant": _scalar(lambda v: v in ("trelea", "classic"), "'trelea' or 'classic'"),
     "gbest_update": _scalar(lambda v: v in ("iteration", "particle"), "'iteration' or 'particle'"),
-    "runs": _POS_INT, "max_iter": _NONNEG_INT, "patience": _POS_INT, "points_per_dim": _PPD,
-    "search_grid": _PPD, "report_grid": _PPD,
+    "runs": _POS_INT,
+    "max_iter": _NONNEG_INT,
+    "patience": _POS_INT,
+    "points_per_dim": _PPD,
+    "search_grid": _PPD,
+    "report_grid": _PPD,
 }
 
 #: Layouts of a synthesis spec's table.
@@ -287,8 +328,11 @@ class SynthesisKind(ExperimentKind):
     """
 
     name = "synthesis"
-    schema = {**_SYNTHESIS_SCHEMA, "sweep": _sweep,
-              "table": _scalar(lambda v: v in TABLES, "one of " + ", ".join(map(repr, TABLES)))}
+    schema = {
+        **_SYNTHESIS_SCHEMA,
+        "sweep": _sweep,
+        "table": _scalar(lambda v: v in TABLES, "one of " + ", ".join(map(repr, TABLES))),
+    }
     required = ("name", "kind", "benchmarks", "objectives", "particles", "runs", "max_iter", "patience", "weights")
     per_estimator = frozenset({"points_per_dim", "search_grid", "max_iter", "patience", "runs", "particles"})
 
@@ -304,26 +348,34 @@ class SynthesisKind(ExperimentKind):
 
     def planned_estimates(self, cell):
         if cell["kind"] == "evaluation":
-            return [(n, p, cell["benchmark"], {}, cell["points_per_dim"], 1, False) for n, p in cell["evaluators"]] \
-                + [(None, {}, cell["benchmark"], {}, cell["points_per_dim"], 1, False)]
+            return [(n, p, cell["benchmark"], {}, cell["points_per_dim"], 1, False) for n, p in cell["evaluators"]] + [
+                (None, {}, cell["benchmark"], {}, cell["points_per_dim"], 1, False)
+            ]
         ov = {cell["sweep_parameter"]: cell["sweep_value"]} if cell.get("sweep_parameter") else {}
         # the stopping rule: about 2 x patience iterations (measured: 197 with patience 100)
         iters = min(cell["max_iter"], 2 * cell["patience"])
         est, par, b = cell["estimator"], cell["estimator_params"], cell["benchmark"]
-        out = [(est, par, b, ov, cell["points_per_dim"], cell["particles"], False),
-               (est, par, b, ov, cell["points_per_dim"], cell["particles"] * iters, True)]
+        out = [
+            (est, par, b, ov, cell["points_per_dim"], cell["particles"], False),
+            (est, par, b, ov, cell["points_per_dim"], cell["particles"] * iters, True),
+        ]
         if cell.get("report_points_per_dim"):
-            out += [(est, par, b, ov, cell["report_points_per_dim"], 2, False),
-                    (None, {}, b, ov, cell["report_points_per_dim"], 2, False)]
+            out += [
+                (est, par, b, ov, cell["report_points_per_dim"], 2, False),
+                (None, {}, b, ov, cell["report_points_per_dim"], 2, False),
+            ]
         return out
 
     def check(self, spec, where):
         if "search_grid" not in spec and "points_per_dim" not in spec:
-            raise SpecError(f"{where}: missing key 'search_grid' (the grid the PSO searches on; 'points_per_dim' "
-                            f"is its older name)")
+            raise SpecError(
+                f"{where}: missing key 'search_grid' (the grid the PSO searches on; 'points_per_dim' is its older name)"
+            )
         if (self.table(spec) == "sweep") != ("sweep" in spec):
-            raise SpecError(f"{where}: key 'table': 'sweep' goes with a 'sweep' key and only with one "
-                            f"(table {self.table(spec)!r}, sweep {'given' if 'sweep' in spec else 'missing'})")
+            raise SpecError(
+                f"{where}: key 'table': 'sweep' goes with a 'sweep' key and only with one "
+                f"(table {self.table(spec)!r}, sweep {'given' if 'sweep' in spec else 'missing'})"
+            )
 
     @staticmethod
     def _grids(spec, s, b):
@@ -331,18 +383,52 @@ class SynthesisKind(ExperimentKind):
         benchmark, not per cell."""
         n = benchmark(b).n_states
         report = spec.get("report_grid")
-        return (grid_points(s.get("search_grid", s.get("points_per_dim")), b, n),
-                None if report is None else grid_points(report, b, n))
+        return (
+            grid_points(s.get("search_grid", s.get("points_per_dim")), b, n),
+            None if report is None else grid_points(report, b, n),
+        )
 
-    def _synthesis_cell(self, spec, s, seed, cell_id, b, est, params, objective, weights, particles, run, grids, *,
-                        sweep=None, value=None, record_front=False):
-        return self._cell(spec, cell_id, seed, kind="synthesis", benchmark=b, estimator=est,
-                          estimator_params=params, objective=objective, weights=weights, particles=particles,
-                          run=run, points_per_dim=grids[0], report_points_per_dim=grids[1],
-                          max_iter=s["max_iter"], gbest_update=s.get("gbest_update", "iteration"),
-                          patience=s["patience"], variant=s.get("variant", "trelea"),
-                          sweep_parameter=None if sweep is None else sweep["parameter"], sweep_value=value,
-                          record_front=record_front)
+    def _synthesis_cell(
+        self,
+        spec,
+        s,
+        seed,
+        cell_id,
+        b,
+        est,
+        params,
+        objective,
+        weights,
+        particles,
+        run,
+        grids,
+        *,
+        sweep=None,
+        value=None,
+        record_front=False,
+    ):
+        return self._cell(
+            spec,
+            cell_id,
+            seed,
+            kind="synthesis",
+            benchmark=b,
+            estimator=est,
+            estimator_params=params,
+            objective=objective,
+            weights=weights,
+            particles=particles,
+            run=run,
+            points_per_dim=grids[0],
+            report_points_per_dim=grids[1],
+            max_iter=s["max_iter"],
+            gbest_update=s.get("gbest_update", "iteration"),
+            patience=s["patience"],
+            variant=s.get("variant", "trelea"),
+            sweep_parameter=None if sweep is None else sweep["parameter"],
+            sweep_value=value,
+            record_front=record_front,
+        )
 
     def expand(self, spec, estimators, seed, rows=()):
         cells = []
@@ -358,32 +444,63 @@ class SynthesisKind(ExperimentKind):
                             weights = spec["weights"] if obj == "K_O" else [0.0, 1.0]
                             for r in range(s["runs"]):
                                 cid = f"{spec['name']}/{b}{sw}/{est}/{obj}/p{p}/r{r}"
-                                cells.append(self._synthesis_cell(spec, s, seed, cid, b, est, params, obj, weights,
-                                                                  p, r, grids, sweep=sweep, value=value))
+                                cells.append(
+                                    self._synthesis_cell(
+                                        spec,
+                                        s,
+                                        seed,
+                                        cid,
+                                        b,
+                                        est,
+                                        params,
+                                        obj,
+                                        weights,
+                                        p,
+                                        r,
+                                        grids,
+                                        sweep=sweep,
+                                        value=value,
+                                    )
+                                )
         return cells
 
     def run(self, cell):
         t0 = time.perf_counter()
-        row = dict(objective=cell["objective"], particles=cell["particles"], run=cell["run"],
-                   sweep_parameter=cell["sweep_parameter"], sweep_value=cell["sweep_value"])
+        row = dict(
+            objective=cell["objective"],
+            particles=cell["particles"],
+            run=cell["run"],
+            sweep_parameter=cell["sweep_parameter"],
+            sweep_value=cell["sweep_value"],
+        )
         overrides = {cell["sweep_parameter"]: cell["sweep_value"]} if cell["sweep_parameter"] else {}
         try:
             system = benchmark(cell["benchmark"], **overrides)
             est = get_estimator(cell["estimator"], **cell["estimator_params"])
             grid = StateGrid(system, cell["points_per_dim"])
             row["n_points"] = grid.n_points
-            res = synthesize(system, est, cell["weights"], objective=cell["objective"], particles=cell["particles"],
-                             seed=cell["seed"], grid=grid, max_iter=cell["max_iter"], patience=cell["patience"],
-                             variant=cell["variant"], record=cell["record_front"],
-                             gbest_update=cell.get("gbest_update", "iteration"))
+            res = synthesize(
+                system,
+                est,
+                cell["weights"],
+                objective=cell["objective"],
+                particles=cell["particles"],
+                seed=cell["seed"],
+                grid=grid,
+                max_iter=cell["max_iter"],
+                patience=cell["patience"],
+                variant=cell["variant"],
+                record=cell["record_front"],
+                gbest_update=cell.get("gbest_update", "iteration"),
+            )
             row.update({k: v for k, v in res.to_record().items() if k != "seed"})
             if res.visited is not None:
                 v = res.visited
                 idx = pareto_front(v["J"], v["count"])[:64]
-                row["front"] = json.dumps([[float(v["J"][i]), int(v["count"][i]), np.round(v["K"][i], 8).tolist()]
-                                           for i in idx])
-            row.update(level="" if res.estimate.level is None else res.estimate.level,
-                       certified=res.estimate.certified)
+                row["front"] = json.dumps(
+                    [[float(v["J"][i]), int(v["count"][i]), np.round(v["K"][i], 8).tolist()] for i in idx]
+                )
+            row.update(level="" if res.estimate.level is None else res.estimate.level, certified=res.estimate.certified)
             if cell.get("report_points_per_dim"):
                 row.update(_report_scores(cell, system, res))
         except Exception as exc:  # recorded, the run goes on
@@ -392,8 +509,11 @@ class SynthesisKind(ExperimentKind):
         return [row]
 
     def pivot(self, spec, rows, context):
-        layout = {"policies": policies_table, "benchmarks": lambda d: benchmarks_table(_usable(d)),
-                  "sweep": lambda d: sweep_table(d[d["status"] != Status.FAILED])}[self.table(spec)]
+        layout = {
+            "policies": policies_table,
+            "benchmarks": lambda d: benchmarks_table(_usable(d)),
+            "sweep": lambda d: sweep_table(d[d["status"] != Status.FAILED]),
+        }[self.table(spec)]
         return self._per_estimator_tables(rows, self.output(spec), layout)
 
 
@@ -454,10 +574,22 @@ def _report_scores(cell, system, res) -> dict:
     def pct(a, b):
         return 100.0 * (a / b - 1.0) if b and np.isfinite(a) and np.isfinite(b) else np.nan
 
-    out = dict(search_points_per_dim=cell["points_per_dim"], points_per_dim=cell["report_points_per_dim"],
-               n_points=grid.n_points, count_search=res.count, count_lqr_search=res.count_lqr,
-               pct_roa_search=res.pct_roa, count=c, count_lqr=c0, fraction=c / grid.n_points, pct_roa=pct(c, c0),
-               count_true=t, count_lqr_true=t0, pct_true_roa=pct(t, t0), undecided_true=u)
+    out = dict(
+        search_points_per_dim=cell["points_per_dim"],
+        points_per_dim=cell["report_points_per_dim"],
+        n_points=grid.n_points,
+        count_search=res.count,
+        count_lqr_search=res.count_lqr,
+        pct_roa_search=res.pct_roa,
+        count=c,
+        count_lqr=c0,
+        fraction=c / grid.n_points,
+        pct_roa=pct(c, c0),
+        count_true=t,
+        count_lqr_true=t0,
+        pct_true_roa=pct(t, t0),
+        undecided_true=u,
+    )
     if m or m0:
         out["message"] = "; ".join(x for x in (res.to_record()["message"], f"report grid: {m or m0}") if x)
     return out
@@ -485,8 +617,11 @@ def _paper(table: str, **match) -> dict[str, float]:
         d = d[np.isclose(d[k].astype(float), float(v))] if k in ("particles", "parameter_value") else d[d[k] == v]
     out = {}
     for _, r in d.iterrows():
-        key = r["quantity"] if not isinstance(r["policy"], str) or table in ("table1", "fig2", "fig3") \
+        key = (
+            r["quantity"]
+            if not isinstance(r["policy"], str) or table in ("table1", "fig2", "fig3")
             else f"{r['quantity']}_{r['policy']}"
+        )
         out[key] = float(r["value"])
     return out
 
@@ -503,9 +638,25 @@ def _single(d, col):
 
 #: Table 1's columns (a table whose every run failed keeps them: its CSV reads back).
 _POLICIES_COLUMNS = [
-    "policy", "n_runs", "n_failed", "pct_cost", "pct_cost_std", "pct_roa", "pct_roa_std", "J_mean", "J_lqr",
-    "count_mean", "count_lqr", "n_points", "time_median_s", "pct_true_roa", "pct_true_roa_std", "pct_roa_search",
-    "paper_pct_cost", "paper_pct_roa"]
+    "policy",
+    "n_runs",
+    "n_failed",
+    "pct_cost",
+    "pct_cost_std",
+    "pct_roa",
+    "pct_roa_std",
+    "J_mean",
+    "J_lqr",
+    "count_mean",
+    "count_lqr",
+    "n_points",
+    "time_median_s",
+    "pct_true_roa",
+    "pct_true_roa_std",
+    "pct_roa_search",
+    "paper_pct_cost",
+    "paper_pct_roa",
+]
 
 
 def policies_table(df: pd.DataFrame) -> pd.DataFrame:
@@ -526,9 +677,14 @@ def policies_table(df: pd.DataFrame) -> pd.DataFrame:
         row = dict(policy=obj, n_runs=len(d), n_failed=len(every) - len(d))
         for col in ("pct_cost", "pct_roa"):
             row[col], row[f"{col}_std"] = _mean_std(d, col)
-        row.update(J_mean=d["J"].mean(), J_lqr=d["J_lqr"].iloc[0], count_mean=d["count"].mean(),
-                   count_lqr=d["count_lqr"].iloc[0], n_points=d["n_points"].iloc[0],
-                   time_median_s=d["wall_time_s"].median())
+        row.update(
+            J_mean=d["J"].mean(),
+            J_lqr=d["J_lqr"].iloc[0],
+            count_mean=d["count"].mean(),
+            count_lqr=d["count_lqr"].iloc[0],
+            n_points=d["n_points"].iloc[0],
+            time_median_s=d["wall_time_s"].median(),
+        )
         row["pct_true_roa"], row["pct_true_roa_std"] = _mean_std(d, "pct_true_roa")
         row["pct_roa_search"], _ = _mean_std(d, "pct_roa_search")
         paper = _paper("table1", benchmark=b, particles=p, policy=obj) if b is not None and p is not None else {}
@@ -543,12 +699,35 @@ def _gain_range(name):
 
 
 _BENCHMARKS_COLUMNS = [
-    "benchmark", "gain_range", "particles", "pct_cost_K_O", "pct_cost_K_max", "pct_roa_K_O", "pct_roa_K_max",
-    "time_min_s", "time_median_s", "time_max_s", "n_runs", "pct_cost_K_O_std", "pct_cost_K_max_std",
-    "pct_roa_K_O_std", "pct_roa_K_max_std", "n_runs_K_O", "n_runs_K_max", "n_points",
-    "pct_true_roa_K_O", "pct_true_roa_K_max", "pct_true_roa_K_O_std", "pct_true_roa_K_max_std",
-    "paper_pct_cost_K_O", "paper_pct_cost_K_max", "paper_pct_roa_K_O", "paper_pct_roa_K_max",
-    "paper_time_min_s", "paper_time_max_s"]
+    "benchmark",
+    "gain_range",
+    "particles",
+    "pct_cost_K_O",
+    "pct_cost_K_max",
+    "pct_roa_K_O",
+    "pct_roa_K_max",
+    "time_min_s",
+    "time_median_s",
+    "time_max_s",
+    "n_runs",
+    "pct_cost_K_O_std",
+    "pct_cost_K_max_std",
+    "pct_roa_K_O_std",
+    "pct_roa_K_max_std",
+    "n_runs_K_O",
+    "n_runs_K_max",
+    "n_points",
+    "pct_true_roa_K_O",
+    "pct_true_roa_K_max",
+    "pct_true_roa_K_O_std",
+    "pct_true_roa_K_max_std",
+    "paper_pct_cost_K_O",
+    "paper_pct_cost_K_max",
+    "paper_pct_roa_K_O",
+    "paper_pct_roa_K_max",
+    "paper_time_min_s",
+    "paper_time_max_s",
+]
 
 
 def benchmarks_table(df: pd.DataFrame) -> pd.DataFrame:
@@ -562,17 +741,36 @@ def benchmarks_table(df: pd.DataFrame) -> pd.DataFrame:
             for col in ("pct_cost", "pct_roa", "pct_true_roa"):
                 row[f"{col}_{obj}"], row[f"{col}_{obj}_std"] = _mean_std(o, col)
             row[f"n_runs_{obj}"] = len(o)
-        row.update(time_min_s=d["wall_time_s"].min(), time_median_s=d["wall_time_s"].median(),
-                   time_max_s=d["wall_time_s"].max(), n_runs=int(min(row["n_runs_K_O"], row["n_runs_K_max"])),
-                   n_points=int(d["n_points"].iloc[0]))
+        row.update(
+            time_min_s=d["wall_time_s"].min(),
+            time_median_s=d["wall_time_s"].median(),
+            time_max_s=d["wall_time_s"].max(),
+            n_runs=int(min(row["n_runs_K_O"], row["n_runs_K_max"])),
+            n_points=int(d["n_points"].iloc[0]),
+        )
         row.update({f"paper_{k}": v for k, v in _paper("table2", benchmark=b, particles=p).items()})
         rows.append(row)
     return pd.DataFrame(rows, columns=_BENCHMARKS_COLUMNS)
 
 
 _SWEEP_COLUMNS = [
-    "parameter", "value", "n_runs", "n_stabilized", "count", "count_std", "fraction", "count_lqr", "pct_roa",
-    "pct_cost", "K_first_run", "n_points", "count_true", "pct_true_roa", "paper_count", "paper_fraction"]
+    "parameter",
+    "value",
+    "n_runs",
+    "n_stabilized",
+    "count",
+    "count_std",
+    "fraction",
+    "count_lqr",
+    "pct_roa",
+    "pct_cost",
+    "K_first_run",
+    "n_points",
+    "count_true",
+    "pct_true_roa",
+    "paper_count",
+    "paper_fraction",
+]
 
 
 def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
@@ -585,20 +783,34 @@ def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
         ok = _usable(d)
         usable = d["status"].isin(_USABLE)
         count = np.where(usable, d["count"], 0)
-        true = np.where(usable, pd.to_numeric(d.get("count_true"), errors="coerce"), 0) \
-            if "count_true" in d else np.full(len(d), np.nan)
+        true = (
+            np.where(usable, pd.to_numeric(d.get("count_true"), errors="coerce"), 0)
+            if "count_true" in d
+            else np.full(len(d), np.nan)
+        )
         b, par = d["benchmark"].iloc[0], d["sweep_parameter"].iloc[0]
         paper = _paper("fig2", benchmark=b, parameter=par, parameter_value=v)
         n = d["n_points"].iloc[0]
-        rows.append(dict(parameter=par, value=float(v), n_runs=len(d), n_stabilized=len(ok),
-                         count=count.mean(), count_std=count.std(), fraction=count.mean() / n,
-                         count_lqr=d["count_lqr"].iloc[0], pct_roa=ok["pct_roa"].mean() if len(ok) else np.nan,
-                         pct_cost=ok["pct_cost"].mean() if len(ok) else np.nan,
-                         K_first_run=d.sort_values("run")["K"].iloc[0], n_points=int(n),
-                         count_true=np.nanmean(true) if np.isfinite(true).any() else np.nan,
-                         pct_true_roa=_mean_std(ok, "pct_true_roa")[0],
-                         paper_count=paper.get("count", np.nan),
-                         paper_fraction=paper.get("count", np.nan) / 251 ** 2))
+        rows.append(
+            dict(
+                parameter=par,
+                value=float(v),
+                n_runs=len(d),
+                n_stabilized=len(ok),
+                count=count.mean(),
+                count_std=count.std(),
+                fraction=count.mean() / n,
+                count_lqr=d["count_lqr"].iloc[0],
+                pct_roa=ok["pct_roa"].mean() if len(ok) else np.nan,
+                pct_cost=ok["pct_cost"].mean() if len(ok) else np.nan,
+                K_first_run=d.sort_values("run")["K"].iloc[0],
+                n_points=int(n),
+                count_true=np.nanmean(true) if np.isfinite(true).any() else np.nan,
+                pct_true_roa=_mean_std(ok, "pct_true_roa")[0],
+                paper_count=paper.get("count", np.nan),
+                paper_fraction=paper.get("count", np.nan) / 251**2,
+            )
+        )
     return pd.DataFrame(rows, columns=_SWEEP_COLUMNS)
 
 
@@ -616,8 +828,17 @@ class GridSweepKind(ExperimentKind):
         for est, s, params in self._per_estimator_specs(spec, estimators):
             for b in s["benchmarks"]:
                 for n in grid_points(s["points"], b):
-                    cells.append(self._cell(spec, f"{spec['name']}/{b}/{est}/N{n}", seed, benchmark=b, estimator=est,
-                                            estimator_params=params, points_per_dim=n))
+                    cells.append(
+                        self._cell(
+                            spec,
+                            f"{spec['name']}/{b}/{est}/N{n}",
+                            seed,
+                            benchmark=b,
+                            estimator=est,
+                            estimator_params=params,
+                            points_per_dim=n,
+                        )
+                    )
         return cells
 
     def planned_estimates(self, cell):
@@ -645,8 +866,10 @@ class GridSweepKind(ExperimentKind):
 
         def table(d):
             t = d[cols].sort_values(["benchmark", "points_per_dim"]).reset_index(drop=True)
-            paper = [_paper("fig3", benchmark=b, parameter="points_per_dim", parameter_value=n)
-                     for b, n in zip(t["benchmark"], t["points_per_dim"])]
+            paper = [
+                _paper("fig3", benchmark=b, parameter="points_per_dim", parameter_value=n)
+                for b, n in zip(t["benchmark"], t["points_per_dim"])
+            ]
             t["paper_count"] = [q.get("count", np.nan) for q in paper]
             t["paper_estimate_time_s"] = [q.get("estimate_time", np.nan) for q in paper]
             return t
@@ -662,10 +885,16 @@ class TrajectoriesKind(ExperimentKind):
     the initial states' is skipped with a note."""
 
     name = "trajectories"
-    schema = {**COMMON_SCHEMA, "gains_from": _STR,
-              "initial_states": _list_of(lambda x: isinstance(x, list) and x and all(_is_num(y) for y in x),
-                                         "lists of numbers"),
-              "labels": _STRS, "steps": _POS_INT, "every": _POS_INT}
+    schema = {
+        **COMMON_SCHEMA,
+        "gains_from": _STR,
+        "initial_states": _list_of(
+            lambda x: isinstance(x, list) and x and all(_is_num(y) for y in x), "lists of numbers"
+        ),
+        "labels": _STRS,
+        "steps": _POS_INT,
+        "every": _POS_INT,
+    }
     required = ("name", "kind", "gains_from", "benchmarks", "initial_states", "labels", "steps")
 
     def check(self, spec, where):
@@ -695,8 +924,10 @@ class TrajectoriesKind(ExperimentKind):
         for b in spec["benchmarks"]:
             system = benchmark(b)
             if system.n_states != x0.shape[1]:
-                context["notes"].append(f"{spec['name']}: skipped {b}: its {system.n_states} states do not match "
-                                        f"the {x0.shape[1]}-dimensional initial states of the spec")
+                context["notes"].append(
+                    f"{spec['name']}: skipped {b}: its {system.n_states} states do not match "
+                    f"the {x0.shape[1]}-dimensional initial states of the spec"
+                )
                 continue
             for est, d in dep[dep["benchmark"] == b].groupby("estimator"):
                 gains = {"K_LQR": lqr_gain(system)}
@@ -710,18 +941,37 @@ class TrajectoriesKind(ExperimentKind):
                     for r in range(0, spec["steps"] + 1, every):
                         u = cl.control(traj[r])
                         for i, label in enumerate(spec["labels"]):
-                            row = dict(benchmark=b, estimator=est, controller=ctrl, K=_gain_json(K, 6),
-                                       initial=label, step=r, t=r * system.tau)
+                            row = dict(
+                                benchmark=b,
+                                estimator=est,
+                                controller=ctrl,
+                                K=_gain_json(K, 6),
+                                initial=label,
+                                step=r,
+                                t=r * system.tau,
+                            )
                             row.update({f"x{j}": traj[r, i, j] for j in range(system.n_states)})
                             if system.n_inputs == 1:
                                 row["u"] = u[i, 0]
-                            else:   # one column per input (u0, u1, ...), as the states
+                            else:  # one column per input (u0, u1, ...), as the states
                                 row.update({f"u{j}": u[i, j] for j in range(system.n_inputs)})
                             out.append(row)
-        if not out:   # every benchmark skipped or without runs: the spec's columns, without rows
-            return {f"{self.output(spec)}.csv": pd.DataFrame(columns=[
-                "benchmark", "estimator", "controller", "K", "initial", "step", "t",
-                *(f"x{j}" for j in range(x0.shape[1])), "u"])}
+        if not out:  # every benchmark skipped or without runs: the spec's columns, without rows
+            return {
+                f"{self.output(spec)}.csv": pd.DataFrame(
+                    columns=[
+                        "benchmark",
+                        "estimator",
+                        "controller",
+                        "K",
+                        "initial",
+                        "step",
+                        "t",
+                        *(f"x{j}" for j in range(x0.shape[1])),
+                        "u",
+                    ]
+                )
+            }
         return {f"{self.output(spec)}.csv": pd.DataFrame(out)}
 
 
@@ -734,8 +984,11 @@ _COMPARISON_SCHEMA = {
     "evaluators": _list_of(lambda x: isinstance(x, str) and x, "strings", nonempty=False),
     "certifier_modes": _per_benchmark(
         _list_of(lambda x: x in ("grid", "lipschitz", "verified", "clipped"), "certifier modes"),
-        "a list of certifier modes"),
-    "audit_samples": _NONNEG_INT, "audit_steps": _POS_INT, "audit_substeps": _POS_INT,
+        "a list of certifier modes",
+    ),
+    "audit_samples": _NONNEG_INT,
+    "audit_steps": _POS_INT,
+    "audit_substeps": _POS_INT,
     "reference_horizon": _POS_INT,
 }
 
@@ -755,8 +1008,18 @@ class ComparisonKind(SynthesisKind):
 
     name = "comparison"
     schema = _COMPARISON_SCHEMA
-    required = ("name", "kind", "benchmarks", "objectives", "particles", "max_iter", "patience", "points_per_dim",
-                "weights", "sample_gains")
+    required = (
+        "name",
+        "kind",
+        "benchmarks",
+        "objectives",
+        "particles",
+        "max_iter",
+        "patience",
+        "points_per_dim",
+        "weights",
+        "sample_gains",
+    )
 
     def check(self, spec, where):
         """No cross-key checks: a comparison has no ``table`` or ``sweep``."""
@@ -783,9 +1046,23 @@ class ComparisonKind(SynthesisKind):
             for b in s["benchmarks"]:
                 grids = self._grids(spec, s, b)
                 for obj, w in jobs:
-                    cells.append(self._synthesis_cell(
-                        spec, s, seed, f"{spec['name']}/{b}/{est}/{obj}/p{p}", b, est, params,
-                        obj if obj in ("K_O", "K_max") else None, w, p, 0, grids, record_front=True))
+                    cells.append(
+                        self._synthesis_cell(
+                            spec,
+                            s,
+                            seed,
+                            f"{spec['name']}/{b}/{est}/{obj}/p{p}",
+                            b,
+                            est,
+                            params,
+                            obj if obj in ("K_O", "K_max") else None,
+                            w,
+                            p,
+                            0,
+                            grids,
+                            record_front=True,
+                        )
+                    )
         return cells
 
     def _scorers(self, spec, estimators):
@@ -794,8 +1071,11 @@ class ComparisonKind(SynthesisKind):
         for est in dict.fromkeys(estimators + [e for e in spec.get("evaluators", []) if e in installed]):
             params = spec.get("estimator_params", {}).get(est, {})
             declared = estimator_class(est).certifier_modes
-            modes = [] if "certifier" in params else \
-                [m for m in per_key(spec.get("certifier_modes", ["grid"]), est) if m in declared]
+            modes = (
+                []
+                if "certifier" in params
+                else [m for m in per_key(spec.get("certifier_modes", ["grid"]), est) if m in declared]
+            )
             out += [(est, {**params, "certifier": m}) for m in modes] or [(est, params)]
         return out
 
@@ -818,23 +1098,42 @@ class ComparisonKind(SynthesisKind):
         stage1 = self._syntheses(spec, estimators, seed)
         rows = list(rows)
         scorers = self._scorers(spec, estimators)
-        self._check_scorers(spec, scorers, rows)     # before stage 1 computes anything
+        self._check_scorers(spec, scorers, rows)  # before stage 1 computes anything
         on_disk = {r["cell_id"] for r in rows}
         if not all(c["cell_id"] in on_disk for c in stage1):
             return stage1
-        synthesized = {(r["benchmark"], r["estimator"], r["objective"]): json.loads(r["K"]) for r in rows
-                       if r.get("experiment") == spec["name"] and r.get("spec_hash") == spec["spec_hash"]
-                       and r.get("kind") == "synthesis" and r.get("objective") in ("K_O", "K_max")
-                       and r.get("status") in _USABLE}
+        synthesized = {
+            (r["benchmark"], r["estimator"], r["objective"]): json.loads(r["K"])
+            for r in rows
+            if r.get("experiment") == spec["name"]
+            and r.get("spec_hash") == spec["spec_hash"]
+            and r.get("kind") == "synthesis"
+            and r.get("objective") in ("K_O", "K_max")
+            and r.get("status") in _USABLE
+        }
         cells = []
         for b in spec["benchmarks"]:
             for gid, source, K in self._gains(spec, seed, b, synthesized):
-                cells.append(self._cell(
-                    spec, f"{spec['name']}/{b}/eval/{gid}", seed, kind="evaluation", benchmark=b, gain_id=gid,
-                    gain_source=source, K=K, evaluators=scorers, points_per_dim=grid_points(spec["points_per_dim"], b),
-                    audit_samples=spec.get("audit_samples", 100), audit_steps=spec.get("audit_steps", 1000),
-                    audit_substeps=spec.get("audit_substeps", 10),
-                    reference_horizon=spec.get("reference_horizon", 4), estimator="", estimator_params={}))
+                cells.append(
+                    self._cell(
+                        spec,
+                        f"{spec['name']}/{b}/eval/{gid}",
+                        seed,
+                        kind="evaluation",
+                        benchmark=b,
+                        gain_id=gid,
+                        gain_source=source,
+                        K=K,
+                        evaluators=scorers,
+                        points_per_dim=grid_points(spec["points_per_dim"], b),
+                        audit_samples=spec.get("audit_samples", 100),
+                        audit_steps=spec.get("audit_steps", 1000),
+                        audit_substeps=spec.get("audit_substeps", 10),
+                        reference_horizon=spec.get("reference_horizon", 4),
+                        estimator="",
+                        estimator_params={},
+                    )
+                )
         return stage1 + cells
 
     @staticmethod
@@ -843,6 +1142,7 @@ class ComparisonKind(SynthesisKind):
         name them: evaluations on disk scored by another set (a run with more or fewer
         ``--estimator``s into the same --out) would be read back as done, the new scorers
         never scored on those gains. Refused, naming both sets."""
+
         def key(name, params):
             params = json.loads(params or "{}") if isinstance(params, str) else params
             return name, json.dumps(params, sort_keys=True)
@@ -850,15 +1150,20 @@ class ComparisonKind(SynthesisKind):
         want = {key(name, params) for name, params in scorers}
         have: dict[str, set] = {}
         for r in rows:
-            if r.get("experiment") == spec["name"] and r.get("spec_hash") == spec["spec_hash"] \
-                    and r.get("kind") == "evaluation":
+            if (
+                r.get("experiment") == spec["name"]
+                and r.get("spec_hash") == spec["spec_hash"]
+                and r.get("kind") == "evaluation"
+            ):
                 have.setdefault(r["cell_id"], set()).add(key(r["estimator"], r.get("estimator_params")))
         for cell_id, scored in have.items():
             if scored != want:
-                raise SpecError(f"{spec['name']}: the evaluations in this --out were scored by "
-                                f"{sorted({n for n, _ in scored})} ({cell_id}), this run scores by "
-                                f"{sorted({n for n, _ in want})}: a comparison's gains are scored by one set of "
-                                f"estimators; rerun with the same --estimator set, or use --fresh or another --out")
+                raise SpecError(
+                    f"{spec['name']}: the evaluations in this --out were scored by "
+                    f"{sorted({n for n, _ in scored})} ({cell_id}), this run scores by "
+                    f"{sorted({n for n, _ in want})}: a comparison's gains are scored by one set of "
+                    f"estimators; rerun with the same --estimator set, or use --fresh or another --out"
+                )
 
     def run(self, cell):
         return self._evaluate(cell) if cell["kind"] == "evaluation" else super().run(cell)
@@ -871,9 +1176,15 @@ class ComparisonKind(SynthesisKind):
         # The reference simulates longer than the system's default horizon, so slowly
         # converging gains from the range are decided rather than counted outside.
         ref = reference_roa(system, K, grid, horizon=cell["reference_horizon"] * system.hint("horizon"))
-        common = dict(n_points=grid.n_points, gain_id=cell["gain_id"], gain_source=cell["gain_source"],
-                      K=_gain_json(K), J=lqr_cost(system, K), count_sampling=ref.count,
-                      undecided=int(ref.n_undecided))
+        common = dict(
+            n_points=grid.n_points,
+            gain_id=cell["gain_id"],
+            gain_source=cell["gain_source"],
+            K=_gain_json(K),
+            J=lqr_cost(system, K),
+            count_sampling=ref.count,
+            undecided=int(ref.n_undecided),
+        )
         rows, audited = [], []
         for name, params in cell["evaluators"]:
             t0 = time.perf_counter()
@@ -881,8 +1192,13 @@ class ComparisonKind(SynthesisKind):
             try:
                 e = get_estimator(name, **params).estimate(system, K, grid)
                 t = tightness(e, ref)
-                row.update(_estimate_fields(e), tightness=t["ratio"], coverage=t["coverage"], outside=t["outside"],
-                           estimate_time_s=e.wall_time)
+                row.update(
+                    _estimate_fields(e),
+                    tightness=t["ratio"],
+                    coverage=t["coverage"],
+                    outside=t["outside"],
+                    estimate_time_s=e.wall_time,
+                )
                 if e.certified and cell["audit_samples"] > 0:
                     audited.append((row, e))
             except Exception as exc:
@@ -900,8 +1216,9 @@ class ComparisonKind(SynthesisKind):
         so a failure is its own row's."""
         if not audited:
             return
-        kw = dict(n=cell["audit_samples"], steps=cell["audit_steps"], substeps=cell["audit_substeps"],
-                  seed=cell["seed"])
+        kw = dict(
+            n=cell["audit_samples"], steps=cell["audit_steps"], substeps=cell["audit_substeps"], seed=cell["seed"]
+        )
         t0 = time.perf_counter()
         try:
             results = audits([e for _, e in audited], system, **kw)
@@ -923,9 +1240,14 @@ class ComparisonKind(SynthesisKind):
 
     @staticmethod
     def _audit_fields(a) -> dict:
-        return dict(audit_n=a["n_sampled"], audit_failed=a["n_failed"], audit_left_domain=a["n_left_domain"],
-                    audit_left_set=a["n_left_set"], audit_undecided=a["n_undecided"],
-                    audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]))
+        return dict(
+            audit_n=a["n_sampled"],
+            audit_failed=a["n_failed"],
+            audit_left_domain=a["n_left_domain"],
+            audit_left_set=a["n_left_set"],
+            audit_undecided=a["n_undecided"],
+            audit_worst="" if a["worst_state"] is None else json.dumps(a["worst_state"]),
+        )
 
     def pivot(self, spec, rows, context):
         ev = rows[rows["kind"] == "evaluation"].copy()
@@ -941,6 +1263,7 @@ class ComparisonKind(SynthesisKind):
 
 def _mode_label(df):
     """Estimator label with its certifier mode when it has one: quadratic[lipschitz]."""
+
     def one(r):
         p = r["estimator_params"]
         p = json.loads(p) if isinstance(p, str) and p else {}
@@ -951,9 +1274,25 @@ def _mode_label(df):
 
 def _evaluation_tables(stem, ev, syn):
     out = {}
-    cols = ["benchmark", "label", "estimator", "gain_id", "gain_source", "status", "certified", "count",
-            "count_sampling", "undecided", "tightness", "coverage", "outside", "fraction", "J", "n_points",
-            "estimate_time_s"]
+    cols = [
+        "benchmark",
+        "label",
+        "estimator",
+        "gain_id",
+        "gain_source",
+        "status",
+        "certified",
+        "count",
+        "count_sampling",
+        "undecided",
+        "tightness",
+        "coverage",
+        "outside",
+        "fraction",
+        "J",
+        "n_points",
+        "estimate_time_s",
+    ]
     out[f"{stem}_tightness.csv"] = ev[cols].rename(columns={"label": "estimator_mode"}).reset_index(drop=True)
     rank = []
     # A gain whose reference simulation leaves more than 1 % of the grid undecided
@@ -963,11 +1302,20 @@ def _evaluation_tables(stem, ev, syn):
         ok = d[d["status"].isin(_USABLE + (Status.UNSTABLE,)) & d["decided"]]
         r = ranking_agreement(ok["count"].to_numpy(float), ok["count_sampling"].to_numpy(float))
         cert = ok[ok["certified"] == True]  # noqa: E712
-        rank.append(dict(benchmark=b, estimator_mode=lab, **r, n_gains_undecided=int((~d["decided"]).sum()),
-                         tightness_median=ok["tightness"].median(), tightness_max=ok["tightness"].max(),
-                         coverage_median=ok["coverage"].median(),
-                         max_outside=ok["outside"].max() if len(ok) else np.nan,
-                         n_certified=len(cert), estimate_time_median_s=ok["estimate_time_s"].median()))
+        rank.append(
+            dict(
+                benchmark=b,
+                estimator_mode=lab,
+                **r,
+                n_gains_undecided=int((~d["decided"]).sum()),
+                tightness_median=ok["tightness"].median(),
+                tightness_max=ok["tightness"].max(),
+                coverage_median=ok["coverage"].median(),
+                max_outside=ok["outside"].max() if len(ok) else np.nan,
+                n_certified=len(cert),
+                estimate_time_median_s=ok["estimate_time_s"].median(),
+            )
+        )
     out[f"{stem}_ranking.csv"] = pd.DataFrame(rank)
     cross = []
     for _, r in ev[ev["gain_source"].str.contains(r"\[", regex=True)].iterrows():
@@ -976,18 +1324,51 @@ def _evaluation_tables(stem, ev, syn):
         base = ev[(ev["benchmark"] == r["benchmark"]) & (ev["gain_id"] == "K_LQR") & (ev["label"] == r["label"])]
         c0 = base["count"].iloc[0] if len(base) else np.nan
         s = syn[(syn["benchmark"] == r["benchmark"]) & (syn["estimator"] == by) & (syn["objective"] == obj)]
-        cross.append(dict(benchmark=r["benchmark"], objective=obj, synthesized_by=by, scored_by=r["label"],
-                          count=r["count"], count_K_LQR=c0,
-                          pct_roa_vs_K_LQR=100.0 * (r["count"] / c0 - 1.0) if c0 else np.nan,
-                          count_sampling=r["count_sampling"], J=r["J"], status=r["status"],
-                          synthesis_time_s=s["wall_time_s"].iloc[0] if len(s) else np.nan))
+        cross.append(
+            dict(
+                benchmark=r["benchmark"],
+                objective=obj,
+                synthesized_by=by,
+                scored_by=r["label"],
+                count=r["count"],
+                count_K_LQR=c0,
+                pct_roa_vs_K_LQR=100.0 * (r["count"] / c0 - 1.0) if c0 else np.nan,
+                count_sampling=r["count_sampling"],
+                J=r["J"],
+                status=r["status"],
+                synthesis_time_s=s["wall_time_s"].iloc[0] if len(s) else np.nan,
+            )
+        )
     out[f"{stem}_cross.csv"] = pd.DataFrame(cross)
     aud = ev[ev["certified"] == True]  # noqa: E712
-    out["audit.csv"] = aud[["benchmark", "label", "gain_id", "count", "audit_n", "audit_failed", "audit_left_domain",
-                            "audit_left_set", "audit_undecided", "audit_worst"]].rename(
-        columns={"label": "estimator_mode", "audit_n": "n_sampled", "audit_failed": "n_failed",
-                 "audit_left_domain": "n_left_domain", "audit_left_set": "n_left_set",
-                 "audit_undecided": "n_undecided", "audit_worst": "failing_state"}).reset_index(drop=True)
+    out["audit.csv"] = (
+        aud[
+            [
+                "benchmark",
+                "label",
+                "gain_id",
+                "count",
+                "audit_n",
+                "audit_failed",
+                "audit_left_domain",
+                "audit_left_set",
+                "audit_undecided",
+                "audit_worst",
+            ]
+        ]
+        .rename(
+            columns={
+                "label": "estimator_mode",
+                "audit_n": "n_sampled",
+                "audit_failed": "n_failed",
+                "audit_left_domain": "n_left_domain",
+                "audit_left_set": "n_left_set",
+                "audit_undecided": "n_undecided",
+                "audit_worst": "failing_state",
+            }
+        )
+        .reset_index(drop=True)
+    )
     return out
 
 
@@ -995,22 +1376,46 @@ def _pareto_tables(syn):
     out = {}
     for est, d in syn.groupby("estimator"):
         # a visited front point is [J, count, K] with K as the runs' (m, n) JSON
-        pts = [dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=json.dumps(p[2]))
-               for _, r in d.iterrows() if isinstance(r["front"], str) and r["front"] for p in json.loads(r["front"])]
+        pts = [
+            dict(benchmark=r["benchmark"], J=p[0], count=p[1], K=json.dumps(p[2]))
+            for _, r in d.iterrows()
+            if isinstance(r["front"], str) and r["front"]
+            for p in json.loads(r["front"])
+        ]
         rows_out = []
         P = pd.DataFrame(pts)
-        for b, dd in (P.groupby("benchmark", sort=False) if len(P) else []):
+        for b, dd in P.groupby("benchmark", sort=False) if len(P) else []:
             for i in pareto_front(dd["J"].to_numpy(), dd["count"].to_numpy()):
-                rows_out.append(dict(benchmark=b, source="visited", w1=np.nan, w2=np.nan, J=dd["J"].iloc[i],
-                                     count=int(dd["count"].iloc[i]), K=dd["K"].iloc[i]))
+                rows_out.append(
+                    dict(
+                        benchmark=b,
+                        source="visited",
+                        w1=np.nan,
+                        w2=np.nan,
+                        J=dd["J"].iloc[i],
+                        count=int(dd["count"].iloc[i]),
+                        K=dd["K"].iloc[i],
+                    )
+                )
         for _, r in _usable(d).iterrows():
-            rows_out.append(dict(benchmark=r["benchmark"], source="weights", w1=r["w1"], w2=r["w2"], J=r["J"],
-                                 count=int(r["count"]), K=r["K"]))
-        out[f"pareto_{est}.csv"] = pd.DataFrame(rows_out, columns=["benchmark", "source", "w1", "w2", "J", "count",
-                                                                   "K"])
+            rows_out.append(
+                dict(
+                    benchmark=r["benchmark"],
+                    source="weights",
+                    w1=r["w1"],
+                    w2=r["w2"],
+                    J=r["J"],
+                    count=int(r["count"]),
+                    K=r["K"],
+                )
+            )
+        out[f"pareto_{est}.csv"] = pd.DataFrame(
+            rows_out, columns=["benchmark", "source", "w1", "w2", "J", "count", "K"]
+        )
     return out
 
 
 #: The experiment kinds by name.
-KINDS: dict[str, ExperimentKind] = {k.name: k for k in (SynthesisKind(), GridSweepKind(), TrajectoriesKind(),
-                                                          ComparisonKind())}
+KINDS: dict[str, ExperimentKind] = {
+    k.name: k for k in (SynthesisKind(), GridSweepKind(), TrajectoriesKind(), ComparisonKind())
+}

@@ -39,8 +39,10 @@ def lqr_gain(system: ControlSystem) -> np.ndarray:
     try:
         P = scipy.linalg.solve_discrete_are(Ad, Bd, system.Q, system.R)
     except (ValueError, np.linalg.LinAlgError) as exc:
-        raise ValueError(f"system {system.name!r}: no LQR gain: the discrete Riccati equation of its "
-                         f"linearization has no stabilizing solution ({exc}); is (A, B) stabilizable?") from None
+        raise ValueError(
+            f"system {system.name!r}: no LQR gain: the discrete Riccati equation of its "
+            f"linearization has no stabilizing solution ({exc}); is (A, B) stabilizable?"
+        ) from None
     return np.linalg.solve(system.R + Bd.T @ P @ Bd, Bd.T @ P @ Ad)
 
 
@@ -90,8 +92,9 @@ def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
     from .closedloop import rk4_held
 
     K = as_gain(system, K)
-    if isinstance(regularize, bool) or not (isinstance(regularize, (int, float, np.floating, np.integer))
-                                            and np.isfinite(regularize) and regularize >= 0):
+    if isinstance(regularize, bool) or not (
+        isinstance(regularize, (int, float, np.floating, np.integer)) and np.isfinite(regularize) and regularize >= 0
+    ):
         raise ValueError(f"regularize must be a finite number >= 0, got {regularize!r}")
     P = _cost_matrix(system, K)
     if P is None or not regularize > 0:

@@ -88,8 +88,9 @@ def plot_sweep(d: pd.DataFrame, estimator: str, ax=None):
     and the simulated reference's) and of K_LQR against the swept parameter."""
     fig, (a,) = _axes(ax)
     multi = "n_runs" in d and (d["n_runs"] > 1).any()
-    a.errorbar(d["value"], d["count"], yerr=d["count_std"] if multi else None, fmt="s-", capsize=3,
-               label=f"K_O ({estimator})")
+    a.errorbar(
+        d["value"], d["count"], yerr=d["count_std"] if multi else None, fmt="s-", capsize=3, label=f"K_O ({estimator})"
+    )
     a.plot(d["value"], d["count_lqr"], "o--", label="K_LQR")
     if "count_true" in d and d["count_true"].notna().any():
         a.plot(d["value"], d["count_true"], "^:", label="K_O, simulated ROA")
@@ -181,7 +182,7 @@ def _fig1(out):
 def _per_estimator_figures(out, prefix, draw):
     written = []
     for path in sorted(out.glob(f"{prefix}_*.csv")):
-        est = path.stem[len(prefix) + 1:]
+        est = path.stem[len(prefix) + 1 :]
         d = read_table(path)
         if len(d):
             _save(draw(d, est), out / f"{prefix}_{est}.png", written)
@@ -191,8 +192,12 @@ def _per_estimator_figures(out, prefix, draw):
 def _synthesized_K_O(runs, bench, certified):
     """The K_O of the largest swarm's first run, preferring a certified estimator's
     (alphabetically first) over an uncertified one's."""
-    d = runs[(runs["benchmark"] == bench) & (runs["objective"] == "K_O") & (runs["status"] == Status.OK)
-             & (runs["kind"] == "synthesis")]
+    d = runs[
+        (runs["benchmark"] == bench)
+        & (runs["objective"] == "K_O")
+        & (runs["status"] == Status.OK)
+        & (runs["kind"] == "synthesis")
+    ]
     if not len(d):
         return None, None
     d = d.assign(_uncertified=~d["estimator"].isin(certified))

@@ -19,8 +19,8 @@ of control.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 
@@ -80,8 +80,9 @@ class PsoResult:
     visited_fitness: np.ndarray | None = field(default=None, repr=False)
 
 
-def check_settings(*, particles=20, max_iter=15000, patience=100, variant="trelea", parameters=None,
-                   seed=0, gbest_update="iteration") -> None:
+def check_settings(
+    *, particles=20, max_iter=15000, patience=100, variant="trelea", parameters=None, seed=0, gbest_update="iteration"
+) -> None:
     """Validate :func:`pso`'s settings (its defaults where omitted), so that a caller with
     costly work before the search (a synthesis estimates at K_LQR first) can refuse bad
     ones before it.
@@ -93,8 +94,12 @@ def check_settings(*, particles=20, max_iter=15000, patience=100, variant="trele
         a non-negative integer, an unknown variant or gbest order, parameters of the
         wrong length or not finite.
     """
-    for name, value, least in (("particles", particles, 1), ("max_iter", max_iter, 0), ("patience", patience, 1),
-                               ("seed", seed, 0)):
+    for name, value, least in (
+        ("particles", particles, 1),
+        ("max_iter", max_iter, 0),
+        ("patience", patience, 1),
+        ("seed", seed, 0),
+    ):
         check_count(name, value, least)
     if variant not in ("trelea", "classic"):
         raise ValueError(f"unknown PSO variant {variant!r}; use 'trelea' or 'classic'")
@@ -106,18 +111,32 @@ def check_settings(*, particles=20, max_iter=15000, patience=100, variant="trele
             values = [float(p) for p in parameters]
         except (TypeError, ValueError):
             values = None
-        if values is None or len(values) != (2 if variant == "trelea" else 3) or \
-                any(isinstance(p, (bool, np.bool_)) for p in parameters):
+        if (
+            values is None
+            or len(values) != (2 if variant == "trelea" else 3)
+            or any(isinstance(p, (bool, np.bool_)) for p in parameters)
+        ):
             raise ValueError(f"{variant} parameters are {names}, numbers, got {parameters!r}")
         if not all(np.isfinite(values)):
             raise ValueError(f"{variant} parameters {names} must be finite, got {parameters!r}")
 
 
-def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int = 20,
-        max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
-        parameters: tuple | None = None, seed: int = 0, init=None, record: bool = False,
-        callback: Callable[[int, np.ndarray, float], None] | None = None,
-        gbest_update: str = "iteration") -> PsoResult:
+def pso(
+    objective: Callable[[np.ndarray], np.ndarray],
+    lo,
+    hi,
+    *,
+    particles: int = 20,
+    max_iter: int = 15000,
+    patience: int = 100,
+    variant: str = "trelea",
+    parameters: tuple | None = None,
+    seed: int = 0,
+    init=None,
+    record: bool = False,
+    callback: Callable[[int, np.ndarray, float], None] | None = None,
+    gbest_update: str = "iteration",
+) -> PsoResult:
     """Minimize a batch objective over the box ``[lo, hi]``.
 
     Parameters
@@ -164,13 +183,23 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
     hi = np.asarray(hi, dtype=float).ravel()
     if lo.shape != hi.shape or not np.all(np.isfinite(lo) & np.isfinite(hi)) or np.any(lo > hi):
         raise ValueError(f"search box must be finite with lo <= hi, got lo={lo.tolist()}, hi={hi.tolist()}")
-    check_settings(particles=particles, max_iter=max_iter, patience=patience, variant=variant,
-                   parameters=parameters, seed=seed, gbest_update=gbest_update)
+    check_settings(
+        particles=particles,
+        max_iter=max_iter,
+        patience=patience,
+        variant=variant,
+        parameters=parameters,
+        seed=seed,
+        gbest_update=gbest_update,
+    )
     particles, max_iter, patience, seed = int(particles), int(max_iter), int(patience), int(seed)
     rng = np.random.default_rng(seed)
     if parameters is None:
-        parameters = TRELEA_PARAMETER_SETS[int(rng.integers(len(TRELEA_PARAMETER_SETS)))] \
-            if variant == "trelea" else CLASSIC_PARAMETERS
+        parameters = (
+            TRELEA_PARAMETER_SETS[int(rng.integers(len(TRELEA_PARAMETER_SETS)))]
+            if variant == "trelea"
+            else CLASSIC_PARAMETERS
+        )
     parameters = tuple(float(p) for p in parameters)
 
     t_start = time.perf_counter()
@@ -211,7 +240,7 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
         it += 1
         r = rng.random((2, particles, d)) if variant == "classic" else None
         improved = False
-        for rows in ([slice(None)] if gbest_update == "iteration" else [slice(k, k + 1) for k in range(particles)]):
+        for rows in [slice(None)] if gbest_update == "iteration" else [slice(k, k + 1) for k in range(particles)]:
             if variant == "trelea":
                 w, eta = parameters
                 v[rows] = w * v[rows] + eta * (0.5 * (p[rows] + g) - x[rows])
@@ -244,8 +273,17 @@ def pso(objective: Callable[[np.ndarray], np.ndarray], lo, hi, *, particles: int
             stop = "patience"
             break
     return PsoResult(
-        x=g, fitness=fg, iterations=it, evaluations=particles * (it + 1), stop_reason=stop,
-        history=np.array(history), parameters=parameters, variant=variant, seed=int(seed),
-        wall_time=time.perf_counter() - t_start, objective_time=t_obj,
+        x=g,
+        fitness=fg,
+        iterations=it,
+        evaluations=particles * (it + 1),
+        stop_reason=stop,
+        history=np.array(history),
+        parameters=parameters,
+        variant=variant,
+        seed=int(seed),
+        wall_time=time.perf_counter() - t_start,
+        objective_time=t_obj,
         visited=np.concatenate(visited) if record else None,
-        visited_fitness=np.concatenate(visited_f) if record else None)
+        visited_fitness=np.concatenate(visited_f) if record else None,
+    )

@@ -79,17 +79,41 @@ class ReferenceRoa(GridSet):
         return int(np.count_nonzero(self.undecided))
 
 
-def reference_roa(system: ControlSystem, K, grid: StateGrid | None = None, *, horizon: int | None = None,
-                  max_horizon: int | None = None, radius: float | None = None,
-                  terminal_fraction: float = 0.5, check_every: int = 10) -> ReferenceRoa:
+def reference_roa(
+    system: ControlSystem,
+    K,
+    grid: StateGrid | None = None,
+    *,
+    horizon: int | None = None,
+    max_horizon: int | None = None,
+    radius: float | None = None,
+    terminal_fraction: float = 0.5,
+    check_every: int = 10,
+) -> ReferenceRoa:
     """The simulated ROA of ``ClosedLoop(system, K)`` on ``grid``: see :func:`reference_roas`."""
-    return reference_roas(system, np.asarray(K, float)[None], grid, horizon=horizon, max_horizon=max_horizon,
-                          radius=radius, terminal_fraction=terminal_fraction, check_every=check_every)[0]
+    return reference_roas(
+        system,
+        np.asarray(K, float)[None],
+        grid,
+        horizon=horizon,
+        max_horizon=max_horizon,
+        radius=radius,
+        terminal_fraction=terminal_fraction,
+        check_every=check_every,
+    )[0]
 
 
-def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, horizon: int | None = None,
-                   max_horizon: int | None = None, radius: float | None = None,
-                   terminal_fraction: float = 0.5, check_every: int = 10) -> list[ReferenceRoa]:
+def reference_roas(
+    system: ControlSystem,
+    Ks,
+    grid: StateGrid | None = None,
+    *,
+    horizon: int | None = None,
+    max_horizon: int | None = None,
+    radius: float | None = None,
+    terminal_fraction: float = 0.5,
+    check_every: int = 10,
+) -> list[ReferenceRoa]:
     """Simulated three-valued ROAs of a batch of gains ``(G, m, n)``.
 
     Parameters
@@ -141,8 +165,9 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
     sub = Ks[todo]
     # one gain: continue from this process's latest simulation of it that stopped at most
     # max_horizon steps in (see _PHASES), else simulate from the grid
-    phases = _phases_of(system, sub[0], grid, horizon, radius, terminal_fraction, check_every) \
-        if len(sub) == 1 else None
+    phases = (
+        _phases_of(system, sub[0], grid, horizon, radius, terminal_fraction, check_every) if len(sub) == 1 else None
+    )
     start = max((t for t in phases if t <= max_horizon), default=None) if phases else None
     if start is not None:
         sets, inside, work, open_, ends, longest = (copy.deepcopy(v) for v in phases[start])
@@ -157,7 +182,7 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
         while open_[j].any() and total < max_horizon:
             extra = min(total, max_horizon - total)  # doubling: simulate as long again
             idx = np.flatnonzero(open_[j])
-            ins, w, op, en = _simulate(system, sub[j:j + 1], ends[j][idx], [sets[j]], extra, radius, check_every)
+            ins, w, op, en = _simulate(system, sub[j : j + 1], ends[j][idx], [sets[j]], extra, radius, check_every)
             inside[j, idx] = ins[0]
             open_[j, idx] = op[0]
             ends[j][idx] = en[0]
@@ -171,8 +196,17 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
         sg = sets[j]
         outside = ~inside[j] & ~open_[j]
         out[g] = ReferenceRoa(
-            Ks[g], inside[j], outside, open_[j].copy(), horizon, int(longest[j]), int(work[j]),
-            sg[0][2] if sg and sg[0][3] else 0.0, sum(not t[3] for t in sg), attractors=tuple(sg))
+            Ks[g],
+            inside[j],
+            outside,
+            open_[j].copy(),
+            horizon,
+            int(longest[j]),
+            int(work[j]),
+            sg[0][2] if sg and sg[0][3] else 0.0,
+            sum(not t[3] for t in sg),
+            attractors=tuple(sg),
+        )
     return out  # type: ignore[return-value]
 
 
@@ -186,14 +220,13 @@ def reference_roas(system: ControlSystem, Ks, grid: StateGrid | None = None, *, 
 #: differ, and its labels too where a trajectory is within the convergence radius at one
 #: segment end and not at the other's (none seen: the labels matched in every case
 #: tried). Two gains kept.
-_PHASES: "OrderedDict[tuple, dict]" = OrderedDict()
+_PHASES: OrderedDict[tuple, dict] = OrderedDict()
 _PHASES_KEPT = 2
 
 
 def _phases_of(system, K, grid, horizon, radius, terminal_fraction, check_every) -> dict:
     """The stored states of one gain's simulation (an empty dict, stored, when none)."""
-    key = (system.key(), np.asarray(K, float).tobytes(), grid.shape, horizon, radius, terminal_fraction,
-           check_every)
+    key = (system.key(), np.asarray(K, float).tobytes(), grid.shape, horizon, radius, terminal_fraction, check_every)
     phases = _PHASES.pop(key, {})
     _PHASES[key] = phases
     while len(_PHASES) > _PHASES_KEPT:
@@ -201,14 +234,22 @@ def _phases_of(system, K, grid, horizon, radius, terminal_fraction, check_every)
     return phases
 
 
-def simulate_membership(system: ControlSystem, reference: ReferenceRoa, x, *, horizon: int | None = None,
-                        radius: float | None = None, check_every: int = 10) -> np.ndarray:
+def simulate_membership(
+    system: ControlSystem,
+    reference: ReferenceRoa,
+    x,
+    *,
+    horizon: int | None = None,
+    radius: float | None = None,
+    check_every: int = 10,
+) -> np.ndarray:
     """Inside (converged within one ``horizon``) mask ``(M,)`` for arbitrary states ``x``
     (M, n), with the attracting sets of ``reference`` (the same gain)."""
     horizon = int(system.hint("horizon") if horizon is None else horizon)
     radius = float(system.hint("converge_radius") if radius is None else radius)
-    return _simulate(system, reference.K[None], np.asarray(x, float), [list(reference.attractors)], horizon,
-                     radius, check_every)[0][0]
+    return _simulate(
+        system, reference.K[None], np.asarray(x, float), [list(reference.attractors)], horizon, radius, check_every
+    )[0][0]
 
 
 #: The fewest points per axis (by state dimension 1, 2, 3 and more) of the grid that sizes
@@ -245,7 +286,7 @@ def _attractors(system, K, grid, terminal_fraction):
     def step(z):
         return rk4_step(system, z, K)
 
-    P_cost = cost_matrix(system, K)   # None within the stability margin: no LQR terminal set
+    P_cost = cost_matrix(system, K)  # None within the stability margin: no LQR terminal set
     sets = [] if P_cost is None else [(origin, P_cost, True)]
     P_modal = _modal_matrix(_jacobian(step, origin, system.scale), system.domain)
     if P_modal is not None:
@@ -286,10 +327,10 @@ def _modal_matrix(J, domain, max_condition=1e8):
     cols, groups = [], []
     for i in np.argsort(-np.abs(lam), kind="stable"):
         im = lam[i].imag / max(1.0, abs(lam[i]))
-        if im > 1e-12:        # a complex pair, at its member of positive imaginary part
+        if im > 1e-12:  # a complex pair, at its member of positive imaginary part
             groups.append([len(cols), len(cols) + 1])
             cols += [T[:, i].real, T[:, i].imag]
-        elif im >= -1e-12:    # a real mode
+        elif im >= -1e-12:  # a real mode
             groups.append([len(cols)])
             cols.append(T[:, i].real)
     B = np.array(cols).T
@@ -299,7 +340,7 @@ def _modal_matrix(J, domain, max_condition=1e8):
     for g in groups:
         reach[g] = reach[g].min()
     Binv = np.linalg.inv(B)
-    P = Binv.T @ np.diag(1.0 / reach ** 2) @ Binv
+    P = Binv.T @ np.diag(1.0 / reach**2) @ Binv
     P = 0.5 * (P + P.T)
     if np.max(np.linalg.eigvalsh(J.T @ P @ J - P)) >= 0.0:
         return None
@@ -319,8 +360,9 @@ def _stable_equilibria(system, K, per_axis=9, iters=40):
     discrete closed loop is Schur stable. Vectorized damped Newton from a coarse grid."""
     lo, hi = system.domain
     n = system.n_states
-    x = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], per_axis) for i in range(n)],
-                             indexing="ij"), -1).reshape(-1, n)
+    x = np.stack(np.meshgrid(*[np.linspace(lo[i], hi[i], per_axis) for i in range(n)], indexing="ij"), -1).reshape(
+        -1, n
+    )
     h = 1e-7 * system.scale
 
     def F(z):
@@ -330,8 +372,9 @@ def _stable_equilibria(system, K, per_axis=9, iters=40):
     with np.errstate(all="ignore"):
         for _ in range(iters):
             fx = F(x)
-            J = np.stack([(F(x + h[j] * np.eye(n)[j]) - F(x - h[j] * np.eye(n)[j])) / (2 * h[j])
-                          for j in range(n)], axis=-1)
+            J = np.stack(
+                [(F(x + h[j] * np.eye(n)[j]) - F(x - h[j] * np.eye(n)[j])) / (2 * h[j]) for j in range(n)], axis=-1
+            )
             ok = np.abs(np.linalg.det(J)) > 1e-12
             step = np.zeros_like(x)
             step[ok] = np.linalg.solve(J[ok], fx[ok][..., None])[..., 0]
@@ -378,7 +421,7 @@ def _simulate(system, Ks, X0, sets, horizon, radius, check_every):
     r2 = radius * radius
     G, N = len(Ks), len(X0)
     inside = np.zeros((G, N), dtype=bool)
-    gi = np.repeat(np.arange(G), N)          # rows stay sorted by gain under compaction
+    gi = np.repeat(np.arange(G), N)  # rows stay sorted by gain under compaction
     si = np.tile(np.arange(N), G)
     x = np.tile(np.asarray(X0, dtype=float), (G, 1))
     K_rows = Ks[0] if G == 1 else Ks[gi]

@@ -22,8 +22,16 @@ from importlib.metadata import entry_points
 
 from .estimator import RoaEstimator
 
-__all__ = ["ENTRY_POINT_GROUP", "register_estimator", "get_estimator", "available_estimators",
-           "estimator_class", "missing_modules", "rejected_plugins", "PluginWarning"]
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "register_estimator",
+    "get_estimator",
+    "available_estimators",
+    "estimator_class",
+    "missing_modules",
+    "rejected_plugins",
+    "PluginWarning",
+]
 
 ENTRY_POINT_GROUP = "roacompare.estimators"
 
@@ -41,14 +49,21 @@ def _validate(cls, name: str, origin: str) -> None:
     if not (inspect.isclass(cls) and issubclass(cls, RoaEstimator)):
         raise TypeError(f"plug-in {name!r} ({origin}) is not a RoaEstimator subclass: {cls!r}")
     if inspect.isabstract(cls):
-        raise TypeError(f"plug-in {name!r} ({origin}) is abstract (missing "
-                        f"{sorted(cls.__abstractmethods__)})")
+        raise TypeError(f"plug-in {name!r} ({origin}) is abstract (missing {sorted(cls.__abstractmethods__)})")
     if cls.name != name:
-        raise TypeError(f"plug-in {name!r} ({origin}) declares name {cls.name!r}; the entry-point "
-                        f"name and the class's `name` must agree")
-    for attr, kind in (("certified", bool), ("requires_polynomial", bool), ("supports_batch", bool),
-                       ("supports_device", bool), ("stochastic", bool), ("required_modules", tuple),
-                       ("certifier_modes", tuple)):
+        raise TypeError(
+            f"plug-in {name!r} ({origin}) declares name {cls.name!r}; the entry-point "
+            f"name and the class's `name` must agree"
+        )
+    for attr, kind in (
+        ("certified", bool),
+        ("requires_polynomial", bool),
+        ("supports_batch", bool),
+        ("supports_device", bool),
+        ("stochastic", bool),
+        ("required_modules", tuple),
+        ("certifier_modes", tuple),
+    ):
         if not isinstance(getattr(cls, attr), kind):
             raise TypeError(f"plug-in {name!r} ({origin}): capability {attr!r} must be a {kind.__name__}")
     if cls.certifier_modes and "certifier" not in cls.param_names():
@@ -78,13 +93,12 @@ def register_estimator(cls: type[RoaEstimator], *, origin: str = "runtime") -> t
 def _register(cls, name: str, origin: str) -> None:
     _validate(cls, name, origin)
     if name in _REGISTRY and _REGISTRY[name] is not cls:
-        raise ValueError(f"estimator name {name!r} from {origin} clashes with the one registered "
-                         f"from {_ORIGIN[name]}")
+        raise ValueError(f"estimator name {name!r} from {origin} clashes with the one registered from {_ORIGIN[name]}")
     _REGISTRY[name] = cls
     _ORIGIN[name] = origin
 
 
-_PENDING: dict[str, object] = {}   # name -> entry point not loaded yet
+_PENDING: dict[str, object] = {}  # name -> entry point not loaded yet
 
 
 def _load_entry_points() -> None:
@@ -98,10 +112,15 @@ def _load_entry_points() -> None:
         if ep.name in seen and seen[ep.name] == ep.value:
             continue  # the same distribution seen twice on sys.path
         if ep.name in seen:
-            _REJECTED[ep.name] = (f"ValueError: estimator name {ep.name!r} from entry point {ep.value} clashes "
-                                  f"with the one from entry point {seen[ep.name]}")
-            warnings.warn(f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {_REJECTED[ep.name]}",
-                          PluginWarning, stacklevel=3)
+            _REJECTED[ep.name] = (
+                f"ValueError: estimator name {ep.name!r} from entry point {ep.value} clashes "
+                f"with the one from entry point {seen[ep.name]}"
+            )
+            warnings.warn(
+                f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {_REJECTED[ep.name]}",
+                PluginWarning,
+                stacklevel=3,
+            )
             continue
         seen[ep.name] = ep.value
         if ep.name not in _REGISTRY:
@@ -119,8 +138,9 @@ def _resolve(name: str) -> None:
     except Exception as exc:  # a broken plug-in must not break the framework
         reason = f"{type(exc).__name__}: {exc}"
         _REJECTED[ep.name] = reason
-        warnings.warn(f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {reason}",
-                      PluginWarning, stacklevel=4)
+        warnings.warn(
+            f"roacompare refused estimator plug-in {ep.name!r} ({ep.value}): {reason}", PluginWarning, stacklevel=4
+        )
 
 
 def missing_modules(cls: type[RoaEstimator]) -> list[str]:
@@ -179,8 +199,10 @@ def get_estimator(estimator, **params) -> RoaEstimator:
     """
     if isinstance(estimator, RoaEstimator):
         if params:
-            raise TypeError(f"hyperparameters {sorted(params)} given with an estimator instance; "
-                            f"construct the instance with them instead")
+            raise TypeError(
+                f"hyperparameters {sorted(params)} given with an estimator instance; "
+                f"construct the instance with them instead"
+            )
         return estimator
     if not isinstance(estimator, str):
         raise TypeError(f"estimator must be a name or a RoaEstimator instance, got {type(estimator).__name__}")
@@ -191,6 +213,5 @@ def get_estimator(estimator, **params) -> RoaEstimator:
     known = cls.param_names()
     unknown = sorted(set(params) - set(known))
     if unknown:
-        raise TypeError(f"estimator {estimator!r} has no hyperparameter(s) {unknown}; "
-                        f"its hyperparameters are {known}")
+        raise TypeError(f"estimator {estimator!r} has no hyperparameter(s) {unknown}; its hyperparameters are {known}")
     return cls(**params)

@@ -25,12 +25,27 @@ from .kinds import KINDS
 from .runner import Runner, code_version, plan
 from .systems import benchmark
 
-__all__ = ["run_experiment", "load_results", "execute", "pivot_tables", "write_tables", "write_report", "with_gain_columns", "code_provenance",
-           "summary_tables", "failed_tables", "format_summary", "write_markdown", "trust_table", "claims_table"]
+__all__ = [
+    "run_experiment",
+    "load_results",
+    "execute",
+    "pivot_tables",
+    "write_tables",
+    "write_report",
+    "with_gain_columns",
+    "code_provenance",
+    "summary_tables",
+    "failed_tables",
+    "format_summary",
+    "write_markdown",
+    "trust_table",
+    "claims_table",
+]
 
 
-def pivot_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None,
-                 order: list[str] | None = None) -> dict[str, pd.DataFrame]:
+def pivot_tables(
+    out: Path, specs: dict[str, dict], notes: list[str] | None = None, order: list[str] | None = None
+) -> dict[str, pd.DataFrame]:
     """Pivot ``out/runs.csv`` into each spec's tables (its kind decides which):
     ``{file name: DataFrame}``. Messages of the pivots (a skipped system) go to ``notes``.
 
@@ -71,8 +86,9 @@ def with_gain_columns(df: pd.DataFrame) -> pd.DataFrame:
     return df
 
 
-def write_tables(out: Path, specs: dict[str, dict], notes: list[str] | None = None, *,
-                 tables: dict[str, pd.DataFrame] | None = None) -> list[Path]:
+def write_tables(
+    out: Path, specs: dict[str, dict], notes: list[str] | None = None, *, tables: dict[str, pd.DataFrame] | None = None
+) -> list[Path]:
     """Write each spec's tables (pivoted now, or ``tables`` already pivoted) as CSV into
     ``out``; returns the paths written."""
     out = Path(out)
@@ -97,13 +113,19 @@ def code_provenance() -> dict[str, str]:
     project = root / "pyproject.toml"
     try:
         if project.is_file() and 'name = "roacompare"' in project.read_text():
-            top = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True,
-                                 text=True, timeout=5)
+            top = subprocess.run(
+                ["git", "-C", str(root), "rev-parse", "--show-toplevel"], capture_output=True, text=True, timeout=5
+            )
             if top.returncode == 0 and Path(top.stdout.strip()).resolve() == root:
-                r = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                   timeout=5)
-                dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                       capture_output=True, text=True, timeout=5)
+                r = subprocess.run(
+                    ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5
+                )
+                dirty = subprocess.run(
+                    ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                    capture_output=True,
+                    text=True,
+                    timeout=5,
+                )
                 out["git_commit"] = r.stdout.strip() + ("-dirty" if dirty.stdout.strip() else "")
                 out["source"] = f"checkout {root}"
     except (OSError, subprocess.SubprocessError):
@@ -133,7 +155,7 @@ def _parse_cpuinfo(text: str) -> tuple[str, set[str]]:
         if not sep:
             continue
         if key == "processor" and info:
-            break                                   # the first processor's block only
+            break  # the first processor's block only
         info.setdefault(key, value.strip())
     model = info.get("model name", "")
     family, number = info.get("cpu family", ""), info.get("model", "")
@@ -165,8 +187,20 @@ def write_report(out: Path, specs, estimators, command: str, started, ended, com
     def add(section, key, value):
         rows.append(dict(section=section, key=key, value=value))
 
-    for pkg in ("roacompare", "numpy", "scipy", "pandas", "cvxpy", "clarabel", "scs", "torch", "matplotlib",
-                "distributed", "control", "tqdm"):
+    for pkg in (
+        "roacompare",
+        "numpy",
+        "scipy",
+        "pandas",
+        "cvxpy",
+        "clarabel",
+        "scs",
+        "torch",
+        "matplotlib",
+        "distributed",
+        "control",
+        "tqdm",
+    ):
         try:
             add("version", pkg, metadata.version(pkg))
         except metadata.PackageNotFoundError:
@@ -213,9 +247,13 @@ def _per_estimator(tables: dict, stem: str, specs: dict) -> dict[str, pd.DataFra
     ``table1_clipped.csv`` are table1_clipped's, not table1's tables of an estimator)."""
     pre = f"{stem}_"
     longer = [s for s in (KINDS[sp["kind"]].output(sp) for sp in specs.values()) if s.startswith(pre)]
-    return {k[len(pre):-4]: v for k, v in tables.items()
-            if k.startswith(pre) and k.endswith(".csv")
-            and not any(k.startswith(f"{o}_") or k == f"{o}.csv" for o in longer)}
+    return {
+        k[len(pre) : -4]: v
+        for k, v in tables.items()
+        if k.startswith(pre)
+        and k.endswith(".csv")
+        and not any(k.startswith(f"{o}_") or k == f"{o}.csv" for o in longer)
+    }
 
 
 def _triple(row, obj):
@@ -255,8 +293,12 @@ def _no_rows(title: str, name: str, spec: dict, labels, runs: pd.DataFrame | Non
     for label in labels:
         msg = "see the message column of runs.csv"
         if runs is not None and {"experiment", "spec_hash", "estimator", "status", "message"} <= set(runs.columns):
-            d = runs[(runs["experiment"] == name) & (runs["spec_hash"] == spec["spec_hash"])
-                     & (runs["estimator"] == label.split("[")[0]) & (runs["status"] == Status.FAILED)]
+            d = runs[
+                (runs["experiment"] == name)
+                & (runs["spec_hash"] == spec["spec_hash"])
+                & (runs["estimator"] == label.split("[")[0])
+                & (runs["status"] == Status.FAILED)
+            ]
             msgs = d["message"].dropna()
             msg = str(msgs.iloc[0]) if len(msgs) else "-"
         first.append(msg)
@@ -278,8 +320,9 @@ def failed_tables(summary: list[tuple[str, pd.DataFrame]]) -> list[str]:
     return out
 
 
-def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
-                   runs: pd.DataFrame | None = None) -> list[tuple[str, pd.DataFrame]]:
+def summary_tables(
+    tables: dict[str, pd.DataFrame], specs: dict[str, dict], runs: pd.DataFrame | None = None
+) -> list[tuple[str, pd.DataFrame]]:
     """Compact tables of a run, every estimator side by side, rounded: one per spec
     (Table 1, Table 2, Fig. 2 and Fig. 3 series, the comparison's ranking).
 
@@ -295,8 +338,9 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
         stem = kind.output(spec)
         per = _per_estimator(tables, stem, specs)
         title = f"{name}: {spec.get('description', '')}".rstrip(": ")
-        empty = ([est for est, d in per.items() if not _has_rows(d)]
-                 if spec["kind"] in ("synthesis", "grid_sweep") else [])
+        empty = (
+            [est for est, d in per.items() if not _has_rows(d)] if spec["kind"] in ("synthesis", "grid_sweep") else []
+        )
         per = {est: d for est, d in per.items() if est not in empty}
         if spec["kind"] == "synthesis" and per:
             layout = kind.table(spec)
@@ -306,19 +350,32 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
                     row = {"estimator": est}
                     for _, r in d.iterrows():
                         row[f"{r['policy']} dJ/dR/dR_true %"] = "/".join(
-                            _num(r.get(q)) for q in ("pct_cost", "pct_roa", "pct_true_roa"))
+                            _num(r.get(q)) for q in ("pct_cost", "pct_roa", "pct_true_roa")
+                        )
                     rows.append(row)
                     paper = d.set_index("policy")
                 if len(rows) and "paper_pct_cost" in paper and paper["paper_pct_cost"].notna().any():
-                    rows.append({"estimator": "paper (neural)", **{
-                        f"{pol} dJ/dR/dR_true %": f"{_num(r['paper_pct_cost'])}/{_num(r['paper_pct_roa'])}/-"
-                        for pol, r in paper.iterrows()}})
+                    rows.append(
+                        {
+                            "estimator": "paper (neural)",
+                            **{
+                                f"{pol} dJ/dR/dR_true %": f"{_num(r['paper_pct_cost'])}/{_num(r['paper_pct_roa'])}/-"
+                                for pol, r in paper.iterrows()
+                            },
+                        }
+                    )
                 out.append((title, pd.DataFrame(rows)))
             elif layout == "benchmarks":
                 rows = _side_by_side(
-                    per, ("benchmark", "particles"), ("benchmark", "particles"), "K_O",
-                    lambda r: _triple(r, "K_O"), "paper_pct_roa_K_O", "paper K_O",
-                    lambda r: f"{_num(r['paper_pct_cost_K_O'])}/{_num(r['paper_pct_roa_K_O'])}/-")
+                    per,
+                    ("benchmark", "particles"),
+                    ("benchmark", "particles"),
+                    "K_O",
+                    lambda r: _triple(r, "K_O"),
+                    "paper_pct_roa_K_O",
+                    "paper K_O",
+                    lambda r: f"{_num(r['paper_pct_cost_K_O'])}/{_num(r['paper_pct_roa_K_O'])}/-",
+                )
                 out.append((title + " (K_O: dJ/dR/dR_true %)", pd.DataFrame(rows)))
             else:
                 values = sorted(set().union(*[set(d["value"]) for d in per.values()]))
@@ -328,33 +385,47 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
                     paper = np.nan
                     for est, d in per.items():
                         hit = d[d["value"] == v]
-                        row[f"{est} count/true"] = (f"{_num(hit['count'].iloc[0], 0)}/{_num(hit['count_true'].iloc[0], 0)}"
-                                                    if len(hit) else "-")
+                        row[f"{est} count/true"] = (
+                            f"{_num(hit['count'].iloc[0], 0)}/{_num(hit['count_true'].iloc[0], 0)}" if len(hit) else "-"
+                        )
                         paper = hit["paper_count"].iloc[0] if len(hit) else paper
                     row["paper count (251^2)"] = _num(paper, 0)
                     rows.append(row)
                 out.append((title, pd.DataFrame(rows)))
         elif spec["kind"] == "grid_sweep" and per:
             rows = _side_by_side(
-                per, ("benchmark", "points_per_dim"), ("benchmark", "points"), "count (s)",
-                lambda r: f"{_num(r['count'], 0)} ({_num(r['estimate_time_s'], 2)})", "paper_count",
-                "paper count (s)", lambda r: f"{_num(r['paper_count'], 0)} ({_num(r['paper_estimate_time_s'], 0)})")
+                per,
+                ("benchmark", "points_per_dim"),
+                ("benchmark", "points"),
+                "count (s)",
+                lambda r: f"{_num(r['count'], 0)} ({_num(r['estimate_time_s'], 2)})",
+                "paper_count",
+                "paper count (s)",
+                lambda r: f"{_num(r['paper_count'], 0)} ({_num(r['paper_estimate_time_s'], 0)})",
+            )
             out.append((title + " (ROA count and estimate time at K_LQR)", pd.DataFrame(rows)))
         elif spec["kind"] == "comparison" and f"{stem}_ranking.csv" in tables:
             r = tables[f"{stem}_ranking.csv"]
-            if len(r):                  # a mode that ranked no gain anywhere: all its evaluations failed
+            if len(r):  # a mode that ranked no gain anywhere: all its evaluations failed
                 scored = set(r.loc[r["n_gains"] > 0, "estimator_mode"])
                 empty = [m for m in dict.fromkeys(r["estimator_mode"]) if m not in scored]
                 r = r[r["estimator_mode"].isin(scored)]
             if len(r):
-                t = r.pivot_table(index="benchmark", columns="estimator_mode", sort=False, aggfunc="first",
-                                  values=["coverage_median", "kendall_tau"], dropna=False)
+                t = r.pivot_table(
+                    index="benchmark",
+                    columns="estimator_mode",
+                    sort=False,
+                    aggfunc="first",
+                    values=["coverage_median", "kendall_tau"],
+                    dropna=False,
+                )
                 rows = []
                 for b in dict.fromkeys(r["benchmark"]):
                     row = {"benchmark": b}
                     for mode in dict.fromkeys(r["estimator_mode"]):
-                        row[mode] = (f"{_num(t.loc[b, ('coverage_median', mode)], 2)}/"
-                                     f"{_num(t.loc[b, ('kendall_tau', mode)], 2)}")
+                        row[mode] = (
+                            f"{_num(t.loc[b, ('coverage_median', mode)], 2)}/{_num(t.loc[b, ('kendall_tau', mode)], 2)}"
+                        )
                     rows.append(row)
                 out.append((title + " (median coverage of the true ROA / Kendall tau)", pd.DataFrame(rows)))
         if empty:
@@ -365,12 +436,11 @@ def summary_tables(tables: dict[str, pd.DataFrame], specs: dict[str, dict],
 def format_summary(summary: list[tuple[str, pd.DataFrame]]) -> str:
     """The summary as plain text for a terminal (a table without rows as "(no rows)", as
     in report.md)."""
-    return "\n\n".join(f"{title}\n{df.to_string(index=False) if len(df) else '(no rows)'}"
-                       for title, df in summary)
+    return "\n\n".join(f"{title}\n{df.to_string(index=False) if len(df) else '(no rows)'}" for title, df in summary)
 
 
 def trust_table(tables: dict[str, pd.DataFrame]) -> tuple[pd.DataFrame, list[str]]:
-    """"Which estimator should I trust?", generated from a comparison's tables: per
+    """ "Which estimator should I trust?", generated from a comparison's tables: per
     benchmark and estimator (certifier mode), median coverage of the true ROA / Kendall
     tau against the true ranking / fraction of gain pairs ordered wrongly; and one line
     of reading per finding."""
@@ -382,33 +452,42 @@ def trust_table(tables: dict[str, pd.DataFrame]) -> tuple[pd.DataFrame, list[str
     for b, d in rank.groupby("benchmark", sort=False):
         row = {"benchmark": b}
         for _, r in d.iterrows():
-            row[r["estimator_mode"]] = (f"{_num(r['coverage_median'], 2)} / {_num(r['kendall_tau'], 2)} / "
-                                        f"{_num(r['wrong_fraction'], 2)}")
+            row[r["estimator_mode"]] = (
+                f"{_num(r['coverage_median'], 2)} / {_num(r['kendall_tau'], 2)} / {_num(r['wrong_fraction'], 2)}"
+            )
         rows.append(row)
     table = pd.DataFrame(rows, columns=["benchmark"] + modes)
     lines = []
     cert = rank[rank["n_certified"] > 0]
     if len(cert):
         cov = cert.groupby("estimator_mode")["coverage_median"].median().sort_values(ascending=False)
-        lines.append(f"Coverage: the certified estimate closest to the true ROA is {cov.index[0]} (median coverage "
-                     f"{cov.iloc[0]:.2f} over the benchmarks); the loosest is {cov.index[-1]} ({cov.iloc[-1]:.2f}).")
+        lines.append(
+            f"Coverage: the certified estimate closest to the true ROA is {cov.index[0]} (median coverage "
+            f"{cov.iloc[0]:.2f} over the benchmarks); the loosest is {cov.index[-1]} ({cov.iloc[-1]:.2f})."
+        )
         tau = cert.groupby("estimator_mode")["kendall_tau"].median().sort_values(ascending=False)
-        lines.append(f"Ranking: {tau.index[0]} orders the gains most like the true ROA (median Kendall tau "
-                     f"{tau.iloc[0]:+.2f}); {tau.index[-1]} least ({tau.iloc[-1]:+.2f}). A wrong order means "
-                     f"synthesizing with it can pick a gain whose true ROA is smaller.")
+        lines.append(
+            f"Ranking: {tau.index[0]} orders the gains most like the true ROA (median Kendall tau "
+            f"{tau.iloc[0]:+.2f}); {tau.index[-1]} least ({tau.iloc[-1]:+.2f}). A wrong order means "
+            f"synthesizing with it can pick a gain whose true ROA is smaller."
+        )
         worst = cert.loc[cert["kendall_tau"].idxmin()] if cert["kendall_tau"].notna().any() else None
         if worst is not None and worst["kendall_tau"] < 0:
-            lines.append(f"Wrong direction: on {worst['benchmark']} {worst['estimator_mode']} ranks the gains against "
-                         f"the true ROA (tau {worst['kendall_tau']:+.2f}, {worst['wrong_fraction']:.0%} of the pairs).")
+            lines.append(
+                f"Wrong direction: on {worst['benchmark']} {worst['estimator_mode']} ranks the gains against "
+                f"the true ROA (tau {worst['kendall_tau']:+.2f}, {worst['wrong_fraction']:.0%} of the pairs)."
+            )
     audit = tables.get("audit.csv")
     if audit is not None and len(audit):
         a = audit.groupby("estimator_mode")[["n_sampled", "n_failed"]].sum()
         bad = a[a["n_failed"] > 0]
         good = a[a["n_failed"] == 0]
         if len(bad):
-            lines.append("Soundness: states sampled inside the certified sets and simulated finely left the sets of "
-                         + ", ".join(f"{m} ({int(r['n_failed'])} of {int(r['n_sampled'])})" for m, r in bad.iterrows())
-                         + "; grid-mode sets are certified on grid points only.")
+            lines.append(
+                "Soundness: states sampled inside the certified sets and simulated finely left the sets of "
+                + ", ".join(f"{m} ({int(r['n_failed'])} of {int(r['n_sampled'])})" for m, r in bad.iterrows())
+                + "; grid-mode sets are certified on grid points only."
+            )
         if len(good):
             lines.append("No violation in the audit for " + ", ".join(good.index) + ".")
     return table, lines
@@ -418,31 +497,54 @@ def _md(df: pd.DataFrame) -> str:
     return df.to_markdown(index=False) if len(df) else "(no rows)"
 
 
-def write_markdown(out: Path, specs: dict[str, dict], tables: dict[str, pd.DataFrame], figures: list[Path],
-                   command: str, seed: int, notes: list[str] = ()) -> Path:
+def write_markdown(
+    out: Path,
+    specs: dict[str, dict],
+    tables: dict[str, pd.DataFrame],
+    figures: list[Path],
+    command: str,
+    seed: int,
+    notes: list[str] = (),
+) -> Path:
     """Write ``out/report.md``: the summary tables, every full table, the figures, the
     trust table with its reading, the paper's claims checked, and the provenance."""
     out = Path(out)
     prov = code_provenance()
-    lines = ["# roacompare report", "",
-             f"Command: `{command}`  ", f"Seed: {seed}  ",
-             f"roacompare {prov['version']} ({prov['source']}{', commit ' + prov['git_commit'] if prov['git_commit'] else ''}), "
-             f"code version {code_version()}  ",
-             f"Python {sys.version.split()[0]}, {platform.platform()}, {os.cpu_count()} CPUs", ""]
+    lines = [
+        "# roacompare report",
+        "",
+        f"Command: `{command}`  ",
+        f"Seed: {seed}  ",
+        f"roacompare {prov['version']} ({prov['source']}"
+        f"{', commit ' + prov['git_commit'] if prov['git_commit'] else ''}), "
+        f"code version {code_version()}  ",
+        f"Python {sys.version.split()[0]}, {platform.platform()}, {os.cpu_count()} CPUs",
+        "",
+    ]
     runs = pd.read_csv(out / "runs.csv") if (out / "runs.csv").exists() else None
     summary = summary_tables(tables, specs, runs)
     if summary:
-        lines += ["## Summary", "",
-                  "Synthesis cells read `dJ/dR/dR_true`: % change of the LQR cost, of the synthesizing estimator's "
-                  "own ROA (on the report grid) and of the simulated reference ROA, each w.r.t. K_LQR; `paper` is "
-                  "Chakraborty & Saha's number (their estimator: neural).", ""]
+        lines += [
+            "## Summary",
+            "",
+            "Synthesis cells read `dJ/dR/dR_true`: % change of the LQR cost, of the synthesizing estimator's "
+            "own ROA (on the report grid) and of the simulated reference ROA, each w.r.t. K_LQR; `paper` is "
+            "Chakraborty & Saha's number (their estimator: neural).",
+            "",
+        ]
         for title, df in summary:
             lines += [f"### {title}", "", _md(df), ""]
     trust, reading = trust_table(tables)
     if len(trust):
-        lines += ["## Which estimator should I trust?", "",
-                  "Median coverage of the true (simulated) ROA / Kendall tau of the estimator's ranking of the gains "
-                  "against the true ranking / fraction of gain pairs ordered wrongly.", "", _md(trust), ""]
+        lines += [
+            "## Which estimator should I trust?",
+            "",
+            "Median coverage of the true (simulated) ROA / Kendall tau of the estimator's ranking of the gains "
+            "against the true ranking / fraction of gain pairs ordered wrongly.",
+            "",
+            _md(trust),
+            "",
+        ]
         lines += [f"- {r}" for r in reading] + [""]
     claims = claims_table(tables, specs)
     if len(claims):
@@ -476,8 +578,17 @@ def _pendulum_facts():
     k1_max = float(s.gain_range[1][0, 0])
     # upright linearization in normalized coordinates: u_max K1 / pi must exceed m g l
     per_kg = np.pi * g * l / u_max
-    return dict(torque=torque, u_max=u_max, m=m, g=g, l=l, per_kg=per_kg, k1_max=k1_max,
-                m_limit=k1_max / per_kg, theta_limit=float(np.degrees(np.arcsin(min(u_max / (m * g * l), 1.0)))))
+    return dict(
+        torque=torque,
+        u_max=u_max,
+        m=m,
+        g=g,
+        l=l,
+        per_kg=per_kg,
+        k1_max=k1_max,
+        m_limit=k1_max / per_kg,
+        theta_limit=float(np.degrees(np.arcsin(min(u_max / (m * g * l), 1.0)))),
+    )
 
 
 def _find(specs, tables, pred):
@@ -485,8 +596,9 @@ def _find(specs, tables, pred):
         if pred(spec):
             kind = KINDS[spec["kind"]]
             stem = kind.output(spec)
-            return spec, (_per_estimator(tables, stem, specs) if spec["kind"] != "trajectories"
-                          else tables.get(f"{stem}.csv"))
+            return spec, (
+                _per_estimator(tables, stem, specs) if spec["kind"] != "trajectories" else tables.get(f"{stem}.csv")
+            )
     return None, None
 
 
@@ -503,7 +615,7 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
     facts = _pendulum_facts()
     _, t1 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "policies")
     for est, d in (t1 or {}).items():
-        if "policy" not in d:                       # no columns: a table written before 0.2 without rows
+        if "policy" not in d:  # no columns: a table written before 0.2 without rows
             continue
         r = d.set_index("policy")
         if not {"K_O", "K_max"} <= set(r.index):
@@ -512,10 +624,18 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
         ro, rm = r.loc["K_O", "pct_roa"], r.loc["K_max", "pct_roa"]
         close = abs(ro - rm) <= 0.25 * max(abs(rm), 1.0)
         ok = co < cm and close
-        add("(a) K_O's ROA close to K_max's at a lower LQR cost", est, HOLDS if ok else FAILS,
+        add(
+            "(a) K_O's ROA close to K_max's at a lower LQR cost",
+            est,
+            HOLDS if ok else FAILS,
             f"dJ K_O {co:.1f} % vs K_max {cm:.1f} %; dR K_O {ro:.1f} % vs K_max {rm:.1f} %",
-            "close: within 25 % of K_max's increase" + ("" if ok else "; " + (
-                "K_O does not cost less than K_max" if co >= cm else "K_O's ROA is not close to K_max's")))
+            "close: within 25 % of K_max's increase"
+            + (
+                ""
+                if ok
+                else "; " + ("K_O does not cost less than K_max" if co >= cm else "K_O's ROA is not close to K_max's")
+            ),
+        )
     _, t2 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "benchmarks")
     for est, d in (t2 or {}).items():
         if d["particles"].nunique() < 2:
@@ -526,13 +646,17 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             lo, hi = dd.iloc[0], dd.iloc[-1]
             grows.append(hi["pct_roa_K_max"] >= lo["pct_roa_K_max"])
             parts.append(f"{b} {lo['pct_roa_K_max']:.1f}->{hi['pct_roa_K_max']:.1f} %")
-        add("(b) ROA grows with swarm size", est, HOLDS if all(grows) else FAILS,
+        add(
+            "(b) ROA grows with swarm size",
+            est,
+            HOLDS if all(grows) else FAILS,
             "dR K_max, smallest -> largest swarm: " + "; ".join(parts),
             f"on {sum(grows)} of {len(grows)} benchmarks; the PSO starts from K_LQR and keeps its best, so a larger "
-            f"swarm can only help through more evaluations")
+            f"swarm can only help through more evaluations",
+        )
     s2, f2 = _find(specs, tables, lambda s: s["kind"] == "synthesis" and synth.table(s) == "sweep")
     for est, d in (f2 or {}).items():
-        if "value" not in d:                        # no columns: a table written before 0.2 without rows
+        if "value" not in d:  # no columns: a table written before 0.2 without rows
             continue
         d = d.sort_values("value")
         if len(d) < 2 or d["parameter"].iloc[0] != "mass":
@@ -540,18 +664,32 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
         counts = d["count"].to_numpy(float)
         falls = bool(np.all(np.diff(counts) <= 0))
         heavy = d[d["value"] >= facts["m_limit"]]
-        reason = (f"stabilizing the linearization needs K1 > {facts['per_kg']:.1f} m, so no gain of the range "
-                  f"(K1 <= {facts['k1_max']:g}) stabilizes a mass above {facts['m_limit']:.3f} kg: its ROA is 0, "
-                  f"not the paper's ~16000 points")
-        add("(c) ROA falls as the pendulum's mass grows", est, HOLDS if falls else FAILS,
-            "count: " + ", ".join(f"{v:g} kg {c:.0f}" for v, c in zip(d["value"], counts)), reason)
+        reason = (
+            f"stabilizing the linearization needs K1 > {facts['per_kg']:.1f} m, so no gain of the range "
+            f"(K1 <= {facts['k1_max']:g}) stabilizes a mass above {facts['m_limit']:.3f} kg: its ROA is 0, "
+            f"not the paper's ~16000 points"
+        )
+        add(
+            "(c) ROA falls as the pendulum's mass grows",
+            est,
+            HOLDS if falls else FAILS,
+            "count: " + ", ".join(f"{v:g} kg {c:.0f}" for v, c in zip(d["value"], counts)),
+            reason,
+        )
         if len(heavy):
-            add("(c') the paper's nonzero ROA at the heaviest masses", est, CANNOT,
-                ", ".join(f"{v:g} kg: {int(n)} of {int(t)} runs stabilized" for v, n, t in
-                          zip(heavy["value"], heavy["n_stabilized"], heavy["n_runs"])), reason)
+            add(
+                "(c') the paper's nonzero ROA at the heaviest masses",
+                est,
+                CANNOT,
+                ", ".join(
+                    f"{v:g} kg: {int(n)} of {int(t)} runs stabilized"
+                    for v, n, t in zip(heavy["value"], heavy["n_stabilized"], heavy["n_runs"])
+                ),
+                reason,
+            )
     _, f3 = _find(specs, tables, lambda s: s["kind"] == "grid_sweep")
     for est, d in (f3 or {}).items():
-        d = d[d["status"] != Status.FAILED]         # a failed estimate has no count to compare
+        d = d[d["status"] != Status.FAILED]  # a failed estimate has no count to compare
         parts, grows, slower, flat = [], [], [], []
         for b, dd in d.groupby("benchmark", sort=False):
             dd = dd.sort_values("points_per_dim")
@@ -561,33 +699,47 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             grows.append(hi["count"] >= lo["count"])
             slower.append(hi["estimate_time_s"] >= lo["estimate_time_s"])
             flat.append(abs(hi["fraction"] - lo["fraction"]) <= 0.05 * max(lo["fraction"], 1e-9) + 0.005)
-            parts.append(f"{b}: count {lo['count']:.0f}->{hi['count']:.0f}, fraction {lo['fraction']:.3f}->"
-                         f"{hi['fraction']:.3f}, time {lo['estimate_time_s']:.2f}->{hi['estimate_time_s']:.2f} s")
+            parts.append(
+                f"{b}: count {lo['count']:.0f}->{hi['count']:.0f}, fraction {lo['fraction']:.3f}->"
+                f"{hi['fraction']:.3f}, time {lo['estimate_time_s']:.2f}->{hi['estimate_time_s']:.2f} s"
+            )
         if grows:
-            add("(d) a finer grid gives a larger ROA and takes longer", est,
-                HOLDS if all(grows) and all(slower) else FAILS, "; ".join(parts),
+            add(
+                "(d) a finer grid gives a larger ROA and takes longer",
+                est,
+                HOLDS if all(grows) and all(slower) else FAILS,
+                "; ".join(parts),
                 "the count grows by construction (more grid points in the same set); the meaningful number, the "
                 f"fraction of the domain, {'stays' if all(flat) else 'does not stay'} within 5 % ({sum(flat)} of "
-                f"{len(flat)} benchmarks)")
+                f"{len(flat)} benchmarks)",
+            )
     s1, f1 = _find(specs, tables, lambda s: s["kind"] == "trajectories")
     if f1 is not None and len(f1):
         for est, d in f1[f1["benchmark"] == "pendulum_a"].groupby("estimator"):
             last = d.sort_values("step").groupby(["controller", "initial"]).last()
             recovered = {k: bool(np.hypot(r["x0"], r["x1"]) < 0.02) for k, r in last.iterrows()}
             at = {c: recovered.get((c, "5pi/12")) for c in ("K_LQR", "K_O", "K_max")}
-            add("(e) K_LQR fails from 5pi/12 while K_O and K_max succeed", est,
+            add(
+                "(e) K_LQR fails from 5pi/12 while K_O and K_max succeed",
+                est,
                 CANNOT if not (at["K_O"] or at["K_max"]) else (HOLDS if not at["K_LQR"] else FAILS),
-                "from 5pi/12: " + ", ".join(f"{c} {'recovers' if v else 'falls'}" for c, v in at.items() if v is not None),
-                f"gravity torque m g l sin(5pi/12) = {facts['torque']:.4f} N m exceeds u_max = {facts['u_max']:.4f} N m, "
-                f"so from rest at 5pi/12 no gain recovers")
+                "from 5pi/12: "
+                + ", ".join(f"{c} {'recovers' if v else 'falls'}" for c, v in at.items() if v is not None),
+                f"gravity torque m g l sin(5pi/12) = {facts['torque']:.4f} N m exceeds "
+                f"u_max = {facts['u_max']:.4f} N m, "
+                f"so from rest at 5pi/12 no gain recovers",
+            )
             extra = [lab for lab in dict.fromkeys(d["initial"]) if lab not in ("pi/6", "5pi/12", "pi/2")]
             for lab in extra:
                 v = {c: recovered.get((c, lab)) for c in ("K_LQR", "K_O", "K_max")}
                 ok = (v["K_O"] or v["K_max"]) and not v["K_LQR"]
-                add(f"(e') the same claim from {lab}, the largest theta0 some gain of the range recovers from", est,
+                add(
+                    f"(e') the same claim from {lab}, the largest theta0 some gain of the range recovers from",
+                    est,
                     HOLDS if ok else FAILS,
                     ", ".join(f"{c} {'recovers' if x else 'falls'}" for c, x in v.items() if x is not None),
-                    f"below {facts['theta_limit']:.2f} deg the torque limit exceeds gravity from rest")
+                    f"below {facts['theta_limit']:.2f} deg the torque limit exceeds gravity from rest",
+                )
     rank = next((v for k, v in tables.items() if k.endswith("_ranking.csv")), None)
     if rank is not None and len(rank):
         cov = rank.set_index(["benchmark", "estimator_mode"])["coverage_median"]
@@ -600,32 +752,50 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             more.append(n >= 1.5 * q)
             parts.append(f"{b} {n:.2f} vs {q:.2f}")
         if more:
-            add("(f) the neural certificate covers far more of the true ROA than the LQR quadratic", "neural",
-                HOLDS if all(more) else FAILS, "median coverage neural vs quadratic (grid mode): " + "; ".join(parts),
-                f"far more: at least 1.5x; on {sum(more)} of {len(more)} benchmarks")
+            add(
+                "(f) the neural certificate covers far more of the true ROA than the LQR quadratic",
+                "neural",
+                HOLDS if all(more) else FAILS,
+                "median coverage neural vs quadratic (grid mode): " + "; ".join(parts),
+                f"far more: at least 1.5x; on {sum(more)} of {len(more)} benchmarks",
+            )
     return pd.DataFrame(rows, columns=["claim", "estimator", "verdict", "measured", "reason"])
 
 
-
 # ----------------------------------------------------------------------------- from Python
-def execute(names, *, profile: str = "quick", estimators=None, systems=None, out="results", seed: int = 0,
-            fresh: bool = False, jobs: int = 1, executor: str | None = None, scheduler: str | None = None,
-            progress: bool = True, plots: bool = True, command: str | None = None, notes: list | None = None):
+def execute(
+    names,
+    *,
+    profile: str = "quick",
+    estimators=None,
+    systems=None,
+    out="results",
+    seed: int = 0,
+    fresh: bool = False,
+    jobs: int = 1,
+    executor: str | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    plots: bool = True,
+    command: str | None = None,
+    notes: list | None = None,
+):
     """Run experiments through the runner (resume included) and write every output:
     the tables (CSV), ``report.csv``, the figures, ``report.md``.
 
     Returns ``(tables, specs, written, computed, skipped)``; ``tables`` maps file names to
     DataFrames. The CLI and :func:`run_experiment` both call this.
     """
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     names = [names] if isinstance(names, str) else list(names)
     notes = [] if notes is None else notes
     executor = executor or ("processes" if jobs > 1 else "inprocess")
     specs, ests = plan(names, profile, estimators=estimators, systems=systems)
     runner = Runner(out, profile=profile, seed=seed, fresh=fresh)
     t0 = time.perf_counter()
-    computed, skipped = runner.run_experiments(specs, ests, executor=executor, jobs=jobs, scheduler=scheduler,
-                                               progress=progress)
+    computed, skipped = runner.run_experiments(
+        specs, ests, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress
+    )
     out = Path(out)
     tables = pivot_tables(out, specs, notes, order=runner.cell_order)
     written = write_tables(out, specs, tables=tables)
@@ -636,22 +806,35 @@ def execute(names, *, profile: str = "quick", estimators=None, systems=None, out
     mine = {p.name for p in written}
     earlier_tables = _listed_tables(out, [n for n in runner.manifest["files"] if n not in mine])
     if earlier:
-        notes.append("this report describes every experiment in the directory: "
-                     + ", ".join([f"{n} (this command)" for n in specs] + [f"{n} (an earlier command)" for n in earlier])
-                     + "; its command, times and cell counts are this command's")
+        notes.append(
+            "this report describes every experiment in the directory: "
+            + ", ".join([f"{n} (this command)" for n in specs] + [f"{n} (an earlier command)" for n in earlier])
+            + "; its command, times and cell counts are this command's"
+        )
     # this command's experiments first: the claims are checked on the first spec of a kind
     all_specs = {**specs, **earlier}
     all_tables = {**tables, **earlier_tables}
     # the estimators of every spec's rows (the tables pivot them all: an earlier command
     # may have run the same spec with other --estimator)
     runs = pd.read_csv(out / "runs.csv")
-    all_ests = {n: list(dict.fromkeys(
-        list(ests.get(n, []))
-        + sorted(set(runs.loc[(runs["experiment"] == n) & (runs["spec_hash"] == s["spec_hash"]), "estimator"]
-                     .dropna().astype(str)) - {""})))
-        for n, s in all_specs.items()}
+    all_ests = {
+        n: list(
+            dict.fromkeys(
+                list(ests.get(n, []))
+                + sorted(
+                    set(
+                        runs.loc[(runs["experiment"] == n) & (runs["spec_hash"] == s["spec_hash"]), "estimator"]
+                        .dropna()
+                        .astype(str)
+                    )
+                    - {""}
+                )
+            )
+        )
+        for n, s in all_specs.items()
+    }
     command = command or f"roacompare.run_experiment({names!r}, profile={profile!r})"
-    ended = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    ended = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     written.append(write_report(out, all_specs, all_ests, command, started, ended, computed, skipped))
     figures = []
     if plots:
@@ -673,9 +856,19 @@ def _frames(tables: dict[str, pd.DataFrame], runs: pd.DataFrame) -> dict[str, pd
     return out
 
 
-def run_experiment(name, *, profile: str = "quick", estimators=None, systems=None, out="results", seed: int = 0,
-                   fresh: bool = False, jobs: int = 1, progress: bool = False, plots: bool = False
-                   ) -> dict[str, pd.DataFrame]:
+def run_experiment(
+    name,
+    *,
+    profile: str = "quick",
+    estimators=None,
+    systems=None,
+    out="results",
+    seed: int = 0,
+    fresh: bool = False,
+    jobs: int = 1,
+    progress: bool = False,
+    plots: bool = False,
+) -> dict[str, pd.DataFrame]:
     """Run one experiment (or a list) from Python, through the same runner as
     ``python -m roacompare.tables`` (resume included), and return its tables.
 
@@ -696,8 +889,18 @@ def run_experiment(name, *, profile: str = "quick", estimators=None, systems=Non
         One entry per table (its file name without ``.csv``: ``"table1_quadratic"``,
         ...) and ``"runs"`` (every row of runs.csv, gains also as ``K_i_j`` columns).
     """
-    tables, *_ = execute(name, profile=profile, estimators=estimators, systems=systems, out=out, seed=seed,
-                         fresh=fresh, jobs=jobs, progress=progress, plots=plots)
+    tables, *_ = execute(
+        name,
+        profile=profile,
+        estimators=estimators,
+        systems=systems,
+        out=out,
+        seed=seed,
+        fresh=fresh,
+        jobs=jobs,
+        progress=progress,
+        plots=plots,
+    )
     return _frames(tables, pd.read_csv(Path(out) / "runs.csv"))
 
 
@@ -713,8 +916,11 @@ def read_table(path: Path) -> pd.DataFrame:
 def _listed_tables(out: Path, names) -> dict[str, pd.DataFrame]:
     """The tables among ``names`` (files a manifest lists) that exist in ``out``, read back
     with their gain columns (not runs.csv or report.csv)."""
-    return {n: with_gain_columns(read_table(out / n)) for n in names
-            if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()}
+    return {
+        n: with_gain_columns(read_table(out / n))
+        for n in names
+        if n.endswith(".csv") and n not in ("runs.csv", "report.csv") and (out / n).exists()
+    }
 
 
 def load_results(out="results") -> dict[str, pd.DataFrame]:

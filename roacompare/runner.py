@@ -29,9 +29,9 @@ import re
 import sys
 import time
 import tomllib
+from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import pandas as pd
@@ -43,25 +43,94 @@ from .reference import reference_roa
 from .registry import available_estimators, estimator_class, get_estimator, missing_modules, rejected_plugins
 from .systems import benchmark, benchmarks
 
-__all__ = ["calibrate", "project", "SpecError", "RunnerError", "load_spec", "available_experiments", "check_systems", "with_dependencies",
-           "resolve_estimators", "plan", "expand", "run_cell", "Runner", "ROW_FIELDS", "PROFILES", "code_version",
-           "input_fingerprints"]
+__all__ = [
+    "calibrate",
+    "project",
+    "SpecError",
+    "RunnerError",
+    "load_spec",
+    "available_experiments",
+    "check_systems",
+    "with_dependencies",
+    "resolve_estimators",
+    "plan",
+    "expand",
+    "run_cell",
+    "Runner",
+    "ROW_FIELDS",
+    "PROFILES",
+    "code_version",
+    "input_fingerprints",
+]
 
 PROFILES = ("smoke", "quick", "paper")
 
 #: Columns of runs.csv, fixed. Timing columns end in ``_s``; everything else is
 #: deterministic for a given spec, seed and code version.
 ROW_FIELDS = [
-    "cell_id", "experiment", "kind", "profile", "spec_hash", "code_version", "benchmark",
-    "sweep_parameter", "sweep_value", "estimator", "estimator_params", "objective", "w1", "w2",
-    "particles", "run", "seed", "points_per_dim", "n_points", "status", "K", "fitness", "J",
-    "count", "fraction", "J_lqr", "count_lqr", "pct_cost", "pct_roa", "iterations", "evaluations",
-    "estimates", "stop_reason", "pso_parameters", "failures", "level", "certified", "message",
-    "gain_id", "gain_source", "count_sampling", "tightness", "coverage", "outside", "audit_n",
-    "audit_failed", "audit_left_domain", "audit_left_set", "audit_undecided", "audit_worst", "undecided", "front",
-    "search_points_per_dim", "count_search", "count_lqr_search", "pct_roa_search", "count_true", "count_lqr_true",
-    "pct_true_roa", "undecided_true",
-    "wall_time_s", "estimate_time_s", "cost_time_s",
+    "cell_id",
+    "experiment",
+    "kind",
+    "profile",
+    "spec_hash",
+    "code_version",
+    "benchmark",
+    "sweep_parameter",
+    "sweep_value",
+    "estimator",
+    "estimator_params",
+    "objective",
+    "w1",
+    "w2",
+    "particles",
+    "run",
+    "seed",
+    "points_per_dim",
+    "n_points",
+    "status",
+    "K",
+    "fitness",
+    "J",
+    "count",
+    "fraction",
+    "J_lqr",
+    "count_lqr",
+    "pct_cost",
+    "pct_roa",
+    "iterations",
+    "evaluations",
+    "estimates",
+    "stop_reason",
+    "pso_parameters",
+    "failures",
+    "level",
+    "certified",
+    "message",
+    "gain_id",
+    "gain_source",
+    "count_sampling",
+    "tightness",
+    "coverage",
+    "outside",
+    "audit_n",
+    "audit_failed",
+    "audit_left_domain",
+    "audit_left_set",
+    "audit_undecided",
+    "audit_worst",
+    "undecided",
+    "front",
+    "search_points_per_dim",
+    "count_search",
+    "count_lqr_search",
+    "pct_roa_search",
+    "count_true",
+    "count_lqr_true",
+    "pct_true_roa",
+    "undecided_true",
+    "wall_time_s",
+    "estimate_time_s",
+    "cost_time_s",
 ]
 
 
@@ -94,8 +163,10 @@ def _read_spec(name_or_path: str) -> tuple[dict, str]:
 def _validate(table: dict, kind: ExperimentKind, where: str, context: str) -> None:
     for key, value in table.items():
         if key not in kind.schema:
-            raise SpecError(f"{where}: unknown key {context + key!r} for kind {kind.name!r}; "
-                            f"known keys: {', '.join(sorted(kind.schema))}")
+            raise SpecError(
+                f"{where}: unknown key {context + key!r} for kind {kind.name!r}; "
+                f"known keys: {', '.join(sorted(kind.schema))}"
+            )
         problem = kind.schema[key](value)
         if problem:
             raise SpecError(f"{where}: key {context + key!r}: expected {problem}, got {value!r}")
@@ -114,8 +185,18 @@ def check_systems(names: Iterable[str], where: str = "--system") -> list[str]:
 #: Keys whose list values must be distinct: each value is a cell (or a row) of its own, so a
 #: repeated one would compute the same cell twice. Per-benchmark (per-estimator) tables of
 #: lists are checked list by list; ``sweep`` by its ``values``.
-_DISTINCT = ("benchmarks", "estimators", "objectives", "particles", "points", "pareto_weights", "pareto_estimators",
-             "evaluators", "certifier_modes", "labels")
+_DISTINCT = (
+    "benchmarks",
+    "estimators",
+    "objectives",
+    "particles",
+    "points",
+    "pareto_weights",
+    "pareto_estimators",
+    "evaluators",
+    "certifier_modes",
+    "labels",
+)
 
 #: Keys that may be a table of benchmark name (or 'default') -> value (``per_key`` by benchmark).
 _PER_BENCHMARK = ("points_per_dim", "search_grid", "report_grid", "points")
@@ -142,16 +223,18 @@ def _check_distinct(table: dict, where: str, context: str) -> None:
                 continue
             repeated = [x for i, x in enumerate(items) if x in items[:i]]
             if repeated:
-                raise SpecError(f"{where}: key {name!r}: values must be distinct, {repeated[0]!r} is given twice "
-                                f"(in {items!r})")
+                raise SpecError(
+                    f"{where}: key {name!r}: values must be distinct, {repeated[0]!r} is given twice (in {items!r})"
+                )
 
 
 def _check_file_name(value, where: str, key: str) -> None:
     """``name`` and ``output`` become file names in --out: no directories, no '.'/'..'."""
     seps = {"/", "\\", os.sep} | ({os.altsep} if os.altsep else set())
     if not value.strip() or value in (".", "..") or any(c in value for c in seps) or "\0" in value:
-        raise SpecError(f"{where}: key {key!r}: expected a file name (no path separator, not '.' or '..'), "
-                        f"got {value!r}")
+        raise SpecError(
+            f"{where}: key {key!r}: expected a file name (no path separator, not '.' or '..'), got {value!r}"
+        )
 
 
 def _unknown_estimator(name: str) -> bool:
@@ -164,14 +247,20 @@ def _unknown_estimator(name: str) -> bool:
 
 
 def _check_estimator_names(table: dict, where: str, context: str) -> None:
-    found = [(context + key, n) for key in _ESTIMATOR_LISTS if isinstance(table.get(key), list)
-             for n in table[key]]
-    found += [(context + key, n) for key in _ESTIMATOR_TABLES if isinstance(table.get(key), dict)
-              for n in table[key] if not (key == "certifier_modes" and n == "default")]
+    found = [(context + key, n) for key in _ESTIMATOR_LISTS if isinstance(table.get(key), list) for n in table[key]]
+    found += [
+        (context + key, n)
+        for key in _ESTIMATOR_TABLES
+        if isinstance(table.get(key), dict)
+        for n in table[key]
+        if not (key == "certifier_modes" and n == "default")
+    ]
     for key, name in found:
         if _unknown_estimator(name):
-            raise SpecError(f"{where}: key {key!r}: unknown estimator {name!r}; "
-                            f"available: {', '.join(available_estimators()) or 'none'}")
+            raise SpecError(
+                f"{where}: key {key!r}: unknown estimator {name!r}; "
+                f"available: {', '.join(available_estimators()) or 'none'}"
+            )
 
 
 def _check_per_benchmark(spec: dict, overrides: dict, prof: dict, profile: str, where: str) -> None:
@@ -179,9 +268,17 @@ def _check_per_benchmark(spec: dict, overrides: dict, prof: dict, profile: str, 
     own or a 'default'), and names only registered benchmarks: found at load time, not
     when the cells are expanded (after --fresh has removed the old results)."""
     tables = [(spec, lambda key: f"profiles.{profile}.{key}" if key in prof else key)]
-    tables += [({**spec, **ov}, lambda key, est=est, ov=ov: f"profiles.{profile}.estimator_overrides.{est}.{key}"
-                if key in ov else (f"profiles.{profile}.{key}" if key in prof else key))
-               for est, ov in overrides.items()]
+    tables += [
+        (
+            {**spec, **ov},
+            lambda key, est=est, ov=ov: (
+                f"profiles.{profile}.estimator_overrides.{est}.{key}"
+                if key in ov
+                else (f"profiles.{profile}.{key}" if key in prof else key)
+            ),
+        )
+        for est, ov in overrides.items()
+    ]
     known = set(benchmarks())
     for s, context in tables:
         for key in _PER_BENCHMARK:
@@ -190,13 +287,17 @@ def _check_per_benchmark(spec: dict, overrides: dict, prof: dict, profile: str, 
                 continue
             unknown = [b for b in value if b != "default" and b not in known]
             if unknown:
-                raise SpecError(f"{where}: key {context(key)!r}: unknown benchmark(s) {unknown} (the keys are "
-                                f"benchmark names or 'default'); available: {', '.join(benchmarks())}")
+                raise SpecError(
+                    f"{where}: key {context(key)!r}: unknown benchmark(s) {unknown} (the keys are "
+                    f"benchmark names or 'default'); available: {', '.join(benchmarks())}"
+                )
             if "default" not in value:
                 missing = [b for b in s["benchmarks"] if b not in value]
                 if missing:
-                    raise SpecError(f"{where}: key {context(key)!r}: no value for benchmark(s) {missing} and no "
-                                    f"'default' in {value!r}")
+                    raise SpecError(
+                        f"{where}: key {context(key)!r}: no value for benchmark(s) {missing} and no "
+                        f"'default' in {value!r}"
+                    )
 
 
 def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] | None = None) -> dict:
@@ -237,17 +338,21 @@ def load_spec(name_or_path: str, profile: str = "quick", *, systems: list[str] |
             raise SpecError(f"{where}: key {context!r}: expected a table")
         bad = set(table) - kind.per_estimator
         if bad:
-            raise SpecError(f"{where}: key {context!r}: cannot override {sorted(bad)}; "
-                            f"overridable: {sorted(kind.per_estimator)}")
+            raise SpecError(
+                f"{where}: key {context!r}: cannot override {sorted(bad)}; overridable: {sorted(kind.per_estimator)}"
+            )
         _validate(table, kind, where, context + ".")
-    for table, context in [(raw, ""), (prof, f"profiles.{profile}.")] + \
-            [(t, f"profiles.{profile}.estimator_overrides.{e}.") for e, t in overrides.items()]:
+    for table, context in [(raw, ""), (prof, f"profiles.{profile}.")] + [
+        (t, f"profiles.{profile}.estimator_overrides.{e}.") for e, t in overrides.items()
+    ]:
         _check_distinct(table, where, context)
         _check_estimator_names(table, where, context)
     for est in overrides:
         if _unknown_estimator(est):
-            raise SpecError(f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': unknown estimator "
-                            f"{est!r}; available: {', '.join(available_estimators()) or 'none'}")
+            raise SpecError(
+                f"{where}: key 'profiles.{profile}.estimator_overrides.{est}': unknown estimator "
+                f"{est!r}; available: {', '.join(available_estimators()) or 'none'}"
+            )
     spec = {**raw, **prof}
     for key in ("name", "output"):
         if isinstance(spec.get(key), str):
@@ -294,8 +399,13 @@ def resolve_estimators(specs: Iterable[dict], requested: list[str] | None = None
     return {s["name"]: [e for e in s.get("estimators", installed) if e in installed] for s in specs}
 
 
-def plan(names: Iterable[str], profile: str = "quick", *, estimators: list[str] | None = None,
-         systems: list[str] | None = None) -> tuple[dict[str, dict], dict[str, list[str]]]:
+def plan(
+    names: Iterable[str],
+    profile: str = "quick",
+    *,
+    estimators: list[str] | None = None,
+    systems: list[str] | None = None,
+) -> tuple[dict[str, dict], dict[str, list[str]]]:
     """Resolve experiment names (with their dependencies) into specs and estimators.
 
     Returns ``(specs, estimators)``: name -> resolved spec, name -> estimator names.
@@ -330,8 +440,10 @@ def unique_cells(cells: Iterable[dict]) -> list[dict]:
         other = out.setdefault(c["cell_id"], c)
         if other is not c and other != c:
             diff = sorted(k for k in set(other) | set(c) if other.get(k) != c.get(k))
-            raise SpecError(f"two different cells have the id {c['cell_id']!r} "
-                            f"(they differ in {diff}); make the values that name them distinct")
+            raise SpecError(
+                f"two different cells have the id {c['cell_id']!r} "
+                f"(they differ in {diff}); make the values that name them distinct"
+            )
     return list(out.values())
 
 
@@ -345,13 +457,24 @@ def run_cell(cell: dict) -> list[dict]:
     """
     mine = code_version()
     if cell.get("code_version", mine) != mine:
-        raise RunnerError(f"cell {cell['cell_id']}: this worker runs roacompare {mine}, the runner "
-                          f"{cell['code_version']}; install the same code on every worker")
+        raise RunnerError(
+            f"cell {cell['cell_id']}: this worker runs roacompare {mine}, the runner "
+            f"{cell['code_version']}; install the same code on every worker"
+        )
     common = {k: "" for k in ROW_FIELDS}
-    common.update(cell_id=cell["cell_id"], experiment=cell["experiment"], kind=cell["kind"], profile=cell["profile"],
-                  spec_hash=cell["spec_hash"], code_version=code_version(), benchmark=cell["benchmark"],
-                  estimator=cell.get("estimator", ""), estimator_params=cell.get("estimator_params", {}),
-                  seed=cell["seed"], points_per_dim=cell["points_per_dim"])
+    common.update(
+        cell_id=cell["cell_id"],
+        experiment=cell["experiment"],
+        kind=cell["kind"],
+        profile=cell["profile"],
+        spec_hash=cell["spec_hash"],
+        code_version=code_version(),
+        benchmark=cell["benchmark"],
+        estimator=cell.get("estimator", ""),
+        estimator_params=cell.get("estimator_params", {}),
+        seed=cell["seed"],
+        points_per_dim=cell["points_per_dim"],
+    )
     rows = []
     for r in KINDS[cell["unit"]].run(cell):
         row = {**common, **{k: v for k, v in r.items() if k in common}}
@@ -464,13 +587,13 @@ class RunsFile:
                 reader = csv.reader(fh)
                 header = next(reader, None)
             if header is not None and header != ROW_FIELDS:
-                raise RunnerError(f"{path} has different columns than this version writes; use --fresh "
-                                  f"or another --out")
+                raise RunnerError(
+                    f"{path} has different columns than this version writes; use --fresh or another --out"
+                )
             if header is None:
                 path.unlink()
         if not path.exists():
             self.append([dict(zip(ROW_FIELDS, ROW_FIELDS))])
-
 
     def append(self, rows: list[dict]) -> None:
         """Append a cell's rows in one write, so a crash keeps all of them or none."""
@@ -566,8 +689,7 @@ def process_pool(jobs: int):
     runner dies."""
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init,
-                               initargs=(worker_share(jobs), os.getpid()))
+    return ProcessPoolExecutor(max_workers=jobs, initializer=_worker_init, initargs=(worker_share(jobs), os.getpid()))
 
 
 def worker_share(jobs: int) -> int:
@@ -595,8 +717,8 @@ def _processes(cells, jobs, scheduler):
 def _stop_workers(pool) -> None:
     """Cancel a process pool's pending cells and terminate its workers, running cells
     included (their rows are lost: the runner writes a cell's rows only once it returns)."""
-    terminate = getattr(pool, "terminate_workers", None)   # Python >= 3.14
-    if terminate is not None:   # (it cancels the pending cells too)
+    terminate = getattr(pool, "terminate_workers", None)  # Python >= 3.14
+    if terminate is not None:  # (it cancels the pending cells too)
         terminate()
         return
     # the workers, read before the shutdown (which lets the pool forget them)
@@ -622,8 +744,9 @@ def _dask(cells, jobs, scheduler):
             except (OSError, TimeoutError) as exc:
                 raise RunnerError(f"Dask scheduler at {scheduler!r} does not answer: {exc}") from None
         else:
-            cluster = LocalCluster(host="127.0.0.1", n_workers=jobs, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+            cluster = LocalCluster(
+                host="127.0.0.1", n_workers=jobs, threads_per_worker=1, processes=True, dashboard_address=None
+            )
             client = Client(cluster)
         with client:
             futures = [client.submit(run_cell, c, pure=False) for c in cells]
@@ -675,7 +798,8 @@ class Runner:
                 raise RunnerError(
                     f"--out {self.out} holds files but no roacompare manifest (manifest.json), e.g. "
                     f"{', '.join(foreign[:3])}: it is not a results directory of roacompare, and its files are "
-                    f"not ours to mix with or delete; choose a new or empty directory for --out")
+                    f"not ours to mix with or delete; choose a new or empty directory for --out"
+                )
         self.out.mkdir(parents=True, exist_ok=True)
         if fresh and self.manifest_path.exists():
             self._remove_own_files()
@@ -694,8 +818,13 @@ class Runner:
                 path.unlink()
 
     def _check_manifest(self) -> dict:
-        mine = {"code_version": code_version(), "seed": self.seed, "profile": self.profile, "experiments": {},
-                "files": ["manifest.json"]}
+        mine = {
+            "code_version": code_version(),
+            "seed": self.seed,
+            "profile": self.profile,
+            "experiments": {},
+            "files": ["manifest.json"],
+        }
         if not self.manifest_path.exists():
             if self.runs_path.exists():
                 raise RunnerError(f"{self.runs_path} exists without a manifest; use another --out")
@@ -703,8 +832,10 @@ class Runner:
         old = json.loads(self.manifest_path.read_text())
         for key in ("code_version", "seed", "profile"):
             if old.get(key) != mine[key]:
-                raise RunnerError(f"{self.out} holds results of another {key.replace('_', ' ')} "
-                                  f"({old.get(key)!r}, now {mine[key]!r}); use --fresh or another --out")
+                raise RunnerError(
+                    f"{self.out} holds results of another {key.replace('_', ' ')} "
+                    f"({old.get(key)!r}, now {mine[key]!r}); use --fresh or another --out"
+                )
         mine["experiments"] = dict(old.get("experiments", {}))
         mine["inputs"] = dict(old.get("inputs", {}))
         mine["specs"] = dict(old.get("specs", {}))
@@ -732,9 +863,11 @@ class Runner:
         changed = [k for k, v in fingerprints.items() if k in old and old[k] != v]
         if changed:
             what = ", ".join(f"{k.split(':', 1)[0]} {k.split(':', 1)[1]!r}" for k in changed)
-            raise RunnerError(f"{self.out} holds results computed with another definition of {what} (its "
-                              f"dynamics, limits, parameters, hints or source changed since); use --fresh or "
-                              f"another --out")
+            raise RunnerError(
+                f"{self.out} holds results computed with another definition of {what} (its "
+                f"dynamics, limits, parameters, hints or source changed since); use --fresh or "
+                f"another --out"
+            )
         if any(old.get(k) != v for k, v in fingerprints.items()):
             old.update(fingerprints)
             self._write_manifest()
@@ -743,8 +876,10 @@ class Runner:
         """Record a spec's hash, refusing a different spec of the same name."""
         old = self.manifest["experiments"].get(spec["name"])
         if old is not None and old != spec["spec_hash"]:
-            raise RunnerError(f"{self.out} holds results of experiment {spec['name']!r} from a different spec "
-                              f"(hash {old}, now {spec['spec_hash']}); use --fresh or another --out")
+            raise RunnerError(
+                f"{self.out} holds results of experiment {spec['name']!r} from a different spec "
+                f"(hash {old}, now {spec['spec_hash']}); use --fresh or another --out"
+            )
         self.manifest["experiments"][spec["name"]] = spec["spec_hash"]
         # the resolved spec too: a later command's report describes this experiment from it
         self.manifest.setdefault("specs", {})[spec["name"]] = json.loads(json.dumps(spec))
@@ -755,8 +890,11 @@ class Runner:
         command's) does not hold: name -> resolved spec, as the manifest recorded it (a
         manifest of other code is refused before this, so every experiment has one)."""
         recorded = self.manifest.get("specs", {})
-        return {name: recorded[name] for name, h in self.manifest["experiments"].items()
-                if name not in specs and recorded.get(name, {}).get("spec_hash") == h}
+        return {
+            name: recorded[name]
+            for name, h in self.manifest["experiments"].items()
+            if name not in specs and recorded.get(name, {}).get("spec_hash") == h
+        }
 
     def done(self) -> dict[str, dict]:
         return {r["cell_id"]: r for r in self.runs.rows()}
@@ -764,9 +902,16 @@ class Runner:
     def done_rows(self) -> list[dict]:
         return self.runs.rows()
 
-    def run_experiments(self, specs: dict[str, dict], estimators: dict[str, list[str]], *,
-                        executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
-                        progress: bool = True) -> tuple[int, int]:
+    def run_experiments(
+        self,
+        specs: dict[str, dict],
+        estimators: dict[str, list[str]],
+        *,
+        executor: str = "inprocess",
+        jobs: int = 1,
+        scheduler: str | None = None,
+        progress: bool = True,
+    ) -> tuple[int, int]:
         """Register the specs and run their cells in stages until no kind has new cells.
 
         Returns (computed, skipped) over all stages.
@@ -779,19 +924,32 @@ class Runner:
         stage = 0
         while True:
             rows = self.done_rows()
-            cells = [c for spec in specs.values() for c in expand(spec, estimators[spec["name"]], self.seed, rows)
-                     if c["cell_id"] not in seen]
+            cells = [
+                c
+                for spec in specs.values()
+                for c in expand(spec, estimators[spec["name"]], self.seed, rows)
+                if c["cell_id"] not in seen
+            ]
             if not cells:
                 return computed, skipped
             stage += 1
             seen.update(c["cell_id"] for c in cells)
-            self.cell_order += list(dict.fromkeys(c["cell_id"] for c in cells))   # none seen before
-            c, s = self.run(cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress,
-                            stage=f"stage {stage}")
+            self.cell_order += list(dict.fromkeys(c["cell_id"] for c in cells))  # none seen before
+            c, s = self.run(
+                cells, executor=executor, jobs=jobs, scheduler=scheduler, progress=progress, stage=f"stage {stage}"
+            )
             computed, skipped = computed + c, skipped + s
 
-    def run(self, cells: list[dict], *, executor: str = "inprocess", jobs: int = 1, scheduler: str | None = None,
-            progress: bool = True, stage: str = "cells") -> tuple[int, int]:
+    def run(
+        self,
+        cells: list[dict],
+        *,
+        executor: str = "inprocess",
+        jobs: int = 1,
+        scheduler: str | None = None,
+        progress: bool = True,
+        stage: str = "cells",
+    ) -> tuple[int, int]:
         """Run the cells not on disk yet. Returns (computed, skipped)."""
         if executor not in EXECUTORS:
             raise RunnerError(f"unknown executor {executor!r}; use one of {', '.join(EXECUTORS)}")
@@ -823,8 +981,9 @@ class Progress:
     most every ``every`` seconds (and at the end). Disabled: silent.
     """
 
-    def __init__(self, cells, costs: dict[str, float], *, stage: str, enabled: bool = True, every: float = 30.0,
-                 stream=None):
+    def __init__(
+        self, cells, costs: dict[str, float], *, stage: str, enabled: bool = True, every: float = 30.0, stream=None
+    ):
         self.stream = sys.stderr if stream is None else stream
         self.total = len(cells)
         self.costs = costs
@@ -840,8 +999,14 @@ class Progress:
         if enabled and getattr(self.stream, "isatty", lambda: False)():
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, desc=stage, unit="cell", file=self.stream, dynamic_ncols=True,
-                            bar_format="{desc}: {n_fmt}/{total_fmt} cells |{bar}| {elapsed} elapsed{postfix}")
+            self.bar = tqdm(
+                total=self.total,
+                desc=stage,
+                unit="cell",
+                file=self.stream,
+                dynamic_ncols=True,
+                bar_format="{desc}: {n_fmt}/{total_fmt} cells |{bar}| {elapsed} elapsed{postfix}",
+            )
 
     def eta(self) -> float:
         """Seconds left: the remaining planned cost at the measured time per unit of cost."""
@@ -862,8 +1027,9 @@ class Progress:
         now = time.perf_counter()
         if now - self.last >= self.every or self.n == self.total:
             self.last = now
-            self.stream.write(f"[{self.stage}] {self.n}/{self.total} cells, {now - self.t0:.0f}s elapsed, "
-                              f"~{eta:.0f}s left\n")
+            self.stream.write(
+                f"[{self.stage}] {self.n}/{self.total} cells, {now - self.t0:.0f}s elapsed, ~{eta:.0f}s left\n"
+            )
             self.stream.flush()
 
     def close(self) -> None:
@@ -877,8 +1043,16 @@ def _cache_path() -> Path:
     return base / "roacompare" / "calibration.json"
 
 
-def calibrate(estimator, params: dict, system_name: str, overrides: dict, points_per_dim: int,
-              cache: dict | None = None, progress=None, threads: int | None = None) -> dict:
+def calibrate(
+    estimator,
+    params: dict,
+    system_name: str,
+    overrides: dict,
+    points_per_dim: int,
+    cache: dict | None = None,
+    progress=None,
+    threads: int | None = None,
+) -> dict:
     """Measured seconds of one estimate: ``cold`` (a fresh estimator at K_LQR) and ``warm``
     (the same instance at a gain 2 % away, as inside a PSO). ``estimator`` None is the
     reference ROA. ``threads``: the BLAS / OpenMP threads the probe runs under (a
@@ -890,8 +1064,11 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
     points_per_dim)`` is called before a probe runs (not for a cached one)."""
     from .report import machine_description
 
-    key = json.dumps([code_version(), machine_description(), estimator,
-                      params, system_name, overrides, points_per_dim, threads], sort_keys=True, default=str)
+    key = json.dumps(
+        [code_version(), machine_description(), estimator, params, system_name, overrides, points_per_dim, threads],
+        sort_keys=True,
+        default=str,
+    )
     if cache is not None and key in cache:
         return cache[key]
     if progress:
@@ -909,7 +1086,7 @@ def calibrate(estimator, params: dict, system_name: str, overrides: dict, points
 def _probe(estimator, params, system_name, overrides, points_per_dim) -> dict:
     system = benchmark(system_name, **overrides)
     grid = StateGrid(system, points_per_dim)
-    grid.points, grid.boundary
+    _ = grid.points, grid.boundary  # built outside the timing
     K = lqr_gain(system)
     t0 = time.perf_counter()
     if estimator is None:
@@ -936,8 +1113,9 @@ def _save_cache(cache: dict) -> None:
         pass
 
 
-def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: int = 0, workers: int = 1,
-            progress=None):
+def project(
+    specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: int = 0, workers: int = 1, progress=None
+):
     """Plan a run without running it: cells per experiment and estimator, and the
     projected wall time from calibrated per-estimate costs (:func:`calibrate`), on
     ``workers`` parallel workers.
@@ -957,24 +1135,47 @@ def project(specs: dict[str, dict], estimators: dict[str, list[str]], *, seed: i
         kind = KINDS[spec["kind"]]
         cells = kind.expand(spec, estimators[spec["name"]], seed, [])
         # stage 2 from stand-in stage-1 rows (K_LQR for every synthesized gain)
-        fake = [dict(cell_id=c["cell_id"], experiment=spec["name"], spec_hash=spec["spec_hash"], kind=c["kind"],
-                     benchmark=c["benchmark"], estimator=c.get("estimator", ""), objective=c.get("objective"),
-                     status="ok", K=_lqr_json(c["benchmark"])) for c in cells]
-        more = [c for c in kind.expand(spec, estimators[spec["name"]], seed, fake)
-                if c["cell_id"] not in {x["cell_id"] for x in cells}]
+        fake = [
+            dict(
+                cell_id=c["cell_id"],
+                experiment=spec["name"],
+                spec_hash=spec["spec_hash"],
+                kind=c["kind"],
+                benchmark=c["benchmark"],
+                estimator=c.get("estimator", ""),
+                objective=c.get("objective"),
+                status="ok",
+                K=_lqr_json(c["benchmark"]),
+            )
+            for c in cells
+        ]
+        more = [
+            c
+            for c in kind.expand(spec, estimators[spec["name"]], seed, fake)
+            if c["cell_id"] not in {x["cell_id"] for x in cells}
+        ]
         for c in cells + more:
             t = n = 0.0
             for est, par, b, ov, ppd, count, warm in kind.planned_estimates(c):
                 m = calibrate(est, par, b, ov, ppd, cache, progress, threads=threads)
                 t += count * m["warm" if warm else "cold"]
                 n += count
-            rows.append(dict(experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1,
-                             estimates=n, cpu_s=t))
+            rows.append(
+                dict(
+                    experiment=spec["name"], estimator=c.get("estimator") or "(scoring)", cells=1, estimates=n, cpu_s=t
+                )
+            )
     df = pd.DataFrame(rows, columns=["experiment", "estimator", "cells", "estimates", "cpu_s"])
     df = df.groupby(["experiment", "estimator"], sort=False, as_index=False).sum()
     df["wall_s"] = df["cpu_s"] / workers
-    total = dict(experiment="total", estimator=f"{workers} worker(s)", cells=df["cells"].sum(),
-                 estimates=df["estimates"].sum(), cpu_s=df["cpu_s"].sum(), wall_s=df["cpu_s"].sum() / workers)
+    total = dict(
+        experiment="total",
+        estimator=f"{workers} worker(s)",
+        cells=df["cells"].sum(),
+        estimates=df["estimates"].sum(),
+        cpu_s=df["cpu_s"].sum(),
+        wall_s=df["cpu_s"].sum() / workers,
+    )
     return pd.concat([df, pd.DataFrame([total])], ignore_index=True)
 
 

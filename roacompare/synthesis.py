@@ -95,16 +95,29 @@ class SynthesisResult:
         import json
 
         return {
-            "objective": self.objective, "w1": self.weights[0], "w2": self.weights[1],
-            "K": json.dumps(np.round(self.K, 12).tolist()), "fitness": self.fitness, "J": self.J,
-            "count": self.count, "fraction": self.fraction, "J_lqr": self.J_lqr,
-            "count_lqr": self.count_lqr, "pct_cost": self.pct_cost, "pct_roa": self.pct_roa,
-            "iterations": self.iterations, "evaluations": self.evaluations,
-            "estimates": self.estimates, "stop_reason": self.stop_reason,
-            "pso_parameters": json.dumps(list(self.pso_parameters)), "seed": self.seed,
-            "failures": self.failures, "status": self.estimate.status,
+            "objective": self.objective,
+            "w1": self.weights[0],
+            "w2": self.weights[1],
+            "K": json.dumps(np.round(self.K, 12).tolist()),
+            "fitness": self.fitness,
+            "J": self.J,
+            "count": self.count,
+            "fraction": self.fraction,
+            "J_lqr": self.J_lqr,
+            "count_lqr": self.count_lqr,
+            "pct_cost": self.pct_cost,
+            "pct_roa": self.pct_roa,
+            "iterations": self.iterations,
+            "evaluations": self.evaluations,
+            "estimates": self.estimates,
+            "stop_reason": self.stop_reason,
+            "pso_parameters": json.dumps(list(self.pso_parameters)),
+            "seed": self.seed,
+            "failures": self.failures,
+            "status": self.estimate.status,
             "message": "; ".join(self.messages),
-            "wall_time_s": self.wall_time, "estimate_time_s": self.estimate_time,
+            "wall_time_s": self.wall_time,
+            "estimate_time_s": self.estimate_time,
             "cost_time_s": self.cost_time,
         }
 
@@ -118,8 +131,7 @@ class RoaFitness:
     weights : (w1, w2)
     """
 
-    def __init__(self, system: ControlSystem, estimator: RoaEstimator, grid: StateGrid,
-                 weights: tuple[float, float]):
+    def __init__(self, system: ControlSystem, estimator: RoaEstimator, grid: StateGrid, weights: tuple[float, float]):
         self.system, self.estimator, self.grid = system, estimator, grid
         self.weights = weights
         self.cache: dict[bytes, RoaEstimate] = {}
@@ -132,13 +144,14 @@ class RoaFitness:
         self.J_lqr = lqr_cost(system, self.K_lqr)
         base = self.estimates(self.K_lqr[None])[0]
         if not base.ok:
-            raise EstimationError(f"estimator {estimator.name!r} failed at K_LQR on {system.name!r}: "
-                               f"{base.message}")
+            raise EstimationError(f"estimator {estimator.name!r} failed at K_LQR on {system.name!r}: {base.message}")
         self.lqr_estimate = base
         self.count_lqr = base.count
         if self.count_lqr == 0 and weights[1] != 0:
-            raise ValueError(f"estimator {estimator.name!r} finds an empty ROA at K_LQR on "
-                             f"{system.name!r}: the ROA term |R(K)|/|R(K_LQR)| is undefined")
+            raise ValueError(
+                f"estimator {estimator.name!r} finds an empty ROA at K_LQR on "
+                f"{system.name!r}: the ROA term |R(K)|/|R(K_LQR)| is undefined"
+            )
 
     def estimates(self, Ks: np.ndarray) -> list[RoaEstimate]:
         """Estimates for gains ``(G, m, n)``, computing only those not cached."""
@@ -169,8 +182,13 @@ class RoaFitness:
             return self.estimator.estimate(self.system, K, self.grid)
         except Exception as exc:
             return self.estimator.make_estimate(
-                self.system, K, self.grid, inside=np.zeros(self.grid.n_points, bool), status=Status.FAILED,
-                message=f"{type(exc).__name__}: {exc}")
+                self.system,
+                K,
+                self.grid,
+                inside=np.zeros(self.grid.n_points, bool),
+                status=Status.FAILED,
+                message=f"{type(exc).__name__}: {exc}",
+            )
 
     def __call__(self, X: np.ndarray) -> np.ndarray:
         m, n = self.system.n_inputs, self.system.n_states
@@ -191,11 +209,24 @@ class RoaFitness:
         return F
 
 
-def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str | None = None,
-               particles: int = 20, seed: int = 0, grid: StateGrid | None = None,
-               gain_range=None, max_iter: int = 15000, patience: int = 100, variant: str = "trelea",
-               parameters=None, include_lqr: bool = True, record: bool = False,
-               gbest_update: str = "iteration") -> SynthesisResult:
+def synthesize(
+    system: ControlSystem,
+    estimator,
+    weights=None,
+    *,
+    objective: str | None = None,
+    particles: int = 20,
+    seed: int = 0,
+    grid: StateGrid | None = None,
+    gain_range=None,
+    max_iter: int = 15000,
+    patience: int = 100,
+    variant: str = "trelea",
+    parameters=None,
+    include_lqr: bool = True,
+    record: bool = False,
+    gbest_update: str = "iteration",
+) -> SynthesisResult:
     """Synthesize a gain that minimizes w1 J(K)/J(K_LQR) - w2 |R(K)|/|R(K_LQR)|.
 
     Parameters
@@ -244,7 +275,7 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         weights = OBJECTIVES[objective or "K_O"]
         objective = objective or "K_O"
     try:
-        if isinstance(weights, (str, bytes)):   # "12" would be (1, 2)
+        if isinstance(weights, (str, bytes)):  # "12" would be (1, 2)
             raise TypeError
         w1, w2 = (float(w) for w in weights)
     except (TypeError, ValueError):
@@ -255,8 +286,15 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         raise ValueError(f"objective 'K_LQR' is the Riccati gain, whose weights are (w1, 0); got {weights!r}")
     if objective is None:
         objective = next((k for k, v in OBJECTIVES.items() if v == (w1, w2) and k != "K_LQR"), "custom")
-    check_settings(particles=particles, max_iter=max_iter, patience=patience, variant=variant,
-                   parameters=parameters, seed=seed, gbest_update=gbest_update)
+    check_settings(
+        particles=particles,
+        max_iter=max_iter,
+        patience=patience,
+        variant=variant,
+        parameters=parameters,
+        seed=seed,
+        gbest_update=gbest_update,
+    )
     est = get_estimator(estimator)
     grid = est._check_grid(system, grid)
     est._check_system(system)
@@ -274,9 +312,20 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         K = fit.K_lqr
         res = None
     else:
-        res = pso(fit, lo.ravel(), hi.ravel(), particles=particles, max_iter=max_iter, patience=patience,
-                  variant=variant, parameters=parameters, seed=seed, record=record, gbest_update=gbest_update,
-                  init=fit.K_lqr.reshape(1, -1) if include_lqr else None)
+        res = pso(
+            fit,
+            lo.ravel(),
+            hi.ravel(),
+            particles=particles,
+            max_iter=max_iter,
+            patience=patience,
+            variant=variant,
+            parameters=parameters,
+            seed=seed,
+            record=record,
+            gbest_update=gbest_update,
+            init=fit.K_lqr.reshape(1, -1) if include_lqr else None,
+        )
         K = as_gain(system, res.x.reshape(shape))
     final = fit.estimates(K[None])[0]
     J = lqr_cost(system, K)
@@ -286,19 +335,35 @@ def synthesize(system: ControlSystem, estimator, weights=None, *, objective: str
         Jv = lqr_costs(system, Ks)
         # -1 where there is no ROA size: an unstable gain, an unweighted ROA term, or a
         # failed estimate (a 0 would read as a genuine empty set, e.g. on a Pareto front)
-        ests = [fit.cache[np.ascontiguousarray(k).tobytes()] if np.isfinite(j) and w2 != 0 else None
-                for k, j in zip(Ks, Jv)]
+        ests = [
+            fit.cache[np.ascontiguousarray(k).tobytes()] if np.isfinite(j) and w2 != 0 else None for k, j in zip(Ks, Jv)
+        ]
         counts = np.array([e.count if e is not None and e.ok else -1 for e in ests])
         visited = {"K": Ks, "J": Jv, "count": counts, "fitness": res.visited_fitness}
     count = final.count if final.ok else 0
     return SynthesisResult(
-        objective=objective, weights=(w1, w2), K=K, fitness=float(fit(K.reshape(1, -1))[0]), J=J,
-        count=count, fraction=count / grid.n_points, J_lqr=fit.J_lqr, count_lqr=fit.count_lqr,
+        objective=objective,
+        weights=(w1, w2),
+        K=K,
+        fitness=float(fit(K.reshape(1, -1))[0]),
+        J=J,
+        count=count,
+        fraction=count / grid.n_points,
+        J_lqr=fit.J_lqr,
+        count_lqr=fit.count_lqr,
         pct_cost=100.0 * (J / fit.J_lqr - 1.0),
         pct_roa=100.0 * (count / fit.count_lqr - 1.0) if fit.count_lqr else float("nan"),
-        iterations=0 if res is None else res.iterations, evaluations=0 if res is None else res.evaluations,
-        estimates=fit.calls, stop_reason="riccati" if res is None else res.stop_reason,
-        pso_parameters=() if res is None else res.parameters, seed=int(seed),
-        wall_time=time.perf_counter() - t0, estimate_time=fit.estimate_time, cost_time=fit.cost_time,
+        iterations=0 if res is None else res.iterations,
+        evaluations=0 if res is None else res.evaluations,
+        estimates=fit.calls,
+        stop_reason="riccati" if res is None else res.stop_reason,
+        pso_parameters=() if res is None else res.parameters,
+        seed=int(seed),
+        wall_time=time.perf_counter() - t0,
+        estimate_time=fit.estimate_time,
+        cost_time=fit.cost_time,
         failures=fit.failures,
-        estimate=final, visited=visited, messages=tuple(fit.messages))
+        estimate=final,
+        visited=visited,
+        messages=tuple(fit.messages),
+    )

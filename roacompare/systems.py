@@ -20,17 +20,17 @@ import dataclasses
 import math
 import numbers
 import warnings
+from collections.abc import Callable, Mapping
 from dataclasses import KW_ONLY, dataclass, field
 from functools import cached_property
 from importlib.metadata import entry_points
 from types import MappingProxyType
-from typing import Any, Callable, Mapping
+from typing import Any
 
 import numpy as np
 import scipy.signal
 
-__all__ = ["ControlSystem", "Param", "benchmark", "benchmarks", "register_system", "HINTS",
-           "SYSTEM_ENTRY_POINT_GROUP"]
+__all__ = ["ControlSystem", "Param", "benchmark", "benchmarks", "register_system", "HINTS", "SYSTEM_ENTRY_POINT_GROUP"]
 
 #: Sampling time of every discrete closed loop and of the ZOH discretization (s).
 TAU = 0.01
@@ -41,14 +41,25 @@ SYSTEM_ENTRY_POINT_GROUP = "roacompare.systems"
 #: checked by :data:`_HINT_VALUES`) and a plug-in estimator's own hints, whose names are
 #: namespaced ``"<estimator>.<name>"`` (e.g. ``"my_estimator.depth"``, read with
 #: ``system.hint("my_estimator.depth", default)``; their values are the plug-in's to check).
-HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType({
-    "horizon": (1000, "steps of tau the reference ROA simulates a grid point before calling it undecided "
-                      "(and re-simulating it with a doubling horizon)"),
-    "converge_radius": (0.02, "radius, in domain-scaled coordinates x / max(|lo|, |hi|), of the ball that "
-                              "counts as converged to the origin"),
-    "neural_horizon": (100, "steps the neural estimator simulates its gap states (the reference code's 100; "
-                            "slow closed loops need more)"),
-})
+HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType(
+    {
+        "horizon": (
+            1000,
+            "steps of tau the reference ROA simulates a grid point before calling it undecided "
+            "(and re-simulating it with a doubling horizon)",
+        ),
+        "converge_radius": (
+            0.02,
+            "radius, in domain-scaled coordinates x / max(|lo|, |hi|), of the ball that "
+            "counts as converged to the origin",
+        ),
+        "neural_horizon": (
+            100,
+            "steps the neural estimator simulates its gap states (the reference code's 100; "
+            "slow closed loops need more)",
+        ),
+    }
+)
 
 
 def _steps(v):
@@ -65,8 +76,9 @@ def _radius(v):
 
 #: The admissible values of each hint of :data:`HINTS`: ``name -> check(value)``, the
 #: value as stored or a ValueError saying what the hint must be.
-_HINT_VALUES: Mapping[str, Callable[[Any], Any]] = MappingProxyType({
-    "horizon": _steps, "converge_radius": _radius, "neural_horizon": _steps})
+_HINT_VALUES: Mapping[str, Callable[[Any], Any]] = MappingProxyType(
+    {"horizon": _steps, "converge_radius": _radius, "neural_horizon": _steps}
+)
 
 
 def _namespaced(name) -> bool:
@@ -91,8 +103,10 @@ def _check_hints(hints) -> tuple[dict[str, Any], list[str]]:
         elif _namespaced(k):
             out[k] = v
         else:
-            problems.append(f"unknown hint {k!r}; known hints: {', '.join(HINTS)} (a plug-in estimator's "
-                            f"own hint is named '<estimator>.<name>')")
+            problems.append(
+                f"unknown hint {k!r}; known hints: {', '.join(HINTS)} (a plug-in estimator's "
+                f"own hint is named '<estimator>.<name>')"
+            )
     return out, problems
 
 
@@ -129,8 +143,10 @@ class Param:
             raise ValueError(f"parameter {name!r} of {system!r} must be a finite number, got {value!r}")
         v = float(value)
         if not (self.low <= v <= self.high) or (self.positive and not v > 0):
-            raise ValueError(f"parameter {name!r} of {system!r} must be in {self.range_text()}"
-                             f"{' ' + self.unit if self.unit else ''}, got {v!r}")
+            raise ValueError(
+                f"parameter {name!r} of {system!r} must be in {self.range_text()}"
+                f"{' ' + self.unit if self.unit else ''}, got {v!r}"
+            )
         return v
 
     def range_text(self) -> str:
@@ -208,7 +224,7 @@ class ControlSystem:
     polynomial: bool = False
     description: str = ""
     tau: float = TAU
-    _factory: Callable[..., "ControlSystem"] | None = field(default=None, repr=False)
+    _factory: Callable[..., ControlSystem] | None = field(default=None, repr=False)
 
     def __post_init__(self):
         def frozen(a, ndmin):
@@ -224,8 +240,9 @@ class ControlSystem:
         try:
             lo, hi = (frozen(a, 1) for a in self.domain)
         except (TypeError, ValueError):
-            raise ValueError(f"system {self.name!r}: domain must be (lo, hi), two sequences of numbers, "
-                             f"got {self.domain!r}") from None
+            raise ValueError(
+                f"system {self.name!r}: domain must be (lo, hi), two sequences of numbers, got {self.domain!r}"
+            ) from None
         n = lo.shape[0]
         u_max = frozen(self.u_max, 1)
         m = u_max.shape[0]
@@ -246,17 +263,14 @@ class ControlSystem:
                 if not sym or (w[0] <= 0 if strict else w[0] < -tol):
                     what = "positive definite" if strict else "positive semidefinite"
                     problems.append(f"{name} must be symmetric {what} (eigenvalues {np.round(w, 6).tolist()})")
-        if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi) \
-                or not np.all(np.isfinite(lo) & np.isfinite(hi)):
+        if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi) or not np.all(np.isfinite(lo) & np.isfinite(hi)):
             problems.append(f"domain must be two finite arrays of shape ({n},) with lo < hi")
         elif not (np.all(lo <= 0) and np.all(hi >= 0)):
             problems.append("the domain must contain the origin")
         if m == 0 or not np.all(np.isfinite(u_max) & (u_max > 0)):
             problems.append(f"u_max must be {max(m, 1)} positive finite limit(s)")
-        state_names = tuple(self.state_names) if self.state_names is not None else \
-            tuple(f"x{i}" for i in range(n))
-        input_names = tuple(self.input_names) if self.input_names is not None else \
-            tuple(f"u{j}" for j in range(m))
+        state_names = tuple(self.state_names) if self.state_names is not None else tuple(f"x{i}" for i in range(n))
+        input_names = tuple(self.input_names) if self.input_names is not None else tuple(f"u{j}" for j in range(m))
         if len(state_names) != n or len(input_names) != m:
             problems.append("state_names/input_names do not match the dimensions")
         ppd = POINTS_PER_DIM.get(n, 7) if self.points_per_dim is None else self.points_per_dim
@@ -273,8 +287,15 @@ class ControlSystem:
             spec = v if isinstance(v, Param) else Param(float(v) if _is_number(v) else v)
             spec.check(k, spec.default, self.name)
             specs[k] = spec
-        for k, v in dict(Q=Q, R=R, domain=(lo, hi), u_max=u_max, state_names=state_names,
-                         input_names=input_names, points_per_dim=int(ppd)).items():
+        for k, v in dict(
+            Q=Q,
+            R=R,
+            domain=(lo, hi),
+            u_max=u_max,
+            state_names=state_names,
+            input_names=input_names,
+            points_per_dim=int(ppd),
+        ).items():
             object.__setattr__(self, k, v)
         object.__setattr__(self, "param_specs", MappingProxyType(specs))
         object.__setattr__(self, "params", MappingProxyType({k: p.default for k, p in specs.items()}))
@@ -288,11 +309,14 @@ class ControlSystem:
         try:
             f0 = np.asarray(self.f(x0, u0), dtype=float)
         except Exception as exc:
-            raise ValueError(f"system {self.name!r}: f(x, u) fails on x of shape (1, {n}), u of shape (1, {m}): "
-                             f"{type(exc).__name__}: {exc}") from exc
+            raise ValueError(
+                f"system {self.name!r}: f(x, u) fails on x of shape (1, {n}), u of shape (1, {m}): "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
         if f0.shape != (1, n):
-            raise ValueError(f"system {self.name!r}: f(x, u) must return shape (..., {n}), got {f0.shape} "
-                             f"for x of shape (1, {n})")
+            raise ValueError(
+                f"system {self.name!r}: f(x, u) must return shape (..., {n}), got {f0.shape} for x of shape (1, {n})"
+            )
         if not np.allclose(f0, 0.0, atol=1e-9 * (1 + np.abs(hi).max())):
             raise ValueError(f"system {self.name!r}: the origin must be an equilibrium, f(0, 0) = {f0[0].tolist()}")
         self._check_hold(lo, hi, u_max)
@@ -310,8 +334,10 @@ class ControlSystem:
         if not hasattr(self._model, "hold"):
             return
         if not callable(self._model.hold):
-            raise ValueError(f"system {self.name!r}: f.hold must be callable (hold(u) -> function of x), "
-                             f"got {type(self._model.hold).__name__}")
+            raise ValueError(
+                f"system {self.name!r}: f.hold must be callable (hold(u) -> function of x), "
+                f"got {type(self._model.hold).__name__}"
+            )
         x = np.stack([np.zeros_like(lo), 0.3 * hi - 0.2 * lo])
         u = np.stack([np.zeros_like(u_max), 0.4 * u_max])
         try:
@@ -320,8 +346,10 @@ class ControlSystem:
             raise ValueError(f"system {self.name!r}: f.hold(u)(x) fails: {type(exc).__name__}: {exc}") from exc
         full = np.asarray(self.f(x, u), dtype=float)
         if held.shape != full.shape or not np.allclose(held, full, rtol=1e-12, atol=1e-12):
-            raise ValueError(f"system {self.name!r}: f.hold(u)(x) must equal f(x, u); at x = {x[1].tolist()}, "
-                             f"u = {u[1].tolist()} it gives {held.tolist()} against {full.tolist()}")
+            raise ValueError(
+                f"system {self.name!r}: f.hold(u)(x) must equal f(x, u); at x = {x[1].tolist()}, "
+                f"u = {u[1].tolist()} it gives {held.tolist()} against {full.tolist()}"
+            )
 
     def _default_gain_range(self):
         from .lqr import lqr_gain
@@ -329,8 +357,10 @@ class ControlSystem:
         try:
             K = lqr_gain(self)
         except (ValueError, np.linalg.LinAlgError) as exc:
-            raise ValueError(f"system {self.name!r}: no gain_range given and no LQR gain to centre one on "
-                             f"({exc}); pass gain_range=(lo, hi)") from None
+            raise ValueError(
+                f"system {self.name!r}: no gain_range given and no LQR gain to centre one on "
+                f"({exc}); pass gain_range=(lo, hi)"
+            ) from None
         w = np.maximum(np.abs(K), 1.0)
         return K - w, K + w
 
@@ -369,10 +399,17 @@ class ControlSystem:
         except TypeError:  # an unhashable callable: its identity
             model = id(model)
         lo, hi = self.domain
-        return (self.name, model, tuple(sorted((k, float(v)) for k, v in self.params.items())),
-                np.asarray(lo, float).tobytes(), np.asarray(hi, float).tobytes(),
-                np.ravel(self.u_max).astype(float).tobytes(), np.asarray(self.Q, float).tobytes(),
-                np.asarray(self.R, float).tobytes(), float(self.tau))
+        return (
+            self.name,
+            model,
+            tuple(sorted((k, float(v)) for k, v in self.params.items())),
+            np.asarray(lo, float).tobytes(),
+            np.asarray(hi, float).tobytes(),
+            np.ravel(self.u_max).astype(float).tobytes(),
+            np.asarray(self.Q, float).tobytes(),
+            np.asarray(self.R, float).tobytes(),
+            float(self.tau),
+        )
 
     def hint(self, key: str, default=None):
         """The system's value of a hint (:data:`HINTS`), else its documented fallback
@@ -383,8 +420,9 @@ class ControlSystem:
         if key in HINTS:
             return HINTS[key][0]
         if default is None:
-            raise KeyError(f"system {self.name!r} has no hint {key!r} and there is no fallback; "
-                           f"known hints: {', '.join(HINTS)}")
+            raise KeyError(
+                f"system {self.name!r} has no hint {key!r} and there is no fallback; known hints: {', '.join(HINTS)}"
+            )
         return default
 
     # -- dynamics ---------------------------------------------------------------
@@ -431,14 +469,13 @@ class ControlSystem:
         """``(A_tau, B_tau)``: zero-order-hold discretization of the linearization."""
         A, B = self.linearization
         n = self.n_states
-        Ad, Bd, *_ = scipy.signal.cont2discrete((A, B, np.eye(n), np.zeros((n, self.n_inputs))),
-                                                self.tau, method="zoh")
+        Ad, Bd, *_ = scipy.signal.cont2discrete((A, B, np.eye(n), np.zeros((n, self.n_inputs))), self.tau, method="zoh")
         Ad.setflags(write=False)
         Bd.setflags(write=False)
         return Ad, Bd
 
     # -- variants ---------------------------------------------------------------
-    def with_params(self, **overrides: float) -> "ControlSystem":
+    def with_params(self, **overrides: float) -> ControlSystem:
         """The same system with some parameters changed.
 
         A registered system is rebuilt by its factory (so quantities it derives from
@@ -453,8 +490,10 @@ class ControlSystem:
         merged = dict(self.params)
         for key, value in overrides.items():
             if key not in self.param_specs:
-                raise ValueError(f"system {self.name!r} has no parameter {key!r}; parameters: "
-                                 f"{', '.join(self.param_specs) or 'none'}")
+                raise ValueError(
+                    f"system {self.name!r} has no parameter {key!r}; parameters: "
+                    f"{', '.join(self.param_specs) or 'none'}"
+                )
             merged[key] = self.param_specs[key].check(key, value, self.name)
         if self._factory is not None:
             return _finish(self._factory(**merged), self.name, self._factory)
@@ -465,8 +504,7 @@ class ControlSystem:
 
     # -- the control ecosystem ----------------------------------------------------
     @classmethod
-    def from_statespace(cls, ss, *, domain, u_max, name: str = "statespace", Q=None, R=None,
-                        **kwargs) -> "ControlSystem":
+    def from_statespace(cls, ss, *, domain, u_max, name: str = "statespace", Q=None, R=None, **kwargs) -> ControlSystem:
         """A linear plant with input saturation from a ``control.StateSpace``
         (python-control, the ``control`` extra).
 
@@ -560,15 +598,17 @@ def _values(system: str, specs: Mapping[str, Param], overrides: Mapping[str, Any
     unknown = [k for k in overrides if k not in specs]
     if unknown:
         raise ValueError(f"system {system!r} has no parameter {unknown[0]!r}; parameters: {', '.join(specs)}")
-    return {k: dataclasses.replace(p, default=p.check(k, overrides[k], system)) if k in overrides else p
-            for k, p in specs.items()}
+    return {
+        k: dataclasses.replace(p, default=p.check(k, overrides[k], system)) if k in overrides else p
+        for k, p in specs.items()
+    }
 
 
 # --------------------------------------------------------------------------------------
 # Registry (entry points, loaded lazily)
 # --------------------------------------------------------------------------------------
 
-_FACTORIES: dict[str, Callable[..., ControlSystem] | None] = {}   # None: entry point not loaded yet
+_FACTORIES: dict[str, Callable[..., ControlSystem] | None] = {}  # None: entry point not loaded yet
 _EP: dict[str, Any] = {}
 _LOADED = False
 #: The paper's order, then the validation benchmark; other systems follow by name.
@@ -582,8 +622,12 @@ def _scan() -> None:
     _LOADED = True
     for ep in sorted(entry_points(group=SYSTEM_ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
         if ep.name in _EP and _EP[ep.name].value != ep.value:
-            warnings.warn(f"roacompare refused system plug-in {ep.name!r} ({ep.value}): the name is taken by "
-                          f"{_EP[ep.name].value}", UserWarning, stacklevel=3)
+            warnings.warn(
+                f"roacompare refused system plug-in {ep.name!r} ({ep.value}): the name is taken by "
+                f"{_EP[ep.name].value}",
+                UserWarning,
+                stacklevel=3,
+            )
             continue
         _EP[ep.name] = ep
         _FACTORIES.setdefault(ep.name, None)
@@ -650,8 +694,9 @@ def benchmark(name: str, **overrides: float) -> ControlSystem:
         try:
             factory = _EP[name].load()
         except Exception as exc:
-            raise ValueError(f"system plug-in {name!r} ({_EP[name].value}) does not load: "
-                             f"{type(exc).__name__}: {exc}") from exc
+            raise ValueError(
+                f"system plug-in {name!r} ({_EP[name].value}) does not load: {type(exc).__name__}: {exc}"
+            ) from exc
         _FACTORIES[name] = factory
     system = factory()
     if not isinstance(system, ControlSystem):
@@ -671,6 +716,7 @@ def _finish(system: ControlSystem, name: str, factory) -> ControlSystem:
 # The built-in benchmarks (registered through the entry-point group, like plug-ins)
 # --------------------------------------------------------------------------------------
 
+
 def _builtin(name, specs, rhs, *, u_max, **fields):
     """The factory of a built-in benchmark, ``factory(**params) -> ControlSystem``
     (registered through the entry-point group like any plug-in). ``u_max``: the input
@@ -682,8 +728,9 @@ def _builtin(name, specs, rhs, *, u_max, **fields):
         return ControlSystem(name, rhs, params=p, u_max=limits, **fields)
 
     factory.__name__ = factory.__qualname__ = name
-    factory.__doc__ = (f"The ``{name}`` benchmark (registered as ``{name}``); ``params`` override its "
-                       f"defaults: {', '.join(specs)}.")
+    factory.__doc__ = (
+        f"The ``{name}`` benchmark (registered as ``{name}``); ``params`` override its defaults: {', '.join(specs)}."
+    )
     return factory
 
 
@@ -695,8 +742,11 @@ def _stack(*cols):
     the model 4 times per step); anything else (scalars, Interval, Dual, object arrays of
     Taylor polynomials) goes through ``np.stack``, which those types override."""
     first = cols[0]
-    if type(first) is np.ndarray and first.dtype.kind == "f" and \
-            all(type(c) is np.ndarray and c.shape == first.shape and c.dtype == first.dtype for c in cols):
+    if (
+        type(first) is np.ndarray
+        and first.dtype.kind == "f"
+        and all(type(c) is np.ndarray and c.shape == first.shape and c.dtype == first.dtype for c in cols)
+    ):
         out = np.empty(first.shape + (len(cols),), first.dtype)
         for i, c in enumerate(cols):
             out[..., i] = c
@@ -717,9 +767,12 @@ def _pendulum_params(mass, length, friction, mass_doc, limit_doc):
 
 
 _PENDULUM_A = _pendulum_params(
-    0.15, 0.5, 0.1, "pendulum mass; Richards et al. (2018) safe_learning example",
-    "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed when the mass is overridden "
-    "(paper Fig. 2)")
+    0.15,
+    0.5,
+    0.1,
+    "pendulum mass; Richards et al. (2018) safe_learning example",
+    "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed when the mass is overridden (paper Fig. 2)",
+)
 
 
 def _pendulum_a_rhs(x, u, p):
@@ -727,45 +780,64 @@ def _pendulum_a_rhs(x, u, p):
     inertia = p["mass"] * p["length"] ** 2
     theta = np.pi * x[..., 0]
     omega = 2 * np.pi * x[..., 1]
-    acc = (p["gravity"] / p["length"]) * np.sin(theta) - (p["friction"] / inertia) * omega \
+    acc = (
+        (p["gravity"] / p["length"]) * np.sin(theta)
+        - (p["friction"] / inertia) * omega
         + (p["u_max"] / inertia) * u[..., 0]
+    )
     return _stack(omega / np.pi, acc / (2 * np.pi))
 
 
 pendulum_a = _builtin(
-    "pendulum_a", _PENDULUM_A, _pendulum_a_rhs,
-    domain=([-1.0, -1.0], [1.0, 1.0]), u_max=[1.0],
+    "pendulum_a",
+    _PENDULUM_A,
+    _pendulum_a_rhs,
+    domain=([-1.0, -1.0], [1.0, 1.0]),
+    u_max=[1.0],
     gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
-    state_names=("theta/pi", "omega/(2 pi)"), input_names=("torque/u_max",),
+    state_names=("theta/pi", "omega/(2 pi)"),
+    input_names=("torque/u_max",),
     hints={"horizon": 500},
     description=(
         "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
         "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
-        "torque limit u_max = m g l sin 60deg. Domain [-1, 1]^2 as in the reference."))
+        "torque limit u_max = m g l sin 60deg. Domain [-1, 1]^2 as in the reference."
+    ),
+)
 
 
-_PENDULUM_B = _pendulum_params(1.0, 1.0, 1.0, "pendulum mass (paper Table 2, pendulum B)",
-                               "torque limit m g l sin(60 deg) at the nominal parameters")
+_PENDULUM_B = _pendulum_params(
+    1.0,
+    1.0,
+    1.0,
+    "pendulum mass (paper Table 2, pendulum B)",
+    "torque limit m g l sin(60 deg) at the nominal parameters",
+)
 
 
 def _pendulum_b_rhs(x, u, p):
     inertia = p["mass"] * p["length"] ** 2
     theta, omega = x[..., 0], x[..., 1]
-    acc = (p["gravity"] / p["length"]) * np.sin(theta) - (p["friction"] / inertia) * omega \
-        + u[..., 0] / inertia
+    acc = (p["gravity"] / p["length"]) * np.sin(theta) - (p["friction"] / inertia) * omega + u[..., 0] / inertia
     return _stack(omega, acc)
 
 
 pendulum_b = _builtin(
-    "pendulum_b", _PENDULUM_B, _pendulum_b_rhs,
-    domain=([-3.0, -8.0], [3.0, 8.0]), u_max="u_max",
+    "pendulum_b",
+    _PENDULUM_B,
+    _pendulum_b_rhs,
+    domain=([-3.0, -8.0], [3.0, 8.0]),
+    u_max="u_max",
     gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
-    state_names=("theta [rad]", "omega [rad/s]"), input_names=("torque [N m]",),
+    state_names=("theta [rad]", "omega [rad/s]"),
+    input_names=("torque [N m]",),
     hints={"horizon": 600},
     description=(
         "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
         "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
-        "calibrated so the sampled ROA of K_LQR covers part of the box (see README)."))
+        "calibrated so the sampled ROA of K_LQR covers part of the box (see README)."
+    ),
+)
 
 
 _VEHICLE = {
@@ -800,22 +872,32 @@ _vehicle_rhs.hold = _vehicle_hold
 
 
 vehicle_steering = _builtin(
-    "vehicle_steering", _VEHICLE, _vehicle_rhs,
-    domain=([-12.0, -3.0], [12.0, 3.0]), u_max="delta_max",
+    "vehicle_steering",
+    _VEHICLE,
+    _vehicle_rhs,
+    domain=([-12.0, -3.0], [12.0, 3.0]),
+    u_max="delta_max",
     gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
-    state_names=("y/b", "theta [rad]"), input_names=("delta [rad]",),
+    state_names=("y/b", "theta [rad]"),
+    input_names=("delta [rad]",),
     hints={"horizon": 2500},
     description=(
         "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
         "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
         "alpha = arctan(a tan(delta)/b), normalized: x1 = y/b, x2 = theta, time v0 t/b. "
         "Steering limited to 0.5 rad. Domain |y/b| <= 12, |theta| <= 3 rad, calibrated "
-        "(see README)."))
+        "(see README)."
+    ),
+)
 
 
 _AIRCRAFT = {
-    "elevator_max": Param(0.25, "rad", "elevator deflection limit (about 14 deg); chosen, "
-                          "with the domain, so the ROA is a fraction of the box", positive=True),
+    "elevator_max": Param(
+        0.25,
+        "rad",
+        "elevator deflection limit (about 14 deg); chosen, with the domain, so the ROA is a fraction of the box",
+        positive=True,
+    ),
 }
 
 _AIRCRAFT_A = np.array([[-0.313, 56.7, 0.0], [-0.0139, -0.426, 0.0], [0.0, 56.7, 0.0]])
@@ -835,18 +917,24 @@ def _aircraft_rhs(x, u, p):
 _AIRCRAFT_C = np.array([[0.0, 0.0, 1.0]])
 
 aircraft_pitch = _builtin(
-    "aircraft_pitch", _AIRCRAFT, _aircraft_rhs,
-    domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]), u_max="elevator_max",
+    "aircraft_pitch",
+    _AIRCRAFT,
+    _aircraft_rhs,
+    domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]),
+    u_max="elevator_max",
     Q=2.0 * _AIRCRAFT_C.T @ _AIRCRAFT_C,
     gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
     state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
     input_names=("delta_e [rad]",),
-    hints={"horizon": 3000, "neural_horizon": 1000}, polynomial=True,
+    hints={"horizon": 3000, "neural_horizon": 1000},
+    polynomial=True,
     description=(
         "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
         "rate, pitch angle) with a saturated elevator; the saturation is the only "
         "nonlinearity. Q = 2 C^T C with C = [0 0 1], R = 1. Domain and elevator limit "
-        "calibrated (see README)."))
+        "calibrated (see README)."
+    ),
+)
 
 
 _VDP = {
@@ -861,13 +949,20 @@ def _vdp_rhs(x, u, p):
 
 
 van_der_pol = _builtin(
-    "van_der_pol", _VDP, _vdp_rhs,
-        domain=([-3.0, -3.0], [3.0, 3.0]), u_max="u_max",
-        gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
-        state_names=("x1", "x2"), input_names=("u",),
-        hints={"horizon": 1500}, polynomial=True,
-        description=(
-            "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
-            "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "
-            "paper: the estimator-validation benchmark with polynomial dynamics. The gain "
-            "range is ours."))
+    "van_der_pol",
+    _VDP,
+    _vdp_rhs,
+    domain=([-3.0, -3.0], [3.0, 3.0]),
+    u_max="u_max",
+    gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
+    state_names=("x1", "x2"),
+    input_names=("u",),
+    hints={"horizon": 1500},
+    polynomial=True,
+    description=(
+        "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
+        "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "
+        "paper: the estimator-validation benchmark with polynomial dynamics. The gain "
+        "range is ours."
+    ),
+)

@@ -48,7 +48,7 @@ def default_jobs(executor=None) -> int:
             jobs = int(env)
         except ValueError:
             jobs = 0
-        if jobs < 1:   # as --jobs: a count of 0 or less is refused, not raised to 1
+        if jobs < 1:  # as --jobs: a count of 0 or less is refused, not raised to 1
             raise ValueError(f"the environment variable ROACOMPARE_JOBS must be an integer >= 1, got {env!r}")
         return jobs
     return min(os.cpu_count() or 1, 8)
@@ -76,8 +76,11 @@ def list_everything() -> str:
         except ValueError as exc:
             lines.append(f"  {name:14s} refused: {exc}")
             continue
-        caps = [c for c in ("certified", "supports_batch", "supports_device", "stochastic", "requires_polynomial")
-                if getattr(cls, c)]
+        caps = [
+            c
+            for c in ("certified", "supports_batch", "supports_device", "stochastic", "requires_polynomial")
+            if getattr(cls, c)
+        ]
         if cls.certifier_modes:
             caps.append("modes " + "/".join(cls.certifier_modes))
         state = "available" if name in usable else f"needs {', '.join(missing_modules(cls))}"
@@ -90,8 +93,11 @@ def list_everything() -> str:
         except (ValueError, TypeError) as exc:
             lines.append(f"  {name:18s} does not build: {exc}")
     lines.append("profiles:")
-    for p, what in (("smoke", "seconds: CI"), ("quick", "minutes: the default, every estimator"),
-                    ("paper", "the paper's protocol: 30 runs, max_iter 15000, patience 100, 251-point grids")):
+    for p, what in (
+        ("smoke", "seconds: CI"),
+        ("quick", "minutes: the default, every estimator"),
+        ("paper", "the paper's protocol: 30 runs, max_iter 15000, patience 100, 251-point grids"),
+    ):
         lines.append(f"  {p:8s} {what}")
     return "\n".join(lines)
 
@@ -99,30 +105,57 @@ def list_everything() -> str:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m roacompare.tables", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"roacompare {__version__}")
-    parser.add_argument("--list", action="store_true",
-                        help="list experiments, estimators, systems and profiles, then exit")
-    parser.add_argument("--plan", action="store_true",
-                        help="print the cells per experiment and estimator and the projected wall time (from a "
-                             "short, cached calibration probe per estimator and system), run nothing, exit")
-    parser.add_argument("--workers", type=int, default=None,
-                        help="with --plan: project for this many workers (default --jobs)")
-    parser.add_argument("--experiment", action="append", metavar="NAME",
-                        help=f"experiment(s) to run (repeatable); default: all of {', '.join(available_experiments())}")
-    parser.add_argument("--estimator", action="append", metavar="NAME",
-                        help="estimator(s) (repeatable); default: the installed ones each profile lists")
-    parser.add_argument("--system", action="append", metavar="NAME",
-                        help="run on these systems (repeatable) instead of each spec's benchmarks; see --list")
+    parser.add_argument(
+        "--list", action="store_true", help="list experiments, estimators, systems and profiles, then exit"
+    )
+    parser.add_argument(
+        "--plan",
+        action="store_true",
+        help="print the cells per experiment and estimator and the projected wall time (from a "
+        "short, cached calibration probe per estimator and system), run nothing, exit",
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="with --plan: project for this many workers (default --jobs)"
+    )
+    parser.add_argument(
+        "--experiment",
+        action="append",
+        metavar="NAME",
+        help=f"experiment(s) to run (repeatable); default: all of {', '.join(available_experiments())}",
+    )
+    parser.add_argument(
+        "--estimator",
+        action="append",
+        metavar="NAME",
+        help="estimator(s) (repeatable); default: the installed ones each profile lists",
+    )
+    parser.add_argument(
+        "--system",
+        action="append",
+        metavar="NAME",
+        help="run on these systems (repeatable) instead of each spec's benchmarks; see --list",
+    )
     parser.add_argument("--profile", default="quick", help=f"one of {', '.join(PROFILES)} (default quick)")
     parser.add_argument("--out", default="results", help="output directory (default results/)")
-    parser.add_argument("--jobs", type=int, default=None,
-                        help="parallel worker processes (default: $ROACOMPARE_JOBS, else the number of CPUs, "
-                             "at most 8)")
-    parser.add_argument("--executor", default=None, choices=["inprocess", "processes", "dask"],
-                        help="default: processes when --jobs > 1, else inprocess")
+    parser.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="parallel worker processes (default: $ROACOMPARE_JOBS, else the number of CPUs, at most 8)",
+    )
+    parser.add_argument(
+        "--executor",
+        default=None,
+        choices=["inprocess", "processes", "dask"],
+        help="default: processes when --jobs > 1, else inprocess",
+    )
     parser.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a local cluster)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fresh", action="store_true",
-                        help="remove the results roacompare wrote in --out first (only files its manifest lists)")
+    parser.add_argument(
+        "--fresh",
+        action="store_true",
+        help="remove the results roacompare wrote in --out first (only files its manifest lists)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar or progress lines")
     parser.add_argument("--no-plots", action="store_true", help="do not write the figures (PNG)")
     parser.add_argument("--plots", action="store_true", help=argparse.SUPPRESS)  # figures are the default now
@@ -145,8 +178,9 @@ def main(argv=None) -> int:
     if args.workers is not None and not args.plan:
         parser.error("--workers is for --plan (a run's workers are --jobs)")
     if args.executor == "inprocess" and args.jobs is not None and args.jobs > 1:
-        parser.error(f"--executor inprocess runs one cell at a time; --jobs {args.jobs} needs "
-                     f"--executor processes or dask")
+        parser.error(
+            f"--executor inprocess runs one cell at a time; --jobs {args.jobs} needs --executor processes or dask"
+        )
     executor = args.executor or ("processes" if jobs > 1 else "inprocess")
     if args.scheduler and executor != "dask":
         parser.error("--scheduler needs --executor dask")
@@ -158,8 +192,11 @@ def main(argv=None) -> int:
 
             def note(est, b, ppd):
                 if not args.quiet:
-                    print(f"calibrating {est or 'reference'} on {b} ({ppd} points per axis) ...",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"calibrating {est or 'reference'} on {b} ({ppd} points per axis) ...",
+                        file=sys.stderr,
+                        flush=True,
+                    )
 
             table = project(specs, ests, seed=args.seed, workers=workers, progress=note)
         except (SpecError, RunnerError, ValueError, ImportError) as exc:
@@ -175,14 +212,27 @@ def main(argv=None) -> int:
     command = " ".join(["python -m roacompare.tables"] + argv_list)
     try:
         tables, specs, written, computed, skipped, wall = execute(
-            args.experiment or _paper_order(available_experiments(), args.profile, args.system), profile=args.profile,
-            estimators=args.estimator, systems=args.system, out=out, seed=args.seed, fresh=args.fresh, jobs=jobs,
-            executor=executor, scheduler=args.scheduler, progress=not args.quiet, plots=not args.no_plots,
-            command=command, notes=notes)
+            args.experiment or _paper_order(available_experiments(), args.profile, args.system),
+            profile=args.profile,
+            estimators=args.estimator,
+            systems=args.system,
+            out=out,
+            seed=args.seed,
+            fresh=args.fresh,
+            jobs=jobs,
+            executor=executor,
+            scheduler=args.scheduler,
+            progress=not args.quiet,
+            plots=not args.no_plots,
+            command=command,
+            notes=notes,
+        )
     except KeyboardInterrupt:
         n = len(pd.read_csv(out / "runs.csv")) if (out / "runs.csv").exists() else 0
-        print(f"\ninterrupted: {n} finished rows kept in {out / 'runs.csv'}; rerun the same command to resume",
-              file=sys.stderr)
+        print(
+            f"\ninterrupted: {n} finished rows kept in {out / 'runs.csv'}; rerun the same command to resume",
+            file=sys.stderr,
+        )
         return 130
     except (SpecError, RunnerError, ValueError, ImportError) as exc:
         print(f"error: {exc}", file=sys.stderr)
@@ -193,16 +243,20 @@ def main(argv=None) -> int:
     summary = summary_tables(tables, specs, runs)
     print(format_summary(summary))
     n_failed = int((runs["status"] == Status.FAILED).sum())
-    print(f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
-          f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else ""))
+    print(
+        f"\n{computed} cells computed, {skipped} read back from {out / 'runs.csv'} "
+        f"in {wall:.1f}s" + (f"; {n_failed} failed (see the message column)" if n_failed else "")
+    )
     print(f"wrote {len(written)} files to {out}/ (report: {out / 'report.md'})")
     # a table asked for and not produced because every run of an estimator failed is the
     # run's failure: exit 1, after everything else is written (a failed row beside ok ones
     # is data)
     lost = failed_tables(summary)
     if lost:
-        print(f"error: every run failed for {'; '.join(lost)}: see the first failures above and "
-              f"{out / 'report.md'}", file=sys.stderr)
+        print(
+            f"error: every run failed for {'; '.join(lost)}: see the first failures above and {out / 'report.md'}",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

@@ -35,7 +35,7 @@ import subprocess
 import sys
 import tempfile
 import warnings
-from typing import Callable, Iterable
+from collections.abc import Callable, Iterable
 
 import numpy as np
 
@@ -47,25 +47,40 @@ from .reference import reference_roa
 from .registry import missing_modules
 from .systems import ControlSystem, benchmark
 
-__all__ = ["check_estimator", "parametrize_with_checks", "checks_for", "cubic_system", "skewed_system",
-           "assert_sound", "sample_inside"]
+__all__ = [
+    "check_estimator",
+    "parametrize_with_checks",
+    "checks_for",
+    "cubic_system",
+    "skewed_system",
+    "assert_sound",
+    "sample_inside",
+]
 
 
 def _cubic_rhs(x, u):
-    return -x + x ** 3 + u
+    return -x + x**3 + u
 
 
 def cubic_system() -> ControlSystem:
     """x' = -x + x^3 + u on [-1.5, 1.5], |u| <= 1: with K = 0 the ROA is (-1, 1)."""
     return ControlSystem(
-        "cubic", _cubic_rhs, ([-1.5], [1.5]), [1.0], gain_range=([[-1.0]], [[1.0]]),
-        state_names=("x",), input_names=("u",), points_per_dim=61,
-        hints={"horizon": 2000, "converge_radius": 0.01}, polynomial=True,
-        description="Scalar reference system with the closed-form ROA (-1, 1) at K = 0.")
+        "cubic",
+        _cubic_rhs,
+        ([-1.5], [1.5]),
+        [1.0],
+        gain_range=([[-1.0]], [[1.0]]),
+        state_names=("x",),
+        input_names=("u",),
+        points_per_dim=61,
+        hints={"horizon": 2000, "converge_radius": 0.01},
+        polynomial=True,
+        description="Scalar reference system with the closed-form ROA (-1, 1) at K = 0.",
+    )
 
 
 def _skewed_rhs(x, u):
-    return -x + x ** 2 + u
+    return -x + x**2 + u
 
 
 def skewed_system() -> ControlSystem:
@@ -73,11 +88,19 @@ def skewed_system() -> ControlSystem:
     ROA in the domain is [-0.4, 1) (x = 1 is an unstable equilibrium, states beyond it
     leave the domain)."""
     return ControlSystem(
-        "skewed", _skewed_rhs, ([-0.4], [1.6]), [1.0], gain_range=([[-1.0]], [[1.0]]),
-        state_names=("x",), input_names=("u",), points_per_dim=61,
-        hints={"horizon": 2000, "converge_radius": 0.01}, polynomial=True,
+        "skewed",
+        _skewed_rhs,
+        ([-0.4], [1.6]),
+        [1.0],
+        gain_range=([[-1.0]], [[1.0]]),
+        state_names=("x",),
+        input_names=("u",),
+        points_per_dim=61,
+        hints={"horizon": 2000, "converge_radius": 0.01},
+        polynomial=True,
         description="Scalar reference system, neither odd nor on a symmetric domain, with the "
-                    "closed-form ROA [-0.4, 1) at K = 0.")
+        "closed-form ROA [-0.4, 1) at K = 0.",
+    )
 
 
 def _vdp():
@@ -88,8 +111,17 @@ def _vdp_grid(system):
     return StateGrid(system, 41)
 
 
-def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, steps: int = 3000,
-                 tol: float = 0.02, seed: int = 0, substeps: int = 1, invariant: bool = False) -> None:
+def assert_sound(
+    estimate: RoaEstimate,
+    system: ControlSystem,
+    *,
+    n: int = 200,
+    steps: int = 3000,
+    tol: float = 0.02,
+    seed: int = 0,
+    substeps: int = 1,
+    invariant: bool = False,
+) -> None:
     """Simulate states sampled inside ``estimate`` (not grid points) for ``steps`` steps:
     every trajectory must stay in the domain and end within ``tol`` (domain-scaled) of
     the origin, i.e. the states belong to the ROA (:func:`roacompare.compare.audit`).
@@ -108,7 +140,8 @@ def assert_sound(estimate: RoaEstimate, system: ControlSystem, *, n: int = 200, 
             f"{estimate.estimator} on {system.name}: of {res['n_sampled']} states inside the estimate, "
             f"{res['n_left_domain']} leave the domain, {res['n_not_converged']} do not converge within {steps} "
             f"steps and {res['n_left_set']} leave the certified set (e.g. x0 = "
-            f"{res['worst_state'] or res['worst_unconverged']})")
+            f"{res['worst_state'] or res['worst_unconverged']})"
+        )
 
 
 def _fresh(estimator: RoaEstimator) -> RoaEstimator:
@@ -168,11 +201,13 @@ def check_known_roa(estimator: RoaEstimator) -> None:
     x = grid.points[:, 0]
     h = grid.spacing[0]
     inside = est.inside
-    assert not inside[np.abs(x) >= 1.0].any(), \
+    assert not inside[np.abs(x) >= 1.0].any(), (
         f"states with |x| >= 1 marked inside: {x[inside & (np.abs(x) >= 1)].tolist()}"
+    )
     if estimator.certified:
-        assert inside[np.abs(x) <= 0.5 + 1e-9].all(), \
+        assert inside[np.abs(x) <= 0.5 + 1e-9].all(), (
             "a certified estimate must cover at least |x| <= 0.5 of the ROA (-1, 1)"
+        )
     else:
         assert inside[np.abs(x) < 1.0 - 2 * h].all(), "uncertified estimate misses states of (-1, 1)"
     off = np.array([[-1.2], [-0.999], [0.999], [1.05], [0.3]])
@@ -184,11 +219,13 @@ def check_known_roa(estimator: RoaEstimator) -> None:
     est = estimator.estimate(system, np.zeros((1, 1)), grid)
     assert est.ok, f"{system.name}: status {est.status} ({est.message})"
     x = grid.points[:, 0]
-    assert not est.inside[x >= 1.0].any(), \
-        f"{system.name}: states with x >= 1, outside its ROA [-0.4, 1), marked inside: " \
+    assert not est.inside[x >= 1.0].any(), (
+        f"{system.name}: states with x >= 1, outside its ROA [-0.4, 1), marked inside: "
         f"{x[est.inside & (x >= 1.0)].tolist()} (a mask mirrored as if the grid were symmetric?)"
-    assert not est.contains(np.array([[1.05], [1.5]])).any(), \
+    )
+    assert not est.contains(np.array([[1.05], [1.5]])).any(), (
         f"{system.name}: contains() accepts states outside the ROA [-0.4, 1)"
+    )
 
 
 def check_certified_sound(estimator: RoaEstimator) -> None:
@@ -206,14 +243,14 @@ def check_subset_of_reference(estimator: RoaEstimator) -> None:
     (:func:`roacompare.reference.reference_roa`) finds outside: on van_der_pol at K_LQR
     and on the asymmetric, non-odd ``skewed`` system at K = 0."""
     vdp, skewed = _vdp(), skewed_system()
-    for system, grid, K in ((vdp, _vdp_grid(vdp), lqr_gain(vdp)),
-                            (skewed, StateGrid(skewed, 61), np.zeros((1, 1)))):
+    for system, grid, K in ((vdp, _vdp_grid(vdp), lqr_gain(vdp)), (skewed, StateGrid(skewed, 61), np.zeros((1, 1)))):
         est = estimator.estimate(system, K, grid)
         ref = reference_roa(system, K, grid)
         extra = est.inside & ref.outside
-        assert not extra.any(), \
-            f"{system.name}: {int(extra.sum())} certified grid points are outside the simulated reference " \
+        assert not extra.any(), (
+            f"{system.name}: {int(extra.sum())} certified grid points are outside the simulated reference "
             f"ROA, e.g. {grid.points[np.flatnonzero(extra)[0]].tolist()}"
+        )
 
 
 def check_deterministic(estimator: RoaEstimator) -> None:
@@ -268,33 +305,41 @@ def check_deterministic_across_processes(estimator: RoaEstimator) -> None:
             raise ValueError(f"{cls.__qualname__} is not importable by its module path")
         payload = pickle.dumps((cls.__module__, cls.__qualname__, estimator.get_params()))
     except (ValueError, pickle.PicklingError, TypeError, AttributeError) as exc:
-        warnings.warn(f"{exc}: the determinism of {cls.__qualname__} across processes was not checked",
-                      stacklevel=2)
+        warnings.warn(f"{exc}: the determinism of {cls.__qualname__} across processes was not checked", stacklevel=2)
         return
     mine = _probe(_fresh(estimator))
-    env = dict(os.environ, PYTHONHASHSEED="2" if os.environ.get("PYTHONHASHSEED") == "1" else "1",
-               PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+    env = dict(
+        os.environ,
+        PYTHONHASHSEED="2" if os.environ.get("PYTHONHASHSEED") == "1" else "1",
+        PYTHONPATH=os.pathsep.join(p for p in sys.path if p),
+    )
     with tempfile.TemporaryDirectory() as tmp:
         args, result = os.path.join(tmp, "args.pkl"), os.path.join(tmp, "result.pkl")
         with open(args, "wb") as f:
             f.write(payload)
         try:
-            proc = subprocess.run([sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True,
-                                  text=True, timeout=900)
+            proc = subprocess.run(
+                [sys.executable, "-c", _CHILD, args, result], env=env, capture_output=True, text=True, timeout=900
+            )
         except subprocess.TimeoutExpired:
             raise AssertionError("the estimate in another process took more than 900 s") from None
         if proc.returncode != 0 and f"No module named {cls.__module__.split('.')[0]!r}" in proc.stderr:
-            warnings.warn(f"{cls.__module__} is not importable in another process: the determinism of "
-                          f"{cls.__qualname__} across processes was not checked", stacklevel=2)
+            warnings.warn(
+                f"{cls.__module__} is not importable in another process: the determinism of "
+                f"{cls.__qualname__} across processes was not checked",
+                stacklevel=2,
+            )
             return
         assert proc.returncode == 0, f"the estimate failed in another process:\n{proc.stderr[-2000:]}"
         with open(result, "rb") as f:
             inside, level = pickle.load(f)
-    assert np.array_equal(inside, mine[0]), \
-        (f"same hyperparameters, another process (another PYTHONHASHSEED): different sets "
-         f"({int(np.sum(inside))} against {int(np.sum(mine[0]))} grid points)")
-    assert (level is None and mine[1] is None) or level == mine[1], \
+    assert np.array_equal(inside, mine[0]), (
+        f"same hyperparameters, another process (another PYTHONHASHSEED): different sets "
+        f"({int(np.sum(inside))} against {int(np.sum(mine[0]))} grid points)"
+    )
+    assert (level is None and mine[1] is None) or level == mine[1], (
         f"same hyperparameters, another process: level {level} against {mine[1]}"
+    )
 
 
 def check_record(estimator: RoaEstimator) -> None:
@@ -302,8 +347,20 @@ def check_record(estimator: RoaEstimator) -> None:
     system = _vdp()
     est = estimator.estimate(system, lqr_gain(system), _vdp_grid(system))
     rec = est.to_record()
-    for key in ("estimator", "system", "K", "status", "certified", "count", "fraction",
-                "n_points", "level", "params", "wall_time", "message"):
+    for key in (
+        "estimator",
+        "system",
+        "K",
+        "status",
+        "certified",
+        "count",
+        "fraction",
+        "n_points",
+        "level",
+        "params",
+        "wall_time",
+        "message",
+    ):
         assert key in rec, f"record lacks {key!r}"
     for k, v in rec.items():
         assert isinstance(v, (str, bool, int, float)), f"record field {k!r} is not a scalar: {type(v)}"
@@ -318,8 +375,12 @@ def check_bad_gains(estimator: RoaEstimator) -> None:
     """Malformed gains raise ValueError naming the problem; nothing is estimated."""
     system = _vdp()
     grid = _vdp_grid(system)
-    for bad, word in (([1.0, 2.0, 3.0], "shape"), ([[np.nan, 1.0]], "non-finite"),
-                      ([[np.inf, 0.0]], "non-finite"), ("abc", "")):
+    for bad, word in (
+        ([1.0, 2.0, 3.0], "shape"),
+        ([[np.nan, 1.0]], "non-finite"),
+        ([[np.inf, 0.0]], "non-finite"),
+        ("abc", ""),
+    ):
         try:
             estimator.estimate(system, bad, grid)
         except ValueError as exc:

@@ -34,8 +34,9 @@ def test_framework_does_not_import_estimators():
     root = pathlib.Path(rc.__file__).parent
     for path in root.glob("*.py"):
         text = path.read_text()
-        assert not re.search(r"^\s*(from|import)\s+(roacompare)?\.?estimators", text, re.M), \
+        assert not re.search(r"^\s*(from|import)\s+(roacompare)?\.?estimators", text, re.M), (
             f"{path.name} imports the estimators package by path"
+        )
 
 
 def test_decoy_estimators_and_experiments_packages_in_the_working_directory(tmp_path):
@@ -47,14 +48,28 @@ def test_decoy_estimators_and_experiments_packages_in_the_working_directory(tmp_
     for pkg in ("estimators", "experiments"):
         (tmp_path / pkg).mkdir()
         (tmp_path / pkg / "__init__.py").write_text("raise ImportError('the user decoy was imported')\n")
-    code = ("import roacompare as rc; names = rc.available_estimators(installed_only=True); "
-            "assert {'quadratic', 'sampling', 'neural', 'sos', 'quadratic_sdp'} <= set(names), names; "
-            "from roacompare.runner import available_experiments; "
-            "assert 'table1' in available_experiments(); print('ok')")
+    code = (
+        "import roacompare as rc; names = rc.available_estimators(installed_only=True); "
+        "assert {'quadratic', 'sampling', 'neural', 'sos', 'quadratic_sdp'} <= set(names), names; "
+        "from roacompare.runner import available_experiments; "
+        "assert 'table1' in available_experiments(); print('ok')"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]
-    cli = [sys.executable, "-m", "roacompare.tables", "--experiment", "table1", "--profile", "smoke", "--quiet",
-           "--estimator", "quadratic", "--out", str(tmp_path / "out")]
+    cli = [
+        sys.executable,
+        "-m",
+        "roacompare.tables",
+        "--experiment",
+        "table1",
+        "--profile",
+        "smoke",
+        "--quiet",
+        "--estimator",
+        "quadratic",
+        "--out",
+        str(tmp_path / "out"),
+    ]
     proc = subprocess.run(cli, capture_output=True, text=True, cwd=tmp_path, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert (tmp_path / "out" / "table1_quadratic.csv").exists()
@@ -72,25 +87,37 @@ def test_provenance_inside_another_git_repository(tmp_path):
     site.mkdir(parents=True)
     subprocess.run(["git", "init", "-q", str(other)], check=True)
     (other / "notes.txt").write_text("x")
-    subprocess.run(["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "add", "notes.txt"],
-                   check=True)
-    subprocess.run(["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "x"],
-                   check=True)
+    subprocess.run(
+        ["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "add", "notes.txt"], check=True
+    )
+    subprocess.run(
+        ["git", "-C", str(other), "-c", "user.email=a@b", "-c", "user.name=a", "commit", "-qm", "x"], check=True
+    )
     import roacompare
 
-    shutil.copytree(pathlib.Path(roacompare.__file__).parent, site / "roacompare",
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(
+        pathlib.Path(roacompare.__file__).parent, site / "roacompare", ignore=shutil.ignore_patterns("__pycache__")
+    )
     code = "import roacompare.report as r; p = r.code_provenance(); print(repr(p['git_commit']), p['source'])"
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
-                          env={**__import__("os").environ, "PYTHONPATH": str(site)}, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        env={**__import__("os").environ, "PYTHONPATH": str(site)},
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["''", "installed"], proc.stdout
     # from this checkout it is the checkout's own commit
     from roacompare.report import code_provenance
 
     mine = code_provenance()
-    head = subprocess.run(["git", "-C", str(pathlib.Path(roacompare.__file__).parents[1]), "rev-parse", "HEAD"],
-                          capture_output=True, text=True).stdout.strip()
+    head = subprocess.run(
+        ["git", "-C", str(pathlib.Path(roacompare.__file__).parents[1]), "rev-parse", "HEAD"],
+        capture_output=True,
+        text=True,
+    ).stdout.strip()
     assert mine["git_commit"].startswith(head) and mine["source"].startswith("checkout")
 
 
@@ -109,8 +136,9 @@ class _Contract(rc.RoaEstimator):
             raise rc.EstimationError("solver gave up")
         if self.what == "other_grid":
             grid = rc.StateGrid(system, 11)
-        return self.make_estimate(system, loop.K, grid, inside=np.ones(grid.n_points, bool),
-                                  membership=lambda x: np.ones(len(x), bool))
+        return self.make_estimate(
+            system, loop.K, grid, inside=np.ones(grid.n_points, bool), membership=lambda x: np.ones(len(x), bool)
+        )
 
 
 class _BatchOf(_Contract):
@@ -145,8 +173,11 @@ def test_estimate_refuses_what_is_not_an_estimate_naming_the_class():
     s, grid, K = _vdp_and_grid()
     with pytest.raises(TypeError, match=r"_Contract\._estimate returned NoneType, not a RoaEstimate"):
         _Contract(what="none").estimate(s, K, grid)
-    with pytest.raises(ValueError, match=r"_Contract\._estimate returned an estimate over 121 grid points for a "
-                                         r"grid \(21, 21\) of 441 points"):
+    with pytest.raises(
+        ValueError,
+        match=r"_Contract\._estimate returned an estimate over 121 grid points for a "
+        r"grid \(21, 21\) of 441 points",
+    ):
         _Contract(what="other_grid").estimate(s, K, grid)
     with pytest.raises(TypeError, match=r"_BatchOf\._estimate_batch returned NoneType, not a list of 1"):
         _BatchOf(what="none").estimate(s, K, grid)
@@ -163,8 +194,14 @@ def test_check_count_is_the_one_count_check():
         with pytest.raises(ValueError, match=rf"runs must be an integer >= 1, got {bad!r}"):
             rc.check_count("runs", bad)
     # the estimators', the PSO's and the verified certifier's counts go through it
-    for name, key in (("quadratic", "verify_budget"), ("quadratic_sdp", "region_candidates"), ("sos", "iterations"),
-                      ("neural", "outer_iters"), ("sampling", "check_every"), ("sampling", "horizon")):
+    for name, key in (
+        ("quadratic", "verify_budget"),
+        ("quadratic_sdp", "region_candidates"),
+        ("sos", "iterations"),
+        ("neural", "outer_iters"),
+        ("sampling", "check_every"),
+        ("sampling", "horizon"),
+    ):
         with pytest.raises(ValueError, match=rf"{key} must be an integer >= \d+, got 2.0"):
             rc.get_estimator(name, **{key: 2.0})
     with pytest.raises(ValueError, match="patience must be an integer >= 1, got 2.5"):

@@ -36,7 +36,7 @@ def test_append_adds_rows_under_one_header(tmp_path):
 
 def test_append_to_other_columns_is_refused_and_leaves_the_file(tmp_path):
     path = tmp_path / "b.csv"
-    path.write_text("case,median_s\nold,1.0\n")           # a CSV from before the provenance columns
+    path.write_text("case,median_s\nold,1.0\n")  # a CSV from before the provenance columns
     before = path.read_text()
     with pytest.raises(ValueError, match=r"b\.csv has the columns \['case', 'median_s'\]"):
         bench.write_csv(path, ["case", "median_s"], [{"case": "new", "median_s": 2.0}], append=True)
@@ -54,21 +54,29 @@ def test_cli_refuses_a_foreign_append_before_measuring(tmp_path, monkeypatch, ca
     assert "bench.csv has the columns ['case']" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flags, level", [({"sse4_2", "avx2", "avx512f"}, "avx512f"),
-                                          ({"sse4_2", "avx2", "fma"}, "avx2"),
-                                          ({"sse4_2"}, "sse4_2"), (set(), "")])
+@pytest.mark.parametrize(
+    "flags, level",
+    [
+        ({"sse4_2", "avx2", "avx512f"}, "avx512f"),
+        ({"sse4_2", "avx2", "fma"}, "avx2"),
+        ({"sse4_2"}, "sse4_2"),
+        (set(), ""),
+    ],
+)
 def test_machine_names_the_widest_vector_extension(monkeypatch, flags, level):
     monkeypatch.setattr(report, "_cpuinfo", lambda: ("Some CPU", flags))
-    assert report._widest(flags) == level                  # report.csv's machine, simd
+    assert report._widest(flags) == level  # report.csv's machine, simd
     assert report.machine_description() == f"Some CPU, {os.cpu_count()} CPUs" + (f", {level}" if level else "")
 
 
 def test_machine_names_the_cpu_family_and_model_of_a_generic_cpu_name():
     # two virtual EPYCs of different generations are both "AMD EPYC": family and model
     # tell them apart; only the first processor's block is read
-    text = ("processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
-            "model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx2\n\n"
-            "processor\t: 1\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: Other\nflags\t\t: fpu\n")
+    text = (
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 25\nmodel\t\t: 1\n"
+        "model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx2\n\n"
+        "processor\t: 1\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: Other\nflags\t\t: fpu\n"
+    )
     model, flags = report._parse_cpuinfo(text)
     assert model == "AMD EPYC (family 25, model 1)" and flags == {"fpu", "sse4_2", "avx2"}
     assert report._parse_cpuinfo("model name\t: Apple M2\nFeatures\t: fp asimd\n") == ("Apple M2", set())

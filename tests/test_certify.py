@@ -14,9 +14,9 @@ def _cubic(n=61):
 
 def test_grid_mode_level_is_first_failing_value():
     s, g, x = _cubic()
-    V = x ** 2
+    V = x**2
     xn = rc.rk4_step(s, g.points, np.zeros((1, 1)))[:, 0]
-    cert = rc.certify(V, xn ** 2, g)
+    cert = rc.certify(V, xn**2, g)
     # decrease fails first at |x| = 1 (equilibrium: dV = 0)
     assert cert.level == pytest.approx(1.0)
     assert np.array_equal(cert.inside, np.abs(x) < 1 - 1e-12)
@@ -25,10 +25,10 @@ def test_grid_mode_level_is_first_failing_value():
 
 def test_containment_and_clipped_semantics():
     s, g, x = _cubic()
-    V = x ** 2
+    V = x**2
     Vn = 0.5 * V  # decreasing everywhere
     cert = rc.certify(V, Vn, g)
-    assert cert.level == pytest.approx(1.5 ** 2) and cert.limited_by == "boundary"
+    assert cert.level == pytest.approx(1.5**2) and cert.limited_by == "boundary"
     assert not cert.inside[g.boundary].any()
     clipped = rc.certify(V, Vn, g, mode="clipped")
     assert clipped.inside.all() and clipped.limited_by == "none"
@@ -39,19 +39,19 @@ def test_rounding_noise_at_an_equilibrium_is_not_a_decrease():
     # can come out a few ulps lower. That must not certify the equilibrium; a real
     # decrease (relative 1e-9 here) still counts.
     s, g, x = _cubic()
-    V = x ** 2
+    V = x**2
     Vn = 0.5 * V
     eq = np.flatnonzero(np.abs(np.abs(x) - 1) < 1e-12)
     Vn[eq] = V[eq] * (1 - 4e-16)
     assert rc.certify(V, Vn, g).level == pytest.approx(1.0)
     Vn[eq] = V[eq] * (1 - 1e-9)
-    assert rc.certify(V, Vn, g).level == pytest.approx(1.5 ** 2)
+    assert rc.certify(V, Vn, g).level == pytest.approx(1.5**2)
     assert rc.certify(V, Vn, g, mode="clipped").inside.all()
 
 
 def test_nan_next_values_count_as_failures():
     s, g, x = _cubic()
-    V = x ** 2
+    V = x**2
     Vn = 0.5 * V
     Vn[np.argmin(np.abs(x - 0.5))] = np.nan
     assert rc.certify(V, Vn, g).level == pytest.approx(0.25)
@@ -61,7 +61,7 @@ def test_nan_next_values_count_as_failures():
 
 def test_batch_matches_single_and_shape_errors():
     s, g, x = _cubic()
-    Vs = np.stack([x ** 2, 2 * x ** 2 + x ** 4])
+    Vs = np.stack([x**2, 2 * x**2 + x**4])
     Vn = np.stack([0.9 * Vs[0], Vs[1] - 0.1 * (np.abs(x) < 0.7) + 0.1 * (np.abs(x) >= 0.7)])
     batch = rc.certify(Vs, Vn, g)
     for i in range(2):
@@ -92,7 +92,7 @@ def test_verified_mode_needs_the_function_and_the_loop():
 
     assert "verified" in MODES
     with pytest.raises(ValueError, match="certify_lyapunov"):
-        rc.certify(x ** 2, 0.5 * x ** 2, g, mode="verified")
+        rc.certify(x**2, 0.5 * x**2, g, mode="verified")
 
 
 def test_even_v_with_odd_successors_declared_or_tested():
@@ -141,7 +141,7 @@ def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
     for mode in ("grid", "lipschitz", "clipped"):
         c = rc.certify_lyapunov(V, loop.step, g, mode=mode, gradient=None)
         assert float(c.level) == 0.0 and not c.inside.any(), mode
-    ok = rc.certify_lyapunov(Vq, loop.step, g, mode="grid")        # the same V without the dip
+    ok = rc.certify_lyapunov(Vq, loop.step, g, mode="grid")  # the same V without the dip
     assert ok.level > 0 and ok.inside.sum() > 1
 
 
@@ -153,17 +153,17 @@ def test_front_end_names_malformed_closed_loop_input():
     g = rc.StateGrid(s, 21)
     Xn = loop.step(g.points)
     with pytest.raises(ValueError, match=r"successors must be .*441, 2.*\(438, 2\)"):
-        rc.certify_lyapunov(V, None, g, successors=Xn[:438])       # silently accepted before
+        rc.certify_lyapunov(V, None, g, successors=Xn[:438])  # silently accepted before
     with pytest.raises(ValueError, match="successors must be"):
-        rc.certify_lyapunov(V, None, g, successors=Xn.T)           # an IndexError before
+        rc.certify_lyapunov(V, None, g, successors=Xn.T)  # an IndexError before
     with pytest.raises(ValueError, match="needs the closed loop"):
-        rc.certify_lyapunov(V, None, g)                            # a TypeError before
+        rc.certify_lyapunov(V, None, g)  # a TypeError before
     with pytest.raises(ValueError, match="gradient must return grad V"):
         rc.certify_lyapunov(V, loop.step, g, mode="lipschitz", gradient=lambda x: np.ones(len(x)))  # reshape error
     with pytest.raises(ValueError, match="rtol"):
         rc.certify_lyapunov(V, loop.step, g, rtol=float("nan"))
     with pytest.raises(ValueError, match="max_depth"):
-        rc.certify_lyapunov(V, loop.step, g, mode="verified", max_depth=-1)   # level 0 before
+        rc.certify_lyapunov(V, loop.step, g, mode="verified", max_depth=-1)  # level 0 before
     ok = rc.certify_lyapunov(V, None, g, successors=Xn)
     assert ok.level == rc.certify_lyapunov(V, loop.step, g).level > 0
 

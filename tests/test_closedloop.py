@@ -18,8 +18,7 @@ def test_rk4_step_matches_accurate_integration():
 def test_saturation_is_applied():
     s = rc.benchmark("pendulum_a")
     cl = rc.ClosedLoop(s, [[100.0, 0.0]])
-    assert np.allclose(cl.control(np.array([[0.5, 0.0], [-0.5, 0.0], [0.001, 0.0]])),
-                       [[-1.0], [1.0], [-0.1]])
+    assert np.allclose(cl.control(np.array([[0.5, 0.0], [-0.5, 0.0], [0.001, 0.0]])), [[-1.0], [1.0], [-0.1]])
 
 
 def test_batched_gains_match_single():
@@ -41,9 +40,16 @@ def test_simulate_and_substeps():
     assert np.allclose(traj, fine, atol=1e-7)  # RK4 is converged at tau = 0.01
 
 
-@pytest.mark.parametrize("bad, word", [([1.0, 2.0, 3.0], "shape"), ([[1.0]], "shape"),
-                                       ([[np.nan, 1.0]], "non-finite"), ([[1.0, np.inf]], "non-finite"),
-                                       (["a", "b"], "numeric")])
+@pytest.mark.parametrize(
+    "bad, word",
+    [
+        ([1.0, 2.0, 3.0], "shape"),
+        ([[1.0]], "shape"),
+        ([[np.nan, 1.0]], "non-finite"),
+        ([[1.0, np.inf]], "non-finite"),
+        (["a", "b"], "numeric"),
+    ],
+)
 def test_bad_gains(bad, word):
     with pytest.raises(ValueError, match=word):
         rc.ClosedLoop(rc.benchmark("pendulum_a"), bad)
@@ -80,14 +86,14 @@ def test_vehicle_held_input_terms_give_the_same_steps_bit_for_bit():
     assert callable(s.f.hold)
     rng = np.random.default_rng(7)
     X = rng.uniform(s.domain[0], s.domain[1], (400, 2))
-    for K in ([[1.0, 2.0]], [[0.3, 9.0]], [[17.0, 0.5]]):   # unsaturated to saturated
+    for K in ([[1.0, 2.0]], [[0.3, 9.0]], [[17.0, 0.5]]):  # unsaturated to saturated
         u = rc.ClosedLoop(s, K).control(X)
         for substeps in (1, 3):
             held = rc.rk4_held(s.f, X, u, s.tau, substeps)
             full = rc.rk4_held(_unheld(s.f), X, u, s.tau, substeps)
             assert np.array_equal(held, full)
         lo, hi = X[:50], X[:50] + 0.05
-        with np.errstate(invalid="ignore"):   # as in the certifier: unbounded enclosures are legitimate
+        with np.errstate(invalid="ignore"):  # as in the certifier: unbounded enclosures are legitimate
             box = Interval(lo, hi)
             ub = box @ (-np.asarray(K).T)
             a, b = rc.rk4_held(s.f, box, ub, s.tau), rc.rk4_held(_unheld(s.f), box, ub, s.tau)
@@ -115,6 +121,7 @@ def test_a_models_hold_is_what_the_integrator_calls():
         def g(x):
             calls["inner"] += 1
             return np.stack([x[..., 1], -p["k"] * x[..., 0] + t], -1)
+
         return g
 
     model.hold = hold
@@ -126,8 +133,10 @@ def test_a_models_hold_is_what_the_integrator_calls():
     plain = rc.ControlSystem("plain", lambda x, u, p: model(x, u, p), ([-1, -1], [1, 1]), [1.0], params={"k": 2.0})
     assert not hasattr(plain.f, "hold")
     assert np.array_equal(rc.ClosedLoop(plain, [[1.0, 1.0]], substeps=2).step(X), x1)
-    assert np.array_equal(rc.ClosedLoop(s.with_params(k=3.0), [[1.0, 1.0]]).step(X),
-                          rc.ClosedLoop(plain.with_params(k=3.0), [[1.0, 1.0]]).step(X))
+    assert np.array_equal(
+        rc.ClosedLoop(s.with_params(k=3.0), [[1.0, 1.0]]).step(X),
+        rc.ClosedLoop(plain.with_params(k=3.0), [[1.0, 1.0]]).step(X),
+    )
     # a model without parameters: f.hold(u) itself; and the built-in's bound model keeps
     # its hold through pickling
     s0 = rc.ControlSystem("held0", lambda x, u: model(x, u, {"k": 2.0}), ([-1, -1], [1, 1]), [1.0])
@@ -144,17 +153,18 @@ def test_a_models_hold_is_checked_when_the_system_is_built():
     def model(x, u):
         return np.stack([x[..., 1], -2.0 * x[..., 0] + np.tanh(u[..., 0])], -1)
 
-    model.hold = 3.0                      # not callable, without and with parameters
+    model.hold = 3.0  # not callable, without and with parameters
     with pytest.raises(ValueError, match="f.hold must be callable"):
         rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
     with pytest.raises(ValueError, match="f.hold must be callable"):
-        rc.ControlSystem("held", _with_hold(lambda x, u, p: model(x, u), 3.0), ([-1, -1], [1, 1]), [1.0],
-                         params={"k": 1.0})
+        rc.ControlSystem(
+            "held", _with_hold(lambda x, u, p: model(x, u), 3.0), ([-1, -1], [1, 1]), [1.0], params={"k": 1.0}
+        )
     # a hold that drops the input's term: not what f gives, refused with the state it differs at
-    model.hold = lambda u: (lambda x: np.stack([x[..., 1], -2.0 * x[..., 0]], -1))
+    model.hold = lambda u: lambda x: np.stack([x[..., 1], -2.0 * x[..., 0]], -1)
     with pytest.raises(ValueError, match=r"f.hold\(u\)\(x\) must equal f\(x, u\)"):
         rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
-    model.hold = lambda u: (lambda x: np.stack([x[..., 1], -2.0 * x[..., 0] + np.tanh(u[..., 0])], -1))
+    model.hold = lambda u: lambda x: np.stack([x[..., 1], -2.0 * x[..., 0] + np.tanh(u[..., 0])], -1)
     s = rc.ControlSystem("held", model, ([-1, -1], [1, 1]), [1.0])
     assert callable(s.f.hold)
 

@@ -46,8 +46,9 @@ def test_tightness_at_most_one_for_certified(name):
     g = rc.StateGrid(s, 61)
     rng = np.random.default_rng(2)
     lo, hi = s.gain_range
-    Ks = [rc.lqr_gain(s)] + [K for K in (lo + (hi - lo) * rng.random((30,) + lo.shape))
-                             if rc.ClosedLoop(s, K).is_stable][:4]
+    Ks = [rc.lqr_gain(s)] + [
+        K for K in (lo + (hi - lo) * rng.random((30,) + lo.shape)) if rc.ClosedLoop(s, K).is_stable
+    ][:4]
     refs = rc.get_estimator("sampling").estimate_batch(s, Ks, g)
     for est in rc.available_estimators(installed_only=True):
         cls = rc.estimator_class(est)
@@ -96,10 +97,17 @@ def test_audits_together_are_the_audits_one_by_one():
     K = rc.lqr_gain(s)
     K2 = 1.3 * K
     quad = rc.get_estimator("quadratic")
-    empty = quad.make_estimate(s, K, g, inside=np.zeros(g.n_points, bool), level=0.0,
-                               lyapunov=quad.estimate(s, K, g).lyapunov)
-    ests = [quad.estimate(s, K, g), _Unsound().estimate(s, K, g), quad.estimate(s, K2, g),
-            rc.get_estimator("sampling").estimate(s, K, g), empty, _Unsound(blow_up=10.0).estimate(s, K2, g)]
+    empty = quad.make_estimate(
+        s, K, g, inside=np.zeros(g.n_points, bool), level=0.0, lyapunov=quad.estimate(s, K, g).lyapunov
+    )
+    ests = [
+        quad.estimate(s, K, g),
+        _Unsound().estimate(s, K, g),
+        quad.estimate(s, K2, g),
+        rc.get_estimator("sampling").estimate(s, K, g),
+        empty,
+        _Unsound(blow_up=10.0).estimate(s, K2, g),
+    ]
     kw = dict(n=60, steps=400, substeps=2, seed=3)
     together = audits(ests, s, **kw)
     alone = [audit(e, s, **kw) for e in ests]
@@ -126,16 +134,25 @@ class _RaisingV(_Unsound):
 def test_a_failing_audit_fails_its_own_row_only(monkeypatch):
     from roacompare import kinds
 
-    made = {"quadratic": lambda: rc.get_estimator("quadratic"), "raising_v": _RaisingV,
-            "unsound": _Unsound}
+    made = {"quadratic": lambda: rc.get_estimator("quadratic"), "raising_v": _RaisingV, "unsound": _Unsound}
     monkeypatch.setattr(kinds, "get_estimator", lambda name, **params: made[name]())
     s = rc.benchmark("pendulum_a")
-    cell = dict(benchmark="pendulum_a", points_per_dim=21, K=rc.lqr_gain(s).tolist(), reference_horizon=1,
-                gain_id="K_LQR", gain_source="lqr", seed=0, audit_samples=30, audit_steps=50, audit_substeps=1,
-                evaluators=[["quadratic", {}], ["raising_v", {}], ["unsound", {}]])
+    cell = dict(
+        benchmark="pendulum_a",
+        points_per_dim=21,
+        K=rc.lqr_gain(s).tolist(),
+        reference_horizon=1,
+        gain_id="K_LQR",
+        gain_source="lqr",
+        seed=0,
+        audit_samples=30,
+        audit_steps=50,
+        audit_substeps=1,
+        evaluators=[["quadratic", {}], ["raising_v", {}], ["unsound", {}]],
+    )
     rows = kinds.ComparisonKind._evaluate(cell)
     assert [r["status"] for r in rows] == [rc.Status.OK, rc.Status.FAILED, rc.Status.OK]
-    assert "V broke" in rows[1]["message"] and rows[1]["count"] > 0      # the estimate's fields stay
+    assert "V broke" in rows[1]["message"] and rows[1]["count"] > 0  # the estimate's fields stay
     assert rows[0]["audit_n"] == 30 and rows[0]["audit_failed"] == 0
     assert rows[2]["audit_n"] == 30 and rows[2]["audit_failed"] > 0
     assert all(r["wall_time_s"] >= r["estimate_time_s"] for r in rows)

@@ -9,8 +9,10 @@ FAST_PARAMS: dict[str, dict] = {
     "neural": dict(pretrain_steps=100, outer_iters=6, inner_steps=10, batch_size=500, pretrain_batch=500),
 }
 
-ESTIMATORS = [roacompare.get_estimator(name, **FAST_PARAMS.get(name, {}))
-              for name in roacompare.available_estimators(installed_only=True)]
+ESTIMATORS = [
+    roacompare.get_estimator(name, **FAST_PARAMS.get(name, {}))
+    for name in roacompare.available_estimators(installed_only=True)
+]
 
 
 def test_builtins_registered():

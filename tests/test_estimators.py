@@ -123,8 +123,9 @@ def test_grid_of_another_system_rejected():
         rc.get_estimator("quadratic").estimate(s, rc.lqr_gain(s), g)
 
 
-@pytest.mark.parametrize("kwargs", [{"horizon": 0}, {"horizon": 2.5}, {"radius": -1.0},
-                                    {"terminal_fraction": 1.0}, {"check_every": 0}])
+@pytest.mark.parametrize(
+    "kwargs", [{"horizon": 0}, {"horizon": 2.5}, {"radius": -1.0}, {"terminal_fraction": 1.0}, {"check_every": 0}]
+)
 def test_sampling_bad_hyperparameters(kwargs):
     with pytest.raises(ValueError):
         rc.get_estimator("sampling", **kwargs)

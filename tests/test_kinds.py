@@ -3,12 +3,12 @@
 
 import pandas as pd
 import pytest
+from test_runner import GOOD, _write
 
 from roacompare import runner
 from roacompare.kinds import KINDS, ExperimentKind
 from roacompare.runner import SpecError, load_spec
 from roacompare.tables import main
-from test_runner import GOOD, _write
 
 # GOOD: a small synthesis spec named "mini"
 SYNTH = GOOD.replace('name = "mini"', 'name = "{name}"').replace('["K_O"]', '["K_O", "K_max"]')
@@ -28,15 +28,49 @@ def test_every_kind_is_a_unit():
 def test_user_spec_gets_its_kinds_table_whatever_its_name(tmp_path):
     spec = _write(tmp_path, SYNTH.format(name="mytable") + 'table = "policies"\n')
     assert _run(tmp_path, "--experiment", spec) == 0
-    assert main(["--quiet", "--estimator", "quadratic", "--out", str(tmp_path / "ref"), "--experiment", "table1",
-                 "--profile", "smoke"]) == 0
+    assert (
+        main(
+            [
+                "--quiet",
+                "--estimator",
+                "quadratic",
+                "--out",
+                str(tmp_path / "ref"),
+                "--experiment",
+                "table1",
+                "--profile",
+                "smoke",
+            ]
+        )
+        == 0
+    )
     mine = pd.read_csv(tmp_path / "out" / "mytable_quadratic.csv")
     shipped = pd.read_csv(tmp_path / "ref" / "table1_quadratic.csv")
     assert list(mine["policy"]) == ["K_max", "K_O"]
-    assert list(mine.columns) == ["policy", "n_runs", "n_failed", "pct_cost", "pct_cost_std", "pct_roa",
-                                  "pct_roa_std", "J_mean", "J_lqr", "count_mean", "count_lqr", "n_points",
-                                  "time_median_s", "pct_true_roa", "pct_true_roa_std", "pct_roa_search",
-                                  "paper_pct_cost", "paper_pct_roa"] == list(shipped.columns)
+    assert (
+        list(mine.columns)
+        == [
+            "policy",
+            "n_runs",
+            "n_failed",
+            "pct_cost",
+            "pct_cost_std",
+            "pct_roa",
+            "pct_roa_std",
+            "J_mean",
+            "J_lqr",
+            "count_mean",
+            "count_lqr",
+            "n_points",
+            "time_median_s",
+            "pct_true_roa",
+            "pct_true_roa_std",
+            "pct_roa_search",
+            "paper_pct_cost",
+            "paper_pct_roa",
+        ]
+        == list(shipped.columns)
+    )
 
 
 def test_table_and_output_keys(tmp_path):
@@ -46,8 +80,11 @@ def test_table_and_output_keys(tmp_path):
     t = pd.read_csv(tmp_path / "out" / "other_quadratic.csv")
     assert "gain_range" in t.columns and not (tmp_path / "out" / "table1_quadratic.csv").exists()
     assert load_spec(spec)["spec_hash"]
-    for bad, word in [('table = "sweep"\n', "'sweep' goes with a 'sweep' key"), ('table = "wide"\n', "key 'table'"),
-                      ('sweep = { parameter = "mass", values = [0.1] }\ntable = "policies"\n', "key 'table'")]:
+    for bad, word in [
+        ('table = "sweep"\n', "'sweep' goes with a 'sweep' key"),
+        ('table = "wide"\n', "key 'table'"),
+        ('sweep = { parameter = "mass", values = [0.1] }\ntable = "policies"\n', "key 'table'"),
+    ]:
         with pytest.raises(SpecError, match=word):
             load_spec(_write(tmp_path, SYNTH.format(name="x") + bad, "bad.toml"))
 

@@ -42,8 +42,10 @@ def test_pendulum_a_lqr_gain_and_cost_independent():
     assert rc.lqr_cost(s, K) == pytest.approx(J_ref, rel=1e-9)
 
 
-@pytest.mark.parametrize("name, K_paper", [("pendulum_b", [19.41, 5.35]), ("vehicle_steering", [0.99, 1.30]),
-                                           ("aircraft_pitch", [-0.504, 52.76, 1.41])])
+@pytest.mark.parametrize(
+    "name, K_paper",
+    [("pendulum_b", [19.41, 5.35]), ("vehicle_steering", [0.99, 1.30]), ("aircraft_pitch", [-0.504, 52.76, 1.41])],
+)
 def test_lqr_gains_as_in_design(name, K_paper):
     assert np.allclose(rc.lqr_gain(rc.benchmark(name))[0], K_paper, rtol=5e-3, atol=5e-3)
 
@@ -111,7 +113,7 @@ def test_gains_next_to_the_unit_circle_cost_inf_never_negative(name):
         K_in = rc.lqr_gain(s) + (K - rc.lqr_gain(s)) * (1.0 - 1e-6)
         P = rc.cost_matrix(s, K_in)
         assert P is not None and np.linalg.eigvalsh(P)[0] >= 0 and rc.lqr_cost(s, K_in) > 1e4
-    K_bad = [[4.886330010597636, -0.937134904674553]]       # the gain that gave J = -2.5e17
+    K_bad = [[4.886330010597636, -0.937134904674553]]  # the gain that gave J = -2.5e17
     if name == "pendulum_a":
         assert rc.lqr_cost(s, K_bad) == np.inf
 

@@ -14,8 +14,7 @@ import sys
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
-                                reason="the neural estimator needs torch")
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the neural estimator needs torch")
 
 import roacompare as rc  # noqa: E402
 
@@ -117,8 +116,10 @@ def test_gap_horizon_from_the_system_hint():
 def test_package_and_estimator_do_not_import_torch():
     # The registry lists and constructs estimators on machines without torch; only an
     # estimate imports the network and the trainer.
-    code = ("import sys, roacompare as rc; from roacompare.estimators.neural import NeuralEstimator; "
-            "NeuralEstimator(layers=[8, 8]); rc.estimator_class('neural'); print('torch' in sys.modules)")
+    code = (
+        "import sys, roacompare as rc; from roacompare.estimators.neural import NeuralEstimator; "
+        "NeuralEstimator(layers=[8, 8]); rc.estimator_class('neural'); print('torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out.stderr
 
@@ -220,8 +221,17 @@ def test_growth_objective_by_hand():
     assert np.allclose(w, [[4 / 3, 4 / 3, 4 / 3, 4.0]])  # each class weighs the same in total
     V = torch.tensor([[0.5, 2.0, 0.8, 0.25]], dtype=torch.float64, requires_grad=True)
     Vn = torch.tensor([[0.4, 2.2, 0.7, 1.0]], dtype=torch.float64)
-    obj = _growth_objective(V, Vn, torch.tensor(y, dtype=torch.float64), torch.tensor(w), 1.0,
-                            10.0, 1e-8, torch.ones(1, 4, dtype=torch.float64), 4)
+    obj = _growth_objective(
+        V,
+        Vn,
+        torch.tensor(y, dtype=torch.float64),
+        torch.tensor(w),
+        1.0,
+        10.0,
+        1e-8,
+        torch.ones(1, 4, dtype=torch.float64),
+        4,
+    )
     # hinge: inside 0.5 and 0.8 below c fine, inside 2.0 above c by 1, outside 0.25
     # below c by 0.75; decrease: inside 2.0 -> 2.2 grows by 0.2 (relative 0.1).
     expected = (4 / 3 * 1.0 + 4.0 * 0.75 + 10.0 * 0.2 / (2.0 + 1e-8)) / 4
@@ -248,8 +258,9 @@ def test_sgd_step_equals_the_mean_over_the_draws():
     K = rc.lqr_gain(system)
     loops = [rc.ClosedLoop(system, K * f) for f in (1.0, 1.2, 0.9)]
     est = rc.get_estimator("neural", **FAST)
-    cfg = dataclasses.replace(NeuralConfig(**est.get_params()), inner_steps=1, batch_size=400,
-                              classifier_level="current")  # the levels below are used
+    cfg = dataclasses.replace(
+        NeuralConfig(**est.get_params()), inner_steps=1, batch_size=400, classifier_level="current"
+    )  # the levels below are used
     tr = Trainer(cfg, system, loops, grid, torch.device("cpu"))
     params = tr.net.initial(3, 0)
     with torch.no_grad():  # distinct networks per gain
@@ -275,7 +286,7 @@ def test_sgd_step_equals_the_mean_over_the_draws():
         x = torch.as_tensor(tr.X[t[pick]])
         xn = torch.as_tensor(tr.Xn[g][t[pick]])
         yb = lab[pick]
-        Wg = [W[g:g + 1] for W in Ws]
+        Wg = [W[g : g + 1] for W in Ws]
         V, Vn = tr.net.forward(Wg, x[None])[0], tr.net.forward(Wg, xn[None])[0]
         yt = torch.as_tensor(yb, dtype=torch.float64)
         hinge = torch.clamp(-(2 * yt - 1) * (c[g] - V), min=0.0)
@@ -287,11 +298,11 @@ def test_sgd_step_equals_the_mean_over_the_draws():
     assert not all(torch.equal(p.detach(), q) for p, q in zip(params, start))  # it moved
     # and bit for bit what each gain's step alone gives (its arithmetic is its own)
     for g in range(3):
-        alone = Trainer(cfg, system, loops[g:g + 1], grid, torch.device("cpu"))
+        alone = Trainer(cfg, system, loops[g : g + 1], grid, torch.device("cpu"))
         alone.rng.bit_generator.state = state
-        mine = [q[g:g + 1].clone() for q in start]
-        alone._sgd(mine, sets[g:g + 1], labels[g:g + 1], c[g:g + 1])
-        assert all(torch.equal(p[g:g + 1].detach(), q.detach()) for p, q in zip(params, mine)), g
+        mine = [q[g : g + 1].clone() for q in start]
+        alone._sgd(mine, sets[g : g + 1], labels[g : g + 1], c[g : g + 1])
+        assert all(torch.equal(p[g : g + 1].detach(), q.detach()) for p, q in zip(params, mine)), g
     # padding: the first entry repeated with no draws, to a multiple of 64 within B
     pts, cnt = _pad(np.array([4, 7, 9]), np.array([2, 1, 5]), batch=100)
     assert len(pts) == 64 and pts[3:].tolist() == [4] * 61 and cnt.sum() == 8 and not cnt[3:].any()
@@ -359,7 +370,7 @@ def test_threads_change_nothing_bit_for_bit(monkeypatch, part_min, numpy_tanh):
     if part_min is not None:
         monkeypatch.setattr(network, "ROW_PART_MIN", part_min)
     K = rc.lqr_gain(system)
-    Ks = np.stack([K, K * [[1.6, 0.6]]])     # farther apart than warm_radius: two leaders
+    Ks = np.stack([K, K * [[1.6, 0.6]]])  # farther apart than warm_radius: two leaders
     cfg = dict(FAST, batch_size=1000, pretrain_batch=1000)
     runs = []
     for threads in (1, 2):
@@ -389,7 +400,7 @@ def test_tanh_is_numpys_or_torchs_as_chosen(monkeypatch, numpy_tanh):
     for dtype in (np.float64, np.float32):
         z = (3 * rng.standard_normal((3 * network._TORCH_TANH_BLOCK // 64 + 5, 64))).astype(dtype)
         by_numpy, by_torch = np.tanh(z), torch.tanh(torch.from_numpy(z)).numpy()
-        assert not np.array_equal(by_numpy, by_torch)      # else this test could not tell
+        assert not np.array_equal(by_numpy, by_torch)  # else this test could not tell
         want = by_numpy if numpy_tanh else by_torch
         out = z.copy()
         assert act(out, out) is out and np.array_equal(out, want)
@@ -420,10 +431,10 @@ def test_row_parallel_splits_rows_and_restores_threads():
     seen = []
     with network.cpu_threads(2):
         assert torch.get_num_threads() == 2
-        assert set(blas()) == {1}          # BLAS on one thread while the estimate runs
+        assert set(blas()) == {1}  # BLAS on one thread while the estimate runs
         network.row_parallel(lambda a, b: seen.append((a, b)), n)
-        network.row_parallel(lambda a, b: seen.append((a, b)), n - 10)   # too few for two parts
-    edge = n // 2 // network.ROW_ALIGN * network.ROW_ALIGN          # parts start aligned
+        network.row_parallel(lambda a, b: seen.append((a, b)), n - 10)  # too few for two parts
+    edge = n // 2 // network.ROW_ALIGN * network.ROW_ALIGN  # parts start aligned
     assert sorted(seen) == sorted([(0, n - 10), (0, edge), (edge, n)]) and edge != n // 2
     assert blas() == before and torch.get_num_threads() == torch_before
     # V by rows on two threads is V on one, bit for bit
@@ -466,7 +477,7 @@ def test_v_by_numpy_runs_on_one_blas_thread_whoever_calls_it(monkeypatch):
     monkeypatch.setattr(network, "row_parallel", spy)
     x = np.zeros((5, 2))
     with threadpool_limits(2, user_api="blas"):
-        before = numpy_blas()             # 2 where a library can have 2
+        before = numpy_blas()  # 2 where a library can have 2
         V(x)
         with network.cpu_threads(2):
             V(x)
@@ -496,8 +507,8 @@ def test_each_on_a_thread_shares_items_between_the_threads_where_rows_would_be_s
     assert all(name.startswith("roacompare-rows") and rows == [(0, big)] for _, name, rows in shared)
     main = threading.current_thread().name
     assert [r[0] for r in small] == [0, 1, 2] and all(name == main for _, name, _ in small)
-    assert all(len(rows) == 2 for _, _, rows in small)          # split as without items
-    one = network.each_on_a_thread(item, range(2), rows=big)    # one worker: in order, here
+    assert all(len(rows) == 2 for _, _, rows in small)  # split as without items
+    one = network.each_on_a_thread(item, range(2), rows=big)  # one worker: in order, here
     assert all(name == main for _, name, _ in one)
 
     ran = []
@@ -510,15 +521,16 @@ def test_each_on_a_thread_shares_items_between_the_threads_where_rows_would_be_s
 
     with network.cpu_threads(2), pytest.raises(ValueError, match="item 1"):
         network.each_on_a_thread(failing, range(4), rows=big)
-    assert sorted(ran) == [0, 1, 2, 3]                           # every call ended first
+    assert sorted(ran) == [0, 1, 2, 3]  # every call ended first
 
     # torch on one thread inside the items, restored afterwards
     import torch
 
     with network.cpu_threads(2):
         assert network.worker_threads() == 2
-        inside = network.each_on_a_thread(lambda i: (torch.get_num_threads(), network.worker_threads()),
-                                          range(2), rows=big)
+        inside = network.each_on_a_thread(
+            lambda i: (torch.get_num_threads(), network.worker_threads()), range(2), rows=big
+        )
         assert torch.get_num_threads() == 2
     assert inside == [(1, 1), (1, 1)] and network.worker_threads() == 1
 
@@ -616,8 +628,8 @@ def test_a_warm_start_kept_at_its_start_reuses_the_float64_grid_values(monkeypat
             runs[-1].append(est.estimate(system, Kc, grid))
     kept = [r.diagnostics["kept_iter"] for r in runs[0][1:]]
     assert [r.diagnostics["warm_started"] for r in runs[0]] == [False, True, True, True]
-    assert kept[1] > 0 and kept[2] == 0, kept     # the chain covers both cases
-    assert evals[:4] == [*evals[4:7], evals[7] - 1]   # one float64 evaluation fewer, the last
+    assert kept[1] > 0 and kept[2] == 0, kept  # the chain covers both cases
+    assert evals[:4] == [*evals[4:7], evals[7] - 1]  # one float64 evaluation fewer, the last
     for a, b in zip(*runs):
         assert a.level == b.level and np.array_equal(a.inside, b.inside)
         assert all(np.array_equal(u, v) for u, v in zip(a.lyapunov.kernels, b.lyapunov.kernels))
@@ -811,36 +823,39 @@ def test_diverged_training_is_a_failed_estimate():
     assert est.status == "failed" and "diverged" in est.message and est.count == 0
 
 
-@pytest.mark.parametrize("kw, word", [
-    (dict(layers=(64, 32)), "non-decreasing"),
-    (dict(layers=()), "layers"),
-    (dict(layers="64"), "layers"),
-    (dict(activation="relu"), "activation"),
-    (dict(dtype="float16"), "dtype"),
-    (dict(warm_dtype="float16"), "warm_dtype"),
-    (dict(warm_patience=0), "warm_patience"),
-    (dict(warm_patience=1.5), "warm_patience"),
-    (dict(warm_patience=True), "warm_patience"),
-    (dict(level_multiplier=1.0), "level_multiplier"),
-    (dict(lr=-1.0), "lr"),
-    (dict(lr=float("nan")), "lr"),
-    (dict(outer_iters=2.5), "outer_iters"),
-    (dict(batch_size=0), "batch_size"),
-    (dict(classifier_level="c_k"), "classifier_level"),
-    (dict(certifier="exact"), "certifier"),
-    (dict(keep="first"), "keep"),
-    (dict(seed=-1), "seed"),
-    (dict(seed=1.5), "seed"),
-    (dict(device="gpu"), "device"),
-    (dict(threads=0), "threads"),
-    (dict(threads="all"), "threads"),
-    (dict(warm_start="yes"), "warm_start"),
-    (dict(boundary_outside=1), "boundary_outside"),
-    (dict(pretrain_target="quadratic"), "pretrain_target"),
-    (dict(horizon=0), "horizon"),
-    (dict(horizon=2.5), "horizon"),
-    (dict(verify_budget=0), "verify_budget"),
-])
+@pytest.mark.parametrize(
+    "kw, word",
+    [
+        (dict(layers=(64, 32)), "non-decreasing"),
+        (dict(layers=()), "layers"),
+        (dict(layers="64"), "layers"),
+        (dict(activation="relu"), "activation"),
+        (dict(dtype="float16"), "dtype"),
+        (dict(warm_dtype="float16"), "warm_dtype"),
+        (dict(warm_patience=0), "warm_patience"),
+        (dict(warm_patience=1.5), "warm_patience"),
+        (dict(warm_patience=True), "warm_patience"),
+        (dict(level_multiplier=1.0), "level_multiplier"),
+        (dict(lr=-1.0), "lr"),
+        (dict(lr=float("nan")), "lr"),
+        (dict(outer_iters=2.5), "outer_iters"),
+        (dict(batch_size=0), "batch_size"),
+        (dict(classifier_level="c_k"), "classifier_level"),
+        (dict(certifier="exact"), "certifier"),
+        (dict(keep="first"), "keep"),
+        (dict(seed=-1), "seed"),
+        (dict(seed=1.5), "seed"),
+        (dict(device="gpu"), "device"),
+        (dict(threads=0), "threads"),
+        (dict(threads="all"), "threads"),
+        (dict(warm_start="yes"), "warm_start"),
+        (dict(boundary_outside=1), "boundary_outside"),
+        (dict(pretrain_target="quadratic"), "pretrain_target"),
+        (dict(horizon=0), "horizon"),
+        (dict(horizon=2.5), "horizon"),
+        (dict(verify_budget=0), "verify_budget"),
+    ],
+)
 def test_bad_hyperparameters(kw, word):
     with pytest.raises(ValueError, match=word):
         rc.get_estimator("neural", **kw)
@@ -853,8 +868,9 @@ def test_unknown_hyperparameter():
 
 def test_first_layer_narrower_than_state():
     system = rc.benchmark("aircraft_pitch")
-    est = rc.get_estimator("neural", layers=(2, 8), **FAST).estimate(system, rc.lqr_gain(system),
-                                                                      rc.StateGrid(system, 5))
+    est = rc.get_estimator("neural", layers=(2, 8), **FAST).estimate(
+        system, rc.lqr_gain(system), rc.StateGrid(system, 5)
+    )
     assert est.status == "failed" and "narrower" in est.message
 
 
@@ -886,8 +902,7 @@ def test_pickles_without_its_cache():
 
 # The conformance suite, on a CI-sized configuration (the shortened training still has
 # to certify half of the cubic system's ROA and stay inside van_der_pol's).
-CONFORMANCE = dict(pretrain_steps=100, outer_iters=6, inner_steps=10, batch_size=500,
-                   pretrain_batch=500)
+CONFORMANCE = dict(pretrain_steps=100, outer_iters=6, inner_steps=10, batch_size=500, pretrain_batch=500)
 
 try:
     from roacompare.testing import parametrize_with_checks
@@ -995,15 +1010,18 @@ def test_warm_patience_stops_a_gain_and_leaves_the_others_as_they_were():
     none, two = warm(None, [0, 1]), warm(2, [0, 1])
     alone = warm(2, [0]) + warm(2, [1])
     c0, c1 = counts = [history(r) for r in none]
-    assert max(c0[1:]) < c0[0] and c1[0] < c1[1] >= max(c1[2:]), counts   # the two cases
+    assert max(c0[1:]) < c0[0] and c1[0] < c1[1] >= max(c1[2:]), counts  # the two cases
     assert runs(none) == [iters] * 2 and runs(two) == [2, 3]
     assert [_patience_stop(c, 2, iters) for c in counts] == [2, 3]
     assert [history(r) for r in two] == [c0[:3], c1[:4]]
 
     def same(a, b, diagnostics=True):
-        return (a.level == b.level and np.array_equal(a.inside, b.inside)
-                and (not diagnostics or repr(a.diagnostics) == repr(b.diagnostics))
-                and all(np.array_equal(u, v) for u, v in zip(a.kernels, b.kernels)))
+        return (
+            a.level == b.level
+            and np.array_equal(a.inside, b.inside)
+            and (not diagnostics or repr(a.diagnostics) == repr(b.diagnostics))
+            and all(np.array_equal(u, v) for u, v in zip(a.kernels, b.kernels))
+        )
 
     # the second gain kept its first iterate either way: the same network and set
     assert none[1].diagnostics["kept_iter"] == two[1].diagnostics["kept_iter"] == 1

@@ -11,8 +11,7 @@ import importlib.util
 import numpy as np
 import pytest
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None,
-                                reason="the neural estimator needs torch")
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the neural estimator needs torch")
 
 import roacompare as rc  # noqa: E402
 from roacompare.compare import invariance, sample_inside  # noqa: E402
@@ -23,8 +22,13 @@ FAST = dict(pretrain_steps=60, outer_iters=4, inner_steps=5, batch_size=300, pre
 #: closed loop needs its default grid and training for a network whose linearization
 #: decreases (a short training leaves V increasing along a slow direction at the origin:
 #: nothing can be proved there), so its proof is the longest.
-CASES = {"pendulum_a": (61, FAST), "pendulum_b": (61, FAST), "vehicle_steering": (61, FAST),
-         "van_der_pol": (61, FAST), "aircraft_pitch": (41, {})}
+CASES = {
+    "pendulum_a": (61, FAST),
+    "pendulum_b": (61, FAST),
+    "vehicle_steering": (61, FAST),
+    "van_der_pol": (61, FAST),
+    "aircraft_pitch": (41, {}),
+}
 _CACHE = {}
 
 
@@ -41,6 +45,7 @@ def _verified(name):
 
 
 # -- enclosures ---------------------------------------------------------------------------
+
 
 def _network(n, scale, seed, noise=0.05):
     """A random network of the estimator's parametrization (perturbed Xavier weights)."""
@@ -171,6 +176,7 @@ def test_declares_the_verified_mode():
 
 # -- the proof ----------------------------------------------------------------------------
 
+
 def test_proved_level_on_pendulum_a():
     s, K, grid, est, ver = _verified("pendulum_a")
     est.certifier = "grid"  # the same instance: its cache must not answer this request
@@ -223,12 +229,17 @@ def test_enclosure_of_boxes_too_wide_to_cut_is_the_trivial_one():
     # a box wider than MAX_PIECES pieces overflowed the piece count (no piece: the
     # enclosure came back inverted, (inf, -inf)), and so did boxes reaching infinity
     from roacompare.estimators.neural.network import _Enclosure
+
     rng = np.random.default_rng(0)
     enc = _Enclosure([rng.normal(size=(8, 2)), rng.normal(size=(8, 8)) / 3], np.ones(2))
     with np.errstate(all="ignore"):
-        for lo, hi in [([-1e18, -1e18], [1e18, 1e18]), ([1e300, 1e300], [1e300, 1e300]),
-                       ([-np.inf, -1.0], [1.0, 1.0]), ([-1e4, -1e4], [1e4, 1e4])]:
+        for lo, hi in [
+            ([-1e18, -1e18], [1e18, 1e18]),
+            ([1e300, 1e300], [1e300, 1e300]),
+            ([-np.inf, -1.0], [1.0, 1.0]),
+            ([-1e4, -1e4], [1e4, 1e4]),
+        ]:
             vlo, vhi = enc.enclose(np.array([lo]), np.array([hi]))
             assert 0.0 <= vlo[0] <= vhi[0] <= 8.0, (lo, hi, vlo, vhi)
     vlo, vhi = enc.enclose(np.array([[-1.0, -1.0]]), np.array([[1.0, 1.0]]))
-    assert 0.0 <= vlo[0] < vhi[0] < 8.0           # an ordinary wide box keeps its bound
+    assert 0.0 <= vlo[0] < vhi[0] < 8.0  # an ordinary wide box keeps its bound

@@ -18,8 +18,14 @@ def test_figures_written_and_non_empty(tmp_path):
     out = tmp_path / "res"
     assert tables_main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0  # figures by default
     names = {p.name for p in out.glob("*.png")}
-    for expected in ["fig1_quadratic.png", "fig2_mass_quadratic.png", "fig3_grid_quadratic.png", "fig3_grid_sampling.png",
-                     "roa_pendulum_a.png", "pareto_quadratic.png"]:
+    for expected in [
+        "fig1_quadratic.png",
+        "fig2_mass_quadratic.png",
+        "fig3_grid_quadratic.png",
+        "fig3_grid_sampling.png",
+        "roa_pendulum_a.png",
+        "pareto_quadratic.png",
+    ]:
         assert expected in names, (expected, sorted(names))
     for p in out.glob("*.png"):
         assert _png_ok(p), p
@@ -64,8 +70,9 @@ def test_roa_pictures_in_worker_processes_match_in_process(tmp_path):
         for (n1, i1, f1), (n2, i2, f2) in zip(s1, s2):
             assert n1 == n2 and np.array_equal(i1, i2) and f1 == f2
     out = tmp_path / "res"
-    assert tables_main(["--profile", "smoke", "--quiet", "--no-plots", "--experiment", "table1",
-                        "--out", str(out)]) == 0
+    assert (
+        tables_main(["--profile", "smoke", "--quiet", "--no-plots", "--experiment", "table1", "--out", str(out)]) == 0
+    )
     assert plots_main([str(out), "--jobs", "2", "--points", "21"]) == 0
     assert _png_ok(out / "roa_pendulum_a.png")
 
@@ -78,16 +85,18 @@ def test_plot_functions_draw_into_given_axes_and_leave_the_backend_alone(tmp_pat
     import subprocess
     import sys
 
-    code = ("import matplotlib; before = matplotlib.get_backend(); "
-            "import roacompare as rc, roacompare.plots as P, pandas as pd; "
-            "from matplotlib.figure import Figure; "
-            "fig = Figure(); ax = fig.subplots(); "
-            "s = rc.benchmark('van_der_pol'); "
-            "out = P.plot_roa(s, rc.lqr_gain(s), rc.StateGrid(s, 21), ['quadratic'], ax=ax); "
-            "assert out is fig and len(ax.collections) >= 1; "
-            "d = pd.DataFrame(dict(parameter='mass', value=[0.1, 0.2], count=[10.0, 8.0], count_std=[1.0, 2.0], "
-            "n_runs=[3, 3], count_lqr=[9, 7], n_points=[441, 441])); "
-            "f2 = P.plot_sweep(d, 'quadratic'); assert len(f2.axes[0].containers[0].lines[2]) == 1; "
-            "assert matplotlib.get_backend() == before, (before, matplotlib.get_backend()); print('ok')")
+    code = (
+        "import matplotlib; before = matplotlib.get_backend(); "
+        "import roacompare as rc, roacompare.plots as P, pandas as pd; "
+        "from matplotlib.figure import Figure; "
+        "fig = Figure(); ax = fig.subplots(); "
+        "s = rc.benchmark('van_der_pol'); "
+        "out = P.plot_roa(s, rc.lqr_gain(s), rc.StateGrid(s, 21), ['quadratic'], ax=ax); "
+        "assert out is fig and len(ax.collections) >= 1; "
+        "d = pd.DataFrame(dict(parameter='mass', value=[0.1, 0.2], count=[10.0, 8.0], count_std=[1.0, 2.0], "
+        "n_runs=[3, 3], count_lqr=[9, 7], n_points=[441, 441])); "
+        "f2 = P.plot_sweep(d, 'quadratic'); assert len(f2.axes[0].containers[0].lines[2]) == 1; "
+        "assert matplotlib.get_backend() == before, (before, matplotlib.get_backend()); print('ok')"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0 and "ok" in proc.stdout, proc.stderr[-2000:]

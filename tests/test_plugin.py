@@ -33,8 +33,11 @@ print("OK", r.count, r.count_lqr)
 @pytest.fixture(scope="module")
 def installed_plugin():
     pip = [sys.executable, "-m", "pip"]
-    proc = subprocess.run(pip + ["install", "--no-deps", "--no-build-isolation", "--no-index", "-q", str(PKG)],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        pip + ["install", "--no-deps", "--no-build-isolation", "--no-index", "-q", str(PKG)],
+        capture_output=True,
+        text=True,
+    )
     if proc.returncode != 0:
         pytest.fail(f"could not install the plug-in package: {proc.stderr[-2000:]}")
     yield
@@ -50,8 +53,24 @@ def test_third_party_plugin_end_to_end(installed_plugin):
 
 def test_plugin_system_in_the_tables_cli(installed_plugin, tmp_path):
     out = tmp_path / "plug"
-    cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "smoke", "--quiet",
-           "--system", "damped_pendulum", "--estimator", "ball", "--jobs", "2", "--out", str(out)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "roacompare.tables",
+        "--experiment",
+        "table2",
+        "--profile",
+        "smoke",
+        "--quiet",
+        "--system",
+        "damped_pendulum",
+        "--estimator",
+        "ball",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     import pandas as pd

@@ -15,15 +15,21 @@ def rosenbrock(X):
 @pytest.mark.parametrize("d", [2, 3])
 @pytest.mark.parametrize("variant", ["trelea", "classic"])
 def test_sphere(d, variant):
-    res = pso(sphere, -5 * np.ones(d), 5 * np.ones(d), particles=20, max_iter=2000, patience=100,
-              variant=variant, seed=1)
+    res = pso(
+        sphere, -5 * np.ones(d), 5 * np.ones(d), particles=20, max_iter=2000, patience=100, variant=variant, seed=1
+    )
     assert np.allclose(res.x, 0.3, atol=1e-5) and res.fitness < 1e-9
 
 
 @pytest.mark.parametrize("d", [2, 3])
 def test_rosenbrock(d):
-    best = min((pso(rosenbrock, -2 * np.ones(d), 2 * np.ones(d), particles=30, max_iter=5000, patience=300,
-                    seed=s) for s in range(3)), key=lambda r: r.fitness)
+    best = min(
+        (
+            pso(rosenbrock, -2 * np.ones(d), 2 * np.ones(d), particles=30, max_iter=5000, patience=300, seed=s)
+            for s in range(3)
+        ),
+        key=lambda r: r.fitness,
+    )
     assert np.allclose(best.x, 1.0, atol=2e-2), best.x
     assert best.fitness < 1e-3
 
@@ -31,8 +37,15 @@ def test_rosenbrock(d):
 def test_box_is_respected():
     # minimum outside the box: the answer is the nearest corner, no visit leaves the box
     lo, hi = np.array([1.0, -1.0]), np.array([2.0, 0.5])
-    res = pso(lambda X: np.sum((X - np.array([-3.0, 3.0])) ** 2, axis=1), lo, hi, particles=10,
-              max_iter=300, seed=0, record=True)
+    res = pso(
+        lambda X: np.sum((X - np.array([-3.0, 3.0])) ** 2, axis=1),
+        lo,
+        hi,
+        particles=10,
+        max_iter=300,
+        seed=0,
+        record=True,
+    )
     assert np.all(res.visited >= lo) and np.all(res.visited <= hi)
     assert np.allclose(res.x, [1.0, 0.5], atol=1e-6)
 
@@ -71,16 +84,27 @@ def test_init_positions_guarantee():
     assert res.fitness == 0.0 and np.allclose(res.x, 1.0)
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"particles": 0}, "particles"), ({"max_iter": -1}, "max_iter"), ({"patience": 0}, "patience"),
-    ({"variant": "swarmy"}, "variant"), ({"parameters": (0.5,)}, "parameters"),
-    ({"init": [[0.0, 0.0, 0.0]]}, "init"),
-    # each of these used to run (a NaN swarm returned its initial best; seed None ran
-    # unseeded, then failed building the result) or fail with a bare TypeError/OverflowError
-    ({"parameters": (float("nan"), 1.6)}, "parameters .* must be finite"), ({"parameters": 0.7}, "parameters"),
-    ({"particles": 3.0}, "particles must be an integer"), ({"particles": float("nan")}, "particles"),
-    ({"max_iter": float("inf")}, "max_iter"), ({"seed": None}, "seed must be an integer"),
-    ({"seed": -1}, "seed"), ({"variant": "classic", "parameters": (0.7, 1.5, float("inf"))}, "finite")])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"particles": 0}, "particles"),
+        ({"max_iter": -1}, "max_iter"),
+        ({"patience": 0}, "patience"),
+        ({"variant": "swarmy"}, "variant"),
+        ({"parameters": (0.5,)}, "parameters"),
+        ({"init": [[0.0, 0.0, 0.0]]}, "init"),
+        # each of these used to run (a NaN swarm returned its initial best; seed None ran
+        # unseeded, then failed building the result) or fail with a bare TypeError/OverflowError
+        ({"parameters": (float("nan"), 1.6)}, "parameters .* must be finite"),
+        ({"parameters": 0.7}, "parameters"),
+        ({"particles": 3.0}, "particles must be an integer"),
+        ({"particles": float("nan")}, "particles"),
+        ({"max_iter": float("inf")}, "max_iter"),
+        ({"seed": None}, "seed must be an integer"),
+        ({"seed": -1}, "seed"),
+        ({"variant": "classic", "parameters": (0.7, 1.5, float("inf"))}, "finite"),
+    ],
+)
 def test_bad_arguments(kwargs, word):
     with pytest.raises(ValueError, match=word):
         pso(sphere, -np.ones(2), np.ones(2), **kwargs)

@@ -18,7 +18,7 @@ def _block(word):
 
 
 def test_api_example_runs():
-    code = _block("rc.benchmark(\"pendulum_a\")")
+    code = _block('rc.benchmark("pendulum_a")')
     ns: dict = {}
     exec(compile(code, "README-api", "exec"), ns)
     est = ns["est"]
@@ -35,8 +35,7 @@ def test_plugin_example_passes_conformance():
     with pytest.warns(UserWarning, match="not importable"):  # exec'd: another process cannot import it
         check_estimator(est)
     assert est.get_params() == {"certifier": "grid"}
-    assert np.isfinite(est.estimate(__import__("roacompare").benchmark("van_der_pol"),
-                                    [[0.0, 0.0]]).level)
+    assert np.isfinite(est.estimate(__import__("roacompare").benchmark("van_der_pol"), [[0.0, 0.0]]).level)
 
 
 def test_own_system_example_runs(monkeypatch):
@@ -44,7 +43,7 @@ def test_own_system_example_runs(monkeypatch):
 
     monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
     ns: dict = {}
-    exec(compile(_block("rc.ControlSystem(\"my_pendulum\""), "README-system", "exec"), ns)
+    exec(compile(_block('rc.ControlSystem("my_pendulum"'), "README-system", "exec"), ns)
     import roacompare as rc
 
     assert ns["r"].count >= ns["r"].count_lqr > 0

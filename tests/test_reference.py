@@ -11,8 +11,14 @@ from roacompare.reference import reference_roa
 def _slow(eps=0.05):
     # x' = -eps x (1 - x^2) + u: the true ROA of K = 0 is exactly (-1, 1), but near the
     # origin it converges slowly (time constant 1/eps = 20 s = 2000 steps of tau).
-    return rc.ControlSystem("slow_cubic", lambda x, u: -eps * x * (1 - x ** 2) + u, ([-1.5], [1.5]), [1.0],
-                            gain_range=([[0.0]], [[0.0]]), hints={"horizon": 500, "converge_radius": 0.01})
+    return rc.ControlSystem(
+        "slow_cubic",
+        lambda x, u: -eps * x * (1 - x**2) + u,
+        ([-1.5], [1.5]),
+        [1.0],
+        gain_range=([[0.0]], [[0.0]]),
+        hints={"horizon": 500, "converge_radius": 0.01},
+    )
 
 
 def test_slow_convergence_is_undecided_not_outside_then_decided_by_doubling():
@@ -104,13 +110,13 @@ def test_modal_matrix_is_a_lyapunov_function_of_its_map_scaled_to_the_domain():
         J = T @ L @ np.linalg.inv(T)
         P = _modal_matrix(J, domain)
         assert P is not None and np.allclose(P, P.T) and np.linalg.eigvalsh(P)[0] > 0
-        assert np.linalg.eigvalsh(J.T @ P @ J - P)[-1] < 0           # decreases along J
+        assert np.linalg.eigvalsh(J.T @ P @ J - P)[-1] < 0  # decreases along J
         # the slow mode's direction reaches the domain's boundary at V = 1: its extent is
         # the domain's, not shrunk by how slowly it decays
         v = T[:, 2] / np.max(np.abs(T[:, 2]) / domain[1])
         assert np.isclose(v @ P @ v, 1.0)
-    assert _modal_matrix(np.array([[0.9, 1.0], [0.0, 0.9]]), ([-1, -1], [1, 1])) is None   # a Jordan block
-    assert _modal_matrix(np.diag([1.01, 0.5]), ([-1, -1], [1, 1])) is None                 # not stable
+    assert _modal_matrix(np.array([[0.9, 1.0], [0.0, 0.9]]), ([-1, -1], [1, 1])) is None  # a Jordan block
+    assert _modal_matrix(np.diag([1.01, 0.5]), ([-1, -1], [1, 1])) is None  # not stable
 
 
 def test_slow_convergers_are_decided_by_the_modal_set_and_truly_converge(monkeypatch):
@@ -131,7 +137,7 @@ def test_slow_convergers_are_decided_by_the_modal_set_and_truly_converge(monkeyp
     assert len(old.attractors) == 1
     assert old.n_undecided > 0.3 * grid.n_points and new.n_undecided < 0.1 * old.n_undecided
     assert new.steps < 0.6 * old.steps
-    decided = ~old.undecided       # what was decided keeps its class; the rest is inside or open
+    decided = ~old.undecided  # what was decided keeps its class; the rest is inside or open
     assert np.array_equal(new.inside[decided], old.inside[decided])
     assert np.array_equal(new.outside[decided], old.outside[decided])
     newly = old.undecided & ~new.undecided

@@ -80,10 +80,12 @@ def test_malformed_classes_refused():
 
 
 def test_broken_entry_points_are_refused_with_warning(monkeypatch):
-    eps = [EntryPoint("quadratic", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
-           EntryPoint("ghost", "no_such_module_xyz:Est", registry.ENTRY_POINT_GROUP),
-           EntryPoint("misnamed", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
-           EntryPoint("quadratic", f"{__name__}:_Clash", registry.ENTRY_POINT_GROUP)]
+    eps = [
+        EntryPoint("quadratic", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+        EntryPoint("ghost", "no_such_module_xyz:Est", registry.ENTRY_POINT_GROUP),
+        EntryPoint("misnamed", "roacompare.estimators.quadratic:QuadraticEstimator", registry.ENTRY_POINT_GROUP),
+        EntryPoint("quadratic", f"{__name__}:_Clash", registry.ENTRY_POINT_GROUP),
+    ]
     monkeypatch.setattr(registry, "entry_points", lambda group: eps)
     monkeypatch.setattr(registry, "_REGISTRY", {})
     monkeypatch.setattr(registry, "_ORIGIN", {})
@@ -121,11 +123,13 @@ def test_listing_imports_no_estimator_module():
     import subprocess
     import sys
 
-    code = ("import sys, roacompare as rc; names = rc.available_estimators(); "
-            "bad = sorted(m for m in sys.modules if m.startswith('roacompare.estimators') or m == 'torch'); "
-            "assert {'neural', 'quadratic', 'sampling', 'sos', 'quadratic_sdp'} <= set(names), names; "
-            "assert not bad, bad; rc.benchmarks(); "
-            "assert 'torch' not in sys.modules; rc.estimator_class('neural'); "
-            "assert 'torch' not in sys.modules, 'loading the neural class imported torch'; print('ok')")
+    code = (
+        "import sys, roacompare as rc; names = rc.available_estimators(); "
+        "bad = sorted(m for m in sys.modules if m.startswith('roacompare.estimators') or m == 'torch'); "
+        "assert {'neural', 'quadratic', 'sampling', 'sos', 'quadratic_sdp'} <= set(names), names; "
+        "assert not bad, bad; rc.benchmarks(); "
+        "assert 'torch' not in sys.modules; rc.estimator_class('neural'); "
+        "assert 'torch' not in sys.modules, 'loading the neural class imported torch'; print('ok')"
+    )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]

@@ -47,15 +47,27 @@ def _bogus_table1(tmp_path, estimators='["broken_quadratic"]'):
 
 def test_sweep_of_a_parameter_the_system_lacks(tmp_path, capsys):
     out = tmp_path / "o"
-    argv = ["--experiment", "fig2", "--estimator", "quadratic", "--profile", "smoke", "--system", "vehicle_steering",
-            "--quiet", "--no-plots", "--out", str(out)]
+    argv = [
+        "--experiment",
+        "fig2",
+        "--estimator",
+        "quadratic",
+        "--profile",
+        "smoke",
+        "--system",
+        "vehicle_steering",
+        "--quiet",
+        "--no-plots",
+        "--out",
+        str(out),
+    ]
     assert main(argv) == 1
     text = capsys.readouterr().out
     assert "no successful rows" in text and "2 failed (see the message column)" in text
     md = (out / "report.md").read_text()
     assert "no successful rows" in md and "system 'vehicle_steering' has no parameter 'mass'" in md
     before = (out / "runs.csv").read_bytes()
-    assert main(argv) == 1                      # the failed rows are read back: no crash, nothing recomputed
+    assert main(argv) == 1  # the failed rows are read back: no crash, nothing recomputed
     assert "0 cells computed, 2 read back" in capsys.readouterr().out
     assert (out / "runs.csv").read_bytes() == before
     res = load_results(out)
@@ -103,8 +115,20 @@ def test_failed_runs_beside_successful_ones_exit_0(tmp_path, capsys, broken):
     registry.register_estimator(_BrokenOnVehicle)
     out = tmp_path / "o"
     spec = _bogus_table1(tmp_path, '["vehicle_shy_quadratic"]')
-    args = ["--experiment", spec, "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out),
-            "--system", "pendulum_a", "--system", "vehicle_steering"]
+    args = [
+        "--experiment",
+        spec,
+        "--profile",
+        "smoke",
+        "--quiet",
+        "--no-plots",
+        "--out",
+        str(out),
+        "--system",
+        "pendulum_a",
+        "--system",
+        "vehicle_steering",
+    ]
     assert main(args) == 0
     text, err = capsys.readouterr()
     assert "failed (see the message column)" in text and "every run failed" not in err
@@ -114,8 +138,9 @@ def test_failed_runs_beside_successful_ones_exit_0(tmp_path, capsys, broken):
 
 
 def _runs(name, spec, message="ValueError: it broke"):
-    return pd.DataFrame([dict(experiment=name, spec_hash=spec["spec_hash"], estimator="quadratic", status="failed",
-                              message=message)])
+    return pd.DataFrame(
+        [dict(experiment=name, spec_hash=spec["spec_hash"], estimator="quadratic", status="failed", message=message)]
+    )
 
 
 @pytest.mark.parametrize("name", ["table1", "table2", "fig2", "fig3"])
@@ -123,11 +148,21 @@ def test_every_section_without_rows(name):
     specs, _ = plan([name], "smoke", estimators=["quadratic"])
     spec = specs[name]
     stem = KINDS[spec["kind"]].output(spec)
-    if name == "fig3":                          # Fig. 3's table keeps failed runs, with their status
-        empty = pd.DataFrame(dict(benchmark="pendulum_a", points_per_dim=[11, 21], n_points=np.nan, count=np.nan,
-                                  fraction=np.nan, status="failed", estimate_time_s=np.nan, paper_count=np.nan,
-                                  paper_estimate_time_s=np.nan))
-    elif name == "table2":                      # Table 2's has its columns
+    if name == "fig3":  # Fig. 3's table keeps failed runs, with their status
+        empty = pd.DataFrame(
+            dict(
+                benchmark="pendulum_a",
+                points_per_dim=[11, 21],
+                n_points=np.nan,
+                count=np.nan,
+                fraction=np.nan,
+                status="failed",
+                estimate_time_s=np.nan,
+                paper_count=np.nan,
+                paper_estimate_time_s=np.nan,
+            )
+        )
+    elif name == "table2":  # Table 2's has its columns
         empty = pd.DataFrame(columns=["benchmark", "particles", "pct_cost_K_O", "paper_pct_roa_K_O"])
     else:
         empty = pd.DataFrame()
@@ -146,17 +181,32 @@ def test_comparison_without_rows():
     specs, _ = plan(["comparison"], "smoke", estimators=["quadratic"])
     spec = specs["comparison"]
     nan = np.nan
-    rank = pd.DataFrame(dict(benchmark="pendulum_a", estimator_mode=["quadratic[grid]", "quadratic[verified]"],
-                             kendall_tau=nan, p_value=nan, n_gains=0, n_pairs=0, wrong_fraction=nan,
-                             tied_fraction=nan, n_gains_undecided=0, tightness_median=nan, tightness_max=nan,
-                             coverage_median=nan, max_outside=nan, n_certified=0, estimate_time_median_s=nan))
+    rank = pd.DataFrame(
+        dict(
+            benchmark="pendulum_a",
+            estimator_mode=["quadratic[grid]", "quadratic[verified]"],
+            kendall_tau=nan,
+            p_value=nan,
+            n_gains=0,
+            n_pairs=0,
+            wrong_fraction=nan,
+            tied_fraction=nan,
+            n_gains_undecided=0,
+            tightness_median=nan,
+            tightness_max=nan,
+            coverage_median=nan,
+            max_outside=nan,
+            n_certified=0,
+            estimate_time_median_s=nan,
+        )
+    )
     tables = {"comparison_ranking.csv": rank}
     summary = summary_tables(tables, specs)
     assert [t for t, _ in summary] == [f"comparison: {spec['description']}: no successful rows"]
     assert list(summary[0][1]["estimator"]) == ["quadratic[grid]", "quadratic[verified]"]
     summary = summary_tables(tables, specs, _runs("comparison", spec))
     assert set(summary[0][1]["first failure"]) == {"ValueError: it broke"}
-    assert failed_tables(summary) == ["comparison (quadratic[grid], quadratic[verified])"]   # the CLI exits 1
+    assert failed_tables(summary) == ["comparison (quadratic[grid], quadratic[verified])"]  # the CLI exits 1
     # every run ok, no gain decided by the reference: no rows, but nothing failed (exit 0)
     ok = _runs("comparison", spec).assign(status="ok", message="")
     summary = summary_tables(tables, specs, ok)
@@ -178,10 +228,14 @@ def test_format_summary_of_an_empty_table():
 def test_tables_of_a_spec_whose_name_extends_another_are_its_own():
     from roacompare.report import _per_estimator
 
-    specs = {"table1": {"kind": "synthesis", "name": "table1"},
-             "table1_clipped": {"kind": "synthesis", "name": "table1_clipped"},
-             "table1_traj": {"kind": "trajectories", "name": "table1_traj"}}
-    tables = {f"{n}.csv": pd.DataFrame() for n in ("table1_quadratic", "table1_clipped_quadratic", "table1_traj",
-                                                   "table1_sampling")}
+    specs = {
+        "table1": {"kind": "synthesis", "name": "table1"},
+        "table1_clipped": {"kind": "synthesis", "name": "table1_clipped"},
+        "table1_traj": {"kind": "trajectories", "name": "table1_traj"},
+    }
+    tables = {
+        f"{n}.csv": pd.DataFrame()
+        for n in ("table1_quadratic", "table1_clipped_quadratic", "table1_traj", "table1_sampling")
+    }
     assert sorted(_per_estimator(tables, "table1", specs)) == ["quadratic", "sampling"]
     assert sorted(_per_estimator(tables, "table1_clipped", specs)) == ["quadratic"]

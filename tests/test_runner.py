@@ -94,15 +94,38 @@ def test_same_command_twice_gives_identical_rows(tmp_path):
 def test_every_output_file(tmp_path):
     out = tmp_path / "all"
     assert main(["--profile", "smoke", "--quiet", "--out", str(out)]) == 0
-    for name in ["runs.csv", "report.csv", "table1_quadratic.csv", "table1_sampling.csv", "table2_quadratic.csv",
-                 "fig1_trajectories.csv", "fig2_mass_quadratic.csv", "fig3_grid_quadratic.csv",
-                 "fig3_grid_sampling.csv", "comparison_tightness.csv", "comparison_ranking.csv",
-                 "comparison_cross.csv", "audit.csv", "pareto_quadratic.csv"]:
+    for name in [
+        "runs.csv",
+        "report.csv",
+        "table1_quadratic.csv",
+        "table1_sampling.csv",
+        "table2_quadratic.csv",
+        "fig1_trajectories.csv",
+        "fig2_mass_quadratic.csv",
+        "fig3_grid_quadratic.csv",
+        "fig3_grid_sampling.csv",
+        "comparison_tightness.csv",
+        "comparison_ranking.csv",
+        "comparison_cross.csv",
+        "audit.csv",
+        "pareto_quadratic.csv",
+    ]:
         df = pd.read_csv(out / name)  # plain CSV, no options
         assert len(df) > 0, name
     t2 = pd.read_csv(out / "table2_quadratic.csv")
-    assert {"benchmark", "gain_range", "particles", "pct_cost_K_O", "pct_cost_K_max", "pct_roa_K_O",
-            "pct_roa_K_max", "time_min_s", "time_median_s", "time_max_s", "n_runs"} <= set(t2.columns)
+    assert {
+        "benchmark",
+        "gain_range",
+        "particles",
+        "pct_cost_K_O",
+        "pct_cost_K_max",
+        "pct_roa_K_O",
+        "pct_roa_K_max",
+        "time_min_s",
+        "time_median_s",
+        "time_max_s",
+        "n_runs",
+    } <= set(t2.columns)
     report = pd.read_csv(out / "report.csv")
     keys = set(report["key"])
     assert {"numpy", "cvxpy", "clarabel", "python", "cpu", "git_commit", "table2", "start", "end"} <= keys
@@ -126,10 +149,10 @@ def test_reports_describe_every_experiment_in_the_directory(tmp_path, capsys):
     assert "fig3 (this command), table1 (an earlier command)" in capsys.readouterr().err
     md = (out / "report.md").read_text()
     assert "### table1: " in md and "### fig3: " in md and "### table1_quadratic.csv" in md
-    assert "(a) K_O's ROA close to K_max's" in md                 # table1's claim, checked from its table
+    assert "(a) K_O's ROA close to K_max's" in md  # table1's claim, checked from its table
     report = pd.read_csv(out / "report.csv")
     assert set(report.loc[report["section"] == "spec", "key"]) == {"table1", "fig3"}
-    assert (out / "table1_quadratic.csv").read_bytes() == table1    # read back, not written again
+    assert (out / "table1_quadratic.csv").read_bytes() == table1  # read back, not written again
     # an experiment whose name extends table1's: its tables are its own, not table1's
     # tables of an estimator "clipped_quadratic"
     assert main(args + ["--experiment", "table1_clipped"]) == 0
@@ -140,8 +163,10 @@ def test_reports_describe_every_experiment_in_the_directory(tmp_path, capsys):
     # the same spec with another estimator: report.csv names both, as the tables show both
     assert main(args[:-1] + ["sampling", "--experiment", "table1"]) == 0
     report = pd.read_csv(out / "report.csv")
-    assert report.loc[(report["section"] == "estimators") & (report["key"] == "table1"), "value"].item() \
+    assert (
+        report.loc[(report["section"] == "estimators") & (report["key"] == "table1"), "value"].item()
         == "sampling quadratic"
+    )
 
 
 def test_changed_spec_or_seed_is_refused(tmp_path, capsys):
@@ -178,14 +203,30 @@ def test_torn_last_line_is_dropped(tmp_path):
     assert main(args) == 0
     again = pd.read_csv(out / "runs.csv")
     assert len(again) == len(full)
-    pd.testing.assert_frame_equal(_strip_timing(full.sort_values("cell_id").reset_index(drop=True)),
-                                  _strip_timing(again.sort_values("cell_id").reset_index(drop=True)))
+    pd.testing.assert_frame_equal(
+        _strip_timing(full.sort_values("cell_id").reset_index(drop=True)),
+        _strip_timing(again.sort_values("cell_id").reset_index(drop=True)),
+    )
 
 
 def _cli(out, *extra):
     # in-process cells: a SIGKILL then leaves no orphaned pool workers behind
-    return [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "smoke",
-            "--quiet", "--no-plots", "--jobs", "1", "--out", str(out), *extra]
+    return [
+        sys.executable,
+        "-m",
+        "roacompare.tables",
+        "--experiment",
+        "table2",
+        "--profile",
+        "smoke",
+        "--quiet",
+        "--no-plots",
+        "--jobs",
+        "1",
+        "--out",
+        str(out),
+        *extra,
+    ]
 
 
 def _wait_rows(path, n, proc, timeout=120):
@@ -222,12 +263,33 @@ def test_sigkill_then_resume_matches_uninterrupted(tmp_path):
 def test_ctrl_c_keeps_finished_rows(tmp_path):
     out = tmp_path / "int"
     # the quick profile's table2 runs for minutes: the interrupt always arrives mid-run
-    cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick",
-           "--quiet", "--jobs", "1", "--out", str(out), "--estimator", "quadratic", "--estimator", "sampling"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "roacompare.tables",
+        "--experiment",
+        "table2",
+        "--profile",
+        "quick",
+        "--quiet",
+        "--jobs",
+        "1",
+        "--out",
+        str(out),
+        "--estimator",
+        "quadratic",
+        "--estimator",
+        "sampling",
+    ]
     # A shell without job control starts background jobs with SIGINT ignored, and Python
     # then installs no KeyboardInterrupt handler: give the child a terminal's default.
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        cmd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     assert _wait_rows(out / "runs.csv", 1, proc), "the run finished before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
@@ -257,8 +319,21 @@ def test_dask_gives_same_rows(tmp_path):
 
 def test_dask_scheduler_that_does_not_answer(tmp_path, capsys):
     pytest.importorskip("distributed", reason="the dask extra is not installed")
-    args = ["--experiment", "table1", "--profile", "smoke", "--quiet", "--estimator", "quadratic",
-            "--out", str(tmp_path / "d"), "--executor", "dask", "--scheduler", "tcp://127.0.0.1:9"]
+    args = [
+        "--experiment",
+        "table1",
+        "--profile",
+        "smoke",
+        "--quiet",
+        "--estimator",
+        "quadratic",
+        "--out",
+        str(tmp_path / "d"),
+        "--executor",
+        "dask",
+        "--scheduler",
+        "tcp://127.0.0.1:9",
+    ]
     assert main(args) == 2
     assert "does not answer" in capsys.readouterr().err
 
@@ -388,9 +463,9 @@ def test_calibration_probes_under_a_workers_share_of_the_cpus(monkeypatch):
     runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache, threads=1)
     assert seen == [[1], [1]] and len(cache) == 1
     runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache, threads=1)
-    assert len(seen) == 2                                   # cached
+    assert len(seen) == 2  # cached
     runner.calibrate("quadratic", {}, "pendulum_a", {}, 21, cache)
-    assert len(seen) == 4 and len(cache) == 2               # the process's share: another key
+    assert len(seen) == 4 and len(cache) == 2  # the process's share: another key
     # another CPU behind the same home directory probes again (its own key)
     from roacompare import report
 
@@ -402,8 +477,10 @@ def test_calibration_probes_under_a_workers_share_of_the_cpus(monkeypatch):
 def test_worker_processes_share_the_cpus():
     # each worker process's BLAS gets cpu_count // jobs threads (two workers with a thread
     # per CPU each ran the neural proofs at half speed on 2 cores)
-    code = ("import numpy; from threadpoolctl import threadpool_info; from roacompare.runner import _worker_threads; "
-            "_worker_threads(1); print(sorted({i['num_threads'] for i in threadpool_info()}))")
+    code = (
+        "import numpy; from threadpoolctl import threadpool_info; from roacompare.runner import _worker_threads; "
+        "_worker_threads(1); print(sorted({i['num_threads'] for i in threadpool_info()}))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[1]"
 
@@ -417,8 +494,10 @@ def test_worker_processes_give_torch_their_share(torch_first):
     # parent had), the worker's torch gets the worker's share; variables the user set stay.
     pytest.importorskip("torch")
     first = "import torch; " if torch_first else ""
-    code = (first + "import os; from roacompare.runner import _worker_threads; _worker_threads(1); import torch; "
-            "print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])")
+    code = (
+        first + "import os; from roacompare.runner import _worker_threads; _worker_threads(1); import torch; "
+        "print(torch.get_num_threads(), os.environ['OMP_NUM_THREADS'], os.environ['MKL_NUM_THREADS'])"
+    )
     env = {k: v for k, v in os.environ.items() if k not in runner.THREAD_ENV}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env).stdout
     assert out.split() == ["1", "1", "1"]
@@ -442,8 +521,9 @@ def test_process_pool_stops_running_cells_when_the_run_is_interrupted(tmp_path, 
     # KeyboardInterrupt raised into it does too) terminates the workers: the running cell
     # never finishes and the queued ones never start, instead of the run waiting for them.
     monkeypatch.setattr(runner, "run_cell", _cell_that_marks)
-    cells = [{"dir": str(tmp_path), "i": 0, "sleep": 0.0}] + \
-            [{"dir": str(tmp_path), "i": i, "sleep": 30.0} for i in range(1, 6)]
+    cells = [{"dir": str(tmp_path), "i": 0, "sleep": 0.0}] + [
+        {"dir": str(tmp_path), "i": i, "sleep": 30.0} for i in range(1, 6)
+    ]
     gen = runner.EXECUTORS["processes"](cells, 2, None)
     assert next(gen) == [0]
     deadline = time.monotonic() + 30
@@ -453,10 +533,10 @@ def test_process_pool_stops_running_cells_when_the_run_is_interrupted(tmp_path, 
     pid = int((tmp_path / "started_1").read_text())
     gen.close()
     with pytest.raises(ProcessLookupError):
-        os.kill(pid, 0)                                   # the worker is gone (and reaped)
+        os.kill(pid, 0)  # the worker is gone (and reaped)
     time.sleep(1.0)
-    assert not list(tmp_path.glob("finished_[1-5]"))      # no slow cell ran to its end
-    assert len(list(tmp_path.glob("started_*"))) <= 3     # the fast one and at most one per worker
+    assert not list(tmp_path.glob("finished_[1-5]"))  # no slow cell ran to its end
+    assert len(list(tmp_path.glob("started_*"))) <= 3  # the fast one and at most one per worker
 
 
 GRID = """
@@ -472,8 +552,22 @@ def test_repeated_names_compute_each_cell_once(tmp_path):
     spec = _write(tmp_path, GOOD + 'table = "policies"\n')
     out = tmp_path / "dd"
     args = ["--experiment", spec, "--quiet", "--no-plots", "--out", str(out)]
-    assert main(args + ["--estimator", "quadratic", "--estimator", "quadratic",
-                        "--system", "pendulum_a", "--system", "pendulum_a"]) == 0
+    assert (
+        main(
+            args
+            + [
+                "--estimator",
+                "quadratic",
+                "--estimator",
+                "quadratic",
+                "--system",
+                "pendulum_a",
+                "--system",
+                "pendulum_a",
+            ]
+        )
+        == 0
+    )
     runs = pd.read_csv(out / "runs.csv")
     assert runs["cell_id"].is_unique and len(runs) == 2
     assert list(pd.read_csv(out / "mini_quadratic.csv")["n_runs"]) == [2]
@@ -502,11 +596,15 @@ def test_duplicate_values_in_a_spec_list_are_refused(tmp_path):
         (GOOD + 'estimators = ["quadratic", "quadratic"]\n', "key 'estimators': values must be distinct"),
         (GOOD + 'sweep = { parameter = "mass", values = [0.1, 0.1] }\n', "key 'sweep.values': values must be"),
         (GOOD + "[profiles.quick]\nparticles = [3, 3]\n", "key 'profiles.quick.particles': values must be"),
-        (GOOD + "[profiles.quick.estimator_overrides.quadratic]\nparticles = [3, 3]\n",
-         "key 'profiles.quick.estimator_overrides.quadratic.particles': values must be distinct"),
+        (
+            GOOD + "[profiles.quick.estimator_overrides.quadratic]\nparticles = [3, 3]\n",
+            "key 'profiles.quick.estimator_overrides.quadratic.particles': values must be distinct",
+        ),
         (GRID.replace("[11, 13]", "[11, 11]"), "key 'points': values must be distinct"),
-        (GRID.replace("[11, 13]", "{ default = [11, 13], pendulum_a = [9, 9] }"),
-         "key 'points.pendulum_a': values must be distinct"),
+        (
+            GRID.replace("[11, 13]", "{ default = [11, 13], pendulum_a = [9, 9] }"),
+            "key 'points.pendulum_a': values must be distinct",
+        ),
     ]
     for text, word in cases:
         with pytest.raises(SpecError, match=word) as info:
@@ -518,12 +616,18 @@ def test_duplicate_values_in_a_spec_list_are_refused(tmp_path):
 def test_unknown_estimator_names_in_a_spec_are_refused(tmp_path, capsys, monkeypatch):
     cases = [
         (GOOD + 'estimators = ["quadratic", "nope"]\n', "key 'estimators': unknown estimator 'nope'; available: "),
-        (GOOD + "estimator_params = { nope = { certifier = 'grid' } }\n",
-         "key 'estimator_params': unknown estimator 'nope'"),
-        (GOOD + "[profiles.quick]\nestimator_params = { nope = {} }\n",
-         "key 'profiles.quick.estimator_params': unknown estimator 'nope'"),
-        (GOOD + "[profiles.quick.estimator_overrides.nope]\nruns = 1\n",
-         "key 'profiles.quick.estimator_overrides.nope': unknown estimator 'nope'"),
+        (
+            GOOD + "estimator_params = { nope = { certifier = 'grid' } }\n",
+            "key 'estimator_params': unknown estimator 'nope'",
+        ),
+        (
+            GOOD + "[profiles.quick]\nestimator_params = { nope = {} }\n",
+            "key 'profiles.quick.estimator_params': unknown estimator 'nope'",
+        ),
+        (
+            GOOD + "[profiles.quick.estimator_overrides.nope]\nruns = 1\n",
+            "key 'profiles.quick.estimator_overrides.nope': unknown estimator 'nope'",
+        ),
     ]
     for text, word in cases:
         with pytest.raises(SpecError, match=word) as info:
@@ -543,14 +647,25 @@ def test_unknown_estimator_names_in_a_spec_are_refused(tmp_path, capsys, monkeyp
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
     registry.register_estimator(NeedsGhost)
-    s = load_spec(_write(tmp_path, GOOD + 'estimators = ["quadratic", "needs_ghost_runner"]\n'
-                         "[profiles.quick.estimator_overrides.needs_ghost_runner]\nruns = 1\n"))
+    s = load_spec(
+        _write(
+            tmp_path,
+            GOOD + 'estimators = ["quadratic", "needs_ghost_runner"]\n'
+            "[profiles.quick.estimator_overrides.needs_ghost_runner]\nruns = 1\n",
+        )
+    )
     assert runner.resolve_estimators([s])["mini"] == ["quadratic"]
 
 
 def test_name_and_output_must_be_file_names(tmp_path, capsys):
-    for key, value in [("output", "../escaped"), ("output", "."), ("output", ".."), ("output", "a\\\\b"),
-                       ("name", "sub/x"), ("name", "..")]:
+    for key, value in [
+        ("output", "../escaped"),
+        ("output", "."),
+        ("output", ".."),
+        ("output", "a\\\\b"),
+        ("name", "sub/x"),
+        ("name", ".."),
+    ]:
         text = GOOD.replace('name = "mini"\n', "") + f'{key} = "{value}"\n'
         if key == "output":
             text += 'name = "mini"\n'
@@ -561,8 +676,21 @@ def test_name_and_output_must_be_file_names(tmp_path, capsys):
         load_spec(_write(tmp_path, GOOD + '[profiles.quick]\noutput = "x/y"\n'))
     spec = _write(tmp_path, GOOD + 'output = "../escaped"\n')
     (tmp_path / "res").mkdir()
-    assert main(["--experiment", spec, "--quiet", "--no-plots", "--estimator", "quadratic",
-                 "--out", str(tmp_path / "res" / "o")]) == 2
+    assert (
+        main(
+            [
+                "--experiment",
+                spec,
+                "--quiet",
+                "--no-plots",
+                "--estimator",
+                "quadratic",
+                "--out",
+                str(tmp_path / "res" / "o"),
+            ]
+        )
+        == 2
+    )
     assert "expected a file name" in capsys.readouterr().err
     assert not list((tmp_path / "res").iterdir())  # nothing written, inside --out or beside it
 
@@ -571,13 +699,19 @@ def test_per_benchmark_tables_are_resolved_at_load_time(tmp_path, capsys):
     base = GOOD.replace("points_per_dim = 15\n", "")
     cases = [
         (base + "search_grid = { nope = 11 }\n", "key 'search_grid': unknown benchmark"),
-        (base + "search_grid = { pendulum_b = 11 }\n",
-         r"key 'search_grid': no value for benchmark\(s\) \['pendulum_a'\] and no 'default'"),
+        (
+            base + "search_grid = { pendulum_b = 11 }\n",
+            r"key 'search_grid': no value for benchmark\(s\) \['pendulum_a'\] and no 'default'",
+        ),
         (GOOD + "report_grid = { pendulum_b = 11 }\n", "key 'report_grid': no value for benchmark"),
-        (GOOD + "[profiles.quick]\npoints_per_dim = { pendulum_b = 11 }\n",
-         "key 'profiles.quick.points_per_dim': no value for benchmark"),
-        (GOOD + "[profiles.quick.estimator_overrides.quadratic]\npoints_per_dim = { pendulum_b = 11 }\n",
-         "key 'profiles.quick.estimator_overrides.quadratic.points_per_dim': no value for benchmark"),
+        (
+            GOOD + "[profiles.quick]\npoints_per_dim = { pendulum_b = 11 }\n",
+            "key 'profiles.quick.points_per_dim': no value for benchmark",
+        ),
+        (
+            GOOD + "[profiles.quick.estimator_overrides.quadratic]\npoints_per_dim = { pendulum_b = 11 }\n",
+            "key 'profiles.quick.estimator_overrides.quadratic.points_per_dim': no value for benchmark",
+        ),
         (GRID.replace("[11, 13]", "{ pendulum_b = [11] }"), "key 'points': no value for benchmark"),
     ]
     for text, word in cases:
@@ -607,7 +741,7 @@ def test_workers_and_jobs_variable_are_checked(tmp_path, capsys, monkeypatch):
         with pytest.raises(SystemExit) as info:
             main(["--plan", "--workers", workers] + base)
         assert info.value.code == 2 and "--workers must be >= 1" in capsys.readouterr().err
-    for value in ("abc", "0", "-3"):   # 0 and below were raised to 1 silently
+    for value in ("abc", "0", "-3"):  # 0 and below were raised to 1 silently
         monkeypatch.setenv("ROACOMPARE_JOBS", value)
         with pytest.raises(SystemExit) as info:
             main(base)
@@ -628,12 +762,17 @@ def test_a_comparison_is_resumed_only_with_the_same_scorers(tmp_path, capsys):
     assert main(base + ["--estimator", "quadratic", "--estimator", "sampling"]) == 2
     err = capsys.readouterr().err
     assert "scored by ['quadratic']" in err and "['quadratic', 'sampling']" in err
-    assert (out / "runs.csv").read_bytes() == before        # nothing computed, nothing lost
-    assert main(base + ["--estimator", "quadratic"]) == 0   # the same set resumes
+    assert (out / "runs.csv").read_bytes() == before  # nothing computed, nothing lost
+    assert main(base + ["--estimator", "quadratic"]) == 0  # the same set resumes
 
 
-@pytest.mark.parametrize("args, word", [(["--workers", "4"], "--workers is for --plan"),
-                                        (["--executor", "inprocess", "--jobs", "2"], "inprocess runs one cell")])
+@pytest.mark.parametrize(
+    "args, word",
+    [
+        (["--workers", "4"], "--workers is for --plan"),
+        (["--executor", "inprocess", "--jobs", "2"], "inprocess runs one cell"),
+    ],
+)
 def test_flags_that_would_be_ignored_are_refused(tmp_path, capsys, args, word):
     with pytest.raises(SystemExit) as exc:
         main(["--experiment", "table1", "--profile", "smoke", "--out", str(tmp_path / "x")] + args)
@@ -641,20 +780,37 @@ def test_flags_that_would_be_ignored_are_refused(tmp_path, capsys, args, word):
     assert not (tmp_path / "x").exists()
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or shutil.which("pgrep") is None,
-                    reason="reads /proc and uses pgrep")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or shutil.which("pgrep") is None, reason="reads /proc and uses pgrep"
+)
 def test_workers_exit_when_the_runner_is_killed(tmp_path):
     # SIGKILL leaves no handler to stop the pool: the workers used to stay, idle, for good
     out = tmp_path / "k"
-    cmd = [sys.executable, "-m", "roacompare.tables", "--experiment", "table2", "--profile", "quick", "--quiet",
-           "--no-plots", "--jobs", "2", "--out", str(out), "--estimator", "quadratic"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "roacompare.tables",
+        "--experiment",
+        "table2",
+        "--profile",
+        "quick",
+        "--quiet",
+        "--no-plots",
+        "--jobs",
+        "2",
+        "--out",
+        str(out),
+        "--estimator",
+        "quadratic",
+    ]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     alive = _kill_once_the_workers_started(proc, start=60, poll=0.2)
     assert not alive, f"workers {alive} outlived the runner"
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux") or shutil.which("pgrep") is None,
-                    reason="reads /proc and uses pgrep")
+@pytest.mark.skipif(
+    not sys.platform.startswith("linux") or shutil.which("pgrep") is None, reason="reads /proc and uses pgrep"
+)
 def test_a_worker_that_starts_after_the_runner_was_killed_exits(tmp_path):
     # a worker read its parent's pid itself, in its initializer: one that got there after a
     # SIGKILL (a loaded CI machine) read its adopter's pid and stayed for good
@@ -665,9 +821,10 @@ def test_a_worker_that_starts_after_the_runner_was_killed_exits(tmp_path):
         "runner._worker_threads = lambda threads: time.sleep(3)   # a slow start, inherited by fork\n"
         "pool = runner.process_pool(2)\n"
         "futures = [pool.submit(time.sleep, 60) for _ in range(2)]\n"
-        "time.sleep(60)\n")
+        "time.sleep(60)\n"
+    )
     proc = subprocess.Popen([sys.executable, str(script)])
-    alive = _kill_once_the_workers_started(proc, start=30, poll=0.05)   # before their initializers ran
+    alive = _kill_once_the_workers_started(proc, start=30, poll=0.05)  # before their initializers ran
     assert not alive, f"workers {alive} outlived the runner"
 
 
@@ -699,8 +856,10 @@ def _alive(pid):
 
 
 def test_a_certifier_modes_table_must_cover_every_scorer_before_anything_runs(tmp_path, capsys):
-    text = GOOD.replace('name = "mini"', 'name = "cmp"').replace('kind = "synthesis"', 'kind = "comparison"') + \
-        'sample_gains = 1\nestimators = ["quadratic", "sampling"]\ncertifier_modes = { quadratic = ["grid"] }\n'
+    text = (
+        GOOD.replace('name = "mini"', 'name = "cmp"').replace('kind = "synthesis"', 'kind = "comparison"')
+        + 'sample_gains = 1\nestimators = ["quadratic", "sampling"]\ncertifier_modes = { quadratic = ["grid"] }\n'
+    )
     spec = _write(tmp_path, text)
     with pytest.raises(SpecError, match="key 'certifier_modes': no value for 'sampling' and no 'default'") as info:
         runner.plan([spec], "quick")
@@ -716,12 +875,28 @@ def test_a_certifier_modes_table_must_cover_every_scorer_before_anything_runs(tm
 def test_tables_list_rows_in_the_cells_order_whatever_order_they_finished_in(tmp_path):
     # a pool appends cells to runs.csv as they finish: the tables follow the cells' order
     from roacompare.report import pivot_tables
+
     out = tmp_path / "cmp"
-    assert main(["--experiment", "comparison", "--profile", "smoke", "--quiet", "--no-plots", "--out", str(out),
-                 "--estimator", "quadratic"]) == 0
+    assert (
+        main(
+            [
+                "--experiment",
+                "comparison",
+                "--profile",
+                "smoke",
+                "--quiet",
+                "--no-plots",
+                "--out",
+                str(out),
+                "--estimator",
+                "quadratic",
+            ]
+        )
+        == 0
+    )
     written = {n: pd.read_csv(out / n) for n in ("comparison_tightness.csv", "audit.csv")}
     runs = pd.read_csv(out / "runs.csv")
-    order = list(dict.fromkeys(runs["cell_id"]))            # one process: finished in order
+    order = list(dict.fromkeys(runs["cell_id"]))  # one process: finished in order
     assert runs.loc[runs["kind"] == "evaluation", "cell_id"].nunique() >= 2
     # the cells finished in reverse order, each cell's rows together (as a pool writes them)
     blocks = [runs[runs["cell_id"] == c] for c in reversed(order)]
@@ -734,8 +909,25 @@ def test_tables_list_rows_in_the_cells_order_whatever_order_they_finished_in(tmp
         pd.testing.assert_frame_equal(ordered[name].reset_index(drop=True), df, check_dtype=False)
     # and a run on a pool writes the tables of a run in one process (timings apart)
     pool = tmp_path / "pool"
-    assert main(["--experiment", "comparison", "--profile", "smoke", "--quiet", "--no-plots", "--out", str(pool),
-                 "--estimator", "quadratic", "--jobs", "2"]) == 0
+    assert (
+        main(
+            [
+                "--experiment",
+                "comparison",
+                "--profile",
+                "smoke",
+                "--quiet",
+                "--no-plots",
+                "--out",
+                str(pool),
+                "--estimator",
+                "quadratic",
+                "--jobs",
+                "2",
+            ]
+        )
+        == 0
+    )
     for name, df in written.items():
         other = pd.read_csv(pool / name)
         keep = [c for c in df.columns if not c.endswith("_s")]
@@ -758,25 +950,28 @@ def test_a_changed_user_system_or_plugin_is_not_read_back(tmp_path, monkeypatch)
     out = tmp_path / "o"
     run = dict(profile="smoke", estimators=["quadratic"], systems=["fp_pendulum"], out=out)
     first = rc.run_experiment("table2", **run)["runs"]
-    again = rc.run_experiment("table2", **run)["runs"]          # unchanged: resumed
+    again = rc.run_experiment("table2", **run)["runs"]  # unchanged: resumed
     pd.testing.assert_frame_equal(first, again)
     gravity["g"] = 8.0
     with pytest.raises(runner.RunnerError, match="another definition of system 'fp_pendulum'"):
         rc.run_experiment("table2", **run)
-    assert len(pd.read_csv(out / "runs.csv")) == len(first)      # nothing lost
+    assert len(pd.read_csv(out / "runs.csv")) == len(first)  # nothing lost
     assert rc.run_experiment("table2", **{**run, "out": tmp_path / "p"})["runs"]["fitness"].notna().all()
     # a plug-in estimator's module source is part of what results depend on
     mod = tmp_path / "fp_plugin_mod.py"
-    mod.write_text("from roacompare.estimators.quadratic import QuadraticEstimator\n"
-                   "class FpEstimator(QuadraticEstimator):\n    name = 'fp_est'\n")
+    mod.write_text(
+        "from roacompare.estimators.quadratic import QuadraticEstimator\n"
+        "class FpEstimator(QuadraticEstimator):\n    name = 'fp_est'\n"
+    )
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
     monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
     import fp_plugin_mod
+
     registry.register_estimator(fp_plugin_mod.FpEstimator)
     specs = {"x": {"benchmarks": ["pendulum_a"]}}
     fp = runner.input_fingerprints(specs, {"x": ["quadratic", "fp_est"]})
-    assert set(fp) == {"system:pendulum_a", "estimator:fp_est"}       # built-ins: code_version's
+    assert set(fp) == {"system:pendulum_a", "estimator:fp_est"}  # built-ins: code_version's
     mod.write_text(mod.read_text() + "# changed\n")
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["estimator:fp_est"] != fp["estimator:fp_est"]
     assert runner.input_fingerprints(specs, {"x": ["fp_est"]})["system:pendulum_a"] == fp["system:pendulum_a"]
@@ -786,8 +981,7 @@ def test_a_changed_user_system_or_plugin_is_not_read_back(tmp_path, monkeypatch)
     class Cfg:
         pass
 
-    built = [rc.ControlSystem("fp_hinted", f, ([-2, -4], [2, 4]), [3.0], hints={"fp_est.cfg": Cfg()})
-             for _ in range(2)]
+    built = [rc.ControlSystem("fp_hinted", f, ([-2, -4], [2, 4]), [3.0], hints={"fp_est.cfg": Cfg()}) for _ in range(2)]
     assert " at 0x" in repr(built[0].hints["fp_est.cfg"])
     assert runner._system_fingerprint(built[0]) == runner._system_fingerprint(built[1])
 
@@ -801,12 +995,14 @@ def test_a_grid_value_for_every_benchmark_keeps_the_point_count_on_other_dimensi
 
     monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
     for n in (1, 3, 4):
-        rc.register_system(f"lin{n}", lambda n=n, **p: rc.ControlSystem(
-            f"lin{n}", lambda x, u: -x + u[..., :1], ([-1.0] * n, [1.0] * n), [1.0]))
-    assert grid_points({"default": 251, "aircraft_pitch": 41}, "aircraft_pitch") == 41   # listed: as given
+        rc.register_system(
+            f"lin{n}",
+            lambda n=n, **p: rc.ControlSystem(f"lin{n}", lambda x, u: -x + u[..., :1], ([-1.0] * n, [1.0] * n), [1.0]),
+        )
+    assert grid_points({"default": 251, "aircraft_pitch": 41}, "aircraft_pitch") == 41  # listed: as given
     assert grid_points({"default": 251}, "pendulum_a") == 251
     assert [grid_points(251, f"lin{n}") for n in (1, 3, 4)] == [63001, 39, 15]
-    assert grid_points({"default": 101}, "lin4") == 11 and grid_points(40, "lin3") == 12   # odd stays odd
+    assert grid_points({"default": 101}, "lin4") == 11 and grid_points(40, "lin3") == 12  # odd stays odd
     assert grid_points([11, 21, 41], "lin4") == [3, 5, 7]
     specs, ests = runner.plan(["table1"], "quick", estimators=["quadratic"], systems=["lin4"])
     cells = runner.expand(specs["table1"], ests["table1"], 0)
@@ -825,8 +1021,9 @@ def test_multi_input_gains_keep_their_shape_in_every_table(tmp_path, monkeypatch
         return np.stack([x[..., 1] + u[..., 0], np.sin(x[..., 0]) - x[..., 1] + u[..., 1]], axis=-1)
 
     rc.register_system("twoin", lambda **p: rc.ControlSystem("twoin", f, ([-1.0, -1.0], [1.0, 1.0]), [1.0, 1.0]))
-    res = rc.run_experiment(["fig1", "comparison"], profile="smoke", estimators=["quadratic"], systems=["twoin"],
-                            out=tmp_path / "o")
+    res = rc.run_experiment(
+        ["fig1", "comparison"], profile="smoke", estimators=["quadratic"], systems=["twoin"], out=tmp_path / "o"
+    )
     tr = res["fig1_trajectories"]
     assert {"u0", "u1", "K_1_0", "K_1_1"} <= set(tr.columns) and "K_0_2" not in tr.columns
     lqr = tr[tr["controller"] == "K_LQR"].iloc[0]

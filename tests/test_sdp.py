@@ -8,8 +8,12 @@ from roacompare.testing import assert_sound, cubic_system, parametrize_with_chec
 
 cp = pytest.importorskip("cvxpy")
 
-from roacompare.estimators.sdp import (QuadraticSdpEstimator, active_coordinates, secant_ldi,  # noqa: E402
-                            solve_status)
+from roacompare.estimators.sdp import (  # noqa: E402  (after the importorskip)
+    QuadraticSdpEstimator,
+    active_coordinates,
+    secant_ldi,
+    solve_status,
+)
 
 
 @pytest.fixture(scope="module")
@@ -57,8 +61,7 @@ def test_secants_reproduce_the_dynamics():
     for name in ("pendulum_a", "vehicle_steering", "van_der_pol"):
         s = rc.benchmark(name)
         n = s.n_states
-        z = np.concatenate([rng.uniform(-1, 1, (50, n)) * s.scale,
-                            rng.uniform(-1, 1, (50, 1)) * s.u_max], axis=1)
+        z = np.concatenate([rng.uniform(-1, 1, (50, n)) * s.scale, rng.uniform(-1, 1, (50, 1)) * s.u_max], axis=1)
         for kind in ("staircase", "segment"):
             M = _secants(s, z, kind)
             f = s.f(z[:, :n], z[:, n:])
@@ -153,19 +156,30 @@ def test_solver_failure_gives_failed_estimate(pendulum, monkeypatch):
     assert "SCS: solver error" in est.message
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    (dict(solver="MOSEK"), "unknown solver"), (dict(solver="clarabel"), "unknown solver"),
-    (dict(fallback_solver="ECOS"), "unknown fallback_solver"), (dict(shape="round"), "unknown shape"),
-    (dict(secant="chord"), "unknown secant"), (dict(certifier="exact"), "unknown certifier"),
-    (dict(region_candidates=0), "region_candidates"), (dict(ldi_points=2.5), "ldi_points"),
-    (dict(lqr_candidate="yes"), "lqr_candidate"), (dict(decrease_margin=1.0), "decrease_margin"),
-    (dict(decrease_margin=-0.1), "decrease_margin"),
-    # of the wrong type: refused naming the hyperparameter, not a TypeError later
-    (dict(decrease_margin="0.1"), "decrease_margin"), (dict(decrease_margin=float("nan")), "decrease_margin"),
-    (dict(decrease_margin=True), "decrease_margin"), (dict(region_candidates=None), "region_candidates"),
-    (dict(region_refine="2"), "region_refine"), (dict(ldi_points=float("inf")), "ldi_points"),
-    (dict(region_candidates=5.0), "region_candidates"),
-])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        (dict(solver="MOSEK"), "unknown solver"),
+        (dict(solver="clarabel"), "unknown solver"),
+        (dict(fallback_solver="ECOS"), "unknown fallback_solver"),
+        (dict(shape="round"), "unknown shape"),
+        (dict(secant="chord"), "unknown secant"),
+        (dict(certifier="exact"), "unknown certifier"),
+        (dict(region_candidates=0), "region_candidates"),
+        (dict(ldi_points=2.5), "ldi_points"),
+        (dict(lqr_candidate="yes"), "lqr_candidate"),
+        (dict(decrease_margin=1.0), "decrease_margin"),
+        (dict(decrease_margin=-0.1), "decrease_margin"),
+        # of the wrong type: refused naming the hyperparameter, not a TypeError later
+        (dict(decrease_margin="0.1"), "decrease_margin"),
+        (dict(decrease_margin=float("nan")), "decrease_margin"),
+        (dict(decrease_margin=True), "decrease_margin"),
+        (dict(region_candidates=None), "region_candidates"),
+        (dict(region_refine="2"), "region_refine"),
+        (dict(ldi_points=float("inf")), "ldi_points"),
+        (dict(region_candidates=5.0), "region_candidates"),
+    ],
+)
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
         QuadraticSdpEstimator(**kwargs)
@@ -207,8 +221,10 @@ def test_verified_strict_candidate_never_proves_less(K):
     system = rc.benchmark("vehicle_steering")
     grid = rc.StateGrid(system, 21)
     K = np.array(K)
-    est = {dm: QuadraticSdpEstimator(certifier="verified", decrease_margin=dm).estimate(system, K, grid)
-           for dm in (0.05, 0.0)}
+    est = {
+        dm: QuadraticSdpEstimator(certifier="verified", decrease_margin=dm).estimate(system, K, grid)
+        for dm in (0.05, 0.0)
+    }
     assert all(e.ok and e.diagnostics["verified"] for e in est.values())
     assert est[0.05].count >= est[0.0].count > 0
     assert est[0.05].diagnostics["proofs"] <= est[0.0].diagnostics["proofs"] + 1
@@ -245,4 +261,5 @@ def test_no_sdp_solution_reports_the_lqr_ellipsoid():
     assert "reported the LQR-cost ellipsoid" in est.message
     with pytest.raises(rc.EstimationError, match="no region scale"):
         QuadraticSdpEstimator(region_candidates=2, region_refine=0, lqr_candidate=False)._estimate(
-            system, rc.ClosedLoop(system, K), grid)
+            system, rc.ClosedLoop(system, K), grid
+        )

@@ -17,11 +17,10 @@ from roacompare.estimators.sos import SosEstimator, closed_loop_model, is_odd_sy
 def test_taylor_arithmetic_matches_series():
     (t,) = Poly.variables(1, order=9)
     x = np.linspace(-0.3, 0.3, 7)[:, None]
-    for fn, ref in ((np.sin, np.sin), (np.cos, np.cos), (np.tan, np.tan), (np.arctan, np.arctan),
-                    (np.exp, np.exp)):
+    for fn, ref in ((np.sin, np.sin), (np.cos, np.cos), (np.tan, np.tan), (np.arctan, np.arctan), (np.exp, np.exp)):
         p = fn(np.array([0.4 + t], dtype=object))[0]  # expansion about 0.4, not 0
         assert np.allclose(p(x), ref(0.4 + x[:, 0]), atol=1e-7), fn.__name__
-    p = (1.0 / (2.0 + t))
+    p = 1.0 / (2.0 + t)
     assert np.allclose(p(x), 1.0 / (2.0 + x[:, 0]), atol=1e-7)
 
 
@@ -41,8 +40,7 @@ def test_exact_arithmetic_and_gram_map():
     g = 1.0 - y1 * y1
     target = MonomialIndex(monomials(2, 0, 6))
     coefs = product_gram_map(g, z, target) @ G.ravel()
-    assert np.allclose(Poly.from_coefs(target.basis, coefs)(pts),
-                       g(pts) * np.einsum("ni,ij,nj->n", zv, G, zv))
+    assert np.allclose(Poly.from_coefs(target.basis, coefs)(pts), g(pts) * np.einsum("ni,ij,nj->n", zv, G, zv))
 
 
 def test_models_exact_for_polynomial_and_taylor_otherwise():
@@ -76,8 +74,7 @@ def test_cubic_level_matches_closed_form():
     system = cubic_system()
     grid = rc.StateGrid(system, 61)
     for degree, initial, iterations in ((2, "lqr", 0), (4, "quadratic_sdp", 2)):
-        est = SosEstimator(degree=degree, initial=initial, iterations=iterations).estimate(
-            system, [[0.0]], grid)
+        est = SosEstimator(degree=degree, initial=initial, iterations=iterations).estimate(system, [[0.0]], grid)
         assert est.status == rc.Status.OK, est.message
         exact = float(est.lyapunov(np.array([[1.0], [-1.0]])).min())
         assert est.diagnostics["sos_level"] == pytest.approx(exact, rel=1e-4)
@@ -92,7 +89,7 @@ def test_polynomial_level_closed_form():
     (x,) = Poly.variables(1)
     assert polynomial_level([-x + x * x * x], 2.0 * x * x) == pytest.approx(2.0, rel=1e-6)
     # x' = -x + x^3 with V = x^2 + x^4: V(1) = 2
-    assert polynomial_level([-x + x * x * x], x * x + x ** 4) == pytest.approx(2.0, rel=1e-5)
+    assert polynomial_level([-x + x * x * x], x * x + x**4) == pytest.approx(2.0, rel=1e-5)
 
 
 def _exact_level(V, f, x_max, n_dir=720, n_rad=4000):
@@ -113,15 +110,17 @@ def _exact_level(V, f, x_max, n_dir=720, n_rad=4000):
         lo, hi = r[bad[0] - 1], r[bad[0]]
         for _ in range(40):
             mid = 0.5 * (lo + hi)
-            p = mid * d[i:i + 1]
+            p = mid * d[i : i + 1]
             if np.sum(V.gradient(p) * f(p)) >= 0:
                 hi = mid
             else:
                 lo = mid
-        levels.append(V(hi * d[i:i + 1])[0])
+        levels.append(V(hi * d[i : i + 1])[0])
     s = np.linspace(-x_max, x_max, 4001)
-    edges = np.concatenate([np.stack([s, np.full_like(s, sgn * x_max)], 1) for sgn in (-1, 1)]
-                           + [np.stack([np.full_like(s, sgn * x_max), s], 1) for sgn in (-1, 1)])
+    edges = np.concatenate(
+        [np.stack([s, np.full_like(s, sgn * x_max)], 1) for sgn in (-1, 1)]
+        + [np.stack([np.full_like(s, sgn * x_max), s], 1) for sgn in (-1, 1)]
+    )
     return min(levels) if levels else np.inf, V(edges).min()
 
 
@@ -165,12 +164,12 @@ def test_symmetry_detection():
 
 def _fields(system):
     import dataclasses
+
     return {f.name: getattr(system, f.name) for f in dataclasses.fields(system) if f.init}
 
 
 def _quadratic_drift():
-    return rc.ControlSystem(**{**_fields(cubic_system()), "name": "quadratic_drift",
-                               "f": _quadratic_drift_f})
+    return rc.ControlSystem(**{**_fields(cubic_system()), "name": "quadratic_drift", "f": _quadratic_drift_f})
 
 
 def test_asymmetric_system_gets_the_full_programs():
@@ -249,8 +248,7 @@ def test_best_decrease_keeps_the_better(pendulum):
     system, grid, K, *_ = pendulum
     kw = dict(degree=2, iterations=1)
     both = SosEstimator(decrease="best", **kw).estimate(system, K, grid)
-    one = [SosEstimator(decrease=d, **kw).estimate(system, K, grid).count
-           for d in ("continuous", "discrete")]
+    one = [SosEstimator(decrease=d, **kw).estimate(system, K, grid).count for d in ("continuous", "discrete")]
     assert both.count == max(one)
 
 
@@ -312,14 +310,17 @@ def test_without_continuation_only_the_asked_degree():
 
 
 # ----------------------------------------------------------------------------- verified mode
-@pytest.mark.parametrize("name, K, points, degrees, candidate", [
-    # degree 4's grid-best iterates prove 13 points: its degree-2 records and the start
-    # must be proved too (degree 2 proves 227)
-    ("vehicle_steering", [[0.32276134, 1.24800086]], 21, (2, 4), "sos"),
-    # every iterate is refuted at the origin (a decrease only semidefinite there), the
-    # start's quadratic_sdp proves its strict candidate (55 points)
-    ("pendulum_b", [[13.37571839, 15.32136363]], 31, (2,), "strict"),
-])
+@pytest.mark.parametrize(
+    "name, K, points, degrees, candidate",
+    [
+        # degree 4's grid-best iterates prove 13 points: its degree-2 records and the start
+        # must be proved too (degree 2 proves 227)
+        ("vehicle_steering", [[0.32276134, 1.24800086]], 21, (2, 4), "sos"),
+        # every iterate is refuted at the origin (a decrease only semidefinite there), the
+        # start's quadratic_sdp proves its strict candidate (55 points)
+        ("pendulum_b", [[13.37571839, 15.32136363]], 31, (2,), "strict"),
+    ],
+)
 def test_verified_mode_keeps_the_promises(name, K, points, degrees, candidate):
     """In verified mode too the proved count is never below the starting quadratic_sdp's
     proved count, nor below a lower degree's."""
@@ -340,14 +341,23 @@ def test_verified_mode_keeps_the_promises(name, K, points, degrees, candidate):
         assert np.array_equal(est.inside, sdp.inside) and np.allclose(est.lyapunov.P, sdp.lyapunov.P)
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    (dict(degree=3), "degree must be even"), (dict(degree=0), "degree must be an integer >= 2"),
-    (dict(degree=4.0), "degree must be an integer"), (dict(decrease="both"), "unknown decrease"),
-    (dict(initial="zero"), "unknown initial"), (dict(solver="MOSEK"), "unknown solver"),
-    (dict(fallback_solver="OSQP"), "unknown fallback_solver"), (dict(iterations=-1), "iterations"),
-    (dict(taylor_order=0), "taylor_order"), (dict(certifier="exact"), "unknown certifier"),
-    (dict(symmetry="even"), "unknown symmetry"), (dict(continuation=1), "continuation must be a bool"),
-])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        (dict(degree=3), "degree must be even"),
+        (dict(degree=0), "degree must be an integer >= 2"),
+        (dict(degree=4.0), "degree must be an integer"),
+        (dict(decrease="both"), "unknown decrease"),
+        (dict(initial="zero"), "unknown initial"),
+        (dict(solver="MOSEK"), "unknown solver"),
+        (dict(fallback_solver="OSQP"), "unknown fallback_solver"),
+        (dict(iterations=-1), "iterations"),
+        (dict(taylor_order=0), "taylor_order"),
+        (dict(certifier="exact"), "unknown certifier"),
+        (dict(symmetry="even"), "unknown symmetry"),
+        (dict(continuation=1), "continuation must be a bool"),
+    ],
+)
 def test_bad_hyperparameters(kwargs, word):
     with pytest.raises(ValueError, match=word):
         SosEstimator(**kwargs)

@@ -67,8 +67,17 @@ class _Flaky(rc.RoaEstimator):
 @pytest.mark.parametrize("mode", ["raise", "failed"])
 def test_failing_estimator_is_recorded_and_search_goes_on(pendulum, mode):
     s, g = pendulum
-    r = rc.synthesize(s, _Flaky(mode=mode), objective="K_max", grid=g, particles=8, seed=0, max_iter=10,
-                      include_lqr=False, gain_range=([[1.0, 0.5]], [[10.0, 5.0]]))
+    r = rc.synthesize(
+        s,
+        _Flaky(mode=mode),
+        objective="K_max",
+        grid=g,
+        particles=8,
+        seed=0,
+        max_iter=10,
+        include_lqr=False,
+        gain_range=([[1.0, 0.5]], [[10.0, 5.0]]),
+    )
     assert r.failures > 0 and r.K[0, 1] <= 3.0 and np.isfinite(r.fitness)
     assert r.messages and ("boom" in r.messages[0] or "solver said no" in r.messages[0])
 
@@ -80,15 +89,23 @@ def test_unstable_gains_have_infinite_fitness(pendulum):
     assert F[0] == np.inf and F[1] == pytest.approx(0.0)
 
 
-@pytest.mark.parametrize("kwargs, word", [({"objective": "K_best"}, "objective"), ({"weights": (0, 0)}, "weights"),
-                                          ({"weights": (-1, 1)}, "weights"), ({"weights": "ab"}, "weights"),
-                                          ({"weights": "12"}, "weights"),
-                                          ({"gain_range": ([0.0], [1.0])}, "gain_range"),
-                                          ({"gain_range": ([0, 0], [1, 1], [2, 2])}, "gain_range"),
-                                          ({"parameters": (float("nan"), 1.6)}, "parameters"),
-                                          ({"particles": 3.0}, "particles"), ({"seed": None}, "seed"),
-                                          ({"objective": "K_LQR", "variant": "bogus"}, "variant"),
-                                          ({"objective": "K_LQR", "weights": (1, 1)}, "K_LQR")])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"objective": "K_best"}, "objective"),
+        ({"weights": (0, 0)}, "weights"),
+        ({"weights": (-1, 1)}, "weights"),
+        ({"weights": "ab"}, "weights"),
+        ({"weights": "12"}, "weights"),
+        ({"gain_range": ([0.0], [1.0])}, "gain_range"),
+        ({"gain_range": ([0, 0], [1, 1], [2, 2])}, "gain_range"),
+        ({"parameters": (float("nan"), 1.6)}, "parameters"),
+        ({"particles": 3.0}, "particles"),
+        ({"seed": None}, "seed"),
+        ({"objective": "K_LQR", "variant": "bogus"}, "variant"),
+        ({"objective": "K_LQR", "weights": (1, 1)}, "K_LQR"),
+    ],
+)
 def test_bad_synthesis_arguments(pendulum, kwargs, word):
     s, g = pendulum
     with pytest.raises(ValueError, match=word):
@@ -97,6 +114,7 @@ def test_bad_synthesis_arguments(pendulum, kwargs, word):
 
 class _Counting(rc.RoaEstimator):
     """quadratic's estimate, counting the calls."""
+
     name = "counting"
     certified = False
 
@@ -109,8 +127,10 @@ class _Counting(rc.RoaEstimator):
         return rc.get_estimator("quadratic")._estimate(system, loop, grid)
 
 
-@pytest.mark.parametrize("kwargs, word", [({"particles": -3}, "particles"), ({"variant": "bogus"}, "variant"),
-                                          ({"grid": "other"}, "does not cover")])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [({"particles": -3}, "particles"), ({"variant": "bogus"}, "variant"), ({"grid": "other"}, "does not cover")],
+)
 def test_bad_settings_are_refused_before_any_estimate(pendulum, kwargs, word):
     # the K_LQR estimate comes first (minutes with sos or neural at 251 points): a bad PSO
     # setting or a grid of another system is refused before it; the grid's error is a
@@ -129,8 +149,7 @@ def test_weights_alone_always_search(pendulum):
     # the given range (they used to return the Riccati gain, outside the range, unsearched)
     s, g = pendulum
     lo, hi = np.array([[5.0, 1.0]]), np.array([[6.0, 2.0]])
-    r = rc.synthesize(s, "quadratic", weights=(1, 0), gain_range=(lo, hi), grid=g, particles=4, max_iter=3,
-                      patience=3)
+    r = rc.synthesize(s, "quadratic", weights=(1, 0), gain_range=(lo, hi), grid=g, particles=4, max_iter=3, patience=3)
     assert r.objective == "custom" and r.iterations == 3
     assert np.all(r.K >= lo) and np.all(r.K <= hi)
     assert rc.synthesize(s, "quadratic", weights=(0, 1), grid=g, particles=3, max_iter=1).objective == "K_max"
@@ -146,8 +165,18 @@ def test_recorded_failed_estimates_have_no_roa_size(pendulum):
     # a failed estimate's count was 0, a genuine empty set to the Pareto front (which
     # drops negative sizes, "failed estimates"): now -1, as an unstable gain's
     s, g = pendulum
-    r = rc.synthesize(s, _Flaky(mode="failed"), objective="K_max", grid=g, particles=8, seed=0, max_iter=6,
-                      include_lqr=False, gain_range=([[1.0, 0.5]], [[10.0, 5.0]]), record=True)
+    r = rc.synthesize(
+        s,
+        _Flaky(mode="failed"),
+        objective="K_max",
+        grid=g,
+        particles=8,
+        seed=0,
+        max_iter=6,
+        include_lqr=False,
+        gain_range=([[1.0, 0.5]], [[10.0, 5.0]]),
+        record=True,
+    )
     v = r.visited
     failed = np.isfinite(v["J"]) & (v["K"][:, 0, 1] > 3.0)
     assert failed.any() and (v["count"][failed] == -1).all()

@@ -8,8 +8,7 @@ import roacompare as rc
 
 
 def test_benchmark_list():
-    assert rc.benchmarks() == ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch",
-                               "van_der_pol"]
+    assert rc.benchmarks() == ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol"]
 
 
 @pytest.mark.parametrize("name", rc.benchmarks())
@@ -33,6 +32,7 @@ def test_models_stack_their_columns_exactly_as_np_stack_in_every_dtype(name, mon
     # the built-in models' direct copy of float columns against np.stack of the same
     # columns: the same values bit for bit, dtype and layout
     import roacompare.systems as systems
+
     s = rc.benchmark(name)
     n, m = s.n_states, s.n_inputs
     rng = np.random.default_rng(1)
@@ -99,12 +99,15 @@ def test_overrides_keep_torque_limit():
     assert base.with_params(mass=0.4).params == heavy.params
 
 
-@pytest.mark.parametrize("kwargs, word", [
-    ({"name": "pendulum_c"}, "unknown benchmark"),
-    ({"name": "pendulum_a", "massa": 1.0}, "no parameter 'massa'"),
-    ({"name": "pendulum_a", "mass": float("nan")}, "finite"),
-    ({"name": "pendulum_a", "mass": "heavy"}, "finite"),
-])
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"name": "pendulum_c"}, "unknown benchmark"),
+        ({"name": "pendulum_a", "massa": 1.0}, "no parameter 'massa'"),
+        ({"name": "pendulum_a", "mass": float("nan")}, "finite"),
+        ({"name": "pendulum_a", "mass": "heavy"}, "finite"),
+    ],
+)
 def test_bad_benchmark_requests(kwargs, word):
     with pytest.raises(ValueError, match=word):
         rc.benchmark(**kwargs)
@@ -169,8 +172,9 @@ def test_user_system_with_defaults_and_parameters():
     def f(x, u, p):
         return np.stack([x[..., 1], p["k"] * np.sin(x[..., 0]) - x[..., 1] + u[..., 0]], axis=-1)
 
-    s = rc.ControlSystem("mine", f, ([-2.0, -3.0], [2.0, 3.0]), [2.0],
-                         params={"k": rc.Param(1.0, "1/s^2", "stiffness", positive=True)})
+    s = rc.ControlSystem(
+        "mine", f, ([-2.0, -3.0], [2.0, 3.0]), [2.0], params={"k": rc.Param(1.0, "1/s^2", "stiffness", positive=True)}
+    )
     assert np.array_equal(s.Q, np.eye(2)) and np.array_equal(s.R, np.eye(1)) and s.points_per_dim == 251
     K = rc.lqr_gain(s)
     lo, hi = s.gain_range  # K_LQR +- max(|K_LQR|, 1)
@@ -178,15 +182,17 @@ def test_user_system_with_defaults_and_parameters():
     assert s.hint("horizon") == rc.systems.HINTS["horizon"][0]
     t = s.with_params(k=2.0)
     assert t.params == {"k": 2.0} and t.f(np.array([[0.5, 0.0]]), np.zeros((1, 1)))[0, 1] == pytest.approx(
-        2.0 * np.sin(0.5))
+        2.0 * np.sin(0.5)
+    )
     with pytest.raises(ValueError, match="'k' of 'mine' must be in"):
         s.with_params(k=-1.0)
     with pytest.raises(ValueError, match="no parameter 'kk'"):
         s.with_params(kk=1.0)
     est = rc.get_estimator("quadratic").estimate(s, K, rc.StateGrid(s, 41))
     assert est.ok and est.count > 0
-    r = rc.synthesize(s, "quadratic", objective="K_max", particles=4, seed=0, grid=rc.StateGrid(s, 31), max_iter=2,
-                      patience=2)
+    r = rc.synthesize(
+        s, "quadratic", objective="K_max", particles=4, seed=0, grid=rc.StateGrid(s, 31), max_iter=2, patience=2
+    )
     assert r.count >= r.count_lqr > 0
 
 
@@ -238,11 +244,16 @@ def test_system_key_identifies_the_closed_loop_data():
     assert same.key() != heavier_q.key()
 
 
-@pytest.mark.parametrize("kw, word", [({"R": [[-1.0]]}, "R must be symmetric positive definite"),
-                                      ({"R": [[0.0]]}, "R must be"),
-                                      ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"),
-                                      ({"Q": [[1.0, 0.0], [0.0, -1.0]]}, "Q must be symmetric positive semidefinite"),
-                                      ({"Q": [[1.0, 0.0], [0.0, float("nan")]]}, "finite")])
+@pytest.mark.parametrize(
+    "kw, word",
+    [
+        ({"R": [[-1.0]]}, "R must be symmetric positive definite"),
+        ({"R": [[0.0]]}, "R must be"),
+        ({"Q": [[1.0, 2.0], [0.0, 1.0]]}, "Q must be symmetric"),
+        ({"Q": [[1.0, 0.0], [0.0, -1.0]]}, "Q must be symmetric positive semidefinite"),
+        ({"Q": [[1.0, 0.0], [0.0, float("nan")]]}, "finite"),
+    ],
+)
 def test_lqr_weights_must_define_a_cost(kw, word):
     # with R = [[-1]] lqr_gain returned a gain that a nearby gain beat on J: not a cost
     f = lambda x, u: np.stack([x[..., 1], u[..., 0]], -1)  # noqa: E731
@@ -255,21 +266,24 @@ def _decay(x, u):
     return -x + u
 
 
-@pytest.mark.parametrize("hints, word", [
-    ({"horizn": 10}, "unknown hint 'horizn'; known hints: horizon, converge_radius, neural_horizon"),
-    ({"horizon": 2.5}, "hint 'horizon' must be a positive integer (steps of tau), got 2.5"),
-    ({"horizon": True}, "hint 'horizon' must be a positive integer (steps of tau), got True"),
-    ({"horizon": 0}, "hint 'horizon' must be a positive integer"),
-    ({"horizon": "500"}, "hint 'horizon' must be a positive integer"),
-    ({"neural_horizon": -3}, "hint 'neural_horizon' must be a positive integer"),
-    ({"converge_radius": -1.0}, "hint 'converge_radius' must be a positive finite number, got -1.0"),
-    ({"converge_radius": 0.0}, "hint 'converge_radius' must be a positive finite number"),
-    ({"converge_radius": math.inf}, "hint 'converge_radius' must be a positive finite number"),
-    ({"converge_radius": False}, "hint 'converge_radius' must be a positive finite number"),
-    ({".depth": 3}, "unknown hint '.depth'"),
-    ({"my_estimator.": 3}, "unknown hint 'my_estimator.'"),
-    ([("horizon", 10)], "hints must be a mapping"),
-])
+@pytest.mark.parametrize(
+    "hints, word",
+    [
+        ({"horizn": 10}, "unknown hint 'horizn'; known hints: horizon, converge_radius, neural_horizon"),
+        ({"horizon": 2.5}, "hint 'horizon' must be a positive integer (steps of tau), got 2.5"),
+        ({"horizon": True}, "hint 'horizon' must be a positive integer (steps of tau), got True"),
+        ({"horizon": 0}, "hint 'horizon' must be a positive integer"),
+        ({"horizon": "500"}, "hint 'horizon' must be a positive integer"),
+        ({"neural_horizon": -3}, "hint 'neural_horizon' must be a positive integer"),
+        ({"converge_radius": -1.0}, "hint 'converge_radius' must be a positive finite number, got -1.0"),
+        ({"converge_radius": 0.0}, "hint 'converge_radius' must be a positive finite number"),
+        ({"converge_radius": math.inf}, "hint 'converge_radius' must be a positive finite number"),
+        ({"converge_radius": False}, "hint 'converge_radius' must be a positive finite number"),
+        ({".depth": 3}, "unknown hint '.depth'"),
+        ({"my_estimator.": 3}, "unknown hint 'my_estimator.'"),
+        ([("horizon", 10)], "hints must be a mapping"),
+    ],
+)
 def test_bad_hints_are_refused_with_their_name(hints, word):
     with pytest.raises(ValueError, match=re.escape(f"system 'decay': {word}")):
         rc.ControlSystem("decay", _decay, ([-1.0], [1.0]), [1.0], hints=hints)
@@ -277,8 +291,13 @@ def test_bad_hints_are_refused_with_their_name(hints, word):
 
 def test_hints_known_checked_and_plugin_namespaced():
     assert set(rc.systems._HINT_VALUES) == set(rc.systems.HINTS)
-    s = rc.ControlSystem("decay", _decay, ([-1.0], [1.0]), [1.0],
-                         hints={"horizon": np.int64(700), "converge_radius": 1, "my_estimator.depth": [1, 2]})
+    s = rc.ControlSystem(
+        "decay",
+        _decay,
+        ([-1.0], [1.0]),
+        [1.0],
+        hints={"horizon": np.int64(700), "converge_radius": 1, "my_estimator.depth": [1, 2]},
+    )
     assert s.hint("horizon") == 700 and type(s.hint("horizon")) is int
     assert s.hint("converge_radius") == 1.0 and type(s.hint("converge_radius")) is float
     assert s.hint("neural_horizon") == rc.systems.HINTS["neural_horizon"][0]

@@ -21,8 +21,7 @@ class Everything(_Base):
 
     def _estimate(self, system, loop, grid):
         V = lambda x: np.sum(np.asarray(x) ** 2, axis=-1)
-        return self.make_estimate(system, loop.K, grid, inside=np.ones(grid.n_points, bool),
-                                  level=1e9, lyapunov=V)
+        return self.make_estimate(system, loop.K, grid, inside=np.ones(grid.n_points, bool), level=1e9, lyapunov=V)
 
 
 class Random(_Base):
@@ -43,7 +42,7 @@ class HashSeeded(_Base):
     certified = False
 
     def _estimate(self, system, loop, grid):
-        rng = np.random.default_rng(hash(system.name) % 2 ** 32)
+        rng = np.random.default_rng(hash(system.name) % 2**32)
         inside = rng.random(grid.n_points) < 0.5
         inside[grid.origin_index] = True
         return self.make_estimate(system, loop.K, grid, inside=inside, membership=lambda x: np.ones(len(x), bool))
@@ -57,22 +56,25 @@ class RenamesParams(_Base):
         return self.make_estimate(system, loop.K, grid, inside=np.zeros(grid.n_points, bool))
 
 
-@pytest.mark.parametrize("estimator, check", [
-    (Everything(), testing.check_known_roa),
-    (Everything(), testing.check_certified_sound),
-    (Everything(), testing.check_subset_of_reference),
-    (Random(), testing.check_deterministic),
-    (Random(), testing.check_contains_matches_grid),
-    (RenamesParams(), testing.check_params),
-    (RenamesParams(), testing.check_origin_inside),
-])
+@pytest.mark.parametrize(
+    "estimator, check",
+    [
+        (Everything(), testing.check_known_roa),
+        (Everything(), testing.check_certified_sound),
+        (Everything(), testing.check_subset_of_reference),
+        (Random(), testing.check_deterministic),
+        (Random(), testing.check_contains_matches_grid),
+        (RenamesParams(), testing.check_params),
+        (RenamesParams(), testing.check_origin_inside),
+    ],
+)
 def test_checks_catch_broken_estimators(estimator, check):
     with pytest.raises(AssertionError):
         check(estimator)
 
 
 def test_determinism_across_processes_is_its_own_check():
-    testing.check_deterministic(HashSeeded())   # one process cannot see it
+    testing.check_deterministic(HashSeeded())  # one process cannot see it
     with pytest.raises(AssertionError, match="another process .another PYTHONHASHSEED.: different sets"):
         testing.check_deterministic_across_processes(HashSeeded())
     testing.check_deterministic_across_processes(rc.get_estimator("quadratic"))
@@ -84,7 +86,7 @@ def test_a_class_another_process_cannot_import_is_not_checked_with_a_warning():
 
     with pytest.warns(UserWarning, match="not importable by its module path"):
         testing.check_deterministic_across_processes(Local())
-    with pytest.warns(UserWarning, match="across processes was not checked"):   # a lambda does not pickle
+    with pytest.warns(UserWarning, match="across processes was not checked"):  # a lambda does not pickle
         testing.check_deterministic_across_processes(HashSeeded(scale=lambda: 1.0))
 
 
@@ -111,16 +113,26 @@ class Mirrored(rc.estimator_class("quadratic")):
 
     def _estimate(self, system, loop, grid):
         est = super()._estimate(system, loop, grid)
-        return self.make_estimate(system, loop.K, grid, inside=est.inside | est.inside[::-1], level=est.level,
-                                  lyapunov=est.lyapunov, diagnostics=est.diagnostics)
+        return self.make_estimate(
+            system,
+            loop.K,
+            grid,
+            inside=est.inside | est.inside[::-1],
+            level=est.level,
+            lyapunov=est.lyapunov,
+            diagnostics=est.diagnostics,
+        )
 
 
 def test_mirrored_mask_on_an_asymmetric_domain_fails_the_kit():
     # every kit system but skewed is symmetric and odd: the mirror changes nothing there
     bad = Mirrored()
     testing.check_certified_sound(bad)
-    with pytest.raises(AssertionError, match=r"skewed: \d+ certified grid points are outside the simulated "
-                                             r"reference ROA"):
+    with pytest.raises(
+        AssertionError,
+        match=r"skewed: \d+ certified grid points are outside the simulated "
+        r"reference ROA",
+    ):
         testing.check_subset_of_reference(bad)
     with pytest.raises(AssertionError, match=r"skewed: states with x >= 1, outside its ROA"):
         testing.check_known_roa(bad)

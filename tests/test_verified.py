@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import roacompare as rc
-from roacompare.compare import invariance
 from roacompare.certify import VerificationUnavailable
+from roacompare.compare import invariance
 from roacompare.interval import Dual, Interval, quadratic_range
 from roacompare.testing import cubic_system
 
@@ -27,12 +27,22 @@ def _samples(lo, hi, k=40):
 
 
 UNARY = {
-    "sin": np.sin, "cos": np.cos, "tanh": np.tanh, "exp": np.exp, "arctan": np.arctan,
-    "square": np.square, "abs": np.abs, "neg": lambda x: -x,
-    "tan": lambda x: np.tan(0.45 * x), "sqrt": lambda x: np.sqrt(np.square(x) + 1.0),
-    "cube": lambda x: x ** 3, "pow4": lambda x: x ** 4, "inverse": lambda x: 1.0 / (x * x + 0.5),
+    "sin": np.sin,
+    "cos": np.cos,
+    "tanh": np.tanh,
+    "exp": np.exp,
+    "arctan": np.arctan,
+    "square": np.square,
+    "abs": np.abs,
+    "neg": lambda x: -x,
+    "tan": lambda x: np.tan(0.45 * x),
+    "sqrt": lambda x: np.sqrt(np.square(x) + 1.0),
+    "cube": lambda x: x**3,
+    "pow4": lambda x: x**4,
+    "inverse": lambda x: 1.0 / (x * x + 0.5),
     "poly": lambda x: 0.3 * x * x - 2.0 * x + 1.0,
-    "clip": lambda x: np.clip(2.0 * x, -1.0, 1.5), "minmax": lambda x: np.maximum(np.minimum(x, 1.0), -0.5),
+    "clip": lambda x: np.clip(2.0 * x, -1.0, 1.5),
+    "minmax": lambda x: np.maximum(np.minimum(x, 1.0), -0.5),
 }
 
 
@@ -76,7 +86,7 @@ def test_binary_operations_and_rounding():
     safe = Interval(np.minimum(safe.lo, safe.hi), np.maximum(safe.lo, safe.hi))
     q = A / safe
     bs = np.clip(b, safe.lo, safe.hi)
-    ok = (np.sign(safe.lo) == np.sign(safe.hi))
+    ok = np.sign(safe.lo) == np.sign(safe.hi)
     assert np.all(((q.lo <= a / bs) & (a / bs <= q.hi))[:, ok])
     # outward rounding: 0.1 + 0.2 in floats is not the real sum of the two floats, the
     # interval contains the real one
@@ -123,8 +133,13 @@ def test_closed_loop_enclosures_on_the_benchmarks(name):
     nxt = loop.step(pts)
     assert np.all((dual.v.lo <= nxt) & (nxt <= dual.v.hi))
     e = 1e-7 * (hi - lo)
-    J = np.stack([(loop.step(pts[0] + e[j] * np.eye(n)[j]) - loop.step(pts[0] - e[j] * np.eye(n)[j])) / (2 * e[j])
-                  for j in range(n)], axis=-1)
+    J = np.stack(
+        [
+            (loop.step(pts[0] + e[j] * np.eye(n)[j]) - loop.step(pts[0] - e[j] * np.eye(n)[j])) / (2 * e[j])
+            for j in range(n)
+        ],
+        axis=-1,
+    )
     # finite differences straddling a saturation switch are averages of the one-sided
     # slopes, still inside the enclosure's hull
     assert np.mean((dual.d.lo - 1e-5 <= J) & (J <= dual.d.hi + 1e-5)) == 1.0
@@ -240,7 +255,7 @@ def test_strict_cost_matrix():
     S = np.diag(s.scale)
     W = s.Q + K.T @ s.R @ K
     lam = np.linalg.eigvalsh(S @ W @ S)[-1]
-    rhs = W + 1e-2 * lam * np.diag(1 / s.scale ** 2)
+    rhs = W + 1e-2 * lam * np.diag(1 / s.scale**2)
     assert np.allclose(M.T @ P @ M - P, -rhs, rtol=0, atol=1e-9 * np.abs(P).max())
     assert np.linalg.eigvalsh(S @ (M.T @ P @ M - P) @ S)[-1] < -0.5e-2 * lam
     P_off, reg = strict_cost_matrix(s, K, 0.0)
@@ -306,8 +321,13 @@ def test_missing_hooks_and_unsupported_dynamics_are_clear_errors():
     with pytest.raises(ValueError, match="hessian_enclose"):
         plain.enclose = plain.gradient_enclose = lambda lo, hi: None
         rc.certify_lyapunov(plain, loop.step, grid, mode="verified")
-    odd = rc.ControlSystem("sinh", lambda x, u: np.stack([np.sinh(x[..., 0]) - 2 * x[..., 0] + u[..., 0]], -1),
-                           ([-1.0], [1.0]), [1.0], gain_range=([[0.0]], [[1.0]]))
+    odd = rc.ControlSystem(
+        "sinh",
+        lambda x, u: np.stack([np.sinh(x[..., 0]) - 2 * x[..., 0] + u[..., 0]], -1),
+        ([-1.0], [1.0]),
+        [1.0],
+        gain_range=([[0.0]], [[1.0]]),
+    )
     V = rc.quadratic_form(np.eye(1))
     with pytest.raises(VerificationUnavailable, match="sinh"):
         rc.certify_lyapunov(V, rc.ClosedLoop(odd, np.zeros((1, 1))).step, rc.StateGrid(odd, 21), mode="verified")
@@ -323,10 +343,10 @@ class _TwoWells:
     A, B = 8.5, 14.0625  # 1.5^2 + 2.5^2, 1.5^2 * 2.5^2
 
     def _v(self, x):
-        return x ** 6 * (1 / 6) - x ** 4 * (self.A / 4) + x ** 2 * (self.B / 2)
+        return x**6 * (1 / 6) - x**4 * (self.A / 4) + x**2 * (self.B / 2)
 
     def _g(self, x):
-        return x ** 5 - x ** 3 * self.A + x * self.B
+        return x**5 - x**3 * self.A + x * self.B
 
     def __call__(self, x):
         return self._v(np.asarray(x, float)[..., 0])
@@ -344,13 +364,12 @@ class _TwoWells:
 
     def hessian_enclose(self, lo, hi):
         X = Interval(lo, hi)
-        h = X ** 4 * 5.0 - X ** 2 * (3 * self.A) + self.B
+        h = X**4 * 5.0 - X**2 * (3 * self.A) + self.B
         return h.lo[..., None], h.hi[..., None]
 
 
 def _toy_line():
-    return rc.ControlSystem("toy_line", lambda x, u: -x + u, ([-2.8], [2.8]), [1.0],
-                            gain_range=([[0.0]], [[1.0]]))
+    return rc.ControlSystem("toy_line", lambda x, u: -x + u, ([-2.8], [2.8]), [1.0], gain_range=([[0.0]], [[1.0]]))
 
 
 @pytest.mark.parametrize("points", [251, 250])  # the origin on the grid, and between two points
@@ -425,6 +444,7 @@ def test_an_undecided_enclosure_proves_nothing():
     # skipped (level 2.298 claimed, above min V = 2.248 on the face) and 198 cells were
     # dropped without a proof. A NaN bound is no bound now.
     from roacompare.interval import mat_vec
+
     s = rc.benchmark("pendulum_a")
     loop = rc.ClosedLoop(s, rc.lqr_gain(s))
     P = np.asarray(rc.cost_matrix(s, loop.K), float)
@@ -453,8 +473,10 @@ def test_an_undecided_enclosure_proves_nothing():
         PX = mat_vec(Interval(P), X)
         r3 = r * r * r
         H = [[P[i, j] / r - PX[..., i] * PX[..., j] / r3 for j in range(2)] for i in range(2)]
-        return tuple(np.stack([np.stack([getattr(H[i][j], b) for j in range(2)], -1) for i in range(2)], -2)
-                     for b in ("lo", "hi"))
+        return tuple(
+            np.stack([np.stack([getattr(H[i][j], b) for j in range(2)], -1) for i in range(2)], -2)
+            for b in ("lo", "hi")
+        )
 
     V.enclose, V.gradient_enclose, V.hessian_enclose = enclose, gradient_enclose, hessian_enclose
     with np.errstate(all="ignore"):

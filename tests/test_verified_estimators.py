@@ -14,8 +14,7 @@ from roacompare.estimators.sos import _PolyLyapunov  # noqa: E402
 
 RNG = np.random.default_rng(7)
 #: Coarser than the default 251 per axis, for test speed (21 for the 3-state aircraft).
-POINTS = {"pendulum_a": 101, "pendulum_b": 101, "vehicle_steering": 101, "aircraft_pitch": 21,
-          "van_der_pol": 101}
+POINTS = {"pendulum_a": 101, "pendulum_b": 101, "vehicle_steering": 101, "aircraft_pitch": 21, "van_der_pol": 101}
 _CACHE = {}
 
 
@@ -45,7 +44,7 @@ def test_sos_upper_enclosures_are_those_of_enclose():
         w = RNG.uniform(0, 1, (600, n)) * RNG.choice([0.0, 1e-10, 1e-3, 0.1, 1.0], (600, 1))
         vlo, vhi = V.enclose(c - w, c + w)
         assert np.array_equal(V.enclose_upper(c - w, c + w), vhi)
-        assert np.any(vlo > V._enclose(c - w, c + w, False)[0])    # the refinement it skips
+        assert np.any(vlo > V._enclose(c - w, c + w, False)[0])  # the refinement it skips
 
     class Without:
         """The same V without the hook."""
@@ -133,8 +132,7 @@ def _audit(est, system, K, n=100_000, steps=10, seed=0):
     return int(left_set.sum()), int(left_domain.sum())
 
 
-@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch",
-                                  "van_der_pol"])
+@pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol"])
 @pytest.mark.parametrize("estimator", ["quadratic_sdp", "sos"])
 def test_audit_of_the_proved_sets(estimator, name):
     s, K, grid, grid_est, ver = _estimates(estimator, name)
@@ -168,7 +166,7 @@ def test_origin_box_is_proved_where_the_decrease_has_spread_eigenvalues():
     lo, hi = cert.origin_box
     assert np.array_equal(lo, -hi) and np.all(hi >= 0.25 * np.asarray(grid.spacing))
     x = np.random.default_rng(3).uniform(-1.0, 1.0, (20_000, 3)) * hi
-    x[:8] = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T * hi   # the corners
+    x[:8] = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T * hi  # the corners
     V = ver.lyapunov
     assert np.all(V(step(x)) - V(x) < 0)
 
@@ -188,7 +186,7 @@ def test_strict_sdp_candidate_satisfies_its_margin():
     delta = est.margin_of(s, K)
     Ad, Bd = s.discretization
     rho = np.abs(np.linalg.eigvals(Ad - Bd @ K)).max()
-    assert delta == pytest.approx(0.05 * (1 - rho ** 2)) and delta > 0
+    assert delta == pytest.approx(0.05 * (1 - rho**2)) and delta > 0
     model = est._model(s)
     S = np.diag(s.scale)
     F = -np.linalg.solve(model.U, K) @ S
@@ -230,7 +228,7 @@ def test_verify_budget_bounds_the_proof(estimator):
     full = rc.get_estimator(estimator, certifier="verified").estimate(s, K, grid)
     small = rc.get_estimator(estimator, certifier="verified", verify_budget=2000).estimate(s, K, grid)
     assert full.diagnostics["verified"] and full.diagnostics["cells_evaluated"] > 2000
-    assert small.diagnostics["cells_evaluated"] <= 2000 + 12 ** 3
+    assert small.diagnostics["cells_evaluated"] <= 2000 + 12**3
     assert small.diagnostics["limited_by"] == "budget"
     assert small.level < full.level and not (small.inside & ~full.inside).any()
 
@@ -243,8 +241,9 @@ def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
 
     calls = []
     search = module.SosEstimator._search
-    monkeypatch.setattr(module.SosEstimator, "_search",
-                        lambda self, *a: calls.append(self.certifier) or search(self, *a))
+    monkeypatch.setattr(
+        module.SosEstimator, "_search", lambda self, *a: calls.append(self.certifier) or search(self, *a)
+    )
     monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
     s = rc.benchmark("pendulum_a")
     K = rc.lqr_gain(s)

@@ -57,8 +57,8 @@ class WarmStart:
 class _Entry:
     K: np.ndarray
     weights: list
-    estimates: dict = field(default_factory=dict)   # grid shape -> RoaEstimate
-    values: tuple | None = None                     # (grid shape, V on that grid, float64 V there)
+    estimates: dict = field(default_factory=dict)  # grid shape -> RoaEstimate
+    values: tuple | None = None  # (grid shape, V on that grid, float64 V there)
 
 
 class NetworkCache:
@@ -72,7 +72,7 @@ class NetworkCache:
 
     def __init__(self, size: int):
         self.size = int(size)
-        self._entries: OrderedDict = OrderedDict()   # (system key, K bytes) -> _Entry
+        self._entries: OrderedDict = OrderedDict()  # (system key, K bytes) -> _Entry
         self._pretrained = _PRETRAINED
 
     def __len__(self) -> int:
@@ -107,7 +107,7 @@ class NetworkCache:
         if not entries:
             return None
         d = relative_distance(K, np.stack([e.K for e in entries]))
-        i = int(np.argmin(d))   # the first of equally near ones, in cache order
+        i = int(np.argmin(d))  # the first of equally near ones, in cache order
         best, best_d = entries[i], float(d[i])
         if best_d > radius:
             return None

@@ -90,8 +90,10 @@ class NeuralConfig:
         check_count("batch_size", self.batch_size)
         _positive("level_multiplier", self.level_multiplier)
         if not self.level_multiplier > 1.0:
-            raise ValueError(f"level_multiplier must be > 1 (the gap c_k < V <= alpha c_k is empty "
-                             f"otherwise), got {self.level_multiplier!r}")
+            raise ValueError(
+                f"level_multiplier must be > 1 (the gap c_k < V <= alpha c_k is empty "
+                f"otherwise), got {self.level_multiplier!r}"
+            )
         if self.horizon is not None:
             check_count("horizon", self.horizon)
         _positive("decrease_weight", self.decrease_weight, allow_zero=True)
@@ -127,8 +129,10 @@ def _layers(layers) -> tuple[int, ...]:
     if not dims or any(w != v or w < 1 for w, v in zip(dims, layers)) or isinstance(layers, str):
         raise ValueError(f"layers must be a non-empty sequence of positive integers, got {layers!r}")
     if any(b < a for a, b in zip(dims, dims[1:])):
-        raise ValueError(f"layers must be non-decreasing (each layer keeps or widens its input, so "
-                         f"phi has a trivial nullspace), got {layers!r}")
+        raise ValueError(
+            f"layers must be non-decreasing (each layer keeps or widens its input, so "
+            f"phi has a trivial nullspace), got {layers!r}"
+        )
     return tuple(dims)
 
 
@@ -148,7 +152,8 @@ def _flag(name, v):
 
 
 def _check_device_name(device):
-    if isinstance(device, str) and (device in ("cpu", "cuda", "auto")
-                                    or device.startswith("cuda:") and device[5:].isdigit()):
+    if isinstance(device, str) and (
+        device in ("cpu", "cuda", "auto") or device.startswith("cuda:") and device[5:].isdigit()
+    ):
         return
     raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -71,7 +71,8 @@ class NeuralEstimator(RoaEstimator):
     weights, batched matmul). The reference pre-training does not depend on the gain:
     the instance keeps its pre-trained network per grid (cleared with the cache), and a
     later cold start on that grid begins from it, exactly as if it had pre-trained itself
-    (parameters and random stream are those it would have computed). Every trained network is cached by gain: an exact hit
+    (parameters and random stream are those it would have computed). Every trained network is
+    cached by gain: an exact hit
     returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
     (relative Frobenius distance) of a cached one starts from that network, skips
     pre-training and runs up to ``warm_iters`` outer iterations (stopping after
@@ -229,27 +230,50 @@ class NeuralEstimator(RoaEstimator):
     stochastic = True
     certifier_modes = MODES
 
-    def __init__(self, *, layers: Sequence[int] = (64, 64, 64), activation: str = "tanh",
-                 eps: float = 1e-8, dtype: str = "float64", initial_radius: float = 0.1,
-                 pretrain_target: str = "reference", pretrain_steps: int = 300, pretrain_lr: float = 0.1,
-                 pretrain_batch: int = 1000,
-                 outer_iters: int = 20, inner_steps: int = 10, lr: float = 5e-3,
-                 batch_size: int = 1000, level_multiplier: float = 1.3, horizon: int | None = None,
-                 decrease_weight: float = 1000.0, classifier_level: float | str = 1.0,
-                 boundary_outside: bool = False, certifier: str = "grid", keep: str = "best",
-                 warm_start: bool = True,
-                 warm_radius: float = 0.25, warm_iters: int = 3, warm_patience: int | None = 1,
-                 warm_dtype: str = "float32",
-                 cache_size: int = 256,
-                 seed: int = 0, device: str = "cpu", threads: int | str | None = "auto",
-                 eval_chunk: int = 32768, verify_budget: int = 400_000):
+    def __init__(
+        self,
+        *,
+        layers: Sequence[int] = (64, 64, 64),
+        activation: str = "tanh",
+        eps: float = 1e-8,
+        dtype: str = "float64",
+        initial_radius: float = 0.1,
+        pretrain_target: str = "reference",
+        pretrain_steps: int = 300,
+        pretrain_lr: float = 0.1,
+        pretrain_batch: int = 1000,
+        outer_iters: int = 20,
+        inner_steps: int = 10,
+        lr: float = 5e-3,
+        batch_size: int = 1000,
+        level_multiplier: float = 1.3,
+        horizon: int | None = None,
+        decrease_weight: float = 1000.0,
+        classifier_level: float | str = 1.0,
+        boundary_outside: bool = False,
+        certifier: str = "grid",
+        keep: str = "best",
+        warm_start: bool = True,
+        warm_radius: float = 0.25,
+        warm_iters: int = 3,
+        warm_patience: int | None = 1,
+        warm_dtype: str = "float32",
+        cache_size: int = 256,
+        seed: int = 0,
+        device: str = "cpu",
+        threads: int | str | None = "auto",
+        eval_chunk: int = 32768,
+        verify_budget: int = 400_000,
+    ):
         params = dict(locals())  # exactly the keyword arguments: nothing else is bound yet
         del params["self"]
         NeuralConfig(**params)  # validates (ValueError naming the hyperparameter)
         if certifier == "verified" and activation != "tanh":
-            raise ValueError(f"certifier='verified' needs activation='tanh': the proof encloses the Hessian "
-                             f"of V over boxes, and {activation!r} has kinks (no Hessian); use "
-                             f"certifier='grid' or 'lipschitz' with it")
+            raise ValueError(
+                f"certifier='verified' needs activation='tanh': the proof encloses the Hessian "
+                f"of V over boxes, and {activation!r} has kinks (no Hessian); use "
+                f"certifier='grid' or 'lipschitz' with it"
+            )
         self._store_params(params)
         self._cache = NetworkCache(cache_size)
 
@@ -303,8 +327,9 @@ class NeuralEstimator(RoaEstimator):
             # verified scorer after the grid-mode one on the same gain).
             if len(idx) != 1 or device.type != "cpu":
                 return None
-            return ModeHandoff.key(self, system, loops[idx[0]].K, grid,
-                                   ignore=("certifier", "verify_budget", "cache_size")) + (str(device),)
+            return ModeHandoff.key(
+                self, system, loops[idx[0]].K, grid, ignore=("certifier", "verify_budget", "cache_size")
+            ) + (str(device),)
 
         def in_parts(idx, run):
             # The gains of a batch are independent (a batch trains each as alone): on
@@ -316,20 +341,21 @@ class NeuralEstimator(RoaEstimator):
             if device.type != "cpu":
                 return run(np.arange(len(idx)))
             k = min(worker_threads(), len(idx))
-            parts = [np.arange(len(idx))[i * len(idx) // k:(i + 1) * len(idx) // k] for i in range(k)]
-            return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config))
-                    for r in part]
+            parts = [np.arange(len(idx))[i * len(idx) // k : (i + 1) * len(idx) // k] for i in range(k)]
+            return [r for part in each_on_a_thread(run, parts, grid_rows(grid, config)) for r in part]
 
         def train(idx, starts=None):
             if starts is None:
                 key = cold_key(idx)
                 res = _COLD.get(key, self.certifier) if key is not None else None
                 if res is None:
+
                     def cold(at):
                         # (parts that find no pre-trained network in the store each
                         # compute the same one, at the same time)
-                        return Trainer(config, system, [loops[idx[j]] for j in at], grid, device,
-                                       pretrained=self._cache.pretrained).run()
+                        return Trainer(
+                            config, system, [loops[idx[j]] for j in at], grid, device, pretrained=self._cache.pretrained
+                        ).run()
 
                     res = in_parts(idx, cold)
                     if key is not None:
@@ -343,7 +369,8 @@ class NeuralEstimator(RoaEstimator):
                     return Trainer(warm_config, system, [loops[idx[j]] for j in at], grid, device).run(
                         [starts[j].weights for j in at],
                         [starts[j].values if same[j] else None for j in at],
-                        [starts[j].exact_values if same[j] else None for j in at])
+                        [starts[j].exact_values if same[j] else None for j in at],
+                    )
 
                 res = in_parts(idx, warm)
             for j, (i, r) in enumerate(zip(idx, res)):
@@ -392,14 +419,22 @@ class NeuralEstimator(RoaEstimator):
 
         diagnostics = {**r.diagnostics, **extra}
         if r.failed:
-            return self.make_estimate(system, loop.K, grid, inside=np.zeros(grid.n_points, bool),
-                                      status=Status.FAILED, message=r.failed, diagnostics=diagnostics)
+            return self.make_estimate(
+                system,
+                loop.K,
+                grid,
+                inside=np.zeros(grid.n_points, bool),
+                status=Status.FAILED,
+                message=r.failed,
+                diagnostics=diagnostics,
+            )
         V = lyapunov_function(r.kernels, config, system.scale)
         if self.certifier == "verified":
             est = self._verified(system, loop, grid, config, r, V, diagnostics)
         else:
-            est = self.make_estimate(system, loop.K, grid, inside=r.inside, level=r.level, lyapunov=V,
-                                     diagnostics=diagnostics)
+            est = self.make_estimate(
+                system, loop.K, grid, inside=r.inside, level=r.level, lyapunov=V, diagnostics=diagnostics
+            )
         self._cache.add(skey, loop.K, r.weights, grid.shape, est, r.values, r.exact_values)
         return est
 
@@ -414,20 +449,42 @@ class NeuralEstimator(RoaEstimator):
 
         from .network import EVEN
 
-        cert = certify_lyapunov(V, loop.step, grid, mode="verified", even=config.activation in EVEN,
-                                values=r.exact_values, budget=config.verify_budget)
+        cert = certify_lyapunov(
+            V,
+            loop.step,
+            grid,
+            mode="verified",
+            even=config.activation in EVEN,
+            values=r.exact_values,
+            budget=config.verify_budget,
+        )
         below = int(np.count_nonzero(cert.values < cert.level))
         count = int(cert.inside.sum())
-        diagnostics = {**diagnostics, "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                       "verified": cert.verified, "grid_level": cert.grid_level,
-                       "cells_evaluated": cert.cells_evaluated, "cells_split": cert.cells_split,
-                       "verify_time": cert.verify_time, "grid_count": int(np.count_nonzero(r.inside)),
-                       "proved_component": count, "other_components": below - count}
-        return self.make_estimate(system, loop.K, grid, inside=cert.inside, level=float(cert.level), lyapunov=V,
-                                  membership=getattr(cert, "membership", None), diagnostics=diagnostics)
+        diagnostics = {
+            **diagnostics,
+            "limited_by": str(cert.limited_by),
+            "margin": float(cert.margin),
+            "verified": cert.verified,
+            "grid_level": cert.grid_level,
+            "cells_evaluated": cert.cells_evaluated,
+            "cells_split": cert.cells_split,
+            "verify_time": cert.verify_time,
+            "grid_count": int(np.count_nonzero(r.inside)),
+            "proved_component": count,
+            "other_components": below - count,
+        }
+        return self.make_estimate(
+            system,
+            loop.K,
+            grid,
+            inside=cert.inside,
+            level=float(cert.level),
+            lyapunov=V,
+            membership=getattr(cert, "membership", None),
+            diagnostics=diagnostics,
+        )
 
 
 #: Single cold trainings of this process, handed between the grid and verified modes
 #: (see ``cold_key`` in ``_estimate_batch``).
 _COLD = ModeHandoff()
-

@@ -25,8 +25,18 @@ from roacompare.interval import bisect_widest
 
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
-__all__ = ["Parametrization", "NetworkFunction", "lyapunov_function", "resolve_device", "EVEN", "cpu_threads",
-           "auto_threads", "row_parallel", "each_on_a_thread", "worker_threads"]
+__all__ = [
+    "Parametrization",
+    "NetworkFunction",
+    "lyapunov_function",
+    "resolve_device",
+    "EVEN",
+    "cpu_threads",
+    "auto_threads",
+    "row_parallel",
+    "each_on_a_thread",
+    "worker_threads",
+]
 
 _TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
@@ -44,20 +54,23 @@ def resolve_device(device: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise RuntimeError(f"estimator 'neural' was asked for device={device!r}, but torch "
-                               f"{torch.__version__} sees no CUDA device; use device='cpu' or 'auto'")
+            raise RuntimeError(
+                f"estimator 'neural' was asked for device={device!r}, but torch "
+                f"{torch.__version__} sees no CUDA device; use device='cpu' or 'auto'"
+            )
         idx = int(device[5:]) if ":" in device else 0
         if idx >= torch.cuda.device_count():
-            raise RuntimeError(f"device={device!r} requested but only {torch.cuda.device_count()} "
-                               f"CUDA device(s) are visible")
+            raise RuntimeError(
+                f"device={device!r} requested but only {torch.cuda.device_count()} CUDA device(s) are visible"
+            )
     return torch.device(device)
 
 
 # -- an estimate's CPU threads --------------------------------------------------------
 #: Worker threads of :func:`row_parallel` (set by :func:`cpu_threads` during an estimate).
 _ROW_WORKERS = 1
-_ROW_POOL = None    # (threads, ThreadPoolExecutor), made at the first split call
-_ON_ONE = threading.local()   # .on: this thread runs one item of each_on_a_thread
+_ROW_POOL = None  # (threads, ThreadPoolExecutor), made at the first split call
+_ON_ONE = threading.local()  # .on: this thread runs one item of each_on_a_thread
 #: The fewest rows a part of :func:`row_parallel` gets: far above the sizes where BLAS
 #: switches to small-matrix kernels, so a row's arithmetic is that of the whole call.
 ROW_PART_MIN = 4096
@@ -68,13 +81,14 @@ ROW_PART_MIN = 4096
 #: rows, a row sits at the same place, modulo 64, in whichever call computes it.
 ROW_ALIGN = 64
 _BLAS = None
-_BLAS_ONE = False   # numpy's BLAS held at one thread (cpu_threads)
+_BLAS_ONE = False  # numpy's BLAS held at one thread (cpu_threads)
 
 
 def _blas_pools():
     global _BLAS
     if _BLAS is None:
         from threadpoolctl import ThreadpoolController
+
         _BLAS = ThreadpoolController().select(user_api="blas")
     return _BLAS
 
@@ -151,6 +165,7 @@ def _pool(k):
     global _ROW_POOL
     if _ROW_POOL is None or _ROW_POOL[0] < k:
         from concurrent.futures import ThreadPoolExecutor
+
         _ROW_POOL = (k, ThreadPoolExecutor(max_workers=k, thread_name_prefix="roacompare-rows"))
     return _ROW_POOL[1]
 
@@ -212,7 +227,7 @@ def each_on_a_thread(fn, items, rows: int) -> list:
 
     def one(item):
         _ON_ONE.on = True
-        torch.set_num_threads(1)   # OpenMP's thread count is per calling thread: here too
+        torch.set_num_threads(1)  # OpenMP's thread count is per calling thread: here too
         try:
             return fn(item)
         finally:
@@ -239,6 +254,7 @@ def _numpy_tanh_dispatch() -> dict:
     own dispatch report (``numpy.lib.introspect``, numpy >= 2.0; empty before)."""
     try:
         from numpy.lib.introspect import opt_func_info
+
         info = opt_func_info(func_name="^tanh$").get("tanh", {})
     except Exception:  # numpy < 2.0, or a report in another form
         return {}
@@ -261,8 +277,12 @@ NUMPY_TANH = {name: not target.startswith("X86_V3") for name, target in _numpy_t
 _TORCH_TANH_BLOCK = 16384
 
 
-_DTYPE_NAMES = {torch.float64: "float64", torch.float32: "float32",
-                np.dtype(np.float64): "float64", np.dtype(np.float32): "float32"}
+_DTYPE_NAMES = {
+    torch.float64: "float64",
+    torch.float32: "float32",
+    np.dtype(np.float64): "float64",
+    np.dtype(np.float32): "float32",
+}
 
 
 def _numpy_tanh(dtype) -> bool:
@@ -319,7 +339,7 @@ class Parametrization:
         self.device = device
         self.chunk = int(config.eval_chunk)
         self.inv_scale = self.tensor(1.0 / np.asarray(scale, float))
-        self._eye = {}   # d -> eps I (d, d)
+        self._eye = {}  # d -> eps I (d, d)
 
     def tensor(self, a) -> torch.Tensor:
         return torch.as_tensor(np.array(a, dtype=float), dtype=self.dtype, device=self.device)
@@ -365,7 +385,7 @@ class Parametrization:
         """V at states x (G, B, n) (or (B, n), shared), returns (G, B)."""
         return _phi_sq(x * self.inv_scale, Ws, self.act)
 
-    def function(self, Ws, g: int) -> "NetworkFunction":
+    def function(self, Ws, g: int) -> NetworkFunction:
         """The numpy V of gain g's network (sharing its weights, not copying them)."""
         return NetworkFunction([W[g].detach() for W in Ws], self.inv_scale, self.act, self.chunk)
 
@@ -384,7 +404,7 @@ def _np_tanh(z, out):
         return out
     src, dst = torch.from_numpy(z.reshape(-1)), torch.from_numpy(out.reshape(-1))
     for s in range(0, len(src), _TORCH_TANH_BLOCK):
-        torch.tanh(src[s:s + _TORCH_TANH_BLOCK], out=dst[s:s + _TORCH_TANH_BLOCK])
+        torch.tanh(src[s : s + _TORCH_TANH_BLOCK], out=dst[s : s + _TORCH_TANH_BLOCK])
     return out
 
 
@@ -402,7 +422,7 @@ class NetworkFunction:
         self.weights = weights
         self.inv_scale = inv_scale
         self.act = act
-        self.chunk = max(ROW_ALIGN, int(chunk) // ROW_ALIGN * ROW_ALIGN)   # calls start aligned
+        self.chunk = max(ROW_ALIGN, int(chunk) // ROW_ALIGN * ROW_ALIGN)  # calls start aligned
         self._enclosure = None
         self._numpy = None
 
@@ -435,7 +455,7 @@ class NetworkFunction:
                 row_parallel(rows, len(x2))
             return out.reshape(shape[:-1])
         for s in range(0, len(x2), self.chunk):
-            xt = torch.tensor(x2[s:s + self.chunk], dtype=self.inv_scale.dtype, device=self.inv_scale.device)
+            xt = torch.tensor(x2[s : s + self.chunk], dtype=self.inv_scale.dtype, device=self.inv_scale.device)
             if grad:
                 xt.requires_grad_(True)
                 with torch.enable_grad():
@@ -443,7 +463,7 @@ class NetworkFunction:
             else:
                 with torch.no_grad():
                     v = _phi_sq(xt * self.inv_scale, self.weights, self.act)
-            out[s:s + self.chunk] = v.cpu().numpy()
+            out[s : s + self.chunk] = v.cpu().numpy()
         return out.reshape(shape if grad else shape[:-1])
 
     def __call__(self, x) -> np.ndarray:
@@ -454,14 +474,16 @@ class NetworkFunction:
         return self._evaluate(x, grad=True)
 
     # -- rigorous enclosures over boxes (the verified certifier's hooks) ----------------
-    def _enclosures(self) -> "_Enclosure":
+    def _enclosures(self) -> _Enclosure:
         if self._enclosure is None:
             if self.act is not torch.tanh:
                 raise VerificationUnavailable(
                     "certifier mode 'verified' needs the Hessian of V enclosed over boxes, which the "
-                    "network provides for activation 'tanh' only (leaky_relu has kinks: no Hessian)")
-            self._enclosure = _Enclosure([w.detach().cpu().numpy() for w in self.weights],
-                                         self.inv_scale.detach().cpu().numpy())
+                    "network provides for activation 'tanh' only (leaky_relu has kinks: no Hessian)"
+                )
+            self._enclosure = _Enclosure(
+                [w.detach().cpu().numpy() for w in self.weights], self.inv_scale.detach().cpu().numpy()
+            )
         return self._enclosure
 
     def enclose(self, lo, hi):
@@ -491,8 +513,6 @@ def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
     return V
 
 
-
-
 # ======================================================================================
 # Rigorous enclosures over boxes: the hooks of the ``verified`` certifier
 # ======================================================================================
@@ -517,10 +537,10 @@ def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
 # than 200 u for |y| <= 1). Conversions between bounds and centre-radius step outward by
 # 2**-51 relative (two ulps) plus eta (:func:`_lower`, :func:`_upper`, :func:`_to_cr`).
 
-_ETA = 2.0 ** -960          # absolute floor of every widening: above any underflow error
-_ABS = 2.0 ** -40           # absolute widening of tanh^(j)(a) ranged from y = tanh(a)
-_ULP = 2.0 ** -51           # relative outward step of _lower / _upper (two ulps)
-_U = 2.0 ** -53
+_ETA = 2.0**-960  # absolute floor of every widening: above any underflow error
+_ABS = 2.0**-40  # absolute widening of tanh^(j)(a) ranged from y = tanh(a)
+_ULP = 2.0**-51  # relative outward step of _lower / _upper (two ulps)
+_U = 2.0**-53
 
 
 def _widen(r, m, delta):
@@ -575,7 +595,7 @@ def _set_partitions(elems):
     for p in _set_partitions(rest):
         yield [[first]] + p
         for i in range(len(p)):
-            yield p[:i] + [[first] + p[i]] + p[i + 1:]
+            yield p[:i] + [[first] + p[i]] + p[i + 1 :]
 
 
 def _multi_indices(n, order):
@@ -644,7 +664,7 @@ class _Enclosure:
     MAX_CUT = 1 << 22
     ROUNDS = 24
     #: Boxes narrower than this (relative) are enclosed by the natural extension alone.
-    POINT = 2.0 ** -40
+    POINT = 2.0**-40
 
     def __init__(self, weights, inv_scale):
         self.Wt = [np.ascontiguousarray(np.array(w, dtype=np.float64).T) for w in weights]
@@ -654,7 +674,7 @@ class _Enclosure:
         if self.s.shape != (n,) or not np.all(self.s > 0) or not np.all(np.isfinite(self.s)):
             raise ValueError("the enclosures need a positive, finite input scaling per state")
         dmax = max(max(w.shape) for w in self.Wt)
-        self.delta = max(2.0 ** -40, 2.0 ** math.ceil(math.log2(64 * (dmax + 16) * _U)))
+        self.delta = max(2.0**-40, 2.0 ** math.ceil(math.log2(64 * (dmax + 16) * _U)))
         self.rows = rows = _multi_indices(n, MAX_ORDER)
         self.row = row = {t: k for k, t in enumerate(rows)}
         self.q = [sum(1 for t in rows if len(t) <= o) for o in range(MAX_ORDER + 1)]
@@ -683,8 +703,10 @@ class _Enclosure:
                 B.append(b_)
             self.leibniz[g] = (np.array(A), np.array(B))
         # d/dz_k of row t: row of sorted(t + (k,)), as derivative-array columns (row - 1)
-        self.up = {g: np.array([[row[tuple(sorted(t + (k,)))] - 1 for k in range(n)] for t in by[g]])
-                   for g in range(1, MAX_ORDER)}
+        self.up = {
+            g: np.array([[row[tuple(sorted(t + (k,)))] - 1 for k in range(n)] for t in by[g]])
+            for g in range(1, MAX_ORDER)
+        }
         self.budget = 1 << 18  # float64 elements per array of a chunk
 
     # -- inputs -------------------------------------------------------------------------
@@ -731,8 +753,7 @@ class _Enclosure:
         yc, yr = _to_cr(ylo, yhi)
         if order == 0:
             return yc[:, None], yr[:, None]
-        sig = [None] + [tuple(a[:, None] for a in _to_cr(*_sigma_range(j, ylo, yhi)))
-                        for j in range(1, order + 1)]
+        sig = [None] + [tuple(a[:, None] for a in _to_cr(*_sigma_range(j, ylo, yhi))) for j in range(1, order + 1)]
         n1 = 1 + self.n
         # the Faa di Bruno terms with two or more blocks, from the pre-activation rows
         # (before they are scaled in place below): centre, radius, sum of |terms|
@@ -774,9 +795,9 @@ class _Enclosure:
         Dc *= c1
         np.abs(Dc, out=tmp)  # m: the sum of |terms| of each centre
         if order >= 2:
-            tmp[:, n1 - 1:] += Em
-            Dc[:, n1 - 1:] += Ec
-            Dr[:, n1 - 1:] += Er
+            tmp[:, n1 - 1 :] += Em
+            Dc[:, n1 - 1 :] += Ec
+            Dr[:, n1 - 1 :] += Er
         tmp *= d
         Dr += tmp
         Dr *= 1.0 + d
@@ -791,7 +812,7 @@ class _Enclosure:
         S_r = np.zeros_like(S_c)
         S_c[:, 0], S_r[:, 0] = zc, zr
         if order >= 1:
-            S_c[:, 1:1 + n] = np.eye(n)
+            S_c[:, 1 : 1 + n] = np.eye(n)
         for l in range(len(self.Wt)):
             S_c, S_r = self._layer(l, S_c, S_r, order)
         return S_c, S_r
@@ -860,15 +881,15 @@ class _Enclosure:
             if not sel.any():
                 continue
             bc, br = zc[sel], zr[sel]
-            _, _, dc, dr = self.derivatives(bc, br, g + kind)          # over the box
+            _, _, dc, dr = self.derivatives(bc, br, g + kind)  # over the box
             _, _, cc, cr = self.derivatives(bc, np.zeros_like(bc), g + kind - 1)  # at z_c
             mag = lambda c_, r_, idx: np.abs(c_[:, idx]) + r_[:, idx]  # noqa: E731
-            up = self.up[g]                                            # (R, n)
+            up = self.up[g]  # (R, n)
             if kind == 1:
                 spread = np.sum(mag(dc, dr, up) * br[:, None, :], axis=-1)
             else:
                 spread = np.sum(mag(cc, cr, up) * br[:, None, :], axis=-1)
-                up2 = self.up[g + 1][up - (self.q[g] - 1)]            # (R, n, n)
+                up2 = self.up[g + 1][up - (self.q[g] - 1)]  # (R, n, n)
                 quad = np.sum(mag(dc, dr, up2) * br[:, None, :, None] * br[:, None, None, :], axis=(-1, -2))
                 spread += 0.5 * quad
             spread *= 1.0 + self.delta
@@ -912,8 +933,9 @@ class _Enclosure:
             # boxes too wide to cut into MAX_CUT pieces (or reaching infinity): V =
             # |phi|^2 with |tanh| < 1 lies in [0, d_out] everywhere
             pieces = np.prod(np.ceil(np.minimum(width, 1e300) / self.MAX_WIDTH), axis=-1)
-            huge = ~(np.isfinite(zlo) & np.isfinite(zhi) & np.isfinite(zc) & np.isfinite(zr)).all(axis=-1) \
-                | ~(pieces <= self.MAX_CUT)
+            huge = ~(np.isfinite(zlo) & np.isfinite(zhi) & np.isfinite(zc) & np.isfinite(zr)).all(axis=-1) | ~(
+                pieces <= self.MAX_CUT
+            )
         wide &= ~huge
         small = ~wide & ~huge
         if small.any():
@@ -934,8 +956,12 @@ class _Enclosure:
         owner, plo, phi = [], [], []
         for b in range(B):
             k = np.maximum(np.ceil((zhi[b] - zlo[b]) / self.MAX_WIDTH), 1).astype(int)
-            edges = [np.concatenate([[zlo[b, i]], zlo[b, i] + (zhi[b, i] - zlo[b, i]) * np.arange(1, k[i]) / k[i],
-                                     [zhi[b, i]]]) for i in range(n)]
+            edges = [
+                np.concatenate(
+                    [[zlo[b, i]], zlo[b, i] + (zhi[b, i] - zlo[b, i]) * np.arange(1, k[i]) / k[i], [zhi[b, i]]]
+                )
+                for i in range(n)
+            ]
             idx = np.stack(np.meshgrid(*[np.arange(ki) for ki in k], indexing="ij"), -1).reshape(-1, n)
             plo.append(np.stack([edges[i][idx[:, i]] for i in range(n)], -1))
             phi.append(np.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1))
@@ -977,7 +1003,7 @@ class _Enclosure:
         # there rests on it), the first-order one elsewhere
         hc, hr = self._centred(zc, zr, 2, second=np.all((lo <= 0) & (hi >= 0), axis=-1))
         # Hess_x V = diag(s) Hess_z V diag(s): two rounded scalings
-        pairs = self.rows[self.q[1]:self.q[2]]
+        pairs = self.rows[self.q[1] : self.q[2]]
         si = self.s[[i for i, _ in pairs]]
         sj = self.s[[j for _, j in pairs]]
         c = hc * si

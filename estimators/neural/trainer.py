@@ -110,18 +110,23 @@ class Trainer:
         # The certificate is always float64: a float32 network is trained and ranked with
         # float32 evaluations (the training's own proxy of the certified level), and only
         # the kept iterate is certified again in float64 (``_certify_exact``).
-        self.exact = self.net if config.dtype == "float64" else \
-            Parametrization(config, self.n, system.scale, device, dtype="float64")
+        self.exact = (
+            self.net
+            if config.dtype == "float64"
+            else Parametrization(config, self.n, system.scale, device, dtype="float64")
+        )
         if self.net.dims[1] < self.n:
-            raise EstimationError(f"the first layer ({self.net.dims[1]}) is narrower than the state "
-                                  f"dimension {self.n}: phi would have a nullspace")
+            raise EstimationError(
+                f"the first layer ({self.net.dims[1]}) is narrower than the state "
+                f"dimension {self.n}: phi would have a nullspace"
+            )
         self.inv_scale = 1.0 / np.asarray(system.scale, float)
         self.X = np.asarray(grid.points, float)
-        self.Xn = self._successors()                                          # (G, N, n)
-        self._tensors = None                       # X and Xn as tensors, at the first growth step
+        self.Xn = self._successors()  # (G, N, n)
+        self._tensors = None  # X and Xn as tensors, at the first growth step
         self.rng = np.random.default_rng(config.seed)
         self.init_set = np.linalg.norm(self.X * self.inv_scale, axis=1) <= config.initial_radius
-        self.end = np.full((self.G,) + self.X.shape, np.nan)               # gap rollouts
+        self.end = np.full((self.G,) + self.X.shape, np.nan)  # gap rollouts
         self.have_end = np.zeros((self.G, len(self.X)), bool)
         self.failed = [""] * self.G
         # the gains still training, in stack order (a warm start's ``warm_patience`` drops
@@ -165,10 +170,17 @@ class Trainer:
             if not self.failed[g]:
                 V = net.function(Ws, j)
                 try:
-                    cert = certify_lyapunov(V, None, self.grid, mode=mode, successors=self.Xn[g],
-                                            gradient=V.gradient if mode == "lipschitz" else None,
-                                            values=None if known is None else known[j], even=self.even,
-                                            odd=self.odd[g])
+                    cert = certify_lyapunov(
+                        V,
+                        None,
+                        self.grid,
+                        mode=mode,
+                        successors=self.Xn[g],
+                        gradient=V.gradient if mode == "lipschitz" else None,
+                        values=None if known is None else known[j],
+                        even=self.even,
+                        odd=self.odd[g],
+                    )
                 except EstimationError:  # a mode this network cannot serve: the estimate fails
                     raise
                 except ValueError:  # the front end refuses a V that is NaN on the grid
@@ -205,7 +217,7 @@ class Trainer:
             row_parallel(rows, len(x))
             start = 0
             for g, t in todo:
-                self.end[g, t] = x[start:start + len(t)]
+                self.end[g, t] = x[start : start + len(t)]
                 self.have_end[g, t] = True
                 start += len(t)
         return [self.end[g, idx] for g, idx in zip(self.live, gaps)]
@@ -224,7 +236,7 @@ class Trainer:
         for K in self.Ks:
             Pz = S @ cost_matrix(self.system, K) @ S
             targets.append(Pz / np.abs(Pz).max())
-        Pz = self.net.tensor(np.stack(targets))                                   # (G, n, n)
+        Pz = self.net.tensor(np.stack(targets))  # (G, n, n)
         scale = self.net.tensor(1.0 / self.inv_scale)
         loss = None
         for _ in range(int(cfg.pretrain_steps)):
@@ -258,9 +270,21 @@ class Trainer:
         pts = self.X[self.init_set]
         if not len(pts):
             return None
-        key = (str(self.net.dtype), str(self.net.device), pts.shape, pts.tobytes(), self.inv_scale.tobytes(),
-               cfg.layers, cfg.activation, cfg.eps, cfg.initial_radius, cfg.pretrain_steps, cfg.pretrain_lr,
-               cfg.pretrain_batch, cfg.seed)
+        key = (
+            str(self.net.dtype),
+            str(self.net.device),
+            pts.shape,
+            pts.tobytes(),
+            self.inv_scale.tobytes(),
+            cfg.layers,
+            cfg.activation,
+            cfg.eps,
+            cfg.initial_radius,
+            cfg.pretrain_steps,
+            cfg.pretrain_lr,
+            cfg.pretrain_batch,
+            cfg.seed,
+        )
         hit = None if self.pretrained is None else self.pretrained.get(key)
         if hit is None:
             one = [p[:1].clone() for p in params]
@@ -334,10 +358,13 @@ class Trainer:
                 c = c_all[gt] if isinstance(c_all, torch.Tensor) else c_all
                 V = self.net.forward(Ws, Xt[it])
                 yt = self.net.tensor(y)
-                at = torch.as_tensor(self.live[gains], device=dev)   # the gains' own successors
+                at = torch.as_tensor(self.live[gains], device=dev)  # the gains' own successors
                 Vn = self._successor_values(params, gains, Ws, Xnt[at[:, None], it], V, yt, cnt)
-                parts.append(_growth_objective(V, Vn, yt, self.net.tensor(w), c, cfg.decrease_weight,
-                                               cfg.eps, self.net.tensor(cnt), B))
+                parts.append(
+                    _growth_objective(
+                        V, Vn, yt, self.net.tensor(w), c, cfg.decrease_weight, cfg.eps, self.net.tensor(cnt), B
+                    )
+                )
                 order.append(gains)
             per_gain = torch.cat(parts)[torch.as_tensor(np.argsort(np.concatenate(order)), device=dev)]
             _sgd_step(params, per_gain, cfg.lr)
@@ -366,13 +393,13 @@ class Trainer:
         lengths = np.array([_padded_length(len(d), 16, U) if len(d) else 0 for d in where])
         if not lengths.any():
             return Vn
-        Vn = torch.cat([Vn, Vn.new_zeros(len(gains), 1)], dim=1)   # column U: the pads' sink
+        Vn = torch.cat([Vn, Vn.new_zeros(len(gains), 1)], dim=1)  # column U: the pads' sink
         for L in np.unique(lengths[lengths > 0]):
             sub = np.flatnonzero(lengths == L)
             pos = np.full((len(sub), L), U)
             for j, k in enumerate(sub):
-                pos[j, :len(where[k])] = where[k]
-            take = np.minimum(pos, U - 1)                             # the pads evaluate some state
+                pos[j, : len(where[k])] = where[k]
+            take = np.minimum(pos, U - 1)  # the pads evaluate some state
             st = torch.as_tensor(sub, device=dev)
             Ws = self.net.kernels([p[torch.as_tensor(gains[sub], device=dev)] for p in params])
             rows = st[:, None].expand(-1, L)
@@ -424,8 +451,10 @@ class Trainer:
         """
         cfg = self.cfg
         G = self.G
-        diag = [{"device": str(self.net.device), "warm_started": starts is not None, "horizon": self.horizon}
-                for _ in range(G)]
+        diag = [
+            {"device": str(self.net.device), "warm_started": starts is not None, "horizon": self.horizon}
+            for _ in range(G)
+        ]
         if starts is None:
             params = self.net.initial(G, cfg.seed)
             ploss = self._pretrain(params) if cfg.pretrain_steps > 0 else None
@@ -440,8 +469,8 @@ class Trainer:
         patience = cfg.warm_patience if starts is not None else None
         history = [[] for _ in range(G)]
         best: list[Iterate | None] = [None] * G
-        stale = np.zeros(G, np.int64)             # iterates since the gain's largest count
-        top = np.full(G, -1, np.int64)            # its largest count so far
+        stale = np.zeros(G, np.int64)  # iterates since the gain's largest count
+        top = np.full(G, -1, np.int64)  # its largest count so far
         final_loss = np.full(G, np.nan)
 
         exact = self.exact is self.net
@@ -457,9 +486,13 @@ class Trainer:
                 top[g] = max(top[g], count)
                 stale[g] = 0 if better else stale[g] + 1
                 if cfg.keep == "last" or better:
-                    best[g] = Iterate(iteration=k, count=count, certificate=cert,
-                                      weights=[p[j].detach().cpu().numpy().copy() for p in params],
-                                      kernels=[W[j].detach().cpu().numpy().copy() for W in Ws] if exact else None)
+                    best[g] = Iterate(
+                        iteration=k,
+                        count=count,
+                        certificate=cert,
+                        weights=[p[j].detach().cpu().numpy().copy() for p in params],
+                        kernels=[W[j].detach().cpu().numpy().copy() for W in Ws] if exact else None,
+                    )
             return Ws, certs
 
         Ws, certs = certify_and_record(0, known)
@@ -468,7 +501,7 @@ class Trainer:
             if all(self.failed[g] for g in self.live):
                 break
             loss = self._grow(params, Ws, certs, roa)
-            if loss is not None:                   # None: no SGD step (inner_steps 0)
+            if loss is not None:  # None: no SGD step (inner_steps 0)
                 final_loss[self.live] = loss.cpu().numpy()
             Ws, certs = certify_and_record(k)
             for g, cert in zip(self.live, certs):
@@ -494,16 +527,31 @@ class Trainer:
             d = diag[g]
             if not exact:
                 d["proxy_count"] = int(proxies[g].inside.sum())
-            d.update({"outer_iters_run": len(history[g]) - 1, "kept_iter": b.iteration,
-                      "limited_by": str(cert.limited_by), "margin": float(cert.margin),
-                      "lipschitz_v": float(cert.lipschitz_v),
-                      "final_loss": float(final_loss[g]),
-                      "roa_estimate_fraction": float(roa[g].mean()),
-                      "levels": json.dumps([round(h[0], 10) for h in history[g]]),
-                      "counts": json.dumps([h[1] for h in history[g]])})
-            out.append(TrainedNetwork(failed=self.failed[g], inside=cert.inside, level=float(cert.level),
-                                      weights=b.weights, kernels=b.kernels, diagnostics=d,
-                                      values=proxies[g].values, exact_values=cert.values))
+            d.update(
+                {
+                    "outer_iters_run": len(history[g]) - 1,
+                    "kept_iter": b.iteration,
+                    "limited_by": str(cert.limited_by),
+                    "margin": float(cert.margin),
+                    "lipschitz_v": float(cert.lipschitz_v),
+                    "final_loss": float(final_loss[g]),
+                    "roa_estimate_fraction": float(roa[g].mean()),
+                    "levels": json.dumps([round(h[0], 10) for h in history[g]]),
+                    "counts": json.dumps([h[1] for h in history[g]]),
+                }
+            )
+            out.append(
+                TrainedNetwork(
+                    failed=self.failed[g],
+                    inside=cert.inside,
+                    level=float(cert.level),
+                    weights=b.weights,
+                    kernels=b.kernels,
+                    diagnostics=d,
+                    values=proxies[g].values,
+                    exact_values=cert.values,
+                )
+            )
         return out
 
     def _certify_exact(self, best: list[Iterate], known_exact=None) -> list[Iterate]:
@@ -519,9 +567,15 @@ class Trainer:
             Ws = self.exact.kernels(params)
         known = [None if known_exact is None or b.iteration != 0 else known_exact[g] for g, b in enumerate(best)]
         certs = self._certify(Ws, known, net=self.exact)
-        return [dataclasses.replace(b, certificate=cert, count=int(cert.inside.sum()),
-                                    kernels=[W[g].detach().cpu().numpy().copy() for W in Ws])
-                for g, (b, cert) in enumerate(zip(best, certs))]
+        return [
+            dataclasses.replace(
+                b,
+                certificate=cert,
+                count=int(cert.inside.sum()),
+                kernels=[W[g].detach().cpu().numpy().copy() for W in Ws],
+            )
+            for g, (b, cert) in enumerate(zip(best, certs))
+        ]
 
 
 def grid_rows(grid, config: NeuralConfig) -> int:

@@ -42,7 +42,11 @@ def damped_pendulum(**params):
     """A plug-in system: ``theta'' = g sin(theta) - 0.5 theta' + u`` (registered as
     ``damped_pendulum`` through the ``roacompare.systems`` entry-point group)."""
     system = rc.ControlSystem(
-        "damped_pendulum", _pendulum, ([-2.0, -4.0], [2.0, 4.0]), [6.0],
+        "damped_pendulum",
+        _pendulum,
+        ([-2.0, -4.0], [2.0, 4.0]),
+        [6.0],
         params={"g": rc.Param(5.0, "1/s^2", "gravity over length", positive=True)},
-        hints={"horizon": 400})
+        hints={"horizon": 400},
+    )
     return system.with_params(**params) if params else system
