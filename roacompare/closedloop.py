@@ -6,9 +6,12 @@ point rejects a malformed gain with the same message.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .systems import ControlSystem
+if TYPE_CHECKING:
+    from .systems import ControlSystem
 
 __all__ = ["ClosedLoop", "as_gain", "as_gains", "as_states", "rk4_step", "rk4_held", "STABILITY_MARGIN"]
 

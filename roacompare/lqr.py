@@ -8,11 +8,15 @@ minimizes J.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import scipy.linalg
 
-from .closedloop import STABILITY_MARGIN, as_gain, as_gains
-from .systems import ControlSystem
+from .closedloop import STABILITY_MARGIN, as_gain, as_gains, rk4_held
+
+if TYPE_CHECKING:
+    from .systems import ControlSystem
 
 __all__ = ["lqr_gain", "lqr_cost", "lqr_costs", "cost_matrix", "strict_cost_matrix", "SINGULAR"]
 
@@ -89,8 +93,6 @@ def strict_cost_matrix(system: ControlSystem, K, regularize: float = 1e-2):
     Returns ``(P, regularized)``: P (``None`` when the loop is not Schur stable) and
     whether the regularized equation was used.
     """
-    from .closedloop import rk4_held
-
     K = as_gain(system, K)
     if isinstance(regularize, bool) or not (
         isinstance(regularize, (int, float, np.floating, np.integer)) and np.isfinite(regularize) and regularize >= 0

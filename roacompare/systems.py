@@ -1,17 +1,13 @@
-"""Control systems and their registry: dynamics, limits, weights, search ranges, hints.
+"""Control systems: dynamics, limits, weights, search ranges, parameters and hints.
 
 A :class:`ControlSystem` is data plus a vectorized right-hand side. It knows nothing of
-feedback gains, grids or estimators; the closed loop lives in :mod:`roacompare.closedloop`.
+feedback gains, grids or estimators; the closed loop lives in :mod:`roacompare.closedloop`,
+the registry of named systems in :mod:`roacompare.registry` and the built-in benchmark
+models in :mod:`roacompare.models`.
 
 Shapes (the one dynamics signature used everywhere in roacompare): ``x`` is ``(..., n)``,
 ``u`` is ``(..., m)``, ``f(x, u)`` returns ``(..., n)``; leading batch dimensions
 broadcast. A system with parameters gets them as a third argument, ``f(x, u, p)``.
-
-Systems are registered by name like estimators: the entry-point group
-``roacompare.systems`` (a factory ``factory(**params) -> ControlSystem``) and
-:func:`register_system` for in-process use. The five benchmarks of this module are
-registered through the same group (see pyproject.toml); :func:`benchmark` builds any
-registered system by name, :func:`benchmarks` lists them.
 """
 
 from __future__ import annotations
@@ -19,22 +15,21 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import KW_ONLY, dataclass, field
 from functools import cached_property
-from importlib.metadata import entry_points
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 import scipy.signal
 
-__all__ = ["ControlSystem", "Param", "benchmark", "benchmarks", "register_system", "HINTS", "SYSTEM_ENTRY_POINT_GROUP"]
+from .lqr import lqr_gain
+
+__all__ = ["ControlSystem", "Param", "HINTS", "TAU", "resolve_params", "attach_factory"]
 
 #: Sampling time of every discrete closed loop and of the ZOH discretization (s).
 TAU = 0.01
-SYSTEM_ENTRY_POINT_GROUP = "roacompare.systems"
 
 #: Named per-system hints that estimators and the reference read, with the fallback a
 #: system without the hint gets and what it means. A system may set only these (values
@@ -352,8 +347,6 @@ class ControlSystem:
             )
 
     def _default_gain_range(self):
-        from .lqr import lqr_gain
-
         try:
             K = lqr_gain(self)
         except (ValueError, np.linalg.LinAlgError) as exc:
@@ -496,7 +489,7 @@ class ControlSystem:
                 )
             merged[key] = self.param_specs[key].check(key, value, self.name)
         if self._factory is not None:
-            return _finish(self._factory(**merged), self.name, self._factory)
+            return attach_factory(self._factory(**merged), self.name, self._factory)
         specs = {k: dataclasses.replace(p, default=merged[k]) for k, p in self.param_specs.items()}
         kw = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.init and f.name != "_"}
         kw.update(params=specs, f=self._model)
@@ -593,8 +586,28 @@ def _is_number(v):
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
-def _values(system: str, specs: Mapping[str, Param], overrides: Mapping[str, Any]) -> dict[str, Param]:
-    """The parameter specs of a factory with the overridden values (checked)."""
+def resolve_params(system: str, specs: Mapping[str, Param], overrides: Mapping[str, Any]) -> dict[str, Param]:
+    """The parameter specs of a system factory with the overridden values, checked.
+
+    Parameters
+    ----------
+    system : str
+        The system's name (for the messages).
+    specs : mapping of str to Param
+        The factory's parameters with their defaults.
+    overrides : mapping of str to float
+        The values the factory was called with.
+
+    Returns
+    -------
+    dict of str to Param
+        ``specs`` with the overridden defaults.
+
+    Raises
+    ------
+    ValueError
+        An unknown parameter, or a value outside its parameter's range.
+    """
     unknown = [k for k in overrides if k not in specs]
     if unknown:
         raise ValueError(f"system {system!r} has no parameter {unknown[0]!r}; parameters: {', '.join(specs)}")
@@ -604,365 +617,16 @@ def _values(system: str, specs: Mapping[str, Param], overrides: Mapping[str, Any
     }
 
 
-# --------------------------------------------------------------------------------------
-# Registry (entry points, loaded lazily)
-# --------------------------------------------------------------------------------------
-
-_FACTORIES: dict[str, Callable[..., ControlSystem] | None] = {}  # None: entry point not loaded yet
-_EP: dict[str, Any] = {}
-_LOADED = False
-#: The paper's order, then the validation benchmark; other systems follow by name.
-_ORDER = ("pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol")
-
-
-def _scan() -> None:
-    global _LOADED
-    if _LOADED:
-        return
-    _LOADED = True
-    for ep in sorted(entry_points(group=SYSTEM_ENTRY_POINT_GROUP), key=lambda e: (e.name, e.value)):
-        if ep.name in _EP and _EP[ep.name].value != ep.value:
-            warnings.warn(
-                f"roacompare refused system plug-in {ep.name!r} ({ep.value}): the name is taken by "
-                f"{_EP[ep.name].value}",
-                UserWarning,
-                stacklevel=3,
-            )
-            continue
-        _EP[ep.name] = ep
-        _FACTORIES.setdefault(ep.name, None)
-
-
-def register_system(name: str, factory: Callable[..., ControlSystem]) -> None:
-    """Register a system factory under ``name`` for this process.
-
-    ``factory(**params)`` returns the :class:`ControlSystem` (named ``name``) with the
-    given parameter values; called with no arguments it gives the defaults. Plug-in
-    packages register through the entry-point group ``roacompare.systems`` instead, which
-    every process (process pools, Dask workers) reads.
+def attach_factory(system: ControlSystem, name: str, factory) -> ControlSystem:
+    """Record the registry factory that built ``system`` under ``name`` (so
+    :meth:`ControlSystem.with_params` rebuilds it by the factory); the registry calls it.
 
     Raises
     ------
     ValueError
-        The name is taken by another factory.
-    TypeError
-        ``factory`` is not callable.
+        The factory built a system of another name.
     """
-    _scan()
-    if not callable(factory):
-        raise TypeError(f"system factory for {name!r} must be callable, got {factory!r}")
-    old = _FACTORIES.get(name)
-    if name in _FACTORIES and old is not factory and not (old is None and _EP[name].load() is factory):
-        raise ValueError(f"system name {name!r} is already registered")
-    _FACTORIES[name] = factory
-
-
-def benchmarks() -> list[str]:
-    """Names of every registered system: the paper's benchmarks first, in its order."""
-    _scan()
-    return sorted(_FACTORIES, key=lambda n: (_ORDER.index(n) if n in _ORDER else len(_ORDER), n))
-
-
-def benchmark(name: str, **overrides: float) -> ControlSystem:
-    """Build a registered system by name, optionally with changed parameters.
-
-    Parameters
-    ----------
-    name : str
-        One of :func:`benchmarks`.
-    **overrides : float
-        Parameter values replacing the documented defaults, e.g.
-        ``benchmark("pendulum_a", mass=0.4)``. Input limits and normalizations that
-        the benchmark defines from nominal values stay fixed unless overridden
-        themselves (``u_max``).
-
-    Returns
-    -------
-    ControlSystem
-
-    Raises
-    ------
-    ValueError
-        Unknown system, unknown parameter, or a value that is not finite or outside the
-        parameter's physical range.
-    """
-    _scan()
-    if name not in _FACTORIES:
-        raise ValueError(f"unknown benchmark {name!r}; available: {', '.join(benchmarks())}")
-    factory = _FACTORIES[name]
-    if factory is None:
-        try:
-            factory = _EP[name].load()
-        except Exception as exc:
-            raise ValueError(
-                f"system plug-in {name!r} ({_EP[name].value}) does not load: {type(exc).__name__}: {exc}"
-            ) from exc
-        _FACTORIES[name] = factory
-    system = factory()
-    if not isinstance(system, ControlSystem):
-        raise TypeError(f"system factory {name!r} returned {type(system).__name__}, not a ControlSystem")
-    system = _finish(system, name, factory)
-    return system.with_params(**overrides) if overrides else system
-
-
-def _finish(system: ControlSystem, name: str, factory) -> ControlSystem:
     if system.name != name:
         raise ValueError(f"system factory {name!r} built a system named {system.name!r}")
     object.__setattr__(system, "_factory", factory)
     return system
-
-
-# --------------------------------------------------------------------------------------
-# The built-in benchmarks (registered through the entry-point group, like plug-ins)
-# --------------------------------------------------------------------------------------
-
-
-def _builtin(name, specs, rhs, *, u_max, **fields):
-    """The factory of a built-in benchmark, ``factory(**params) -> ControlSystem``
-    (registered through the entry-point group like any plug-in). ``u_max``: the input
-    limits, or the name of the parameter that holds the (single) limit."""
-
-    def factory(**params) -> ControlSystem:
-        p = _values(name, specs, params)
-        limits = [p[u_max].default] if isinstance(u_max, str) else u_max
-        return ControlSystem(name, rhs, params=p, u_max=limits, **fields)
-
-    factory.__name__ = factory.__qualname__ = name
-    factory.__doc__ = (
-        f"The ``{name}`` benchmark (registered as ``{name}``); ``params`` override its defaults: {', '.join(specs)}."
-    )
-    return factory
-
-
-def _stack(*cols):
-    """The built-in models' columns as the last axis: ``np.stack`` of the broadcast
-    columns. Float arrays of one shape and dtype (every call on states) are copied into
-    the result directly, the same values at a third of ``np.stack``'s overhead, which is
-    most of a model call on the few states of an audit or a rollout (the integrator calls
-    the model 4 times per step); anything else (scalars, Interval, Dual, object arrays of
-    Taylor polynomials) goes through ``np.stack``, which those types override."""
-    first = cols[0]
-    if (
-        type(first) is np.ndarray
-        and first.dtype.kind == "f"
-        and all(type(c) is np.ndarray and c.shape == first.shape and c.dtype == first.dtype for c in cols)
-    ):
-        out = np.empty(first.shape + (len(cols),), first.dtype)
-        for i, c in enumerate(cols):
-            out[..., i] = c
-        return out
-    return np.stack(np.broadcast_arrays(*cols), axis=-1)
-
-
-def _pendulum_params(mass, length, friction, mass_doc, limit_doc):
-    """The parameters of a pendulum benchmark; the torque limit m g l sin(60 deg) at the
-    nominal values."""
-    return {
-        "mass": Param(mass, "kg", mass_doc, positive=True),
-        "length": Param(length, "m", "pendulum length", positive=True),
-        "friction": Param(friction, "N m s/rad", "viscous friction coefficient b", low=0.0),
-        "gravity": Param(9.81, "m/s^2", "gravitational acceleration", low=0.0),
-        "u_max": Param(mass * 9.81 * length * math.sin(math.pi / 3), "N m", limit_doc, positive=True),
-    }
-
-
-_PENDULUM_A = _pendulum_params(
-    0.15,
-    0.5,
-    0.1,
-    "pendulum mass; Richards et al. (2018) safe_learning example",
-    "torque limit m g l sin(60 deg) at the nominal mass 0.15 kg; kept fixed when the mass is overridden (paper Fig. 2)",
-)
-
-
-def _pendulum_a_rhs(x, u, p):
-    # x = (theta/pi, omega/(2 pi)); u = torque/u_max (limited to [-1, 1]).
-    inertia = p["mass"] * p["length"] ** 2
-    theta = np.pi * x[..., 0]
-    omega = 2 * np.pi * x[..., 1]
-    acc = (
-        (p["gravity"] / p["length"]) * np.sin(theta)
-        - (p["friction"] / inertia) * omega
-        + (p["u_max"] / inertia) * u[..., 0]
-    )
-    return _stack(omega / np.pi, acc / (2 * np.pi))
-
-
-pendulum_a = _builtin(
-    "pendulum_a",
-    _PENDULUM_A,
-    _pendulum_a_rhs,
-    domain=([-1.0, -1.0], [1.0, 1.0]),
-    u_max=[1.0],
-    gain_range=([[-10.0, -5.0]], [[10.0, 5.0]]),
-    state_names=("theta/pi", "omega/(2 pi)"),
-    input_names=("torque/u_max",),
-    hints={"horizon": 500},
-    description=(
-        "Inverted pendulum of Richards, Berkenkamp & Krause (2018), in the normalized "
-        "coordinates of their code: x = (theta/pi, omega/(2 pi)), input normalized by the "
-        "torque limit u_max = m g l sin 60deg. Domain [-1, 1]^2 as in the reference."
-    ),
-)
-
-
-_PENDULUM_B = _pendulum_params(
-    1.0,
-    1.0,
-    1.0,
-    "pendulum mass (paper Table 2, pendulum B)",
-    "torque limit m g l sin(60 deg) at the nominal parameters",
-)
-
-
-def _pendulum_b_rhs(x, u, p):
-    inertia = p["mass"] * p["length"] ** 2
-    theta, omega = x[..., 0], x[..., 1]
-    acc = (p["gravity"] / p["length"]) * np.sin(theta) - (p["friction"] / inertia) * omega + u[..., 0] / inertia
-    return _stack(omega, acc)
-
-
-pendulum_b = _builtin(
-    "pendulum_b",
-    _PENDULUM_B,
-    _pendulum_b_rhs,
-    domain=([-3.0, -8.0], [3.0, 8.0]),
-    u_max="u_max",
-    gain_range=([[5.0, -2.0]], [[20.0, 12.0]]),
-    state_names=("theta [rad]", "omega [rad/s]"),
-    input_names=("torque [N m]",),
-    hints={"horizon": 600},
-    description=(
-        "Inverted pendulum with m = l = b = 1 in physical coordinates (rad, rad/s, N m), "
-        "torque limit m g l sin 60deg. Domain |theta| <= 3 rad, |omega| <= 8 rad/s, "
-        "calibrated so the sampled ROA of K_LQR covers part of the box (see README)."
-    ),
-)
-
-
-_VEHICLE = {
-    "a": Param(1.5, "m", "distance rear axle to centre of mass (Astrom & Murray, Example 2.8)", low=0.0),
-    "b": Param(3.0, "m", "wheel base", positive=True),
-    "delta_max": Param(0.5, "rad", "steering angle limit", high=1.5, positive=True),
-}
-
-
-def _vehicle_steering(u, p):
-    """The terms of the steering input alone: tan(delta) and the slip angle alpha."""
-    # time normalized by b/v0 and lateral position by b, so only gamma = a/b remains.
-    gamma = p["a"] / p["b"]
-    delta = u[..., 0]
-    tan_d = np.tan(delta)
-    return tan_d, np.arctan(gamma * tan_d)
-
-
-def _vehicle_rhs(x, u, p):
-    tan_d, alpha = _vehicle_steering(u, p)
-    return _stack(np.sin(x[..., 1] + alpha), tan_d)
-
-
-def _vehicle_hold(u, p):
-    # the input is held over an RK4 step: its two transcendental terms once, not 4 times
-    # (two thirds of the model's cost on the reference's state arrays)
-    tan_d, alpha = _vehicle_steering(u, p)
-    return lambda x: _stack(np.sin(x[..., 1] + alpha), tan_d)
-
-
-_vehicle_rhs.hold = _vehicle_hold
-
-
-vehicle_steering = _builtin(
-    "vehicle_steering",
-    _VEHICLE,
-    _vehicle_rhs,
-    domain=([-12.0, -3.0], [12.0, 3.0]),
-    u_max="delta_max",
-    gain_range=([[0.0, 0.0]], [[17.0, 11.0]]),
-    state_names=("y/b", "theta [rad]"),
-    input_names=("delta [rad]",),
-    hints={"horizon": 2500},
-    description=(
-        "Bicycle model of Astrom & Murray (Feedback Systems, Ex. 2.8 / 3.11), lateral "
-        "dynamics y' = v0 sin(theta + alpha(delta)), theta' = (v0/b) tan(delta), "
-        "alpha = arctan(a tan(delta)/b), normalized: x1 = y/b, x2 = theta, time v0 t/b. "
-        "Steering limited to 0.5 rad. Domain |y/b| <= 12, |theta| <= 3 rad, calibrated "
-        "(see README)."
-    ),
-)
-
-
-_AIRCRAFT = {
-    "elevator_max": Param(
-        0.25,
-        "rad",
-        "elevator deflection limit (about 14 deg); chosen, with the domain, so the ROA is a fraction of the box",
-        positive=True,
-    ),
-}
-
-_AIRCRAFT_A = np.array([[-0.313, 56.7, 0.0], [-0.0139, -0.426, 0.0], [0.0, 56.7, 0.0]])
-_AIRCRAFT_B = np.array([0.232, 0.0203, 0.0])
-
-
-def _aircraft_rhs(x, u, p):
-    # x A^T + u B written out by columns: numpy's matmul with an inner dimension of 3 is
-    # about 4x slower on the reference's (N, 3) state arrays, and the columns run on
-    # interval and Taylor-model arrays alike
-    (a11, a12, _), (a21, a22, _), (_, a32, _) = _AIRCRAFT_A.tolist()
-    b1, b2, _ = _AIRCRAFT_B.tolist()
-    alpha, q, d = x[..., 0], x[..., 1], u[..., 0]
-    return _stack(a11 * alpha + a12 * q + b1 * d, a21 * alpha + a22 * q + b2 * d, a32 * q)
-
-
-_AIRCRAFT_C = np.array([[0.0, 0.0, 1.0]])
-
-aircraft_pitch = _builtin(
-    "aircraft_pitch",
-    _AIRCRAFT,
-    _aircraft_rhs,
-    domain=([-0.5, -0.02, -1.0], [0.5, 0.02, 1.0]),
-    u_max="elevator_max",
-    Q=2.0 * _AIRCRAFT_C.T @ _AIRCRAFT_C,
-    gain_range=([[-1.0, 10.0, 0.0]], [[5.0, 100.0, 7.0]]),
-    state_names=("alpha [rad]", "q [rad/s]", "theta [rad]"),
-    input_names=("delta_e [rad]",),
-    hints={"horizon": 3000, "neural_horizon": 1000},
-    polynomial=True,
-    description=(
-        "CTMS 'Aircraft Pitch' linearized Boeing model (states angle of attack, pitch "
-        "rate, pitch angle) with a saturated elevator; the saturation is the only "
-        "nonlinearity. Q = 2 C^T C with C = [0 0 1], R = 1. Domain and elevator limit "
-        "calibrated (see README)."
-    ),
-)
-
-
-_VDP = {
-    "mu": Param(1.0, "1", "Van der Pol damping parameter"),
-    "u_max": Param(5.0, "1", "input limit (the input enters the second state)", positive=True),
-}
-
-
-def _vdp_rhs(x, u, p):
-    x1, x2 = x[..., 0], x[..., 1]
-    return _stack(-x2, x1 + p["mu"] * (x1 * x1 - 1.0) * x2 + u[..., 0])
-
-
-van_der_pol = _builtin(
-    "van_der_pol",
-    _VDP,
-    _vdp_rhs,
-    domain=([-3.0, -3.0], [3.0, 3.0]),
-    u_max="u_max",
-    gain_range=([[-1.0, -1.0]], [[3.0, 3.0]]),
-    state_names=("x1", "x2"),
-    input_names=("u",),
-    hints={"horizon": 1500},
-    polynomial=True,
-    description=(
-        "Reversed-time Van der Pol oscillator x1' = -x2, x2' = x1 + mu (x1^2 - 1) x2 + u; "
-        "with K = 0 the true ROA is the inside of the unstable limit cycle. Not in the "
-        "paper: the estimator-validation benchmark with polynomial dynamics. The gain "
-        "range is ours."
-    ),
-)

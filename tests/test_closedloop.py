@@ -6,7 +6,7 @@ import roacompare as rc
 
 
 def test_rk4_step_matches_accurate_integration():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = np.array([[3.0, 1.0]])
     cl = rc.ClosedLoop(s, K)
     x0 = np.array([0.3, -0.2])
@@ -16,13 +16,13 @@ def test_rk4_step_matches_accurate_integration():
 
 
 def test_saturation_is_applied():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     cl = rc.ClosedLoop(s, [[100.0, 0.0]])
     assert np.allclose(cl.control(np.array([[0.5, 0.0], [-0.5, 0.0], [0.001, 0.0]])), [[-1.0], [1.0], [-0.1]])
 
 
 def test_batched_gains_match_single():
-    s = rc.benchmark("vehicle_steering")
+    s = rc.get_system("vehicle_steering")
     X = np.random.default_rng(1).uniform(-1, 1, (50, 2))
     Ks = np.array([[[1.0, 2.0]], [[0.5, 0.1]], [[3.0, 3.0]]])
     batched = rc.rk4_step(s, X[None], Ks[:, None])
@@ -31,7 +31,7 @@ def test_batched_gains_match_single():
 
 
 def test_simulate_and_substeps():
-    s = rc.benchmark("van_der_pol")
+    s = rc.get_system("van_der_pol")
     cl = rc.ClosedLoop(s, [[0.0, 0.0]])
     traj = cl.simulate([0.5, 0.5], 200)
     assert traj.shape == (201, 1, 2)
@@ -52,11 +52,11 @@ def test_simulate_and_substeps():
 )
 def test_bad_gains(bad, word):
     with pytest.raises(ValueError, match=word):
-        rc.ClosedLoop(rc.benchmark("pendulum_a"), bad)
+        rc.ClosedLoop(rc.get_system("pendulum_a"), bad)
 
 
 def test_bad_states_and_steps():
-    cl = rc.ClosedLoop(rc.benchmark("pendulum_a"), [[1.0, 1.0]])
+    cl = rc.ClosedLoop(rc.get_system("pendulum_a"), [[1.0, 1.0]])
     with pytest.raises(ValueError, match="NaN"):
         cl.simulate([[np.nan, 0.0]], 3)
     with pytest.raises(ValueError, match="shape"):
@@ -66,7 +66,7 @@ def test_bad_states_and_steps():
 
 
 def test_stability_flag():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     assert rc.ClosedLoop(s, rc.lqr_gain(s)).is_stable
     assert not rc.ClosedLoop(s, [[0.0, 0.0]]).is_stable  # upright pendulum, no feedback
 
@@ -82,7 +82,7 @@ def test_vehicle_held_input_terms_give_the_same_steps_bit_for_bit():
     # interval boxes (the verified mode) and with substeps (the audit)
     from roacompare.interval import Dual, Interval
 
-    s = rc.benchmark("vehicle_steering", a=1.2)
+    s = rc.get_system("vehicle_steering", a=1.2)
     assert callable(s.f.hold)
     rng = np.random.default_rng(7)
     X = rng.uniform(s.domain[0], s.domain[1], (400, 2))
@@ -143,7 +143,7 @@ def test_a_models_hold_is_what_the_integrator_calls():
     s0.f.hold = lambda u: hold(u, {"k": 2.0})
     calls.update(full=0, hold=0, inner=0)
     assert np.array_equal(rc.ClosedLoop(s0, [[1.0, 1.0]], substeps=2).step(X), x1) and calls["full"] == 0
-    v = rc.benchmark("vehicle_steering")
+    v = rc.get_system("vehicle_steering")
     f = pickle.loads(pickle.dumps(v.f))
     u = rc.ClosedLoop(v, [[1.0, 2.0]]).control(X)
     assert callable(f.hold) and np.array_equal(rc.rk4_held(f, X, u, v.tau), rc.rk4_held(v.f, X, u, v.tau))

@@ -27,7 +27,7 @@ def _series_cost(A_cl, W, steps=200000):
 
 
 def test_pendulum_a_lqr_gain_and_cost_independent():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     A, B = s.linearization
     n = 2
     M = np.zeros((3, 3))
@@ -47,12 +47,12 @@ def test_pendulum_a_lqr_gain_and_cost_independent():
     [("pendulum_b", [19.41, 5.35]), ("vehicle_steering", [0.99, 1.30]), ("aircraft_pitch", [-0.504, 52.76, 1.41])],
 )
 def test_lqr_gains_as_in_design(name, K_paper):
-    assert np.allclose(rc.lqr_gain(rc.benchmark(name))[0], K_paper, rtol=5e-3, atol=5e-3)
+    assert np.allclose(rc.lqr_gain(rc.get_system(name))[0], K_paper, rtol=5e-3, atol=5e-3)
 
 
-@pytest.mark.parametrize("name", rc.benchmarks())
+@pytest.mark.parametrize("name", rc.available_systems())
 def test_lqr_gain_minimizes_cost(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     J = rc.lqr_cost(s, K)
     rng = np.random.default_rng(0)
@@ -62,7 +62,7 @@ def test_lqr_gain_minimizes_cost(name):
 
 
 def test_unstable_gain_infinite_cost():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     assert rc.lqr_cost(s, [[0.0, 0.0]]) == np.inf
     assert rc.cost_matrix(s, [[0.0, 0.0]]) is None
     costs = rc.lqr_costs(s, [[[0.0, 0.0]], rc.lqr_gain(s)])
@@ -71,7 +71,7 @@ def test_unstable_gain_infinite_cost():
 
 def test_cost_rejects_bad_gain():
     with pytest.raises(ValueError, match="shape"):
-        rc.lqr_cost(rc.benchmark("pendulum_a"), [[1.0, 2.0, 3.0]])
+        rc.lqr_cost(rc.get_system("pendulum_a"), [[1.0, 2.0, 3.0]])
 
 
 def _towards_the_boundary(s, direction, steps=200):
@@ -98,7 +98,7 @@ def test_gains_next_to_the_unit_circle_cost_inf_never_negative(name):
     # (J = -2.5e17 on pendulum_a, the synthesis' best gain by far, `quadratic` "ok" with
     # level -6.7e17): within the margin a gain is unstable for the cost and every estimate,
     # and outside it P is positive semidefinite.
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     rng = np.random.default_rng(1)
     grid = rc.StateGrid(s, 9)
     for _ in range(12):

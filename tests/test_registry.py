@@ -40,8 +40,7 @@ def test_instance_passthrough_and_param_errors():
 
 
 def test_register_and_clash(monkeypatch):
-    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
-    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    monkeypatch.setattr(registry, "_ESTIMATORS", registry._ESTIMATORS.copy())
     rc.register_estimator(_Toy)
     assert "toy_registry" in rc.available_estimators()
     est = rc.get_estimator("toy_registry", width=2.0)
@@ -111,8 +110,7 @@ def test_missing_required_module(monkeypatch):
         name = "needs_ghost"
         required_modules = ("no_such_module_xyz",)
 
-    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
-    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    monkeypatch.setattr(registry, "_ESTIMATORS", registry._ESTIMATORS.copy())
     rc.register_estimator(NeedsGhost)
     assert "needs_ghost" not in rc.available_estimators(installed_only=True)
     with pytest.raises(ImportError, match="no_such_module_xyz"):
@@ -127,7 +125,7 @@ def test_listing_imports_no_estimator_module():
         "import sys, roacompare as rc; names = rc.available_estimators(); "
         "bad = sorted(m for m in sys.modules if m.startswith('roacompare.estimators') or m == 'torch'); "
         "assert {'neural', 'quadratic', 'sampling', 'sos', 'quadratic_sdp'} <= set(names), names; "
-        "assert not bad, bad; rc.benchmarks(); "
+        "assert not bad, bad; rc.available_systems(); "
         "assert 'torch' not in sys.modules; rc.estimator_class('neural'); "
         "assert 'torch' not in sys.modules, 'loading the neural class imported torch'; print('ok')"
     )

@@ -8,12 +8,12 @@ import roacompare as rc
 
 
 def test_benchmark_list():
-    assert rc.benchmarks() == ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol"]
+    assert rc.available_systems() == ["pendulum_a", "pendulum_b", "vehicle_steering", "aircraft_pitch", "van_der_pol"]
 
 
-@pytest.mark.parametrize("name", rc.benchmarks())
+@pytest.mark.parametrize("name", rc.available_systems())
 def test_shapes_and_documentation(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     n, m = s.n_states, s.n_inputs
     x = np.random.default_rng(0).uniform(s.domain[0], s.domain[1], (7, n))
     u = np.zeros((7, m))
@@ -27,13 +27,13 @@ def test_shapes_and_documentation(name):
         s.Q[0, 0] = 5.0  # frozen
 
 
-@pytest.mark.parametrize("name", rc.benchmarks())
+@pytest.mark.parametrize("name", rc.available_systems())
 def test_models_stack_their_columns_exactly_as_np_stack_in_every_dtype(name, monkeypatch):
     # the built-in models' direct copy of float columns against np.stack of the same
     # columns: the same values bit for bit, dtype and layout
-    import roacompare.systems as systems
+    import roacompare.models as models
 
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     n, m = s.n_states, s.n_inputs
     rng = np.random.default_rng(1)
     cases = []
@@ -41,18 +41,18 @@ def test_models_stack_their_columns_exactly_as_np_stack_in_every_dtype(name, mon
         x = rng.uniform(s.domain[0], s.domain[1], shape + (n,)).astype(dtype)
         u = rng.uniform(-1, 1, shape + (m,)).astype(dtype)
         cases.append((x, u, s.f(x, u)))
-    monkeypatch.setattr(systems, "_stack", lambda *c: np.stack(np.broadcast_arrays(*c), axis=-1))
+    monkeypatch.setattr(models, "_stack", lambda *c: np.stack(np.broadcast_arrays(*c), axis=-1))
     for x, u, fx in cases:
         ref = s.f(x, u)
         assert fx.dtype == ref.dtype == x.dtype and fx.flags.c_contiguous
         assert fx.shape == ref.shape and np.array_equal(fx, ref)
     monkeypatch.undo()
     # a scalar column (the fallback) still broadcasts
-    assert np.array_equal(systems._stack(np.arange(3.0), 0.0), [[0, 0], [1, 0], [2, 0]])
+    assert np.array_equal(models._stack(np.arange(3.0), 0.0), [[0, 0], [1, 0], [2, 0]])
 
 
 def test_pendulum_a_model_closed_form():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     m, l, b, g = 0.15, 0.5, 0.1, 9.81
     umax = m * g * l * math.sin(math.pi / 3)
     assert s.params["u_max"] == pytest.approx(0.6372, abs=1e-4)
@@ -66,9 +66,9 @@ def test_pendulum_a_model_closed_form():
 
 
 def test_vehicle_and_aircraft_linearizations():
-    A, B = rc.benchmark("vehicle_steering").linearization
+    A, B = rc.get_system("vehicle_steering").linearization
     assert np.allclose(A, [[0, 1], [0, 0]], atol=1e-7) and np.allclose(B, [[0.5], [1]], atol=1e-7)
-    A, B = rc.benchmark("aircraft_pitch").linearization
+    A, B = rc.get_system("aircraft_pitch").linearization
     assert np.allclose(A, [[-0.313, 56.7, 0], [-0.0139, -0.426, 0], [0, 56.7, 0]], atol=1e-6)
     assert np.allclose(B[:, 0], [0.232, 0.0203, 0], atol=1e-8)
 
@@ -76,7 +76,7 @@ def test_vehicle_and_aircraft_linearizations():
 def test_zoh_discretization_matches_matrix_exponential():
     import scipy.linalg
 
-    s = rc.benchmark("pendulum_b")
+    s = rc.get_system("pendulum_b")
     A, B = s.linearization
     n, m = A.shape[0], B.shape[1]
     M = np.zeros((n + m, n + m))
@@ -87,8 +87,8 @@ def test_zoh_discretization_matches_matrix_exponential():
 
 
 def test_overrides_keep_torque_limit():
-    base = rc.benchmark("pendulum_a")
-    heavy = rc.benchmark("pendulum_a", mass=0.4)
+    base = rc.get_system("pendulum_a")
+    heavy = rc.get_system("pendulum_a", mass=0.4)
     assert heavy.params["mass"] == 0.4
     assert heavy.params["u_max"] == base.params["u_max"]
     x = np.array([[0.1, 0.0]])
@@ -102,7 +102,7 @@ def test_overrides_keep_torque_limit():
 @pytest.mark.parametrize(
     "kwargs, word",
     [
-        ({"name": "pendulum_c"}, "unknown benchmark"),
+        ({"name": "pendulum_c"}, "unknown system"),
         ({"name": "pendulum_a", "massa": 1.0}, "no parameter 'massa'"),
         ({"name": "pendulum_a", "mass": float("nan")}, "finite"),
         ({"name": "pendulum_a", "mass": "heavy"}, "finite"),
@@ -110,7 +110,7 @@ def test_overrides_keep_torque_limit():
 )
 def test_bad_benchmark_requests(kwargs, word):
     with pytest.raises(ValueError, match=word):
-        rc.benchmark(**kwargs)
+        rc.get_system(**kwargs)
 
 
 def test_custom_system_validation():
@@ -125,10 +125,10 @@ def test_custom_system_validation():
         rc.ControlSystem("bad", lambda x, u: x[..., :1], ([-1.0, -1.0], [1.0, 1.0]), [1.0])
 
 
-@pytest.mark.parametrize("name", rc.benchmarks()[:5])
+@pytest.mark.parametrize("name", rc.available_systems()[:5])
 def test_lqr_gain_agrees_with_python_control(name):
     control = pytest.importorskip("control")
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     Ad, Bd = s.discretization
     K, _, _ = control.dlqr(Ad, Bd, s.Q, s.R)
     assert np.allclose(rc.lqr_gain(s), K, rtol=1e-7, atol=1e-9)
@@ -161,11 +161,11 @@ def test_from_statespace_continuous_and_discrete():
 
 def test_parameters_outside_their_range_are_refused_with_name_and_range():
     with pytest.raises(ValueError, match=r"'mass' of 'pendulum_a' must be in \(0, inf\] kg"):
-        rc.benchmark("pendulum_a", mass=-0.1)
+        rc.get_system("pendulum_a", mass=-0.1)
     with pytest.raises(ValueError, match="'length'"):
-        rc.benchmark("pendulum_b", length=0.0)
+        rc.get_system("pendulum_b", length=0.0)
     with pytest.raises(ValueError, match="'delta_max'"):
-        rc.benchmark("vehicle_steering", delta_max=2.0)
+        rc.get_system("vehicle_steering", delta_max=2.0)
 
 
 def test_user_system_with_defaults_and_parameters():
@@ -197,26 +197,26 @@ def test_user_system_with_defaults_and_parameters():
 
 
 def test_register_system_in_process(monkeypatch):
-    from roacompare import systems
+    from roacompare import registry
 
-    monkeypatch.setattr(systems, "_FACTORIES", dict(systems._FACTORIES))
+    monkeypatch.setattr(registry, "_SYSTEMS", registry._SYSTEMS.copy())
 
     def toy(**params):
         return rc.ControlSystem("toy_sys", lambda x, u: -x + u, ([-1.0], [1.0]), [1.0])
 
     rc.register_system("toy_sys", toy)
-    assert "toy_sys" in rc.benchmarks()
-    assert rc.benchmark("toy_sys").name == "toy_sys"
+    assert "toy_sys" in rc.available_systems()
+    assert rc.get_system("toy_sys").name == "toy_sys"
     with pytest.raises(ValueError, match="already registered"):
         rc.register_system("toy_sys", lambda **p: None)
-    with pytest.raises(ValueError, match="unknown benchmark 'nope'"):
-        rc.benchmark("nope")
+    with pytest.raises(ValueError, match="unknown system 'nope'"):
+        rc.get_system("nope")
 
 
 def test_largest_recoverable_angle_from_rest_is_where_the_torque_limit_meets_gravity():
     # fig1's extra initial state 0.3333 pi: some gain of the range recovers from it; from
     # 0.34 pi (m g l sin(theta0) = 0.645 N m > u_max = 0.637 N m) none does.
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     lo, hi = s.gain_range
     rng = np.random.default_rng(1)
     Ks = np.concatenate([[[[10.0, 5.0]], [[10.0, 1.0]], [[7.26, 2.55]]], lo + (hi - lo) * rng.random((60, 1, 2))])
@@ -234,10 +234,10 @@ def test_largest_recoverable_angle_from_rest_is_where_the_torque_limit_meets_gra
 def test_system_key_identifies_the_closed_loop_data():
     # the key of in-process caches (reference simulations, estimator searches): equal for
     # equal systems, different where the dynamics, a parameter or a weight differs
-    a, b = rc.benchmark("pendulum_a"), rc.benchmark("pendulum_a")
+    a, b = rc.get_system("pendulum_a"), rc.get_system("pendulum_a")
     assert a.key() == b.key() and hash(a.key()) == hash(b.key())
-    assert a.key() != rc.benchmark("pendulum_a", mass=0.2).key()
-    assert a.key() != rc.benchmark("pendulum_b").key()
+    assert a.key() != rc.get_system("pendulum_a", mass=0.2).key()
+    assert a.key() != rc.get_system("pendulum_b").key()
     lo, hi = a.domain
     same = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max)
     heavier_q = rc.ControlSystem("pendulum_a", a.f, domain=(lo, hi), u_max=a.u_max, Q=2 * np.eye(2))
@@ -304,5 +304,5 @@ def test_hints_known_checked_and_plugin_namespaced():
     # a plug-in estimator's own hint: stored as given, read with its own fallback
     assert s.hint("my_estimator.depth", 5) == [1, 2] and s.hint("other.depth", 5) == 5
     assert s.with_params().hints == s.hints
-    for name in rc.benchmarks():  # the built-in benchmarks' hints are all valid
-        assert set(rc.benchmark(name).hints) <= set(rc.systems.HINTS)
+    for name in rc.available_systems():  # the built-in benchmarks' hints are all valid
+        assert set(rc.get_system(name).hints) <= set(rc.systems.HINTS)
