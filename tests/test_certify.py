@@ -16,7 +16,7 @@ def test_grid_mode_level_is_first_failing_value():
     s, g, x = _cubic()
     V = x**2
     xn = rc.rk4_step(s, g.points, np.zeros((1, 1)))[:, 0]
-    cert = rc.certify(V, xn**2, g)
+    cert = rc.certify_values(V, xn**2, g)
     # decrease fails first at |x| = 1 (equilibrium: dV = 0)
     assert cert.level == pytest.approx(1.0)
     assert np.array_equal(cert.inside, np.abs(x) < 1 - 1e-12)
@@ -27,10 +27,10 @@ def test_containment_and_clipped_semantics():
     s, g, x = _cubic()
     V = x**2
     Vn = 0.5 * V  # decreasing everywhere
-    cert = rc.certify(V, Vn, g)
+    cert = rc.certify_values(V, Vn, g)
     assert cert.level == pytest.approx(1.5**2) and cert.limited_by == "boundary"
     assert not cert.inside[g.boundary].any()
-    clipped = rc.certify(V, Vn, g, mode="clipped")
+    clipped = rc.certify_values(V, Vn, g, mode="clipped")
     assert clipped.inside.all() and clipped.limited_by == "none"
 
 
@@ -43,10 +43,10 @@ def test_rounding_noise_at_an_equilibrium_is_not_a_decrease():
     Vn = 0.5 * V
     eq = np.flatnonzero(np.abs(np.abs(x) - 1) < 1e-12)
     Vn[eq] = V[eq] * (1 - 4e-16)
-    assert rc.certify(V, Vn, g).level == pytest.approx(1.0)
+    assert rc.certify_values(V, Vn, g).level == pytest.approx(1.0)
     Vn[eq] = V[eq] * (1 - 1e-9)
-    assert rc.certify(V, Vn, g).level == pytest.approx(1.5**2)
-    assert rc.certify(V, Vn, g, mode="clipped").inside.all()
+    assert rc.certify_values(V, Vn, g).level == pytest.approx(1.5**2)
+    assert rc.certify_values(V, Vn, g, mode="clipped").inside.all()
 
 
 def test_nan_next_values_count_as_failures():
@@ -54,28 +54,28 @@ def test_nan_next_values_count_as_failures():
     V = x**2
     Vn = 0.5 * V
     Vn[np.argmin(np.abs(x - 0.5))] = np.nan
-    assert rc.certify(V, Vn, g).level == pytest.approx(0.25)
+    assert rc.certify_values(V, Vn, g).level == pytest.approx(0.25)
     with pytest.raises(ValueError, match="NaN"):
-        rc.certify(np.full_like(V, np.nan), Vn, g)
+        rc.certify_values(np.full_like(V, np.nan), Vn, g)
 
 
 def test_batch_matches_single_and_shape_errors():
     s, g, x = _cubic()
     Vs = np.stack([x**2, 2 * x**2 + x**4])
     Vn = np.stack([0.9 * Vs[0], Vs[1] - 0.1 * (np.abs(x) < 0.7) + 0.1 * (np.abs(x) >= 0.7)])
-    batch = rc.certify(Vs, Vn, g)
+    batch = rc.certify_values(Vs, Vn, g)
     for i in range(2):
-        single = rc.certify(Vs[i], Vn[i], g)
+        single = rc.certify_values(Vs[i], Vn[i], g)
         assert batch.level[i] == single.level and np.array_equal(batch.inside[i], single.inside)
     with pytest.raises(ValueError, match="grid size"):
-        rc.certify(Vs[:, :10], Vn[:, :10], g)
+        rc.certify_values(Vs[:, :10], Vn[:, :10], g)
     with pytest.raises(ValueError, match="mode"):
-        rc.certify(Vs, Vn, g, mode="exact")
+        rc.certify_values(Vs, Vn, g, mode="exact")
 
 
 @pytest.mark.parametrize("name", ["pendulum_a", "pendulum_b", "vehicle_steering", "van_der_pol"])
 def test_lipschitz_mode_is_inside_grid_mode_and_sound_between_points(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     g = rc.StateGrid(s, 101)
     grid_est = rc.get_estimator("quadratic").estimate(s, K, g)
@@ -92,7 +92,7 @@ def test_verified_mode_needs_the_function_and_the_loop():
 
     assert "verified" in MODES
     with pytest.raises(ValueError, match="certify_lyapunov"):
-        rc.certify(x**2, 0.5 * x**2, g, mode="verified")
+        rc.certify_values(x**2, 0.5 * x**2, g, mode="verified")
 
 
 def test_even_v_with_odd_successors_declared_or_tested():
@@ -127,7 +127,7 @@ def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
     # A V that dips to <= 0 away from the origin is not a Lyapunov function: that point
     # lies in every {V < c}, c > 0. It used to pass unchecked (grid mode: level -275 with
     # three points near the dip "inside", lipschitz: level 0 with seven inside).
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     loop = rc.ClosedLoop(s, K)
     Vq = rc.quadratic_form(rc.cost_matrix(s, K))
@@ -146,7 +146,7 @@ def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
 
 
 def test_front_end_names_malformed_closed_loop_input():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     loop = rc.ClosedLoop(s, K)
     V = rc.quadratic_form(rc.cost_matrix(s, K))
@@ -199,7 +199,7 @@ def test_lipschitz_mode_covers_the_cells_near_the_origin_too():
     # points only, and on 11 points per axis held the grid mode's whole set (level 25813),
     # 469 of 2000 sampled states in it ending at pendulum_b's saturated equilibrium. Every
     # sampled state of the certified set now decreases and converges.
-    s = rc.benchmark("pendulum_b")
+    s = rc.get_system("pendulum_b")
     loop = rc.ClosedLoop(s, [[14.711, -0.227]])
     V = rc.quadratic_form(rc.cost_matrix(s, loop.K))
     for points in (11, 101):

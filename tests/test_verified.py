@@ -118,11 +118,11 @@ def test_binary_operations_and_rounding():
     assert d.lo == -np.inf and d.hi == np.inf
 
 
-@pytest.mark.parametrize("name", rc.benchmarks())
+@pytest.mark.parametrize("name", rc.available_systems())
 def test_closed_loop_enclosures_on_the_benchmarks(name):
     """loop.step runs unchanged on Interval and Dual states; values and Jacobians enclose
     sampled successors and finite-difference Jacobians, saturation switches included."""
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     loop = rc.ClosedLoop(s, rc.lqr_gain(s))
     lo, hi = s.domain
     n = s.n_states
@@ -170,7 +170,7 @@ def test_quadratic_range_is_exact_and_rigorous():
 
 
 def _quadratic(name, points=None):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s, points)
     est = rc.get_estimator("quadratic", certifier="verified").estimate(s, K, grid)
@@ -196,7 +196,7 @@ def test_aircraft_lqr_cost_is_refuted_and_the_regularized_v_is_proved():
     points happen to pass. The default V (strict_cost_matrix: the RK4 Jacobian's
     Lyapunov equation with a positive definite right-hand side) is proved close to its
     grid level."""
-    s = rc.benchmark("aircraft_pitch")
+    s = rc.get_system("aircraft_pitch")
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s)
     lqr = rc.get_estimator("quadratic", certifier="verified", regularize=0.0).estimate(s, K, grid)
@@ -217,7 +217,7 @@ def test_negative_definiteness_of_an_interval_matrix_with_spread_eigenvalues(e, 
     with 0.01 and proves none of them; its congruence to a centre of -I proves those
     with e < 1/sqrt(2) (Weyl's bound with the radius' Frobenius norm, sqrt(2) e) and never
     one that holds an indefinite (or singular) matrix."""
-    from roacompare.certify import _negative_definite, _weyl_negative
+    from roacompare.verify import _negative_definite, _weyl_negative
 
     C = np.array([[-100.0, 0.0], [0.0, -0.01]])
     R = np.array([[0.0, e], [e, 0.0]])
@@ -238,11 +238,11 @@ def test_strict_cost_matrix():
     LQR cost's is not."""
     from roacompare.lqr import strict_cost_matrix
 
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     P, reg = strict_cost_matrix(s, K)
     assert not reg and np.array_equal(P, rc.cost_matrix(s, K))
-    s = rc.benchmark("aircraft_pitch")
+    s = rc.get_system("aircraft_pitch")
     K = rc.lqr_gain(s)
     n = s.n_states
     loop = rc.ClosedLoop(s, K)
@@ -307,7 +307,7 @@ def test_user_system_and_budget():
 
 
 def test_missing_hooks_and_unsupported_dynamics_are_clear_errors():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     loop = rc.ClosedLoop(s, K)
     grid = rc.StateGrid(s, 21)
@@ -415,7 +415,7 @@ def test_convex_quadratic_is_reported_whole_and_others_restricted():
     membership is None; the same V without the declaration gets
     the component restriction, which for a convex set loses at most the grid points
     that edges cannot join (none here)."""
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s, 61)
     est = rc.get_estimator("quadratic", certifier="verified").estimate(s, K, grid)
@@ -445,7 +445,7 @@ def test_an_undecided_enclosure_proves_nothing():
     # dropped without a proof. A NaN bound is no bound now.
     from roacompare.interval import mat_vec
 
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     loop = rc.ClosedLoop(s, rc.lqr_gain(s))
     P = np.asarray(rc.cost_matrix(s, loop.K), float)
 
