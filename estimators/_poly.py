@@ -25,6 +25,8 @@ import numbers
 import numpy as np
 import scipy.sparse as sp
 
+from roacompare.plugin import Interval
+
 __all__ = [
     "Poly",
     "PolyEnclosure",
@@ -453,8 +455,6 @@ class PolyEnclosure:
 
     def enclose(self, Y):
         """The polynomials over ``Y`` (Interval (..., nvars)): a list of Intervals (...,)."""
-        from roacompare.interval import Interval
-
         lead = Y.shape[:-1]
         P = self.C.shape[1]
         if self.exps.shape[0] == 0:

@@ -4,9 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import EstimationError, RoaEstimator, certify_lyapunov, check_count, quadratic_form
-from roacompare.certify import MODES
-from roacompare.lqr import strict_cost_matrix
+from roacompare.plugin import (
+    MODES,
+    EstimationError,
+    RoaEstimator,
+    certify_lyapunov,
+    check_count,
+    quadratic_form,
+    strict_cost_matrix,
+)
 
 
 class QuadraticEstimator(RoaEstimator):
@@ -52,8 +58,6 @@ class QuadraticEstimator(RoaEstimator):
     certifier_modes = MODES
 
     def __init__(self, *, certifier: str = "grid", regularize: float = 1e-2, verify_budget: int = 400_000):
-        if certifier not in MODES:
-            raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         if isinstance(regularize, bool) or not float(regularize) >= 0:
             raise ValueError(f"regularize must be a number >= 0, got {regularize!r}")
         check_count("verify_budget", verify_budget)
@@ -69,19 +73,10 @@ class QuadraticEstimator(RoaEstimator):
         V = quadratic_form(P)  # convex where P is positive definite: {V < c} connected
         cert = certify_lyapunov(V, loop.step, grid, mode=self.certifier, gradient=V.gradient, budget=self.verify_budget)
         diagnostics = {
-            "limited_by": str(cert.limited_by),
-            "margin": float(cert.margin),
+            **cert.diagnostics(),
             "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]),
             "regularized": regularized,
         }
-        if cert.verified is not None:
-            diagnostics.update(
-                verified=cert.verified,
-                grid_level=cert.grid_level,
-                cells_evaluated=cert.cells_evaluated,
-                cells_split=cert.cells_split,
-                verify_time=cert.verify_time,
-            )
         return self.make_estimate(
             system, loop.K, grid, inside=cert.inside, level=cert.level, lyapunov=V, diagnostics=diagnostics
         )

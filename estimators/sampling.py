@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from roacompare import RoaEstimator, as_states, check_count
-from roacompare.reference import reference_roas, simulate_membership
+from roacompare.plugin import RoaEstimator, as_states, check_count, reference_roas, simulate_membership
 
 
 class SamplingEstimator(RoaEstimator):

@@ -4,110 +4,40 @@ The SDP is a design tool: it picks the shape of the ellipsoid. Its size on the t
 closed loop comes from the shared certifier, like every other estimator's.
 
 Besides the estimator this module exports the LDI construction (:func:`secant_ldi`,
-checked on its own by the tests) and the solver helpers the ``sos`` estimator shares.
+checked on its own by the tests).
 """
 
 from __future__ import annotations
 
-import functools
 import itertools
 import time
-import warnings
 import weakref
 
 import numpy as np
 import scipy.linalg
 
-from roacompare import EstimationError, RoaEstimator, Status, certify_lyapunov, check_count, quadratic_form
-from roacompare.certify import MODES
-from roacompare.lqr import strict_cost_matrix
+from roacompare.plugin import (
+    MODES,
+    EstimationError,
+    RoaEstimator,
+    SolverBreakdown,
+    Status,
+    certify_lyapunov,
+    check_count,
+    check_solver,
+    quadratic_form,
+    solve_status,
+    strict_cost_matrix,
+)
 
-__all__ = ["QuadraticSdpEstimator", "secant_ldi", "SOLVERS", "SolverBreakdown", "solve_status"]
+__all__ = ["QuadraticSdpEstimator", "secant_ldi"]
 
-#: Solvers the SDP/SOS estimators accept (cvxpy names).
-SOLVERS = ("CLARABEL", "SCS")
 SHAPES = ("box", "ball", "volume")
-_SOLVER_OPTIONS = {
-    "SCS": {"max_iters": 20000, "eps": 1e-7},
-    "CLARABEL": {"tol_gap_abs": 1e-7, "tol_gap_rel": 1e-7, "tol_feas": 1e-7},
-}
-#: A second try with the same solver before the fallback: Clarabel's numerical failures
-#: on the SOS V step (a feasible set with little interior) mostly go away with 10x its
-#: default static regularization.
-_RETRY_OPTIONS = {"CLARABEL": {"static_regularization_constant": 1e-7}}
-
-
-def _solver_options(name):
-    """Options of solver ``name``. Clarabel runs single-threaded where it can: its default
-    multithreaded factorization gives the same iterates on these small SDPs (hundreds of
-    rows) at about 3x the time."""
-    options = dict(_SOLVER_OPTIONS.get(name, {}))
-    if name == "CLARABEL" and _clarabel_has_threads():
-        options["max_threads"] = 1
-    return options
-
-
-@functools.cache
-def _clarabel_has_threads():
-    try:
-        import clarabel
-
-        return hasattr(clarabel.DefaultSettings(), "max_threads")
-    except Exception:  # pragma: no cover - clarabel missing or too old
-        return False
-
-
 SECANTS = ("staircase", "segment")
 
 _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(8)
 _GL_NODES = 0.5 * (_GL_NODES + 1.0)  # on [0, 1]
 _GL_WEIGHTS = 0.5 * _GL_WEIGHTS
-
-
-def check_solver(name, what="solver", allow_none=False):
-    if allow_none and name is None:
-        return
-    if not isinstance(name, str) or name.upper() != name or name not in SOLVERS:
-        raise ValueError(f"unknown {what} {name!r}; use one of {SOLVERS}" + (" or None" if allow_none else ""))
-
-
-class SolverBreakdown(EstimationError):
-    """Every solver attempt raised (none returned a status): not a property of the problem."""
-
-
-def solve_status(problem, solver, fallback):
-    """Solve a cvxpy problem with ``solver``, retrying (Clarabel: once more with stronger
-    regularization, then ``fallback``) on a solver error or a non-optimal status. Returns
-    ``(status_word, message)`` with status_word one of
-    ``ok`` / ``inaccurate``; raises :class:`EstimationError` when no solve succeeded."""
-    import cvxpy as cp
-
-    messages, solved = [], False
-    attempts = [(solver, solver, _solver_options(solver))]
-    if solver in _RETRY_OPTIONS:
-        attempts.append((solver, f"{solver} (regularized)", {**_solver_options(solver), **_RETRY_OPTIONS[solver]}))
-    if fallback not in (None, solver):
-        attempts.append((fallback, fallback, _solver_options(fallback)))
-    for name, label, options in attempts:
-        try:
-            with warnings.catch_warnings():
-                # an inaccurate solve is reported through the status, not a warning
-                warnings.simplefilter("ignore", UserWarning)
-                # warm_start=False: cvxpy would otherwise update the cached Clarabel
-                # instance in place, and results would depend on the gains solved before
-                # (a batch would differ from single estimates).
-                problem.solve(solver=name, warm_start=False, **options)
-        except cp.error.SolverError as exc:
-            messages.append(f"{label}: solver error ({exc})")
-            continue
-        st = problem.status
-        if st == cp.OPTIMAL:
-            return Status.OK, "; ".join(messages + [f"{label}: optimal"])
-        if st == cp.OPTIMAL_INACCURATE:
-            return Status.INACCURATE, "; ".join(messages + [f"{label}: optimal_inaccurate"])
-        messages.append(f"{label}: {st}")
-        solved = True
-    raise (EstimationError if solved else SolverBreakdown)("; ".join(messages))
 
 
 def secant_ldi(system, active_scale, *, points: int = 9, entries=None, kind: str = "staircase"):
@@ -711,8 +641,7 @@ class QuadraticSdpEstimator(RoaEstimator):
                 info = strict[2]
         V = quadratic_form(P)
         diagnostics = {
-            "limited_by": str(cert.limited_by),
-            "margin": float(cert.margin),
+            **cert.diagnostics(),
             "candidate": candidate,
             "sdp_level": 1.0,
             "sdp_alpha": info["alpha"],
@@ -724,14 +653,7 @@ class QuadraticSdpEstimator(RoaEstimator):
             "lambda_max_P": float(np.linalg.eigvalsh(P)[-1]),
         }
         if cert.verified is not None:
-            diagnostics.update(
-                verified=cert.verified,
-                grid_level=cert.grid_level,
-                cells_evaluated=cert.cells_evaluated,
-                cells_split=cert.cells_split,
-                verify_time=cert.verify_time,
-                proofs=proofs,
-            )
+            diagnostics["proofs"] = proofs
         return self.make_estimate(
             system,
             loop.K,

@@ -13,21 +13,27 @@ import weakref
 
 import numpy as np
 
-from roacompare import (
+from roacompare.plugin import (
+    MODES,
     EstimationError,
+    Interval,
     ModeHandoff,
     RoaEstimator,
     Status,
+    bisect_widest,
     certify_lyapunov,
     check_count,
+    check_solver,
+    is_positive_definite,
+    mat_vec,
     quadratic_form,
     rk4_held,
+    solve_status,
+    strict_cost_matrix,
 )
-from roacompare.certify import MODES
-from roacompare.lqr import strict_cost_matrix
 
 from ._poly import MonomialIndex, Poly, PolyEnclosure, box_moments, gram_map, monomials, product_gram_map, product_map
-from .sdp import QuadraticSdpEstimator, check_solver, solve_status
+from .sdp import QuadraticSdpEstimator
 
 __all__ = [
     "SosEstimator",
@@ -539,8 +545,6 @@ class SosEstimator(RoaEstimator):
             raise ValueError(f"unknown decrease {decrease!r}; use one of {DECREASES}")
         if initial not in INITIALS:
             raise ValueError(f"unknown initial {initial!r}; use one of {INITIALS}")
-        if certifier not in MODES:
-            raise ValueError(f"unknown certifier mode {certifier!r}; use one of {MODES}")
         if symmetry not in SYMMETRIES:
             raise ValueError(f"unknown symmetry {symmetry!r}; use one of {SYMMETRIES}")
         check_solver(solver)
@@ -775,11 +779,6 @@ class SosEstimator(RoaEstimator):
             # grid points below the proved level that are not in the origin's component
             below = int(np.count_nonzero(cert.values < cert.level))
             extra = dict(
-                verified=cert.verified,
-                grid_level=cert.grid_level,
-                cells_evaluated=cert.cells_evaluated,
-                cells_split=cert.cells_split,
-                verify_time=cert.verify_time,
                 proofs=proofs,
                 grid_count=proved["grid_count"],
                 proved_component=int(proved["count"]),
@@ -788,7 +787,7 @@ class SosEstimator(RoaEstimator):
         cert = best["cert"]
         skip = ("cert", "V", "count", "status", "message", "pool", "grid_count")
         diagnostics = {k: v for k, v in best.items() if k not in skip}
-        diagnostics.update(limited_by=str(cert.limited_by), margin=float(cert.margin), start=start, **extra)
+        diagnostics.update(cert.diagnostics(), start=start, **extra)
         return self.make_estimate(
             system,
             loop.K,
@@ -1001,8 +1000,6 @@ class _PolyLyapunov:
     def _convex_quadratic(self) -> bool:
         """A quadratic form y^T H y / 2 with H positive definite is convex (the verified
         certifier then reports all of {V < c}); any other p is not declared convex."""
-        from roacompare.interval import is_positive_definite
-
         p = self.poly
         if p.exps.shape[0] == 0 or np.any(p.exps.sum(axis=1) != 2):
             return False
@@ -1030,15 +1027,11 @@ class _PolyLyapunov:
 
     # -- rigorous enclosures over boxes (the verified certifier's hooks) ----------------
     def _y(self, lo, hi):
-        from roacompare.interval import Interval
-
         return Interval(np.asarray(lo, float), np.asarray(hi, float)) / self.scale
 
     def _parts(self, Y, hessian=True):
         """p, grad p (Interval (M, n)) and, with ``hessian``, the Hessian of p (Interval
         (M, n, n), symmetric) over Y, from one evaluation of the shared monomials."""
-        from roacompare.interval import Interval
-
         n = self.poly.nvars
         enc = self._enc_h if hessian else self._enc_g
         parts = enc.enclose(Y)
@@ -1055,8 +1048,6 @@ class _PolyLyapunov:
 
     @staticmethod
     def _mid(Y):
-        from roacompare.interval import Interval
-
         return Interval(np.clip(0.5 * (Y.lo + Y.hi), Y.lo, Y.hi))
 
     def _y_enclose(self, Y):
@@ -1096,8 +1087,6 @@ class _PolyLyapunov:
         return self._enclose(lo, hi, False)[1]
 
     def _enclose(self, lo, hi, lower):
-        from roacompare.interval import Interval
-
         lo = np.asarray(lo, float)
         hi = np.asarray(hi, float)
         Y = self._y(lo, hi)
@@ -1125,8 +1114,6 @@ class _PolyLyapunov:
         bound: halve the widest axis of every piece whose lower bound is not within the
         gap of the best value found at a centre; pieces above that value are dropped
         (they cannot hold the minimum)."""
-        from roacompare.interval import Interval, bisect_widest
-
         owner = np.arange(len(ylo))
         best = np.full(len(ylo), np.inf)  # upper bounds of the minimum (values at centres)
         done = np.full(len(ylo), np.inf)  # lower bounds of finished pieces
@@ -1149,8 +1136,6 @@ class _PolyLyapunov:
 
     def gradient_enclose(self, lo, hi):
         """Rigorous bounds (M, n) of grad V over boxes ``[lo, hi]`` (M, n)."""
-        from roacompare.interval import Interval, mat_vec
-
         Y = self._y(lo, hi)
         _, G, H = self._parts(Y)
         yc = self._mid(Y)

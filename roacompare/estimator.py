@@ -11,11 +11,13 @@ the mapping of solver failures to a ``failed`` estimate live here, once.
 from __future__ import annotations
 
 import abc
+import dataclasses
 import inspect
 import json
 import math
 import numbers
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -25,6 +27,7 @@ import numpy as np
 
 from .closedloop import ClosedLoop, as_gain, as_gains, as_states
 from .grid import GridSet, StateGrid
+from .interval import Interval, is_positive_definite, mat_vec, quadratic_range
 from .systems import ControlSystem
 
 __all__ = ["RoaEstimator", "RoaEstimate", "Status", "EstimationError", "quadratic_form", "ModeHandoff", "check_count"]
@@ -225,7 +228,12 @@ class RoaEstimator(abc.ABC):
 
     def _store_params(self, values: Mapping[str, Any]) -> None:
         """Store every keyword-only hyperparameter unchanged under its own name: call as
-        ``self._store_params(locals())`` at the end of ``__init__``, after validating."""
+        ``self._store_params(locals())`` at the end of ``__init__``, after validating.
+        A ``certifier`` is checked here against the class's declared ``certifier_modes``
+        (the one place every estimator's certifier mode is validated)."""
+        modes = type(self).certifier_modes
+        if modes and "certifier" in values and values["certifier"] not in modes:
+            raise ValueError(f"unknown certifier mode {values['certifier']!r}; use one of {modes}")
         for name in self.param_names():
             setattr(self, name, values[name])
 
@@ -444,8 +452,6 @@ class ModeHandoff:
     MODES = ("grid", "verified")
 
     def __init__(self, limit: int = 8):
-        from collections import OrderedDict
-
         self._store: OrderedDict[tuple, tuple] = OrderedDict()
         self.limit = int(limit)
 
@@ -507,8 +513,6 @@ def quadratic_form(P) -> Callable[[np.ndarray], np.ndarray]:
     connected and the verified certifier reports all of it. A P that is not symmetric
     is replaced by its symmetric part ``(P + P^T) / 2`` (the same form; ``V.P`` is that
     part), so that the gradient and the enclosures are those of V."""
-    from .interval import Interval, is_positive_definite, mat_vec, quadratic_range
-
     P = np.array(P, dtype=float)
     if P.ndim != 2 or P.shape[0] != P.shape[1]:
         raise ValueError(f"quadratic_form needs a square matrix P, got shape {P.shape}")
@@ -550,6 +554,4 @@ def _sublevel_membership(system, V, level):
 
 
 def _replace(est: RoaEstimate, **changes) -> RoaEstimate:
-    import dataclasses
-
     return dataclasses.replace(est, **changes)

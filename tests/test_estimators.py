@@ -23,7 +23,7 @@ def _plain_sampling(system, K, points, horizon):
 
 @pytest.mark.parametrize("name", TWO_STATE)
 def test_sampling_matches_plain_simulation(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     g = rc.StateGrid(s, 61)
     est = rc.get_estimator("sampling").estimate(s, K, g)
@@ -35,7 +35,7 @@ def test_sampling_matches_plain_simulation(name):
 
 
 def test_sampling_finds_spurious_attractors_of_saturated_pendulum():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     g = rc.StateGrid(s, 61)
     est = rc.get_estimator("sampling").estimate(s, rc.lqr_gain(s), g)
     # gravity balances the saturated torque at theta = +-(pi - pi/3): two stable equilibria
@@ -57,7 +57,7 @@ def test_cubic_sampling_is_exact():
 
 @pytest.mark.parametrize("name", TWO_STATE)
 def test_quadratic_inside_sampling_at_lqr(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     g = rc.StateGrid(s)  # the default (paper) resolution
     q = rc.get_estimator("quadratic").estimate(s, K, g)
@@ -66,9 +66,9 @@ def test_quadratic_inside_sampling_at_lqr(name):
     assert not (q.inside & ~samp.inside).any()
 
 
-@pytest.mark.parametrize("name", rc.benchmarks())
+@pytest.mark.parametrize("name", rc.available_systems())
 def test_quadratic_sound_between_grid_points(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     est = rc.get_estimator("quadratic").estimate(s, K, rc.StateGrid(s, 41 if s.n_states == 3 else 101))
     assert est.certified and est.count > 0
@@ -78,7 +78,7 @@ def test_quadratic_sound_between_grid_points(name):
 def test_quadratic_level_closed_form_on_linear_part():
     # van_der_pol at K_LQR: the quadratic's level is where dV first fails on the grid,
     # recomputed here from P directly.
-    s = rc.benchmark("van_der_pol")
+    s = rc.get_system("van_der_pol")
     K = rc.lqr_gain(s)
     g = rc.StateGrid(s, 81)
     est = rc.get_estimator("quadratic").estimate(s, K, g)
@@ -93,7 +93,7 @@ def test_quadratic_level_closed_form_on_linear_part():
 
 
 def test_quadratic_batch_vectorized_equals_loop():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     g = rc.StateGrid(s, 101)
     rng = np.random.default_rng(3)
     lo, hi = s.gain_range
@@ -108,7 +108,7 @@ def test_quadratic_batch_vectorized_equals_loop():
 
 
 def test_estimates_are_frozen():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     est = rc.get_estimator("quadratic").estimate(s, rc.lqr_gain(s), rc.StateGrid(s, 21))
     with pytest.raises(ValueError):
         est.inside[0] = False
@@ -117,8 +117,8 @@ def test_estimates_are_frozen():
 
 
 def test_grid_of_another_system_rejected():
-    s = rc.benchmark("pendulum_a")
-    g = rc.StateGrid(rc.benchmark("pendulum_b"), 11)
+    s = rc.get_system("pendulum_a")
+    g = rc.StateGrid(rc.get_system("pendulum_b"), 11)
     with pytest.raises(ValueError, match="does not cover"):
         rc.get_estimator("quadratic").estimate(s, rc.lqr_gain(s), g)
 

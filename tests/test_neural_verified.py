@@ -35,7 +35,7 @@ _CACHE = {}
 def _verified(name):
     """The verified estimate at K_LQR and its estimator (cached per module)."""
     if name not in _CACHE:
-        s = rc.benchmark(name)
+        s = rc.get_system(name)
         K = rc.lqr_gain(s)
         points, kw = CASES[name]
         grid = rc.StateGrid(s, points)
@@ -161,7 +161,7 @@ def test_leaky_relu_has_no_verified_mode():
 
     with pytest.raises(ValueError, match="tanh"):
         rc.get_estimator("neural", certifier="verified", activation="leaky_relu")
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     est = rc.get_estimator("neural", activation="leaky_relu", **FAST).estimate(s, rc.lqr_gain(s), rc.StateGrid(s, 31))
     with pytest.raises(VerificationUnavailable, match="tanh"):
         est.lyapunov.enclose(np.zeros((1, 2)), np.ones((1, 2)))

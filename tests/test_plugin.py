@@ -18,11 +18,11 @@ assert "ball" in rc.available_estimators(), rc.available_estimators()
 est = rc.get_estimator("ball")
 assert type(est).__module__ == "roacompare_ball"
 check_estimator(est)
-s = rc.benchmark("pendulum_a")
+s = rc.get_system("pendulum_a")
 r = rc.synthesize(s, "ball", objective="K_max", particles=5, seed=0, grid=rc.StateGrid(s, 31), max_iter=4, patience=2)
 assert r.count >= r.count_lqr > 0
-assert "damped_pendulum" in rc.benchmarks()
-p = rc.benchmark("damped_pendulum", g=7.0)
+assert "damped_pendulum" in rc.available_systems()
+p = rc.get_system("damped_pendulum", g=7.0)
 assert p.params == {"g": 7.0} and p.hint("horizon") == 400
 e = rc.get_estimator("quadratic").estimate(p, rc.lqr_gain(p), rc.StateGrid(p, 41))
 assert e.ok and e.count > 0

@@ -18,7 +18,7 @@ from roacompare.estimators.sdp import (  # noqa: E402  (after the importorskip)
 
 @pytest.fixture(scope="module")
 def pendulum():
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 101)
     K = rc.lqr_gain(system)
     sampling = rc.get_estimator("sampling").estimate(system, K, grid)
@@ -38,7 +38,7 @@ def test_registered():
 def test_secant_ldi_is_the_pendulum_sector_bound():
     # acc/(2 pi) = (g / l) sin(pi x1) / (2 pi) + ...: the secant of x1 is
     # (g / (2 l)) sin(th)/th, so on |th| <= pi r it spans [(g/2l) sin(pi r)/(pi r), g/2l].
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     g_l = system.params["gravity"] / system.params["length"]
     for r in (0.3, 0.6, 1.0):
         verts, varying = secant_ldi(system, [r, 1.0], points=41)
@@ -49,7 +49,7 @@ def test_secant_ldi_is_the_pendulum_sector_bound():
         assert vals[1] == pytest.approx(0.5 * g_l, rel=1e-6)
     assert active_coordinates(system).tolist() == [True, False]
     # the aircraft model is linear: no varying entry, no active coordinate
-    air = rc.benchmark("aircraft_pitch")
+    air = rc.get_system("aircraft_pitch")
     assert secant_ldi(air, np.ones(3))[1] == [] and not active_coordinates(air).any()
 
 
@@ -59,7 +59,7 @@ def test_secants_reproduce_the_dynamics():
 
     rng = np.random.default_rng(1)
     for name in ("pendulum_a", "vehicle_steering", "van_der_pol"):
-        s = rc.benchmark(name)
+        s = rc.get_system(name)
         n = s.n_states
         z = np.concatenate([rng.uniform(-1, 1, (50, n)) * s.scale, rng.uniform(-1, 1, (50, 1)) * s.u_max], axis=1)
         for kind in ("staircase", "segment"):
@@ -90,7 +90,7 @@ def test_certified_level_is_the_shared_certifiers(pendulum, sdp_pendulum):
     X = grid.points
     V = np.sum((X @ P) * X, axis=1)
     Xn = rc.rk4_step(system, X, K)
-    cert = rc.certify(V, np.sum((Xn @ P) * Xn, axis=1), grid)
+    cert = rc.certify_values(V, np.sum((Xn @ P) * Xn, axis=1), grid)
     assert float(cert.level) == pytest.approx(sdp_pendulum.level, rel=1e-12)
     assert np.array_equal(cert.inside, sdp_pendulum.inside)
 
@@ -218,7 +218,7 @@ def test_verified_strict_candidate_never_proves_less(K):
     # vehicle_steering: with the strict candidate among the ranked ones, a region-scale
     # candidate that the margin-free run proves was never tried (73 vs 83, 141 vs 155
     # points); the strict candidate's proof comes in addition
-    system = rc.benchmark("vehicle_steering")
+    system = rc.get_system("vehicle_steering")
     grid = rc.StateGrid(system, 21)
     K = np.array(K)
     est = {
@@ -236,7 +236,7 @@ def test_verified_strict_candidate_never_proves_less(K):
 def test_never_below_quadratic_the_lqr_ellipsoid_is_a_candidate():
     # van_der_pol at K_LQR: the SDP's best P certifies less than the LQR cost's P
     # (measured 399 vs 549 points on this grid), so the LQR candidate wins
-    system = rc.benchmark("van_der_pol")
+    system = rc.get_system("van_der_pol")
     grid = rc.StateGrid(system, 41)
     K = rc.lqr_gain(system)
     quad = rc.get_estimator("quadratic").estimate(system, K, grid)
@@ -252,7 +252,7 @@ def test_never_below_quadratic_the_lqr_ellipsoid_is_a_candidate():
 def test_no_sdp_solution_reports_the_lqr_ellipsoid():
     # a stabilizing pendulum gain of the range where every region scale gives a
     # singular Q: the LQR candidate is reported (status ok), not a failed estimate
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 41)
     K = np.array([[5.91425603, -0.90098588]])
     quad = rc.get_estimator("quadratic").estimate(system, K, grid)

@@ -45,7 +45,7 @@ def test_exact_arithmetic_and_gram_map():
 
 def test_models_exact_for_polynomial_and_taylor_otherwise():
     rng = np.random.default_rng(2)
-    vdp = rc.benchmark("van_der_pol")
+    vdp = rc.get_system("van_der_pol")
     K = np.array([[0.7, -0.3]])
     y = rng.uniform(-1, 1, (30, 2))
     x = y * vdp.scale
@@ -56,7 +56,7 @@ def test_models_exact_for_polynomial_and_taylor_otherwise():
     f = vdp.f(x, np.full((30, 1), vdp.u_max[0])) / vdp.scale
     assert np.allclose(np.stack([p(y) for p in hi], axis=1), f, atol=1e-12)
     # pendulum: the order-5 Taylor error of sin is its r^7 term (ratio 2^7 per halving)
-    pen = rc.benchmark("pendulum_a")
+    pen = rc.get_system("pendulum_a")
     K = rc.lqr_gain(pen)
     model = closed_loop_model(pen, K, ("lin",), 5)
     errs = []
@@ -126,7 +126,7 @@ def _exact_level(V, f, x_max, n_dir=720, n_rad=4000):
 
 @pytest.mark.parametrize("degree", [2, 4])
 def test_van_der_pol_level_matches_ray_bisection(degree):
-    system = rc.benchmark("van_der_pol")
+    system = rc.get_system("van_der_pol")
     grid = rc.StateGrid(system, 41)
     est = SosEstimator(degree=degree).estimate(system, np.zeros((1, 2)), grid)
     assert est.status == rc.Status.OK, est.message
@@ -152,9 +152,9 @@ def _quadratic_drift_f(x, u):
 
 
 def test_symmetry_detection():
-    for name in rc.benchmarks():
-        assert is_odd_symmetric(rc.benchmark(name)), name
-        assert is_odd_symmetric(rc.benchmark(name), discrete=True), name
+    for name in rc.available_systems():
+        assert is_odd_symmetric(rc.get_system(name)), name
+        assert is_odd_symmetric(rc.get_system(name), discrete=True), name
     cubic = cubic_system()
     assert is_odd_symmetric(cubic)
     shifted = rc.ControlSystem(**{**_fields(cubic), "domain": ([-1.5], [1.2])})
@@ -188,7 +188,7 @@ def test_asymmetric_system_gets_the_full_programs():
 def test_symmetry_reduction_keeps_the_optimum():
     # the reduced programs (even V, split Gram matrices, no mirror region) have the
     # optimum of the full ones: same level for the same V, same sets after alternation
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 61)
     K = rc.lqr_gain(system) * np.array([[0.9, 1.1]])
     res = {}
@@ -210,7 +210,7 @@ def test_symmetry_reduction_keeps_the_optimum():
 # ----------------------------------------------------------------------------- pendulum
 @pytest.fixture(scope="module")
 def pendulum():
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 101)
     K = rc.lqr_gain(system)
     sampling = rc.get_estimator("sampling").estimate(system, K, grid)
@@ -268,7 +268,7 @@ def test_no_positive_sos_level_reports_the_starting_certificate():
     # On many aircraft gains the starting V (quadratic_sdp's) decreases only
     # semidefinitely near the origin and the level program proves rho = 0: the estimate
     # is then the starting V's certificate on the true loop, never a failure below it.
-    system = rc.benchmark("aircraft_pitch")
+    system = rc.get_system("aircraft_pitch")
     grid = rc.StateGrid(system, 15)
     K = np.array([[4.692, 38.065, 2.963]])
     sdp = rc.get_estimator("quadratic_sdp").estimate(system, K, grid)
@@ -284,7 +284,7 @@ def test_no_positive_sos_level_reports_the_starting_certificate():
 def test_raising_the_degree_never_shrinks_the_set(name, factor):
     # the degree continuation: degree d starts from the best V of degrees 2 .. d-2 and
     # keeps the best certified iterate, so the counts are ordered at the same gain
-    system = rc.benchmark(name)
+    system = rc.get_system(name)
     grid = rc.StateGrid(system, 41)
     K = rc.lqr_gain(system) * np.array([factor])
     quad = rc.get_estimator("quadratic").estimate(system, K, grid)
@@ -302,7 +302,7 @@ def test_raising_the_degree_never_shrinks_the_set(name, factor):
 
 
 def test_without_continuation_only_the_asked_degree():
-    system = rc.benchmark("van_der_pol")
+    system = rc.get_system("van_der_pol")
     grid = rc.StateGrid(system, 21)
     est = SosEstimator(degree=4, iterations=1, continuation=False).estimate(system, np.zeros((1, 2)), grid)
     assert est.ok and est.diagnostics["continuation"] is False
@@ -324,7 +324,7 @@ def test_without_continuation_only_the_asked_degree():
 def test_verified_mode_keeps_the_promises(name, K, points, degrees, candidate):
     """In verified mode too the proved count is never below the starting quadratic_sdp's
     proved count, nor below a lower degree's."""
-    system = rc.benchmark(name)
+    system = rc.get_system(name)
     grid = rc.StateGrid(system, points)
     K = np.array(K)
     sdp = rc.get_estimator("quadratic_sdp", certifier="verified").estimate(system, K, grid)

@@ -22,7 +22,7 @@ def _estimates(estimator, name):
     """Grid-mode and verified estimates of ``estimator`` at K_LQR (cached per module)."""
     key = (estimator, name)
     if key not in _CACHE:
-        s = rc.benchmark(name)
+        s = rc.get_system(name)
         K = rc.lqr_gain(s)
         grid = rc.StateGrid(s, POINTS[name])
         grid_est = rc.get_estimator(estimator, certifier="grid").estimate(s, K, grid)
@@ -35,7 +35,7 @@ def test_sos_upper_enclosures_are_those_of_enclose():
     """enclose_upper gives enclose's upper bounds bit for bit (narrow, mid and wide boxes,
     where only the lower bounds are refined), and the origin's component -- on the grid
     and for arbitrary states -- is the same with the hook as without it."""
-    from roacompare.certify import _origin_component
+    from roacompare.verify import origin_component as _origin_component
 
     for n in (2, 3):
         basis = monomials(n, 2, 4)
@@ -180,7 +180,7 @@ def test_strict_sdp_candidate_satisfies_its_margin():
 
     from roacompare.estimators.sdp import QuadraticSdpEstimator
 
-    s = rc.benchmark("aircraft_pitch")
+    s = rc.get_system("aircraft_pitch")
     K = rc.lqr_gain(s)
     est = QuadraticSdpEstimator()
     delta = est.margin_of(s, K)
@@ -222,7 +222,7 @@ def test_verify_budget_bounds_the_proof(estimator):
         rc.get_estimator(estimator, verify_budget=0)
     with pytest.raises(ValueError, match="verify_budget"):
         rc.get_estimator(estimator, verify_budget=2.5)
-    s = rc.benchmark("aircraft_pitch")
+    s = rc.get_system("aircraft_pitch")
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s, 13)
     full = rc.get_estimator(estimator, certifier="verified").estimate(s, K, grid)
@@ -245,7 +245,7 @@ def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
         module.SosEstimator, "_search", lambda self, *a: calls.append(self.certifier) or search(self, *a)
     )
     monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s, 41)
     a = rc.get_estimator("sos", iterations=0).estimate(s, K, grid)
@@ -263,13 +263,13 @@ def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
 
 def test_mode_handoff():
     h = rc.ModeHandoff(limit=2)
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     grid = rc.StateGrid(s, 11)
     est = rc.get_estimator("quadratic")
     k1 = h.key(est, s, rc.lqr_gain(s), grid)
     assert k1 == h.key(rc.get_estimator("quadratic", certifier="verified"), s, rc.lqr_gain(s), grid)
     assert k1 != h.key(est, s, 2 * rc.lqr_gain(s), grid)
-    assert k1 != h.key(est, rc.benchmark("pendulum_a", mass=0.2), rc.lqr_gain(s), grid)
+    assert k1 != h.key(est, rc.get_system("pendulum_a", mass=0.2), rc.lqr_gain(s), grid)
     assert k1 != h.key(rc.get_estimator("quadratic", regularize=0.0), s, rc.lqr_gain(s), grid)
     h.put(k1, "grid", "search")
     assert h.get(k1, "verified") == "search" and h.get(k1, "grid") is None and h.get(k1, "lipschitz") is None

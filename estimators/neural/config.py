@@ -14,8 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from roacompare import check_count
-from roacompare.certify import MODES
+from roacompare.plugin import check_count
 
 __all__ = ["NeuralConfig", "ACTIVATIONS", "DTYPES", "PRETRAIN_TARGETS"]
 
@@ -101,8 +100,6 @@ class NeuralConfig:
         if not (c == "current" or _is_real(c) and c > 0):
             raise ValueError(f"classifier_level must be a positive number or 'current', got {c!r}")
         _flag("boundary_outside", self.boundary_outside)
-        if self.certifier not in MODES:
-            raise ValueError(f"unknown certifier mode {self.certifier!r}; use one of {MODES}")
         if self.keep not in ("best", "last"):
             raise ValueError(f"keep must be 'best' or 'last', got {self.keep!r}")
         _flag("warm_start", self.warm_start)

@@ -14,8 +14,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from roacompare import ModeHandoff, RoaEstimator, Status
-from roacompare.certify import MODES
+from roacompare.plugin import MODES, ModeHandoff, RoaEstimator, Status, certify_lyapunov
 
 from .cache import NetworkCache, relative_distance
 from .config import NeuralConfig
@@ -445,8 +444,6 @@ class NeuralEstimator(RoaEstimator):
         loop. V is not convex, so the proved set is the connected component of
         ``{V < c}`` holding the origin: ``cert.inside`` on the grid and ``cert.membership``
         for arbitrary states."""
-        from roacompare import certify_lyapunov
-
         from .network import EVEN
 
         cert = certify_lyapunov(
@@ -462,13 +459,7 @@ class NeuralEstimator(RoaEstimator):
         count = int(cert.inside.sum())
         diagnostics = {
             **diagnostics,
-            "limited_by": str(cert.limited_by),
-            "margin": float(cert.margin),
-            "verified": cert.verified,
-            "grid_level": cert.grid_level,
-            "cells_evaluated": cert.cells_evaluated,
-            "cells_split": cert.cells_split,
-            "verify_time": cert.verify_time,
+            **cert.diagnostics(),
             "grid_count": int(np.count_nonzero(r.inside)),
             "proved_component": count,
             "other_components": below - count,

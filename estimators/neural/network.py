@@ -19,9 +19,8 @@ import threading
 import numpy as np
 import torch
 
-from roacompare.certify import VerificationUnavailable
-from roacompare.interval import REL as _REL
-from roacompare.interval import bisect_widest
+from roacompare.plugin import REL as _REL
+from roacompare.plugin import VerificationUnavailable, bisect_widest
 
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 

@@ -15,8 +15,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from roacompare import Certificate, EstimationError, certify, certify_lyapunov, cost_matrix, rk4_step
-from roacompare.certify import odd_successors
+from roacompare.plugin import (
+    Certificate,
+    EstimationError,
+    certify_lyapunov,
+    certify_values,
+    cost_matrix,
+    odd_successors,
+    rk4_step,
+)
 
 from .config import NeuralConfig
 from .network import EVEN, Parametrization, row_parallel
@@ -193,7 +200,7 @@ class Trainer:
     def _nothing(self) -> Certificate:
         N = len(self.X)
         V, Vn = np.zeros(N), np.full(N, np.inf)
-        cert = certify(V, Vn, self.grid, mode=self.mode, gradients=np.zeros((N, self.n)))
+        cert = certify_values(V, Vn, self.grid, mode=self.mode, gradients=np.zeros((N, self.n)))
         return dataclasses.replace(cert, values=V, next_values=Vn)
 
     def _rollouts(self, gaps):
@@ -531,8 +538,7 @@ class Trainer:
                 {
                     "outer_iters_run": len(history[g]) - 1,
                     "kept_iter": b.iteration,
-                    "limited_by": str(cert.limited_by),
-                    "margin": float(cert.margin),
+                    **cert.diagnostics(),
                     "lipschitz_v": float(cert.lipschitz_v),
                     "final_loss": float(final_loss[g]),
                     "roa_estimate_fraction": float(roa[g].mean()),
