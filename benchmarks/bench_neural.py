@@ -121,7 +121,7 @@ def _fresh(**params):
 
 
 def speed(repeats):
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 251)
     K = rc.lqr_gain(system)
     rows = []
@@ -261,8 +261,8 @@ def sizes(seeds=(0,), variants=VARIANTS):
     ``max`` the seeds' smallest and largest fraction): how far one seed's fraction is
     from what the variant certifies typically."""
     rows = []
-    for name in rc.benchmarks():
-        system = rc.benchmark(name)
+    for name in rc.available_systems():
+        system = rc.get_system(name)
         grid = rc.StateGrid(system)
         ppd = grid.shape[0]
         K = rc.lqr_gain(system)
@@ -333,7 +333,7 @@ def synthesis(
     ``params``: more hyperparameters of the synthesis' estimator (``--synthesis-params``,
     a ``(label, keywords)`` pair of :func:`_params`)."""
     label, extra = params if params is not None else ("", {})
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     g = rc.StateGrid(s, points)
     if threads == "auto":
         from roacompare.estimators.neural.network import auto_threads

@@ -47,7 +47,7 @@ def _search_grid(est, system):
 
 
 def one(est, name, seed, search, report, particles, max_iter):
-    system = rc.benchmark(name)
+    system = rc.get_system(name)
     grid, rep = rc.StateGrid(system, search), rc.StateGrid(system, report)
     t0 = time.perf_counter()
     r = rc.synthesize(
@@ -85,7 +85,7 @@ def main(argv=None):
     rows = []
     for est in args.estimators.split(","):
         for name in args.systems.split(","):
-            report = rc.benchmark(name).default_points_per_dim
+            report = rc.get_system(name).default_points_per_dim
             coarse = _search_grid(est, name)
             gaps, ratios = [], []
             for seed in range(args.seeds):

@@ -79,7 +79,7 @@ def _estimators(full=False):
 
 
 def per_gain(rows, quick):
-    system = rc.benchmark("pendulum_a")
+    system = rc.get_system("pendulum_a")
     grid = rc.StateGrid(system, 101 if quick else 251)
     K0 = rc.lqr_gain(system)
     factors = (0.8, 0.9, 1.1, 1.25) if not quick else (0.9, 1.1)
@@ -114,8 +114,8 @@ def per_gain(rows, quick):
 
 
 def fractions(rows, quick):
-    for sname in rc.benchmarks():
-        system = rc.benchmark(sname)
+    for sname in rc.available_systems():
+        system = rc.get_system(sname)
         N = _grid_points(system, quick)
         grid = rc.StateGrid(system, N)
         K = rc.lqr_gain(system)
@@ -192,8 +192,8 @@ def sample_gains(system, k=N_SAMPLES):
 
 def monotone(rows, quick):
     bad = []
-    for sname in rc.benchmarks():
-        system = rc.benchmark(sname)
+    for sname in rc.available_systems():
+        system = rc.get_system(sname)
         N = _grid_points(system, quick)
         grid = rc.StateGrid(system, N)
         ests = list(_estimators())
@@ -248,8 +248,8 @@ def _to_drake(p: Poly, xs):
 def drake(rows):
     have = importlib.util.find_spec("pydrake") is not None
     problems = []
-    vdp = rc.benchmark("van_der_pol")
-    pen = rc.benchmark("pendulum_a")
+    vdp = rc.get_system("van_der_pol")
+    pen = rc.get_system("pendulum_a")
     for system, K, label in (
         (vdp, np.zeros((1, 2)), "K=0, exact cubic model"),
         (pen, rc.lqr_gain(pen), "K_LQR, linear region, Taylor order 5"),

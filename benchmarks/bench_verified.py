@@ -74,7 +74,7 @@ def default_estimators() -> list[str]:
 
 
 def bench(name: str, repeat: int, estimator: str = "quadratic") -> dict:
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s)
     times = {}
@@ -135,7 +135,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.estimators is None:
         args.estimators = default_estimators()
-    names = args.only or rc.benchmarks()
+    names = args.only or rc.available_systems()
     os.makedirs(os.path.dirname(args.out) or ".", exist_ok=True)
     rows = []
     for estimator, name in ((e, n) for e in args.estimators for n in names):

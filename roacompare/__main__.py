@@ -11,7 +11,7 @@ import argparse
 import sys
 import time
 
-from . import StateGrid, available_estimators, benchmark, benchmarks, get_estimator, lqr_cost, lqr_gain
+from . import StateGrid, available_estimators, available_systems, get_estimator, get_system, lqr_cost, lqr_gain
 from .reference import reference_roa
 
 
@@ -20,7 +20,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--estimator", action="append", help="estimator name (repeatable); default: every installed one"
     )
-    parser.add_argument("--benchmark", action="append", choices=benchmarks())
+    parser.add_argument("--benchmark", action="append", choices=available_systems())
     parser.add_argument("--points", type=int, default=None, help="grid points per axis")
     args = parser.parse_args(argv)
     names = args.estimator or available_estimators(installed_only=True)
@@ -32,8 +32,8 @@ def main(argv=None) -> int:
         f"{'benchmark':18s} {'K_LQR':34s} {'J(K_LQR)':>12s}  {'reference':>18s}  "
         + "  ".join(f"{n:>18s}" for n in names)
     )
-    for b in args.benchmark or benchmarks():
-        system = benchmark(b)
+    for b in args.benchmark or available_systems():
+        system = get_system(b)
         K = lqr_gain(system)
         grid = StateGrid(system, args.points)
         t0 = time.perf_counter()

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import ClosedLoop, StateGrid, benchmark, get_estimator, lqr_gain
+from . import ClosedLoop, StateGrid, get_estimator, get_system, lqr_gain, reference, synthesize
+from .pipeline.provenance import code_provenance, machine_description
 
 __all__ = ["PROVENANCE", "check_appendable", "provenance", "register_case", "time_it", "write_csv", "main"]
 
@@ -75,8 +76,6 @@ def provenance() -> dict[str, str]:
     """This process's :data:`PROVENANCE` values: the machine (CPU model, CPU count, vector
     extension), the code (git commit of roacompare's own checkout, ``-dirty`` with
     uncommitted changes, else the installed version) and the time (UTC)."""
-    from .report import code_provenance, machine_description
-
     code = code_provenance()
     return {
         "machine": machine_description(),
@@ -155,7 +154,7 @@ def _row(case, variant, system, ppd, times, target="", ratio="", meets="", note=
 
 def _setup(estimator):
     """pendulum_a at 251 points per axis, K_LQR and the estimator."""
-    s = benchmark("pendulum_a")
+    s = get_system("pendulum_a")
     return s, StateGrid(s, 251), lqr_gain(s), get_estimator(estimator)
 
 
@@ -170,7 +169,7 @@ def _quadratic(repeats):
 
 @register_case("quadratic_batch")
 def _quadratic_batch(repeats):
-    s = benchmark("pendulum_a")
+    s = get_system("pendulum_a")
     g = StateGrid(s, 251)
     rng = np.random.default_rng(0)
     K0 = lqr_gain(s)
@@ -227,9 +226,7 @@ _VEHICLE_K = [[1.244754321089, 7.370038784601]]
 
 @register_case("reference")
 def _reference(repeats):
-    from . import reference
-
-    s = benchmark("vehicle_steering")
+    s = get_system("vehicle_steering")
     g = StateGrid(s, 251)
     _ = g.points  # built outside the timing
     horizon = int(s.hint("horizon"))
@@ -257,9 +254,7 @@ def _reference(repeats):
 
 @register_case("synthesis")
 def _synthesis(repeats):
-    from .synthesis import synthesize
-
-    s = benchmark("pendulum_a")
+    s = get_system("pendulum_a")
     g = StateGrid(s, 251)
     rows = []
     times, split = [], []

@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from . import _deprecation
 from .estimator import check_count
 
-__all__ = ["pso", "PsoResult", "TRELEA_PARAMETER_SETS", "check_settings"]
+__all__ = ["particle_swarm", "PsoResult", "TRELEA_PARAMETER_SETS", "check_settings"]
 
 #: The paper's two (w, eta) parameter sets, drawn with equal probability per run.
 TRELEA_PARAMETER_SETS = ((0.7, 1.6), (0.33, 2.35))
@@ -121,7 +122,7 @@ def check_settings(
             raise ValueError(f"{variant} parameters {names} must be finite, got {parameters!r}")
 
 
-def pso(
+def particle_swarm(
     objective: Callable[[np.ndarray], np.ndarray],
     lo,
     hi,
@@ -287,3 +288,7 @@ def pso(
         visited=np.concatenate(visited) if record else None,
         visited_fitness=np.concatenate(visited_f) if record else None,
     )
+
+
+# ``rc.pso(...)`` called the function this module now names particle_swarm
+_deprecation.callable_module(__name__, particle_swarm, "roacompare.pso(...)", "roacompare.particle_swarm(...)")

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
-from .certify import certify
+from .certify import certify_values
 from .closedloop import ClosedLoop, as_gains, rk4_step
 from .grid import GridSet, StateGrid
 from .lqr import cost_matrix
@@ -297,7 +297,7 @@ def _attractors(system, K, grid, terminal_fraction):
     out = []
     for center, P, to_origin in sets:
         d, dn = X - center, Xn - center
-        level = certify(np.sum((d @ P) * d, axis=-1), np.sum((dn @ P) * dn, axis=-1), grid).level
+        level = certify_values(np.sum((d @ P) * d, axis=-1), np.sum((dn @ P) * dn, axis=-1), grid).level
         if level > 0:
             out.append((center, P, float(terminal_fraction * level), to_origin))
     return out

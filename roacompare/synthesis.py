@@ -8,6 +8,7 @@ a fixed grid. Named objectives: ``K_LQR`` (Riccati, no search), ``K_max`` (w = (
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from .closedloop import as_gain
 from .estimator import EstimationError, RoaEstimate, RoaEstimator, Status
 from .grid import StateGrid
 from .lqr import lqr_cost, lqr_costs, lqr_gain
-from .pso import check_settings, pso
+from .pso import check_settings, particle_swarm
 from .registry import get_estimator
 from .systems import ControlSystem
 
@@ -92,8 +93,6 @@ class SynthesisResult:
 
     def to_record(self) -> dict[str, Any]:
         """Flat dict for a CSV row (timings in ``*_time_s`` columns)."""
-        import json
-
         return {
             "objective": self.objective,
             "w1": self.weights[0],
@@ -312,7 +311,7 @@ def synthesize(
         K = fit.K_lqr
         res = None
     else:
-        res = pso(
+        res = particle_swarm(
             fit,
             lo.ravel(),
             hi.ravel(),

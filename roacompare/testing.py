@@ -44,8 +44,8 @@ from .estimator import RoaEstimate, RoaEstimator, Status
 from .grid import StateGrid
 from .lqr import lqr_gain
 from .reference import reference_roa
-from .registry import missing_modules
-from .systems import ControlSystem, benchmark
+from .registry import get_system, missing_modules
+from .systems import ControlSystem
 
 __all__ = [
     "check_estimator",
@@ -104,7 +104,7 @@ def skewed_system() -> ControlSystem:
 
 
 def _vdp():
-    return benchmark("van_der_pol")
+    return get_system("van_der_pol")
 
 
 def _vdp_grid(system):

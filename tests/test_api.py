@@ -51,7 +51,7 @@ def test_decoy_estimators_and_experiments_packages_in_the_working_directory(tmp_
     code = (
         "import roacompare as rc; names = rc.available_estimators(installed_only=True); "
         "assert {'quadratic', 'sampling', 'neural', 'sos', 'quadratic_sdp'} <= set(names), names; "
-        "from roacompare.runner import available_experiments; "
+        "from roacompare.pipeline.specs import available_experiments; "
         "assert 'table1' in available_experiments(); print('ok')"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=300)
@@ -98,7 +98,9 @@ def test_provenance_inside_another_git_repository(tmp_path):
     shutil.copytree(
         pathlib.Path(roacompare.__file__).parent, site / "roacompare", ignore=shutil.ignore_patterns("__pycache__")
     )
-    code = "import roacompare.report as r; p = r.code_provenance(); print(repr(p['git_commit']), p['source'])"
+    code = (
+        "import roacompare.pipeline.provenance as r; p = r.code_provenance(); print(repr(p['git_commit']), p['source'])"
+    )
     proc = subprocess.run(
         [sys.executable, "-c", code],
         capture_output=True,
@@ -110,7 +112,7 @@ def test_provenance_inside_another_git_repository(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["''", "installed"], proc.stdout
     # from this checkout it is the checkout's own commit
-    from roacompare.report import code_provenance
+    from roacompare.pipeline.provenance import code_provenance
 
     mine = code_provenance()
     head = subprocess.run(
@@ -148,7 +150,7 @@ class _BatchOf(_Contract):
 
 
 def _vdp_and_grid():
-    s = rc.benchmark("van_der_pol")
+    s = rc.get_system("van_der_pol")
     return s, rc.StateGrid(s, 21), rc.lqr_gain(s)
 
 
@@ -205,4 +207,4 @@ def test_check_count_is_the_one_count_check():
         with pytest.raises(ValueError, match=rf"{key} must be an integer >= \d+, got 2.0"):
             rc.get_estimator(name, **{key: 2.0})
     with pytest.raises(ValueError, match="patience must be an integer >= 1, got 2.5"):
-        rc.pso(lambda X: X.sum(axis=1), np.zeros(2), np.ones(2), patience=2.5)
+        rc.particle_swarm(lambda X: X.sum(axis=1), np.zeros(2), np.ones(2), patience=2.5)

@@ -6,7 +6,7 @@ import os
 import pytest
 
 import roacompare.bench as bench
-from roacompare import report
+from roacompare.pipeline import provenance
 
 
 def _read(path):
@@ -21,7 +21,7 @@ def test_rows_carry_machine_code_and_time(tmp_path):
     rec = dict(zip(header, row))
     assert rec["case"] == "a" and rec["value"] == "1.5"
     assert f"{os.cpu_count()} CPUs" in rec["machine"]
-    code = report.code_provenance()
+    code = provenance.code_provenance()
     assert rec["code"] == (code["git_commit"] or code["version"]) != ""
     assert rec["measured_at"].endswith("+00:00")  # UTC, ISO 8601
 
@@ -64,9 +64,9 @@ def test_cli_refuses_a_foreign_append_before_measuring(tmp_path, monkeypatch, ca
     ],
 )
 def test_machine_names_the_widest_vector_extension(monkeypatch, flags, level):
-    monkeypatch.setattr(report, "_cpuinfo", lambda: ("Some CPU", flags))
-    assert report._widest(flags) == level  # report.csv's machine, simd
-    assert report.machine_description() == f"Some CPU, {os.cpu_count()} CPUs" + (f", {level}" if level else "")
+    monkeypatch.setattr(provenance, "_cpuinfo", lambda: ("Some CPU", flags))
+    assert provenance._widest(flags) == level  # report.csv's machine, simd
+    assert provenance.machine_description() == f"Some CPU, {os.cpu_count()} CPUs" + (f", {level}" if level else "")
 
 
 def test_machine_names_the_cpu_family_and_model_of_a_generic_cpu_name():
@@ -77,6 +77,6 @@ def test_machine_names_the_cpu_family_and_model_of_a_generic_cpu_name():
         "model name\t: AMD EPYC\nflags\t\t: fpu sse4_2 avx2\n\n"
         "processor\t: 1\ncpu family\t: 23\nmodel\t\t: 49\nmodel name\t: Other\nflags\t\t: fpu\n"
     )
-    model, flags = report._parse_cpuinfo(text)
+    model, flags = provenance._parse_cpuinfo(text)
     assert model == "AMD EPYC (family 25, model 1)" and flags == {"fpu", "sse4_2", "avx2"}
-    assert report._parse_cpuinfo("model name\t: Apple M2\nFeatures\t: fp asimd\n") == ("Apple M2", set())
+    assert provenance._parse_cpuinfo("model name\t: Apple M2\nFeatures\t: fp asimd\n") == ("Apple M2", set())

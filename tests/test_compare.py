@@ -29,7 +29,7 @@ def test_kendall_matches_brute_force_pairs():
 
 
 def test_ranking_of_sampling_against_itself_is_one():
-    s = rc.benchmark("pendulum_b")
+    s = rc.get_system("pendulum_b")
     g = rc.StateGrid(s, 31)
     rng = np.random.default_rng(1)
     lo, hi = s.gain_range
@@ -42,7 +42,7 @@ def test_ranking_of_sampling_against_itself_is_one():
 
 @pytest.mark.parametrize("name", ["pendulum_a", "vehicle_steering", "van_der_pol"])
 def test_tightness_at_most_one_for_certified(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     g = rc.StateGrid(s, 61)
     rng = np.random.default_rng(2)
     lo, hi = s.gain_range
@@ -76,7 +76,7 @@ class _Unsound(rc.RoaEstimator):
 
 
 def test_audit_catches_an_unsound_estimator():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     g = rc.StateGrid(s, 61)
     K = rc.lqr_gain(s)
     bad = _Unsound().estimate(s, K, g)
@@ -92,7 +92,7 @@ def test_audits_together_are_the_audits_one_by_one():
     # states of one gain are simulated as one array, each estimate's rows against its own
     # V and level: an unsound set beside sound ones, another gain, an uncertified estimate
     # and an empty one must each get exactly the audit it gets alone
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     g = rc.StateGrid(s, 41)
     K = rc.lqr_gain(s)
     K2 = 1.3 * K
@@ -132,11 +132,12 @@ class _RaisingV(_Unsound):
 
 
 def test_a_failing_audit_fails_its_own_row_only(monkeypatch):
-    from roacompare import kinds
+    from roacompare.pipeline import kinds as kinds_pkg
+    from roacompare.pipeline.kinds import comparison as comparison_kind
 
     made = {"quadratic": lambda: rc.get_estimator("quadratic"), "raising_v": _RaisingV, "unsound": _Unsound}
-    monkeypatch.setattr(kinds, "get_estimator", lambda name, **params: made[name]())
-    s = rc.benchmark("pendulum_a")
+    monkeypatch.setattr(comparison_kind, "get_estimator", lambda name, **params: made[name]())
+    s = rc.get_system("pendulum_a")
     cell = dict(
         benchmark="pendulum_a",
         points_per_dim=21,
@@ -150,7 +151,7 @@ def test_a_failing_audit_fails_its_own_row_only(monkeypatch):
         audit_substeps=1,
         evaluators=[["quadratic", {}], ["raising_v", {}], ["unsound", {}]],
     )
-    rows = kinds.ComparisonKind._evaluate(cell)
+    rows = kinds_pkg.ComparisonKind._evaluate(cell)
     assert [r["status"] for r in rows] == [rc.Status.OK, rc.Status.FAILED, rc.Status.OK]
     assert "V broke" in rows[1]["message"] and rows[1]["count"] > 0  # the estimate's fields stay
     assert rows[0]["audit_n"] == 30 and rows[0]["audit_failed"] == 0

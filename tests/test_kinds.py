@@ -5,9 +5,11 @@ import pandas as pd
 import pytest
 from test_runner import GOOD, _write
 
-from roacompare import runner
-from roacompare.kinds import KINDS, ExperimentKind
-from roacompare.runner import SpecError, load_spec
+from roacompare.pipeline import cells as pipeline_cells
+from roacompare.pipeline import executors
+from roacompare.pipeline.errors import SpecError
+from roacompare.pipeline.kinds import KINDS, ExperimentKind
+from roacompare.pipeline.specs import load_spec
 from roacompare.tables import main
 
 # GOOD: a small synthesis spec named "mini"
@@ -113,16 +115,16 @@ def test_system_option(tmp_path, capsys):
 def test_comparison_stages(tmp_path):
     spec = load_spec("comparison", "smoke")
     kind = KINDS["comparison"]
-    stage1 = runner.expand(spec, ["quadratic"], 0)
+    stage1 = pipeline_cells.expand(spec, ["quadratic"], 0)
     assert stage1 and all(c["kind"] == "synthesis" for c in stage1)
-    rows = [runner.run_cell(c)[0] for c in stage1]
+    rows = [executors.run_cell(c)[0] for c in stage1]
     cells = kind.expand(spec, ["quadratic"], 0, rows)
     ev = [c for c in cells if c["kind"] == "evaluation"]
     assert len(cells) == len(stage1) + len(ev) and ev
     # scorers: one per certifier mode the estimator class declares, no extra reference scorer
     assert {name for name, _ in ev[0]["evaluators"]} == {"quadratic"}
     assert all("certifier" in p for _, p in ev[0]["evaluators"])
-    out = runner.run_cell(ev[0])
+    out = executors.run_cell(ev[0])
     assert len(out) == len(ev[0]["evaluators"])
     for row in out:
         assert row["status"] == "ok" and row["count_sampling"] > 0 and 0 <= row["tightness"] <= 1

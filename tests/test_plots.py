@@ -5,7 +5,7 @@ import pytest
 
 pytest.importorskip("matplotlib", reason="figures need the plots extra")
 
-from roacompare.plots import main as plots_main  # noqa: E402
+from roacompare.pipeline.plots import main as plots_main  # noqa: E402
 from roacompare.tables import main as tables_main  # noqa: E402
 
 
@@ -39,7 +39,7 @@ def test_figures_written_and_non_empty(tmp_path):
     # fig1 is named per estimator like fig2 and fig3 (and per system beside pendulum_a)
     import pandas as pd
 
-    from roacompare import plots
+    from roacompare.pipeline import plots
 
     traj = pd.read_csv(out / "fig1_trajectories.csv")
     traj = traj[traj["estimator"] == "quadratic"]
@@ -55,9 +55,9 @@ def test_roa_pictures_in_worker_processes_match_in_process(tmp_path):
     import numpy as np
 
     import roacompare as rc
-    from roacompare import plots
+    from roacompare.pipeline import plots
 
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     tasks = [("pendulum_a", K, 21, ["quadratic", "sampling"]), ("pendulum_a", 1.2 * K, 21, ["quadratic"])]
     serial = [plots._roa_task(*t) for t in tasks]
@@ -87,10 +87,10 @@ def test_plot_functions_draw_into_given_axes_and_leave_the_backend_alone(tmp_pat
 
     code = (
         "import matplotlib; before = matplotlib.get_backend(); "
-        "import roacompare as rc, roacompare.plots as P, pandas as pd; "
+        "import roacompare as rc, roacompare.pipeline.plots as P, pandas as pd; "
         "from matplotlib.figure import Figure; "
         "fig = Figure(); ax = fig.subplots(); "
-        "s = rc.benchmark('van_der_pol'); "
+        "s = rc.get_system('van_der_pol'); "
         "out = P.plot_roa(s, rc.lqr_gain(s), rc.StateGrid(s, 21), ['quadratic'], ax=ax); "
         "assert out is fig and len(ax.collections) >= 1; "
         "d = pd.DataFrame(dict(parameter='mass', value=[0.1, 0.2], count=[10.0, 8.0], count_std=[1.0, 2.0], "

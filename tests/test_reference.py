@@ -59,7 +59,7 @@ def test_unstable_gain_reference_is_all_outside():
 
 @pytest.mark.parametrize("name", ["pendulum_a", "van_der_pol"])
 def test_reference_agrees_with_the_sampling_estimator(name):
-    s = rc.benchmark(name)
+    s = rc.get_system(name)
     grid = rc.StateGrid(s, 41)
     K = rc.lqr_gain(s)
     ref = reference_roa(s, K, grid, max_horizon=s.hint("horizon"))
@@ -74,7 +74,7 @@ def test_a_longer_horizon_continues_the_latest_simulation_exactly(monkeypatch):
     simulated; a returned mask is the caller's own (changing it changes nothing kept)."""
     from roacompare import reference as module
 
-    s = rc.benchmark("vehicle_steering")
+    s = rc.get_system("vehicle_steering")
     grid = rc.StateGrid(s, 41)
     K = np.array([[0.05, 2.0]])  # slow: points still undecided after one horizon
     calls = []
@@ -125,7 +125,7 @@ def test_slow_convergers_are_decided_by_the_modal_set_and_truly_converge(monkeyp
     # points crawl along it past the horizon undecided
     import roacompare.reference as reference
 
-    s = rc.benchmark("aircraft_pitch")
+    s = rc.get_system("aircraft_pitch")
     K = [[3.032552940519, 27.548711339466, 0.83621195936]]
     grid = rc.StateGrid(s, 11)
     kw = dict(max_horizon=2 * s.hint("horizon"))
@@ -161,7 +161,7 @@ def test_coarse_grids_label_no_divergent_state_inside(K, points):
     # at the saturated equilibria (+-2.094, 0), and the reference called them inside
     from roacompare.reference import reference_roa
 
-    s = rc.benchmark("pendulum_b")
+    s = rc.get_system("pendulum_b")
     loop = rc.ClosedLoop(s, K)
     g = rc.StateGrid(s, points)
     ref = reference_roa(s, K, g)

@@ -10,9 +10,11 @@ import pytest
 
 from roacompare import EstimationError, registry
 from roacompare.estimators.quadratic import QuadraticEstimator
-from roacompare.kinds import KINDS
-from roacompare.report import claims_table, failed_tables, format_summary, load_results, summary_tables, trust_table
-from roacompare.runner import plan
+from roacompare.pipeline.api import load_results
+from roacompare.pipeline.calibration import plan
+from roacompare.pipeline.claims import claims_table
+from roacompare.pipeline.kinds import KINDS
+from roacompare.pipeline.report import failed_tables, format_summary, summary_tables, trust_table
 from roacompare.tables import main
 
 BOGUS = "broken_quadratic breaks at run time"
@@ -29,8 +31,7 @@ class _Broken(QuadraticEstimator):
 
 @pytest.fixture
 def broken(monkeypatch):
-    monkeypatch.setattr(registry, "_REGISTRY", dict(registry._REGISTRY))
-    monkeypatch.setattr(registry, "_ORIGIN", dict(registry._ORIGIN))
+    monkeypatch.setattr(registry, "_ESTIMATORS", registry._ESTIMATORS.copy())
     registry.register_estimator(_Broken)
 
 
@@ -226,7 +227,7 @@ def test_format_summary_of_an_empty_table():
 
 
 def test_tables_of_a_spec_whose_name_extends_another_are_its_own():
-    from roacompare.report import _per_estimator
+    from roacompare.pipeline.outputs import per_estimator_tables as _per_estimator
 
     specs = {
         "table1": {"kind": "synthesis", "name": "table1"},

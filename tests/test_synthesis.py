@@ -6,7 +6,7 @@ import roacompare as rc
 
 @pytest.fixture(scope="module")
 def pendulum():
-    s = rc.benchmark("pendulum_a")
+    s = rc.get_system("pendulum_a")
     return s, rc.StateGrid(s, 61)
 
 
@@ -138,7 +138,7 @@ def test_bad_settings_are_refused_before_any_estimate(pendulum, kwargs, word):
     s, g = pendulum
     est = _Counting()
     if kwargs.get("grid") == "other":
-        kwargs = {"grid": rc.StateGrid(rc.benchmark("pendulum_b"), 15)}
+        kwargs = {"grid": rc.StateGrid(rc.get_system("pendulum_b"), 15)}
     with pytest.raises(ValueError, match=word):
         rc.synthesize(s, est, **{"grid": g, **kwargs})
     assert est.calls == 0

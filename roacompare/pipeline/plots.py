@@ -1,4 +1,4 @@
-"""``python -m roacompare.plots DIR``: the paper's figures and the comparison's, as PNG.
+"""``python -m roacompare.pipeline.plots DIR``: the paper's figures and the comparison's, as PNG.
 
 Reads the CSV files that ``python -m roacompare.tables`` wrote in DIR and writes, with
 fixed names: ``fig1_<estimator>.png`` (trajectories of the gains synthesized with it;
@@ -23,15 +23,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .estimator import Status
-from .grid import StateGrid
-from .lqr import lqr_gain
-from .reference import reference_roa
-from .registry import available_estimators, estimator_class, get_estimator
-from .report import read_table
-from .systems import benchmark
-
-__all__ = ["make_plots", "main", "plot_trajectories", "plot_sweep", "plot_grid_sweep", "plot_roa", "plot_pareto"]
+from ..estimator import Status
+from ..grid import StateGrid
+from ..lqr import lqr_gain
+from ..reference import reference_roa
+from ..registry import available_estimators, estimator_class, get_estimator, get_system
+from .executors import process_pool
+from .outputs import read_table
 
 
 def _mpl():
@@ -170,7 +168,7 @@ def _fig1(out):
         return []
     written = []
     for (bench, est), d in df.groupby(["benchmark", "estimator"], sort=False):
-        system = benchmark(bench)
+        system = get_system(bench)
         fig = plot_trajectories(d, system)
         fig.suptitle(f"{system.name}: trajectories (K_O, K_max synthesized with {est})")
         # named per estimator, as fig2 and fig3 are (the paper's figure is pendulum_a's)
@@ -207,7 +205,7 @@ def _synthesized_K_O(runs, bench, certified):
 
 def _roa_task(bench, K, points, estimators):
     """One ROA picture's sets (a worker's task: by benchmark name, so it pickles)."""
-    system = benchmark(bench)
+    system = get_system(bench)
     return roa_sets(system, K, StateGrid(system, points), estimators)
 
 
@@ -220,7 +218,7 @@ def _roa_pictures(out, points=None, jobs=1):
     certified = [e for e in used if estimator_class(e).certified]
     pictures = []
     for bench in dict.fromkeys(runs["benchmark"].dropna()):
-        system = benchmark(bench)
+        system = get_system(bench)
         if system.n_states != 2:
             continue
         ppd = points or min(system.default_points_per_dim, 151)
@@ -232,8 +230,6 @@ def _roa_pictures(out, points=None, jobs=1):
     tasks = [(bench, K, ppd, certified) for bench, ppd, gains in pictures for _, K in gains]
     if jobs > 1 and len(tasks) > 1:
         # the estimates are most of the figures' time: in worker processes, as the cells
-        from .runner import process_pool
-
         with process_pool(min(jobs, len(tasks))) as pool:
             results = list(pool.map(_roa_task, *zip(*tasks)))
     else:
@@ -241,7 +237,7 @@ def _roa_pictures(out, points=None, jobs=1):
     results = iter(results)
     written = []
     for bench, ppd, gains in pictures:
-        system = benchmark(bench)
+        system = get_system(bench)
         grid = StateGrid(system, ppd)
         fig, axes = _axes(None, len(gains), (5.2 * len(gains), 4.4))
         for a, (title, K) in zip(axes, gains):
