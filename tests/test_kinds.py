@@ -3,7 +3,7 @@
 
 import pandas as pd
 import pytest
-from test_runner import GOOD, _write
+from _runner_helpers import GOOD, _write
 
 from roacompare import runner
 from roacompare.kinds import KINDS, ExperimentKind
