@@ -206,3 +206,29 @@ def test_check_count_is_the_one_count_check():
             rc.get_estimator(name, **{key: 2.0})
     with pytest.raises(ValueError, match="patience must be an integer >= 1, got 2.5"):
         rc.pso(lambda X: X.sum(axis=1), np.zeros(2), np.ones(2), patience=2.5)
+
+
+def test_objectives_are_the_papers_weights_and_synthesize_uses_them():
+    # rc.OBJECTIVES is public: K_LQR weighs the cost only, K_max the ROA only, K_O both
+    # (the paper's default (1, 1)). synthesize(objective=...) must search on exactly those
+    # weights: the fitness of every visited gain is recomputed from its J and ROA count.
+    assert set(rc.OBJECTIVES) == {"K_LQR", "K_max", "K_O"}
+    assert rc.OBJECTIVES["K_LQR"] == (1.0, 0.0) and rc.OBJECTIVES["K_max"] == (0.0, 1.0)
+    assert rc.OBJECTIVES["K_O"] == (1.0, 1.0)
+    s = rc.benchmark("pendulum_a")
+    grid = rc.StateGrid(s, 15)
+    kw = dict(grid=grid, particles=4, max_iter=3, patience=3, seed=0, record=True)
+    lqr = rc.synthesize(s, "quadratic", objective="K_LQR", **kw)
+    assert lqr.weights == (1.0, 0.0) and lqr.iterations == 0 and np.array_equal(lqr.K, rc.lqr_gain(s))
+    assert lqr.fitness == pytest.approx(1.0)  # w1 J(K_LQR) / J(K_LQR)
+    for name, (w1, w2) in (("K_max", (0.0, 1.0)), ("K_O", (1.0, 1.0))):
+        res = rc.synthesize(s, "quadratic", objective=name, **kw)
+        assert res.objective == name and res.weights == (w1, w2)
+        v = res.visited
+        ok = np.isfinite(v["fitness"])
+        assert ok.sum() >= 4 and np.ptp(v["J"][ok]) > 0 and np.ptp(v["count"][ok]) > 0  # both terms vary
+        expected = w1 * v["J"][ok] / res.J_lqr - w2 * v["count"][ok] / res.count_lqr
+        np.testing.assert_allclose(v["fitness"][ok], expected, rtol=1e-12)
+        assert res.fitness == pytest.approx(w1 * res.J / res.J_lqr - w2 * res.count / res.count_lqr, rel=1e-12)
+    # no objective, no weights: K_O's
+    assert rc.synthesize(s, "quadratic", **{**kw, "max_iter": 1}).weights == (1.0, 1.0)
