@@ -26,200 +26,135 @@ __all__ = ["NeuralEstimator"]
 class NeuralEstimator(RoaEstimator):
     """Lyapunov neural network V(x) = phi(x)^T phi(x), grown towards the ROA.
 
-    **Network** (as the reference): phi has ``len(layers)`` layers without biases; layer
-    l maps d_in to d_out >= d_in with weight ``W = [G1^T G1 + eps I ; G2]`` (G1 of shape
-    ``ceil((d_in + 1) / 2) x d_in``, G2 of shape ``(d_out - d_in) x d_in`` only when the
-    layer widens), so W has full column rank, phi has a trivial nullspace and V is
-    positive definite. Xavier-uniform initialization. phi acts on the domain-scaled state
-    ``x / system.scale``: the identity on ``pendulum_a`` (the reference's normalized
-    coordinates), the same normalization for the benchmarks in physical units.
-
-    **Pre-training** (``pretrain_target="reference"``, as the reference code): V is fitted
-    by mean absolute error, plain SGD, to ``0.1 |z|^2`` in the network's input
-    coordinates ``z = x / scale``, on batches drawn with replacement from the grid points
-    of the initial safe set ``|z| <= initial_radius``. ``pretrain_target="lqr"`` (this
-    project's earlier default) fits the quadratic ``z^T P_z z / max|P_z|`` instead, P_z
-    the LQR-cost matrix P(K) in scaled coordinates normalized as the reference normalizes
-    its LQR P, by mean squared error on states drawn uniformly from the continuous ball
-    (the network then does not depend on the grid).
-
-    **ROA growth**: ``outer_iters`` times: c_k is the current certified level (but at
-    least the largest V over the grid points of the initial safe set, which the
-    reference always counts as safe); the gap states ``c_k < V <= level_multiplier c_k``
-    are simulated ``horizon`` steps on the closed loop and join the ROA estimate when
-    they end with ``V <= c_k``; the training set is the grid points with
-    ``V <= level_multiplier c_k`` plus the ROA estimate, labelled by membership; then
-    ``inner_steps`` SGD steps on batches drawn with replacement minimize the
-    class-balanced hinge loss ``w max(-y (c - V(x)), 0)`` plus
-    ``decrease_weight * 1[inside] max(dV, 0) / (V + eps)`` (denominator not
-    differentiated), dV = V(Phi_K(x)) - V(x); then the certified level is recomputed with
-    :func:`roacompare.certify_lyapunov` on the whole grid and its set joins the ROA estimate.
-
-    The classifier level c: the paper's algorithm places the decision boundary at the
-    current level c_k, but the reference code feeds the constant 1.0 (``safe_level``),
-    and the paper's figures were produced with that code: ``classifier_level=1.0`` is
-    the faithful default, ``classifier_level="current"`` uses c_k.
-
-    **Certificate**: the estimate is ``{x : V(x) < c}`` with c the shared certifier's
-    level of the trained V on the true closed loop (``certifier`` mode; in the
-    ``"lipschitz"`` mode with the autograd gradients of V at the grid points; in the
-    ``"verified"`` mode a proof for every state, of the kept network only, and the set is
-    the origin's connected component of ``{V < c}``). ``contains(x)`` evaluates the
-    network at arbitrary states.
-
-    **Speed**: ``estimate_batch`` trains the networks of all gains at once (stacked
-    weights, batched matmul). The reference pre-training does not depend on the gain:
-    the instance keeps its pre-trained network per grid (cleared with the cache), and a
-    later cold start on that grid begins from it, exactly as if it had pre-trained itself
-    (parameters and random stream are those it would have computed). Every trained network is
-    cached by gain: an exact hit
-    returns the cached estimate, and with ``warm_start`` a gain within ``warm_radius``
-    (relative Frobenius distance) of a cached one starts from that network, skips
-    pre-training and runs up to ``warm_iters`` outer iterations (stopping after
-    ``warm_patience`` that do not enlarge its set), trained in ``warm_dtype``
-    (float32 by default; the kept iterate certified in float64, with the cached network's
-    float64 V on the grid when the kept iterate is the start's network, as in most warm
-    starts of a synthesis), which is what makes the
-    estimator usable inside a particle swarm (each particle restarts from its previous
-    iterate). Within one batch, gains without a cached neighbour are split greedily (in
-    batch order) into leaders, each farther than ``warm_radius`` from every earlier
-    leader, trained cold together, and followers, then warm-started from the nearest
-    leader: a batch gives exactly what estimating the leaders and then the followers one
-    at a time gives. Estimates then depend on what this instance estimated before; use
-    ``warm_start=False`` (or :meth:`clear_cache`) for history-free estimates.
-    Every iterate is certified by :func:`roacompare.certify_lyapunov` with V declared
-    even for the odd tanh: on a grid symmetric about the origin (every built-in
-    benchmark) V is evaluated on half the grid and mirrored, and so is V(Phi_K(x)) when
-    the closed loop is odd (checked bit for bit); successors are evaluated in increasing
-    V only up to the first point that fails to decrease (the grid level cannot depend on
-    the others), and the points whose decisions lie within 1e-9 of a threshold are
-    re-evaluated directly: the certificate is that of V evaluated point by point.
-
-    **Deviations from the reference**, each for comparability or grid independence:
-    the reported set is the shared certifier's (sublevel set contained in the domain;
-    the reference's uncontained set is ``certifier="clipped"``); the input is scaled by
-    ``system.scale`` (the identity on pendulum_a); ``keep="best"`` reports the best
-    certified iterate instead of the last; the one-step successors Phi_K(x) come from the
-    numpy closed loop (the reference built them in its TensorFlow graph); warm starts
-    train in float32 (``warm_dtype``; a cold estimate does not depend on it) and every
-    certificate is float64.
+    The estimate is ``{x : V(x) < c}``, c the shared certifier's level
+    (:func:`roacompare.certify_lyapunov`) of the trained V on the true closed loop:
+    training only proposes V. ``contains(x)`` evaluates the network at any state.
 
     Parameters
     ----------
     layers : tuple of int
-        Widths of phi's layers, non-decreasing and at least the state dimension.
+        Widths of phi's layers (no biases), non-decreasing, the first at least the state
+        dimension.
     activation : {"tanh", "leaky_relu"}
+        Activation of every layer; tanh, odd, makes V even.
     eps : float
         The ``eps I`` of each layer's weight, and the ``eps`` of the decrease loss.
     dtype : {"float64", "float32"}
-        The training dtype of a cold start: pre-training, SGD and the per-iterate level
-        that drives the growth and ranks the iterates. The certificate is float64 either
-        way: with "float32" the kept iterate's layer weights are recomputed in float64
-        from its free parameters and certified again in float64 (the reported level,
-        set, ``V`` and ``limited_by`` are that network's; ``proxy_count`` in the
-        diagnostics is the float32 count that ranked it), so only the training differs.
-        "float32" is faster on CPU (a cold estimate of pendulum_a at 251 points 0.72x
-        the float64 time on a 2-core AVX2 machine), but it is another training
-        trajectory: at K_LQR its median fraction over five seeds is within the seeds'
-        spread of float64's, higher on one benchmark and lower on three
-        (``benchmarks/bench_neural.py --only-sizes --seeds 0,1,2,3,4``), so "float64",
-        the reference, is the default.
+        Training dtype of a cold start; the kept iterate is certified in float64 either
+        way (``proxy_count``: the float32 count that ranked it). "float32" is faster on
+        the CPU but another training trajectory; "float64" is the reference's.
     initial_radius : float
-        Radius of the initial safe set in domain-scaled coordinates.
+        Radius of the initial safe set in the scaled coordinates ``z = x / system.scale``.
     pretrain_target : {"reference", "lqr"}
-        What pre-training fits (see **Pre-training**): the reference code's ``0.1 |z|^2``
-        on the grid points of the initial safe set, or the gain's LQR-cost quadratic.
+        What pre-training fits (see Notes): the reference code's ``0.1 |z|^2``, or the
+        gain's normalized LQR-cost quadratic.
     pretrain_steps, pretrain_lr, pretrain_batch : int, float, int
-        Pre-training SGD (0 steps skips it).
+        Pre-training SGD: steps (0 skips it), learning rate, batch size.
     outer_iters, inner_steps : int
-        ROA growth iterations, and SGD steps per iteration.
+        ROA-growth iterations, and SGD steps per iteration.
     lr, batch_size : float, int
         SGD of the growth phase; batches drawn with replacement.
     level_multiplier : float
         alpha > 1: the gap states lie between c_k and alpha c_k.
     horizon : int or None
-        Steps of tau the gap states are simulated; None (the default) takes the system's
-        ``neural_horizon`` hint (:data:`roacompare.systems.HINTS`: the reference's 100
-        steps, 1 s, unless the system says otherwise; aircraft_pitch, whose closed loop
-        is slow, says 1000).
+        Steps the gap states are simulated; None: the system's ``neural_horizon`` hint
+        (:data:`roacompare.systems.HINTS`: 100, the reference's, unless a system says otherwise).
     decrease_weight : float
         The Lagrange multiplier lambda of the decrease loss.
     classifier_level : float or "current"
-        Level c of the hinge classifier: a constant (reference: 1.0) or c_k.
+        Level c of the hinge classifier: a constant (the reference code's 1.0, which made
+        the paper's figures) or the current level c_k (the paper's algorithm).
     boundary_outside : bool
-        Label the grid points on the domain boundary "outside" in the classifier. The
-        shared certifier's containment condition (c <= min V on the boundary) never
-        lets them in, but the reference (whose safe set was not contained in the domain)
-        is blind to it: once the set is limited by the boundary and every gap state
-        converges, its loss is zero and training stalls. False is the reference.
+        Label the grid points on the domain boundary "outside" in the classifier: the
+        certifier never lets them in, and without the label training stalls once the set
+        reaches the boundary. False is the reference.
     certifier : {"grid", "lipschitz", "clipped", "verified"}
-        Mode of :func:`roacompare.certify_lyapunov`, used in every outer iteration.
-        ``"verified"`` (activation "tanh" only) trains and ranks the iterates in grid
-        mode and then proves the kept network alone: its reported level c carries a
-        proof, valid for every state, that ``{V < c}`` lies in the domain and that V
-        decreases along the true closed loop in it (rigorous interval enclosures of V,
-        grad V and the Hessian of V over boxes from
-        :class:`~roacompare.estimators.neural.network.NetworkFunction`: forward-mode
-        centre-radius propagation through the tanh layers, rounding accounted for). V is
-        not convex, so the reported set is the connected component of ``{V < c}`` holding
-        the origin (``inside`` and ``contains`` are that component's). The diagnostics
-        add ``verified``, ``grid_level`` (the grid mode's level of the same V),
-        ``cells_evaluated``, ``cells_split``, ``verify_time`` (seconds of the proof),
-        ``grid_count`` (the grid mode's count), ``proved_component`` and
-        ``other_components`` (grid points below c outside the origin's component), and
-        ``limited_by`` is the proof's. A proof takes seconds at 251 points per axis (a
-        minute for the 3-state aircraft), once per estimate.
+        Mode of :func:`roacompare.certify_lyapunov` for every iterate; "verified" (tanh
+        only) ranks them in grid mode and proves the kept network (see Notes).
     keep : {"best", "last"}
-        Report the iterate with the largest certified set (every iterate is certified by
-        the same certifier, so this is as sound) or the last one (the reference).
+        Report the iterate with the largest certified set (as sound: each is certified)
+        or the last one (the reference).
     warm_start : bool
-        Start from the network of the nearest cached gain within ``warm_radius``.
+        Start a gain from the network of the nearest cached gain within ``warm_radius``.
     warm_radius : float
-        Largest ``|K - K'|_F / |K'|_F`` for a warm start.
+        Largest relative distance ``|K - K'|_F / |K'|_F`` for a warm start.
     warm_iters : int
         Outer iterations after a warm start (at most).
     warm_patience : int or None
-        A warm start stops growing after this many consecutive iterates that certify no
-        more grid points than its best one so far (None: all ``warm_iters``). The default
-        1 stops after the first iterate that does not enlarge the set: inside a synthesis
-        almost every warm start keeps its start's network (98 % of the warm estimates of
-        a 41-point K_O synthesis on pendulum_a keep iterate 0, and 14 of 2068 gained from
-        a second or third iterate after a first that did not), so the iterates after a
-        non-improving one are mostly spent. Cold starts (every fraction at a fixed gain)
-        do not depend on it.
+        Stop a warm start after this many consecutive iterates that certify no more grid
+        points than its best so far (None: run all ``warm_iters``). The default 1: inside
+        a synthesis almost every warm start keeps its start's network.
     warm_dtype : {"float32", "float64"}
-        The training dtype after a warm start (see ``dtype``; certified in float64 either
-        way). Warm starts are the in-loop cost of a particle swarm, and a cold estimate
-        (every fraction at a fixed gain) does not depend on it: "float32" (the default)
-        makes them about 2.5x faster; "float64" trains them as the cold start does.
+        Training dtype after a warm start (see ``dtype``): "float32" makes warm starts, a
+        swarm's in-loop cost, faster. Cold estimates depend on neither this nor
+        ``warm_patience``.
     cache_size : int
-        Trained networks (and estimates) kept per instance, least recently used dropped.
+        Trained networks (and estimates) kept per instance, least recently used dropped;
+        0 keeps none.
     seed : int
-        Seeds the initialization and every random draw; same seed, same network and same
-        estimate on CPU.
+        Seeds the initialization and every random draw: same seed, same network and
+        estimate on the CPU.
     device : {"cpu", "cuda", "cuda:N", "auto"}
-        Where the network is trained and evaluated ("auto": cuda when available). The
+        Where the network is trained and evaluated ("auto": cuda when available); the
         dynamics and the certifier stay in numpy.
     threads : int, "auto" or None
-        CPU threads of an estimate (restored afterwards): torch's, and the threads that
-        share V on the grid and the gap rollouts by rows (on grids large enough to split,
-        a batch's gains instead, in contiguous parts, each trained on one thread, and a
-        single gain's rows with torch on one thread); numpy's BLAS gets one thread
-        meanwhile when there are several (``network.cpu_threads``). "auto" (the default):
-        the process's share of the CPUs, read from numpy's BLAS threads (every CPU in a
-        plain process, ``cpu_count // jobs`` in a runner's worker, so parallel runners do
-        not oversubscribe); None keeps torch's setting and evaluates on one thread.
-        Results do not depend on it (bit for bit: matrix products split their outputs
-        between threads, not their sums, and rows are evaluated independently).
+        CPU threads of an estimate (torch's and the row-parallel numpy work), restored
+        afterwards; "auto": the process's share of the CPUs; None keeps torch's setting.
+        Results do not depend on it, bit for bit.
     eval_chunk : int
         Grid points per network evaluation call (rounded down to a multiple of 64, at
-        least 64: calls start at multiples of 64 rows, so that a state's V does not depend
-        on the call that computes it).
+        least 64, so that a state's V does not depend on the call that computes it).
     verify_budget : int
-        ``certifier="verified"``: the most boxes whose decrease bound the proof evaluates
+        ``certifier="verified"``: the most boxes the proof evaluates
         (:func:`roacompare.certify_lyapunov`'s ``budget``) before an unproved box lowers
-        the level. A box of the network costs about a millisecond for 3 states; on coarse
-        grids (large cells, deep branch and bound) a smaller budget trades level for time.
+        the level; on coarse grids (large cells, deep branch and bound) a smaller budget
+        trades level for time.
+
+    Notes
+    -----
+    The Lyapunov neural network of Richards, Berkenkamp & Krause, "The Lyapunov Neural
+    Network: Adaptive Stability Certification for Safe Learning of Dynamical Systems",
+    CoRL 2018, reimplemented in torch (see :mod:`roacompare.estimators.neural`).
+
+    *Network.* Layer l maps d_in to d_out >= d_in by ``W = [G1^T G1 + eps I ; G2]``, so
+    phi has a trivial nullspace and V is positive definite; Xavier-uniform initialization.
+
+    *Pre-training.* "reference": mean absolute error to ``0.1 |z|^2`` on batches drawn
+    from the grid points with ``|z| <= initial_radius``; "lqr": mean squared error to
+    ``z^T P_z z / max|P_z|`` (P_z the LQR-cost matrix in z) on states drawn uniformly from
+    that ball.
+
+    *Growth.* ``outer_iters`` times: c_k is the certified level (at least the largest V on
+    the initial safe set); the gap states ``c_k < V <= alpha c_k`` are simulated
+    ``horizon`` steps and join the ROA estimate when they end with ``V <= c_k``; then
+    ``inner_steps`` SGD steps on the grid points with ``V <= alpha c_k`` and the ROA
+    estimate, labelled by membership, minimize the class-balanced hinge loss
+    ``w max(-y (c - V), 0)`` plus ``lambda 1[inside] max(dV, 0) / (V + eps)`` (denominator
+    not differentiated), dV = V(Phi_K(x)) - V(x). Every iterate is certified.
+
+    *Certificate.* Every iterate's is that of V evaluated point by point (the certifier
+    front end's shortcuts for an even V, on half a symmetric grid, are exact). In the
+    "verified" mode the kept network's level carries a proof, for every state, that
+    ``{V < c}`` lies in the domain and V decreases in it (interval enclosures of V and its
+    derivatives over boxes, rounding accounted for); V is not convex, so the set is the
+    origin's connected component of ``{V < c}``, and the diagnostics add the proof's
+    (``verified``, ``grid_level``, ``grid_count``, ``cells_evaluated``, ``cells_split``,
+    ``verify_time``, ``proved_component``, ``other_components``).
+
+    *Deviations from the reference*, for comparability: the set is the shared certifier's
+    (contained in the domain; ``certifier="clipped"`` is the reference's); the input is
+    scaled by ``system.scale`` (the identity on pendulum_a); ``keep="best"``; successors
+    come from the numpy closed loop; warm starts train in float32; certificates are
+    float64.
+
+    *Caches.* ``estimate_batch`` trains all gains at once. The instance caches trained
+    networks by gain: an exact hit returns the cached estimate, and with ``warm_start`` a
+    nearby gain starts from the cached network without pre-training (what makes the
+    estimator usable inside a particle swarm); a batch gives what its gains give one
+    after another. The process also keeps the gain-independent pre-trained networks and
+    single cold trainings (shared by the grid and verified modes), which never change a
+    result. Warm starts make estimates depend on what the instance estimated before:
+    ``warm_start=False`` or :meth:`clear_cache` gives history-free estimates.
     """
 
     name = "neural"

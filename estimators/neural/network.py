@@ -111,12 +111,11 @@ def cpu_threads(threads):
     the grid, the gap rollouts) get T threads: ``threads``, or with "auto" the process's
     share of the CPUs (:func:`auto_threads`); None leaves torch as it is and runs the
     numpy work on the calling thread. numpy's BLAS gets one thread meanwhile: OpenBLAS's
-    threads spin-wait after every call and take the cores from torch's (a 41-point K_O
-    synthesis took 95 s with both at 2 threads, 60 s with BLAS at one), and a threaded
+    threads spin-wait after every call and take the cores from torch's, and a threaded
     BLAS product splits its rows where it likes (see :data:`ROW_ALIGN`).
     Results do not depend on T: torch's matrix products split their outputs, not their
     sums, between threads, and every row of a row-parallel call is computed as the whole
-    call computes it (``tests/test_neural.py`` checks both bit for bit).
+    call computes it (``tests/test_neural_training.py`` checks both bit for bit).
     """
     global _ROW_WORKERS
     if threads is None:
@@ -210,17 +209,14 @@ def each_on_a_thread(fn, items, rows: int) -> list:
 
     ``rows``: the rows of an item's largest :func:`row_parallel` call. Items share the
     threads only where that call would have been split between them (below, the
-    threads' handoffs and the GIL cost more than they save: with certificates as items,
-    a 41-point K_O synthesis took 1.14x as long, and a 41-point batch of 20 gains
-    trained in two parts 1.04x), else they run in order on the calling
-    thread, as they do with one worker or inside another item. A single item where the
-    call is split runs on the calling thread, its :func:`row_parallel` calls shared
-    between the threads and torch on one thread: torch's own threads, which wait for
-    work by spinning, and the row threads took each other's cores (one cold estimate at
-    251 points, the process's network pre-trained, 5.2 s with torch on two threads,
-    4.1 s on one: medians of 4, alternating in one process). A call computes what it
-    computes alone (rows do not depend on the threads, see :func:`cpu_threads`); the
-    first exception, in item order, is raised once every call has ended."""
+    threads' handoffs and the GIL cost more than they save), else they run in order on
+    the calling thread, as they do with one worker or inside another item. A single item
+    where the call is split runs on the calling thread, its :func:`row_parallel` calls
+    shared between the threads and torch on one thread: torch's own threads, which wait
+    for work by spinning, and the row threads would take each other's cores. A call
+    computes what it computes alone (rows do not depend on the threads, see
+    :func:`cpu_threads`); the first exception, in item order, is raised once every call
+    has ended. (Timings: benchmarks/README.md.)"""
     items = list(items)
     if _serial() or rows < 2 * ROW_PART_MIN:
         return [fn(item) for item in items]
@@ -261,15 +257,13 @@ def _numpy_tanh_dispatch() -> dict:
     return {name: str(info.get(sig, {}).get("current", "")) for name, sig in (("float64", "dd"), ("float32", "ff"))}
 
 
-#: Whether tanh on the CPU is numpy's (else torch's), per dtype name. numpy's AVX-512
-#: loops are about 4x faster than torch's in float32 and 1.6x in float64 (1.3M values:
-#: 0.47 against 1.84 ms, 2.2 against 3.5 ms, one thread each); its AVX2 (X86_V3) loops are
-#: the slower: 13.1 against 10.1 ms, 59 against 27.5 ms on an AVX2-only EPYC, so there
-#: tanh is torch's (a cold estimate 0.78x the time); on any other target (unmeasured) it
-#: is numpy's, as before. The choice follows numpy's dispatch target, not a timing, so it
-#: is fixed for a machine and a numpy build: an estimate's last bits, which already depend
-#: on the CPU (BLAS kernels, tanh loops), stay a function of its inputs there. Both give a
-#: value's tanh whatever its position in the array or the threads (tests/test_neural.py).
+#: Whether tanh on the CPU is numpy's (else torch's), per dtype name: numpy's where its
+#: loops are the faster (AVX-512, and any target not measured), torch's where numpy
+#: dispatches to its slower AVX2 (X86_V3) loops (timings: benchmarks/README.md). The
+#: choice follows numpy's dispatch target, not a timing, so it is fixed for a machine and
+#: a numpy build: an estimate's last bits, which already depend on the CPU (BLAS kernels,
+#: tanh loops), stay a function of its inputs there. Both give a value's tanh whatever its
+#: position in the array or the threads (tests/test_neural_training.py).
 NUMPY_TANH = {name: not target.startswith("X86_V3") for name, target in _numpy_tanh_dispatch().items()}
 
 #: torch's tanh on numpy arrays in blocks of this many values: below torch's grain size

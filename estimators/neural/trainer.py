@@ -381,7 +381,7 @@ class Trainer:
         """V at the successors ``xn`` (g, U, n) of a group's distinct points, differentiable
         only where the decrease term is active (labelled inside, V not decreasing; about
         one point in a hundred): elsewhere the term is zero with zero gradient, so V there
-        is evaluated without the graph (a third of the cost), and the active points again,
+        is evaluated without the graph (the cheaper forward pass), and the active points again,
         with it, per gain padded to 16 ``ceil(d / 16)`` (d active) and stacked by that
         length, as the groups are (``Ws``: the group's layer weights)."""
         dev = self.net.device
