@@ -22,9 +22,9 @@ from pathlib import Path
 
 import roacompare as rc
 from roacompare.bench import write_csv
-from roacompare.kinds import per_key
+from roacompare.pipeline.schema import per_key
+from roacompare.pipeline.specs import load_spec
 from roacompare.reference import reference_roa
-from roacompare.runner import load_spec
 
 FIELDS = [
     "estimator",

@@ -3,7 +3,7 @@
 
 import pandas as pd
 import pytest
-from test_runner import GOOD, _write
+from _runner_helpers import GOOD, _write
 
 from roacompare.pipeline import cells as pipeline_cells
 from roacompare.pipeline import executors
