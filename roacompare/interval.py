@@ -20,21 +20,51 @@ clip may switch inside the box), ``np.stack broadcast_arrays broadcast_to sum wh
 concatenate``, indexing. Anything else raises :class:`TypeError` naming the function,
 so a system using it fails loudly instead of being enclosed wrongly.
 
-Rounding. ``+ - * /`` and ``sqrt`` are correctly rounded in IEEE 754, so their bounds
-are moved outward by one ulp (``np.nextafter``). The transcendental functions of numpy
-are accurate to a few ulps (glibc: < 1 ulp; SVML builds: < 4 ulps); their bounds are
-moved outward by ``REL = 2**-48`` (16 ulps) relative plus the smallest normal number
-(underflow). Constants (Python floats, numpy arrays) are taken as exact: they define the
-function being enclosed. A bound that is exactly 0 because an operand is exactly the
-point 0 stays exactly 0 (0 * x, 0 + 0, sin 0 are exact), so a map with ``f(0) = 0``
-evaluated on the point 0 gives exactly the point 0: the certifier checks the
-equilibrium that way.
+Rounding. Every rounding error of the module's arithmetic is covered by one of the
+public outward steps below, each with its own argument, so that a new enclosure (here or
+in an estimator) reuses an argument instead of making one up:
+
+:func:`next_down`, :func:`next_up`
+    one ulp (``np.nextafter``): ``+ - * /`` and ``sqrt`` are correctly rounded in IEEE
+    754, so the real result lies within half an ulp of the computed one.
+:func:`widen_down`, :func:`widen_up`
+    ``REL = 2**-48`` (16 ulps) relative plus the smallest normal number (underflow): the
+    transcendental functions of numpy are accurate to a few ulps (glibc: < 1 ulp; SVML
+    builds: < 4 ulps), and so are integer powers.
+:func:`step_down`, :func:`step_up`
+    ``STEP = 2**-51`` (two ulps) relative plus ``ETA = 2**-960``: at least one ulp, for a
+    correctly rounded result, in two flops and no branch (the centre-radius conversions).
+
+Constants (Python floats, numpy arrays) are taken as exact: they define the function
+being enclosed. A bound that is exactly 0 because an operand is exactly the point 0
+stays exactly 0 (0 * x, 0 + 0, sin 0 are exact), so a map with ``f(0) = 0`` evaluated
+on the point 0 gives exactly the point 0: the certifier checks the equilibrium that way.
+
+Centre-radius form. A pair of float arrays ``(c, r)``, ``r >= 0``, stands for the real
+intervals ``[c - r, c + r]`` (c and r exact as stored): the form of long vectorized
+computations such as a network's layers (:func:`cr_matmul` is one BLAS product for the
+centres and one for the radii, where an endpoint :class:`Interval` product is a rounded
+sum per output; ``docs/certifier_arithmetic.md``). A centre is computed in
+round-to-nearest and its radius is widened once for every rounding of the result
+(:func:`cr_widen`): a result that is a sum of K terms t, each a product of at most five
+stored numbers, summed in any order, FMA or not, has a centre within ``(K + 4) u sum |t|``
+of the exact one (u = 2**-53; Higham, *Accuracy and Stability of Numerical Algorithms*,
+sec. 3.1), and the computed radius (sums and products of non-negative numbers) is at
+least the exact one times ``1 - (K + 4) u``. The widened radius ``(r + delta m) (1 +
+delta) + ETA``, m the computed ``sum |t|``, covers both when ``delta >= 2 (K + 8) u``
+(:func:`cr_delta` gives such a delta, a power of two so that ``delta m`` is exact, for
+K up to 32 k + 504 terms), and ``ETA = 2**-960`` covers the underflows: an operation
+below the normal range errs by at most 2**-1075 absolute, which the factors applied
+afterwards scale, and ETA leaves 2**115 for their product times the number of
+operations. Products of pairs (:func:`cr_mul`) leave the widening to the caller, who
+knows K.
 
 This module knows nothing of systems, gains or estimators.
 """
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -43,6 +73,20 @@ __all__ = [
     "Interval",
     "Dual",
     "REL",
+    "STEP",
+    "ETA",
+    "next_down",
+    "next_up",
+    "widen_down",
+    "widen_up",
+    "step_down",
+    "step_up",
+    "cr_from_bounds",
+    "cr_to_bounds",
+    "cr_mul",
+    "cr_matmul",
+    "cr_widen",
+    "cr_delta",
     "mat_mul",
     "mat_vec",
     "mat_transpose",
@@ -51,34 +95,193 @@ __all__ = [
     "bisect_widest",
 ]
 
-#: Relative outward widening of transcendental results (16 ulps).
-REL = 2.0**-48
-_TINY = np.finfo(float).tiny
 _PI = np.pi
 _TWO_PI = 2 * np.pi
 
 
-def _dn(x):
-    return np.nextafter(x, -np.inf)
+# ======================================================================================
+# Rounding primitives (see the module docstring for their arguments)
+# ======================================================================================
 
-
-def _up(x):
-    return np.nextafter(x, np.inf)
-
-
+#: Relative outward widening of results accurate to a few ulps (16 ulps).
+REL = 2.0**-48
+#: Relative outward step of :func:`step_down` / :func:`step_up` (two ulps).
+STEP = 2.0**-51
+#: Absolute floor of the steps and widenings of the centre-radius form: above the
+#: underflow error (at most 2**-1075 an operation) of any computation it covers.
+ETA = 2.0**-960
+_U = 2.0**-53
+_TINY = np.finfo(float).tiny
 _MAX = np.finfo(float).max
 
 
-def _wdn(x):
+def next_down(x):
+    """The float one ulp below ``x``: a lower bound of a correctly rounded result ``x``."""
+    return np.nextafter(x, -np.inf)
+
+
+def next_up(x):
+    """The float one ulp above ``x``: an upper bound of a correctly rounded result ``x``."""
+    return np.nextafter(x, np.inf)
+
+
+def widen_down(x):
+    """A lower bound of a real value whose float evaluation ``x`` is accurate to a few
+    ulps: ``x - (REL |x| + tiny)``, tiny the smallest normal number."""
     # an overflowed lower bound (+inf: the real value exceeds the largest float) widens
     # from the largest float, not to inf - inf = NaN
     m = np.minimum(x, _MAX)
     return m - (np.abs(m) * REL + _TINY)
 
 
-def _wup(x):
+def widen_up(x):
+    """An upper bound of a real value whose float evaluation ``x`` is accurate to a few
+    ulps: ``x + (REL |x| + tiny)``."""
     m = np.maximum(x, -_MAX)
     return m + (np.abs(m) * REL + _TINY)
+
+
+def step_down(x):
+    """A number at or below every real whose round-to-nearest is the finite ``x``:
+    ``x - (STEP |x| + ETA)``, at least one ulp below ``x``."""
+    return x - (np.abs(x) * STEP + ETA)
+
+
+def step_up(x):
+    """A number at or above every real whose round-to-nearest is the finite ``x``:
+    ``x + (STEP |x| + ETA)``."""
+    return x + (np.abs(x) * STEP + ETA)
+
+
+def cr_from_bounds(lo, hi):
+    """The centre-radius pair of the intervals ``[lo, hi]``.
+
+    Returns
+    -------
+    c : ndarray
+        The rounded midpoints.
+    r : ndarray
+        Radii reaching past both ends (the larger half-width stepped up by STEP and ETA).
+    """
+    c = 0.5 * (lo + hi)
+    r = np.maximum(hi - c, c - lo)
+    r *= 1.0 + STEP
+    r += ETA
+    return c, r
+
+
+def cr_to_bounds(c, r):
+    """Bounds ``(lo, hi)`` of the intervals of a centre-radius pair, stepped outward."""
+    return step_down(c - r), step_up(c + r)
+
+
+def cr_mul(ac, ar, bc, br, out=None):
+    """The product of two centre-radius pairs, before widening.
+
+    The real products lie within ``|ac| br + ar (|bc| + br)`` of ``ac bc``; both are
+    computed in round-to-nearest, and the caller widens the radius of the result it
+    builds from them with :func:`cr_widen` (``|ac bc|`` counts towards its m).
+
+    Parameters
+    ----------
+    ac, ar, bc, br : ndarray
+        Centres and radii of the factors (broadcast together).
+    out : tuple of two ndarray, optional
+        Arrays for the centre and the radius; ``(bc, br)`` computes in place.
+
+    Returns
+    -------
+    c, r : ndarray
+        The centre and the radius of the product.
+    """
+    r = np.abs(bc)
+    r += br
+    r *= ar
+    if out is None:
+        r += np.abs(ac) * br
+        return ac * bc, r
+    oc, orad = out
+    np.multiply(np.abs(ac), br, out=orad)
+    orad += r
+    np.multiply(ac, bc, out=oc)
+    return oc, orad
+
+
+def cr_widen(r, m, delta, overwrite=False):
+    """The radius ``r`` of a computed centre-radius result widened for its rounding.
+
+    Parameters
+    ----------
+    r : ndarray
+        The computed radius.
+    m : ndarray
+        The computed sum of the absolute values of the centre's terms.
+    delta : float
+        A widening of :func:`cr_delta` for the result's number of terms.
+    overwrite : bool, optional
+        Compute in place: the result in ``r``, ``m`` spent as scratch.
+
+    Returns
+    -------
+    ndarray
+        ``(r + delta m) (1 + delta) + ETA``: at least the exact radius plus the centre's
+        error (the module docstring).
+    """
+    if overwrite:
+        m *= delta
+        r += m
+        out = r
+    else:
+        out = r + delta * m
+    out *= 1.0 + delta
+    out += ETA
+    return out
+
+
+def cr_matmul(c, r, W, delta, abs_W=None):
+    """Centre-radius rows times a constant matrix, widened.
+
+    The radius is ``((|c| delta + r) |W|) (1 + delta) + ETA``: :func:`cr_widen` of
+    ``r |W|`` with ``m = |c| |W|``, both in one product (``|W|`` is exact). The rows are
+    multiplied as one (rows, k) matrix whatever the leading shape, so a row's rounding is
+    that of the whole call.
+
+    Parameters
+    ----------
+    c, r : ndarray (..., k)
+        Centres and radii of the rows.
+    W : ndarray (k, m)
+        The matrix, exact as stored.
+    delta : float
+        At least :func:`cr_delta` (k).
+    abs_W : ndarray (k, m), optional
+        ``|W|``, when the caller keeps it.
+
+    Returns
+    -------
+    c, r : ndarray (..., m)
+        The centres and the widened radii of the products.
+    """
+    k = c.shape[-1]
+    shape = c.shape[:-1] + (W.shape[-1],)
+    centre = (c.reshape(-1, k) @ W).reshape(shape)
+    t = np.abs(c)
+    t *= delta
+    t += r
+    radius = (t.reshape(-1, k) @ (np.abs(W) if abs_W is None else abs_W)).reshape(shape)
+    radius *= 1.0 + delta
+    radius += ETA
+    return centre, radius
+
+
+def cr_delta(k: int) -> float:
+    """The relative widening of :func:`cr_widen` for results of up to 32 k + 504 terms.
+
+    A power of two (so that ``delta m`` is exact), at least ``64 (k + 16) u`` (u =
+    2**-53: twice the ``(K + 8) u`` the module docstring asks for K = 32 k + 504 terms)
+    and at least 2**-40 (the value for k up to 112).
+    """
+    return max(2.0**-40, 2.0 ** math.ceil(math.log2(64 * (k + 16) * _U)))
 
 
 def _bounds(x):
@@ -249,7 +452,7 @@ def _i_add(a, b):
     blo, bhi = _bounds(b)
     lo, hi = alo + blo, ahi + bhi
     # a float sum is 0 only when it is exact
-    return Interval(np.where(lo == 0, 0.0, _dn(lo)), np.where(hi == 0, 0.0, _up(hi)))
+    return Interval(np.where(lo == 0, 0.0, next_down(lo)), np.where(hi == 0, 0.0, next_up(hi)))
 
 
 def _i_neg(a):
@@ -278,7 +481,7 @@ def _i_mul(a, b):
     with np.errstate(invalid="ignore"):
         lo = np.where(np.isnan(lo), -np.inf, lo)  # 0 * inf
         hi = np.where(np.isnan(hi), np.inf, hi)
-    return Interval(_keep0(_dn(lo), lo, exact), _keep0(_up(hi), hi, exact))
+    return Interval(_keep0(next_down(lo), lo, exact), _keep0(next_up(hi), hi, exact))
 
 
 def _i_div(a, b):
@@ -292,7 +495,7 @@ def _i_div(a, b):
     lo = np.where(spans0 | np.isnan(lo), -np.inf, lo)
     hi = np.where(spans0 | np.isnan(hi), np.inf, hi)
     exact = _zero(alo, ahi) & ~spans0
-    return Interval(_keep0(_dn(lo), lo, exact), _keep0(_up(hi), hi, exact))
+    return Interval(_keep0(next_down(lo), lo, exact), _keep0(next_up(hi), hi, exact))
 
 
 def _i_square(a):
@@ -301,7 +504,7 @@ def _i_square(a):
     mn = np.where(lo >= 0, l2, np.where(hi <= 0, h2, 0.0))
     mx = np.maximum(l2, h2)
     exact = _zero(lo, hi)
-    return Interval(np.maximum(_keep0(_dn(mn), mn, exact | (mn == 0)), 0.0), _keep0(_up(mx), mx, exact))
+    return Interval(np.maximum(_keep0(next_down(mn), mn, exact | (mn == 0)), 0.0), _keep0(next_up(mx), mx, exact))
 
 
 def _int_exponent(p):
@@ -333,7 +536,7 @@ def _i_power(a, p):
         rlo = np.where(holds0, 0.0, np.minimum(np.abs(lo), np.abs(hi)) ** k)
         rhi = m**k
         exact_lo = exact | holds0
-    return Interval(_keep0(_wdn(rlo), rlo, exact_lo), _keep0(_wup(rhi), rhi, exact))
+    return Interval(_keep0(widen_down(rlo), rlo, exact_lo), _keep0(widen_up(rhi), rhi, exact))
 
 
 def _monotone(fn, lower=-np.inf, upper=np.inf, odd=True):
@@ -345,7 +548,7 @@ def _monotone(fn, lower=-np.inf, upper=np.inf, odd=True):
             rlo, rhi = fn(lo), fn(hi)
         exact = _zero(lo, hi) if odd else None
         return Interval(
-            np.maximum(_keep0(_wdn(rlo), rlo, exact), lower), np.minimum(_keep0(_wup(rhi), rhi, exact), upper)
+            np.maximum(_keep0(widen_down(rlo), rlo, exact), lower), np.minimum(_keep0(widen_up(rhi), rhi, exact), upper)
         )
 
     return impl
@@ -368,8 +571,8 @@ def _i_sin(a, shift=0.0):
     rlo, rhi = np.minimum(slo, shi), np.maximum(slo, shi)
     # sin peaks at pi/2 + 2 k pi, cos at 2 k pi (phase shifted by -pi/2)
     top = _PI / 2 - shift
-    rhi = np.where(_hits(lo, hi, top, _TWO_PI), 1.0, _wup(rhi))
-    rlo = np.where(_hits(lo, hi, top - _PI, _TWO_PI), -1.0, _wdn(rlo))
+    rhi = np.where(_hits(lo, hi, top, _TWO_PI), 1.0, widen_up(rhi))
+    rlo = np.where(_hits(lo, hi, top - _PI, _TWO_PI), -1.0, widen_down(rlo))
     rlo, rhi = np.maximum(rlo, -1.0), np.minimum(rhi, 1.0)
     ex = _zero(lo, hi)
     if shift == 0.0:
@@ -392,7 +595,7 @@ def _i_sqrt(a):
     lo, hi = _bounds(a)
     with np.errstate(invalid="ignore"):
         rlo, rhi = np.sqrt(lo), np.sqrt(hi)  # NaN (undecided) where the interval reaches below 0
-    return Interval(np.where(rlo == 0, 0.0, np.maximum(_dn(rlo), 0.0)), _up(rhi))
+    return Interval(np.where(rlo == 0, 0.0, np.maximum(next_down(rlo), 0.0)), next_up(rhi))
 
 
 def _i_abs(a):

@@ -1,6 +1,5 @@
-"""The verified certifier: interval arithmetic, enclosures and proofs audited by simulation."""
-
-from fractions import Fraction
+"""The verified certifier: enclosures and proofs audited by simulation (the interval
+arithmetic itself: tests/test_interval.py)."""
 
 import numpy as np
 import pytest
@@ -8,114 +7,10 @@ import pytest
 import roacompare as rc
 from roacompare.certify import VerificationUnavailable
 from roacompare.compare import invariance
-from roacompare.interval import Dual, Interval, quadratic_range
+from roacompare.interval import Dual, Interval
 from roacompare.testing import cubic_system
 
 RNG = np.random.default_rng(12)
-
-
-def _boxes(m=4000, scale=3.0):
-    c = RNG.uniform(-scale, scale, m)
-    w = RNG.uniform(0, 1, m) * RNG.choice([0.0, 1e-9, 1e-3, 0.3, 2.0], m)
-    return c - w, c + w
-
-
-def _samples(lo, hi, k=40):
-    t = RNG.uniform(0, 1, (k,) + lo.shape)
-    t[0], t[1] = 0.0, 1.0  # the end points too
-    return np.clip(lo + t * (hi - lo), lo, hi)
-
-
-UNARY = {
-    "sin": np.sin,
-    "cos": np.cos,
-    "tanh": np.tanh,
-    "exp": np.exp,
-    "arctan": np.arctan,
-    "square": np.square,
-    "abs": np.abs,
-    "neg": lambda x: -x,
-    "tan": lambda x: np.tan(0.45 * x),
-    "sqrt": lambda x: np.sqrt(np.square(x) + 1.0),
-    "cube": lambda x: x**3,
-    "pow4": lambda x: x**4,
-    "inverse": lambda x: 1.0 / (x * x + 0.5),
-    "poly": lambda x: 0.3 * x * x - 2.0 * x + 1.0,
-    "clip": lambda x: np.clip(2.0 * x, -1.0, 1.5),
-    "minmax": lambda x: np.maximum(np.minimum(x, 1.0), -0.5),
-}
-
-
-@pytest.mark.parametrize("name", sorted(UNARY))
-def test_interval_functions_enclose_sampled_values(name):
-    fn = UNARY[name]
-    lo, hi = _boxes()
-    r = fn(Interval(lo, hi))
-    v = fn(_samples(lo, hi))
-    assert np.all((r.lo <= v) & (v <= r.hi)), name
-    # point inputs give tight results (a few ulps), not [-inf, inf]
-    p = fn(Interval(lo))
-    assert np.all(p.hi - p.lo <= 1e-12 * (1 + np.abs(p.lo)))
-
-
-@pytest.mark.parametrize("name", sorted(UNARY))
-def test_dual_derivatives_enclose_sampled_derivatives(name):
-    fn = UNARY[name]
-    if name in ("clip", "minmax", "abs"):
-        pytest.skip("not differentiable everywhere; clip's slope enclosure is tested on the closed loop")
-    lo, hi = _boxes(1000, 2.0)
-    d = fn(Dual.variables(lo[:, None], hi[:, None]))
-    x = _samples(lo, hi, 10)
-    e = 1e-6
-    fd = (fn(x + e) - fn(x - e)) / (2 * e)
-    slack = 1e-5 * (1 + np.abs(fd))
-    assert np.all((d.d.lo[:, 0, 0] - slack <= fd) & (fd <= d.d.hi[:, 0, 0] + slack)), name
-    assert np.all((d.v.lo <= fn(x)[..., None]) & (fn(x)[..., None] <= d.v.hi))
-
-
-def test_binary_operations_and_rounding():
-    alo, ahi = _boxes()
-    blo, bhi = _boxes()
-    A, B = Interval(alo, ahi), Interval(blo, bhi)
-    a, b = _samples(alo, ahi), _samples(blo, bhi)
-    for op in (np.add, np.subtract, np.multiply):
-        r = op(A, B)
-        assert np.all((r.lo <= op(a, b)) & (op(a, b) <= r.hi))
-    away = np.abs(blo) > 0.5
-    safe = Interval(np.where(away, blo, 0.5), np.where(away, np.maximum(bhi, blo), 1.0))
-    safe = Interval(np.minimum(safe.lo, safe.hi), np.maximum(safe.lo, safe.hi))
-    q = A / safe
-    bs = np.clip(b, safe.lo, safe.hi)
-    ok = np.sign(safe.lo) == np.sign(safe.hi)
-    assert np.all(((q.lo <= a / bs) & (a / bs <= q.hi))[:, ok])
-    # outward rounding: 0.1 + 0.2 in floats is not the real sum of the two floats, the
-    # interval contains the real one
-    s = Interval(0.1) + Interval(0.2)
-    exact = Fraction(0.1) + Fraction(0.2)
-    assert Fraction(float(s.lo)) <= exact <= Fraction(float(s.hi)) and s.lo < s.hi
-    m = Interval(1.0 / 3.0) * 3.0
-    exact = Fraction(1.0 / 3.0) * 3
-    assert Fraction(float(m.lo)) <= exact <= Fraction(float(m.hi))
-    # the point 0 stays exactly 0 through operations that map it to 0
-    z = Interval(np.zeros(3))
-    for r in (z * 7.3, np.sin(z) + np.tan(z) * 2.0, np.arctan(z) - np.tanh(z), z / 3.0):
-        assert np.all(r.lo == 0) and np.all(r.hi == 0)
-    # an odd power whose lower bound underflows stays below the real one (a cube of
-    # -1e-200 is about -1e-600, below -0.0), and the point 0 still maps to exactly 0
-    for k in (3, 5):
-        c = Interval(-1e-200, 1e-3) ** k
-        assert c.lo < 0 and Fraction(float(c.lo)) <= Fraction(-1e-200) ** k
-        assert Fraction(float(c.hi)) >= Fraction(1e-3) ** k
-        assert (Interval(0.0) ** k).lo == 0 and (Interval(0.0) ** k).hi == 0
-    assert (Interval(-1e-200, 1e-3) ** 4).lo == 0
-    # undecided or unsupported operations fail loudly
-    with pytest.raises(TypeError, match="undecided"):
-        bool(A > 0)
-    with pytest.raises(TypeError, match="sinh"):
-        np.sinh(A)
-    # division by an interval containing 0 is unbounded, not wrong
-    d = Interval(1.0) / Interval(-1.0, 1.0)
-    assert d.lo == -np.inf and d.hi == np.inf
 
 
 @pytest.mark.parametrize("name", rc.benchmarks())
@@ -147,25 +42,21 @@ def test_closed_loop_enclosures_on_the_benchmarks(name):
     assert np.all(z.lo == 0) and np.all(z.hi == 0)  # the equilibrium, exactly
 
 
-def test_quadratic_range_is_exact_and_rigorous():
+def test_quadratic_form_gradient_enclosure():
+    """quadratic_form's gradient enclosure holds sampled gradients, box corners included
+    (interval.quadratic_range, its value enclosure: tests/test_interval.py)."""
     for n in (1, 2, 3):
         A = RNG.normal(size=(n, n))
         P = A @ A.T + 0.1 * np.eye(n)
         c = RNG.uniform(-2, 2, (300, n))
         w = RNG.uniform(0, 1, (300, n))
         lo, hi = c - w, c + w
-        vlo, vhi = quadratic_range(P, lo, hi)
-        x = _samples(lo, hi, 400)
-        v = np.einsum("...i,ij,...j->...", x, P, x)
-        tol = 1e-13 * (1 + np.abs(v).max(0))  # the float evaluation of v rounds too
-        assert np.all((vlo <= v.min(0) + tol) & (v.max(0) - tol <= vhi))
-        # exact: the sampled extremes come close to the bounds (vertices are sampled exactly
-        # only for n = 1; the minimum over a face is approached by the samples)
-        span = vhi - vlo + 1e-12
-        assert np.median((v.min(0) - vlo) / span) < 0.05 and np.median((vhi - v.max(0)) / span) < 0.2
+        t = RNG.uniform(0, 1, (50, 300, n))
+        t[0], t[1] = 0.0, 1.0
+        x = np.clip(lo + t * (hi - lo), lo, hi)
         V = rc.quadratic_form(P)
         glo, ghi = V.gradient_enclose(lo, hi)
-        gx = V.gradient(x[:50])
+        gx = V.gradient(x)
         assert np.all((glo <= gx) & (gx <= ghi))
 
 
@@ -487,19 +378,8 @@ def test_an_undecided_enclosure_proves_nothing():
     assert float(c.level) <= face_min
 
 
-def test_interval_overflow_far_arguments_and_asymmetric_forms():
-    with np.errstate(all="ignore"):
-        # an overflowing bound is the largest float, never NaN
-        e = np.exp(Interval(710.0, 711.0))
-        cube, neg = Interval(1e103, 2e103) ** 3, Interval(-2e103, -1e103) ** 3
-    big = np.finfo(float).max
-    assert big * 0.99 < e.lo < big and e.hi == np.inf
-    assert big * 0.99 < cube.lo < big and -big < neg.hi < -big * 0.99
-    # sin of an interval around a trough -pi/2 + 2 pi k, k = 1592012753 (checked at 300
-    # bits): its lower bound is -1 (the quotient by 2 pi rounds by more than 1e-9 periods)
-    r = np.sin(Interval(np.array([10002911136.921328]), np.array([10002911136.92133])))
-    assert r.lo[0] == -1.0
-    # a non-symmetric P: quadratic_form's hooks are those of its symmetric part
+def test_asymmetric_quadratic_forms():
+    """A non-symmetric P: quadratic_form's hooks are those of its symmetric part."""
     P = np.array([[2.0, 1.0], [0.0, 2.0]])
     V = rc.quadratic_form(P)
     x = np.array([[1.0, 1.0]])
@@ -509,5 +389,3 @@ def test_interval_overflow_far_arguments_and_asymmetric_forms():
     glo, ghi = V.gradient_enclose(x, x)
     assert np.all(glo <= [5.0, 5.0]) and np.all([5.0, 5.0] <= ghi)
     assert np.array_equal(V.hessian_enclose(x, x)[0][0], [[4.0, 1.0], [1.0, 4.0]])
-    with pytest.raises(ValueError, match="symmetric"):
-        quadratic_range(P, x, x)

@@ -20,8 +20,20 @@ import numpy as np
 import torch
 
 from roacompare.certify import VerificationUnavailable
-from roacompare.interval import REL as _REL
-from roacompare.interval import bisect_widest
+from roacompare.interval import (
+    ETA,
+    STEP,
+    Interval,
+    bisect_widest,
+    cr_delta,
+    cr_from_bounds,
+    cr_matmul,
+    cr_mul,
+    cr_to_bounds,
+    cr_widen,
+    step_down,
+    step_up,
+)
 
 from .config import ACTIVATIONS, DTYPES, NeuralConfig
 
@@ -38,7 +50,6 @@ __all__ = [
     "worker_threads",
 ]
 
-_TINY = np.finfo(np.float64).tiny
 _ACTIVATIONS = {"tanh": torch.tanh, "leaky_relu": torch.nn.functional.leaky_relu}
 _DTYPES = {"float64": torch.float64, "float32": torch.float32}
 assert set(_ACTIVATIONS) == set(ACTIVATIONS) and set(_DTYPES) == set(DTYPES)
@@ -517,73 +528,21 @@ def lyapunov_function(kernels, config: NeuralConfig, scale) -> NetworkFunction:
 # Rigorous enclosures over boxes: the hooks of the ``verified`` certifier
 # ======================================================================================
 #
-# Centre-radius arithmetic. A quantity over a box is a pair of float arrays (c, r), r >= 0,
-# standing for the real interval [c - r, c + r] (c and r exact as stored). Each layer
-# computes its centres in round-to-nearest and widens every output radius once for what
-# the rounding can have moved (:func:`_widen`): an output is a sum of k terms t (k at most
-# the widest layer, or at most 15 Faa di Bruno / 8 Leibniz terms), each a product of at
-# most five stored numbers, so its centre is off by at most (k + 8) u sum |t| (u = 2**-53;
-# Higham's bound, any summation order, FMA or not), plus a share of the same relative
-# order of the radius for the rounded centres a radius formula takes as exact, and its
-# computed radius (sums and products of non-negative numbers) is at least the exact one
-# times 1 - (k + 8) u. The radius becomes ``(r + d m) (1 + d) + eta``, m the computed sum of
-# |t|: with d = ``delta`` >= 64 (k + 16) u (2**-40 up to widths of 100) that covers the
-# centre's error and the radius's rounding, and eta = 2**-960 every underflow. The product
-# with the constant W is of the same form (k = the layer's input width). tanh is numpy's
-# (glibc / SVML: < 4 ulps), widened as :mod:`roacompare.interval` widens it (``REL`` = 16
-# ulps relative plus the smallest normal); its derivatives tanh^(j), polynomials in
-# y = tanh (``_SIGMA``), are ranged from the enclosure of y exactly (ends and interior
-# critical points) and widened by 2**-40 absolute (their float evaluation errs by less
-# than 200 u for |y| <= 1). Conversions between bounds and centre-radius step outward by
-# 2**-51 relative (two ulps) plus eta (:func:`_lower`, :func:`_upper`, :func:`_to_cr`).
+# Centre-radius arithmetic (:mod:`roacompare.interval`'s form and rounding argument, which
+# docs/certifier_arithmetic.md relates to the endpoint intervals): every quantity over a
+# box is a pair (c, r). Each layer computes its centres in round-to-nearest and widens
+# every output radius once (:func:`cr_matmul`, :func:`cr_widen`) with delta =
+# ``cr_delta`` of the widest layer: an output is a sum over a layer's inputs, or of at
+# most 15 Faa di Bruno terms, or of 8 Leibniz products summed over a layer's units, each
+# term a product of at most five stored numbers, so within the 32 k + 504 terms that
+# delta covers. tanh is :mod:`roacompare.interval`'s (numpy's, widened by ``REL``); its
+# derivatives tanh^(j), polynomials in y = tanh (``_SIGMA``), are ranged from the
+# enclosure of y exactly (ends and interior critical points) and widened by 2**-40
+# absolute (their float evaluation errs by less than 200 u for |y| <= 1). Conversions
+# between bounds and centre-radius step outward by ``STEP`` relative plus ``ETA``
+# (:func:`cr_from_bounds`, :func:`cr_to_bounds`, :func:`step_down`, :func:`step_up`).
 
-_ETA = 2.0**-960  # absolute floor of every widening: above any underflow error
 _ABS = 2.0**-40  # absolute widening of tanh^(j)(a) ranged from y = tanh(a)
-_ULP = 2.0**-51  # relative outward step of _lower / _upper (two ulps)
-_U = 2.0**-53
-
-
-def _widen(r, m, delta):
-    """The radius r of a computed centre-radius result widened for rounding (see above):
-    ``m`` is the computed sum of the absolute values of the centre's terms."""
-    out = r + delta * m
-    out *= 1.0 + delta
-    out += _ETA
-    return out
-
-
-def _lower(x):
-    """A number at or below every real whose round-to-nearest is x (x - 2**-51 |x| - eta:
-    cheaper than ``np.nextafter`` and at least one ulp below)."""
-    return x - (np.abs(x) * _ULP + _ETA)
-
-
-def _upper(x):
-    """A number at or above every real whose round-to-nearest is x."""
-    return x + (np.abs(x) * _ULP + _ETA)
-
-
-def _to_cr(lo, hi):
-    """Centre-radius pair enclosing [lo, hi] (the midpoint, the radius rounded up)."""
-    c = 0.5 * (lo + hi)
-    r = np.maximum(hi - c, c - lo)
-    r *= 1.0 + _ULP
-    r += _ETA
-    return c, r
-
-
-def _to_bounds(c, r):
-    """[lo, hi] enclosing the centre-radius pair."""
-    return _lower(c - r), _upper(c + r)
-
-
-def _pmul(ac, ar, bc, br):
-    """Product of centre-radius pairs, before widening: ``ac bc +- (|ac| br + ar (|bc| + br))``."""
-    r = np.abs(bc)
-    r += br
-    r *= ar
-    r += np.abs(ac) * br
-    return ac * bc, r
 
 
 def _set_partitions(elems):
@@ -674,7 +633,7 @@ class _Enclosure:
         if self.s.shape != (n,) or not np.all(self.s > 0) or not np.all(np.isfinite(self.s)):
             raise ValueError("the enclosures need a positive, finite input scaling per state")
         dmax = max(max(w.shape) for w in self.Wt)
-        self.delta = max(2.0**-40, 2.0 ** math.ceil(math.log2(64 * (dmax + 16) * _U)))
+        self.delta = cr_delta(dmax)
         self.rows = rows = _multi_indices(n, MAX_ORDER)
         self.row = row = {t: k for k, t in enumerate(rows)}
         self.q = [sum(1 for t in rows if len(t) <= o) for o in range(MAX_ORDER + 1)]
@@ -727,9 +686,9 @@ class _Enclosure:
         as bounds; exact (radius 0) along a coordinate where the box is the point 0."""
         zlo, zhi = lo * self.s, hi * self.s
         exact = (zlo == zhi) & (zlo == 0)
-        zlo = np.where(exact, zlo, _lower(zlo))
-        zhi = np.where(exact, zhi, _upper(zhi))
-        zc, zr = _to_cr(zlo, zhi)
+        zlo = np.where(exact, zlo, step_down(zlo))
+        zhi = np.where(exact, zhi, step_up(zhi))
+        zc, zr = cr_from_bounds(zlo, zhi)
         return np.where(exact, 0.0, zc), np.where(exact, 0.0, zr), zlo, zhi
 
     # -- propagation --------------------------------------------------------------------
@@ -737,23 +696,15 @@ class _Enclosure:
         """One layer on the stacked rows: (M, q, d_in) -> (M, q, d_out)."""
         d = self.delta
         M, q, _ = S_c.shape
-        Bc = (S_c.reshape(M * q, -1) @ self.Wt[l]).reshape(M, q, -1)
-        tmp = np.abs(S_c)
-        tmp *= d
-        tmp += S_r
-        Br = (tmp.reshape(M * q, -1) @ self.absWt[l]).reshape(M, q, -1)
-        Br *= 1.0 + d
-        Br += _ETA
-        bc, br = Bc[:, 0], Br[:, 0]
-        ylo, yhi = np.tanh(_lower(bc - br)), np.tanh(_upper(bc + br))
-        ylo -= np.abs(ylo) * _REL + _TINY
-        yhi += np.abs(yhi) * _REL + _TINY
-        np.maximum(ylo, -1.0, out=ylo)
-        np.minimum(yhi, 1.0, out=yhi)
-        yc, yr = _to_cr(ylo, yhi)
+        Bc, Br = cr_matmul(S_c, S_r, self.Wt[l], d, self.absWt[l])
+        y = np.tanh(Interval(*cr_to_bounds(Bc[:, 0], Br[:, 0])))
+        ylo, yhi = y.lo, y.hi
+        yc, yr = cr_from_bounds(ylo, yhi)
         if order == 0:
             return yc[:, None], yr[:, None]
-        sig = [None] + [tuple(a[:, None] for a in _to_cr(*_sigma_range(j, ylo, yhi))) for j in range(1, order + 1)]
+        sig = [None] + [
+            tuple(a[:, None] for a in cr_from_bounds(*_sigma_range(j, ylo, yhi))) for j in range(1, order + 1)
+        ]
         n1 = 1 + self.n
         # the Faa di Bruno terms with two or more blocks, from the pre-activation rows
         # (before they are scaled in place below): centre, radius, sum of |terms|
@@ -767,7 +718,7 @@ class _Enclosure:
                     F, count = self.faa[g, b]
                     pc, pr = Bc[:, F[:, 0]], Br[:, F[:, 0]]
                     for f in range(1, b):
-                        pc, pr = _pmul(pc, pr, Bc[:, F[:, f]], Br[:, F[:, f]])
+                        pc, pr = cr_mul(pc, pr, Bc[:, F[:, f]], Br[:, F[:, f]])
                     # tanh^(b) times the sum of the row's products (count of them): its
                     # rounding is within |tanh^(b)| times the sum of |products|
                     shape = (M, R, count, -1)
@@ -778,30 +729,21 @@ class _Enclosure:
                     else:
                         pc, pr = pc.reshape(M, R, -1), pr.reshape(M, R, -1)
                         pm = np.abs(pc)
-                    tc, tr = _pmul(sc, sr, pc, pr)
+                    tc, tr = cr_mul(sc, sr, pc, pr)
                     Ec[:, rows] += tc
                     Er[:, rows] += tr
                     pm *= np.abs(sc) + sr
                     Em[:, rows] += pm
-        # every derivative row times s1, in place: centre c1 D, radius |c1| Dr + r1 (|D| + Dr)
+        # every derivative row times s1, in place
         c1, r1 = sig[1]
         c1 = np.abs(c1)  # (c1 >= 0 already: tanh' >= 0 up to _ABS)
-        Dc, Dr = Bc[:, 1:], Br[:, 1:]
-        tmp = np.abs(Dc)
-        tmp += Dr
-        tmp *= r1
-        Dr *= c1
-        Dr += tmp
-        Dc *= c1
-        np.abs(Dc, out=tmp)  # m: the sum of |terms| of each centre
+        Dc, Dr = cr_mul(c1, r1, Bc[:, 1:], Br[:, 1:], out=(Bc[:, 1:], Br[:, 1:]))
+        m = np.abs(Dc)  # the sum of |terms| of each centre
         if order >= 2:
-            tmp[:, n1 - 1 :] += Em
+            m[:, n1 - 1 :] += Em
             Dc[:, n1 - 1 :] += Ec
             Dr[:, n1 - 1 :] += Er
-        tmp *= d
-        Dr += tmp
-        Dr *= 1.0 + d
-        Dr += _ETA
+        cr_widen(Dr, m, d, overwrite=True)
         Bc[:, 0], Br[:, 0] = yc, yr
         return Bc, Br
 
@@ -825,8 +767,8 @@ class _Enclosure:
     def _square_sum(self, pc, pr):
         a = np.maximum(np.abs(pc) - pr, 0.0)
         b = np.abs(pc) + pr
-        lo = np.sum(a * a, axis=-1) * (1.0 - self.delta) - _ETA
-        hi = np.sum(b * b, axis=-1) * (1.0 + self.delta) + _ETA
+        lo = np.sum(a * a, axis=-1) * (1.0 - self.delta) - ETA
+        hi = np.sum(b * b, axis=-1) * (1.0 + self.delta) + ETA
         return np.maximum(lo, 0.0), hi
 
     def derivatives(self, zc, zr, order):
@@ -843,11 +785,11 @@ class _Enclosure:
             for g in range(1, order + 1):
                 A, B = self.leibniz[g]
                 R = A.shape[0]
-                pc, pr = _pmul(S_c[:, A.ravel()], S_r[:, A.ravel()], S_c[:, B.ravel()], S_r[:, B.ravel()])
+                pc, pr = cr_mul(S_c[:, A.ravel()], S_r[:, A.ravel()], S_c[:, B.ravel()], S_r[:, B.ravel()])
                 m = np.abs(pc).reshape(m_, R, -1).sum(axis=-1)
                 cols = slice(self.q[g - 1] - 1, self.q[g] - 1)
                 dc[sl, cols] = 2.0 * pc.reshape(m_, R, -1).sum(axis=-1)
-                dr[sl, cols] = 2.0 * _widen(pr.reshape(m_, R, -1).sum(axis=-1), m, self.delta)
+                dr[sl, cols] = 2.0 * cr_widen(pr.reshape(m_, R, -1).sum(axis=-1), m, self.delta)
         return vlo, vhi, dc, dr
 
     def _value(self, zc, zr):
@@ -893,13 +835,13 @@ class _Enclosure:
                 quad = np.sum(mag(dc, dr, up2) * br[:, None, :, None] * br[:, None, None, :], axis=(-1, -2))
                 spread += 0.5 * quad
             spread *= 1.0 + self.delta
-            spread += _ETA
+            spread += ETA
             rad = cr[:, cols] + spread
-            rad *= 1.0 + _ULP  # the sum's rounding
+            rad *= 1.0 + STEP  # the sum's rounding
             nc, nr = dc[:, cols], dr[:, cols]
-            lo = np.maximum(_lower(cc[:, cols] - rad), _lower(nc - nr))
-            hi = np.minimum(_upper(cc[:, cols] + rad), _upper(nc + nr))
-            out_c[sel], out_r[sel] = _to_cr(lo, hi)
+            lo = np.maximum(step_down(cc[:, cols] - rad), step_down(nc - nr))
+            hi = np.minimum(step_up(cc[:, cols] + rad), step_up(nc + nr))
+            out_c[sel], out_r[sel] = cr_from_bounds(lo, hi)
         return out_c, out_r
 
     # -- the hooks ------------------------------------------------------------------------
@@ -917,9 +859,9 @@ class _Enclosure:
             bc, br = zc[box], zr[box]
             nlo, nhi, gc, gr = self.derivatives(bc, br, 1)
             clo, chi = self._value(bc, np.zeros_like(bc))
-            spread = np.sum((np.abs(gc) + gr) * br, axis=-1) * (1.0 + self.delta) + _ETA
-            vlo[box] = np.maximum(np.maximum(nlo, _lower(clo - spread)), 0.0)
-            vhi[box] = np.minimum(nhi, _upper(chi + spread))
+            spread = np.sum((np.abs(gc) + gr) * br, axis=-1) * (1.0 + self.delta) + ETA
+            vlo[box] = np.maximum(np.maximum(nlo, step_down(clo - spread)), 0.0)
+            vhi[box] = np.minimum(nhi, step_up(chi + spread))
             ctr_hi[box] = chi
         return vlo, vhi, ctr_hi
 
@@ -967,7 +909,7 @@ class _Enclosure:
             phi.append(np.stack([edges[i][idx[:, i] + 1] for i in range(n)], -1))
             owner.append(np.full(len(idx), b))
         owner, plo, phi = np.concatenate(owner), np.concatenate(plo), np.concatenate(phi)
-        lo_p, hi_p, ctr = self._small(*_to_cr(plo, phi))
+        lo_p, hi_p, ctr = self._small(*cr_from_bounds(plo, phi))
         np.maximum.at(vhi, owner, hi_p)
         best = np.full(B, np.inf)
         np.minimum.at(best, owner, ctr)
@@ -980,7 +922,7 @@ class _Enclosure:
             # bisect each live piece along its widest axis
             owner = np.concatenate([owner, owner])
             plo, phi = bisect_widest(plo, phi)
-            lo_p, _, ctr = self._small(*_to_cr(plo, phi))
+            lo_p, _, ctr = self._small(*cr_from_bounds(plo, phi))
             np.minimum.at(best, owner, ctr)
         np.minimum.at(vlo, owner, lo_p)
         return vlo, vhi
@@ -991,7 +933,7 @@ class _Enclosure:
         gc, gr = self._centred(zc, zr, 1)
         # grad_x V = inv_scale * grad_z V
         c = gc * self.s
-        glo, ghi = _to_bounds(c, _widen(gr * self.s, np.abs(c), self.delta))
+        glo, ghi = cr_to_bounds(c, cr_widen(gr * self.s, np.abs(c), self.delta))
         origin = np.all((lo == 0) & (hi == 0), axis=-1)
         glo[origin], ghi[origin] = 0.0, 0.0  # grad V(0) = 2 J(0)^T phi(0) = 0 exactly
         return glo.reshape(shape + (self.n,)), ghi.reshape(shape + (self.n,))
@@ -1007,9 +949,9 @@ class _Enclosure:
         si = self.s[[i for i, _ in pairs]]
         sj = self.s[[j for _, j in pairs]]
         c = hc * si
-        r = _widen(hr * si, np.abs(c), self.delta)
+        r = cr_widen(hr * si, np.abs(c), self.delta)
         c2 = c * sj
-        plo, phi = _to_bounds(c2, _widen(r * sj, np.abs(c2), self.delta))
+        plo, phi = cr_to_bounds(c2, cr_widen(r * sj, np.abs(c2), self.delta))
         n = self.n
         Hlo, Hhi = np.empty((len(lo), n, n)), np.empty((len(lo), n, n))
         for p, (i, j) in enumerate(pairs):
