@@ -36,7 +36,24 @@ from .certify import MODES, Certificate, certify_lyapunov, certify_values, odd_s
 from .closedloop import STABILITY_MARGIN, ClosedLoop, as_gain, as_gains, as_states, rk4_held, rk4_step
 from .estimator import EstimationError, ModeHandoff, RoaEstimate, RoaEstimator, Status, check_count, quadratic_form
 from .grid import StateGrid
-from .interval import REL, Dual, Interval, bisect_widest, is_positive_definite, mat_vec
+from .interval import (
+    ETA,
+    REL,
+    STEP,
+    Dual,
+    Interval,
+    bisect_widest,
+    cr_delta,
+    cr_from_bounds,
+    cr_matmul,
+    cr_mul,
+    cr_to_bounds,
+    cr_widen,
+    is_positive_definite,
+    mat_vec,
+    step_down,
+    step_up,
+)
 from .lqr import cost_matrix, lqr_gain, strict_cost_matrix
 from .reference import reference_roa, reference_roas, simulate_membership
 from .registry import PluginWarning, register_estimator, register_system
@@ -64,6 +81,16 @@ __all__ = [
     "Interval",
     "Dual",
     "REL",
+    "STEP",
+    "ETA",
+    "step_down",
+    "step_up",
+    "cr_from_bounds",
+    "cr_to_bounds",
+    "cr_mul",
+    "cr_matmul",
+    "cr_widen",
+    "cr_delta",
     "bisect_widest",
     "mat_vec",
     "is_positive_definite",
