@@ -26,7 +26,7 @@ class QuadraticEstimator(RoaEstimator):
     weighs only the pitch angle and there is one input): the LQR cost's decrease is then
     only semidefinite, zero along null(W) for the ZOH model and of the sign of the
     ZOH-RK4 difference on the true loop (positive for the aircraft: x^T (M^T P M - P) x
-    reaches +5e-11 |x|^2), so no level set of it can be proved. V is then
+    reaches ``+5e-11 |x|^2``), so no level set of it can be proved. V is then
     :func:`roacompare.lqr.strict_cost_matrix`: the Lyapunov equation of the RK4 closed
     loop's Jacobian M at the origin with the right-hand side ``W + regularize *
     lambda_max(S W S) S^-2`` (S the domain scale), positive definite; diagnostic

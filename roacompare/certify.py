@@ -46,14 +46,13 @@ import scipy.ndimage
 from . import _deprecation
 from .estimator import check_count
 from .grid import StateGrid
-from .verify import VerificationUnavailable, check_hooks, prove
+from .verify import check_hooks, prove
 
 __all__ = [
     "certify_values",
     "certify_lyapunov",
     "Certificate",
     "MODES",
-    "VerificationUnavailable",
     "odd_successors",
 ]
 

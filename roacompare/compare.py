@@ -37,11 +37,11 @@ def tightness(estimate: RoaEstimate, reference) -> dict:
     Returns
     -------
     dict
-        ``ratio`` = |E| / |S|, ``coverage`` = |E and S| / |S| (the fraction of the
-        reference ROA S the estimate covers), ``outside`` = |E and O| (grid points the
+        ``ratio`` = ``|E| / |S|``, ``coverage`` = ``|E and S| / |S|`` (the fraction of the
+        reference ROA S the estimate covers), ``outside`` = ``|E and O|`` (grid points the
         estimate claims and simulation refutes: O the reference's outside points;
-        undecided points count as neither), ``undecided`` = |E and U|. ratio and
-        coverage are NaN when |S| = 0.
+        undecided points count as neither), ``undecided`` = ``|E and U|``. ratio and
+        coverage are NaN when ``|S| = 0``.
     """
     if estimate.inside.shape != reference.inside.shape:
         raise ValueError("estimate and reference are on different grids")

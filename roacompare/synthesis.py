@@ -1,6 +1,6 @@
 """Gain synthesis: PSO over the gain range on the paper's weighted objective.
 
-fitness(K) = w1 J(K) / J(K_LQR) - w2 |R(K)| / |R(K_LQR)|, +inf for a gain that is not
+``fitness(K) = w1 J(K) / J(K_LQR) - w2 |R(K)| / |R(K_LQR)|``, +inf for a gain that is not
 Schur stable or whose estimate failed, with R from any estimator (name or instance) on
 a fixed grid. Named objectives: ``K_LQR`` (Riccati, no search), ``K_max`` (w = (0, 1)),
 ``K_O`` (w1, w2 > 0, default (1, 1)).
@@ -226,7 +226,7 @@ def synthesize(
     record: bool = False,
     gbest_update: str = "iteration",
 ) -> SynthesisResult:
-    """Synthesize a gain that minimizes w1 J(K)/J(K_LQR) - w2 |R(K)|/|R(K_LQR)|.
+    """Synthesize a gain that minimizes ``w1 J(K)/J(K_LQR) - w2 |R(K)|/|R(K_LQR)|``.
 
     Parameters
     ----------

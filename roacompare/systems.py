@@ -506,7 +506,7 @@ class ControlSystem:
         dt is turned into the continuous model whose zero-order hold over dt is exactly
         (A, B) (the matrix logarithm of ZOH's block exponential), with ``tau = dt``: the
         LQR discretization then gives back A and B, and the closed loop's RK4 step
-        reproduces them to RK4's accuracy, O((|A| dt)^5). C and D are not used (the
+        reproduces them to RK4's accuracy, ``O((|A| dt)^5)``. C and D are not used (the
         state is the output).
 
         Parameters

@@ -63,7 +63,7 @@ def _cubic_rhs(x, u):
 
 
 def cubic_system() -> ControlSystem:
-    """x' = -x + x^3 + u on [-1.5, 1.5], |u| <= 1: with K = 0 the ROA is (-1, 1)."""
+    """x' = -x + x^3 + u on [-1.5, 1.5], ``|u| <= 1``: with K = 0 the ROA is (-1, 1)."""
     return ControlSystem(
         "cubic",
         _cubic_rhs,
@@ -84,7 +84,7 @@ def _skewed_rhs(x, u):
 
 
 def skewed_system() -> ControlSystem:
-    """x' = -x + x^2 + u on the asymmetric domain [-0.4, 1.6], |u| <= 1: with K = 0 the
+    """x' = -x + x^2 + u on the asymmetric domain [-0.4, 1.6], ``|u| <= 1``: with K = 0 the
     ROA in the domain is [-0.4, 1) (x = 1 is an unstable equilibrium, states beyond it
     leave the domain)."""
     return ControlSystem(

@@ -157,7 +157,7 @@ def test_wide_boxes_bound_the_minimum_tightly():
 
 
 def test_leaky_relu_has_no_verified_mode():
-    from roacompare.certify import VerificationUnavailable
+    from roacompare.verify import VerificationUnavailable
 
     with pytest.raises(ValueError, match="tanh"):
         rc.get_estimator("neural", certifier="verified", activation="leaky_relu")

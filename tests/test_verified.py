@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 import roacompare as rc
-from roacompare.certify import VerificationUnavailable
 from roacompare.compare import invariance
 from roacompare.interval import Dual, Interval
 from roacompare.testing import cubic_system
+from roacompare.verify import VerificationUnavailable
 
 RNG = np.random.default_rng(12)
 
