@@ -1,3 +1,5 @@
+# Over the ~600-line guide: one formulation (the saturation LMIs of Hu, Lin & Chen), its
+# level search and its verified-mode hooks, which read the same program's data.
 """``quadratic_sdp``: V = x^T P x from the saturation LMIs of Hu, Lin & Chen (2002).
 
 The SDP is a design tool: it picks the shape of the ellipsoid. Its size on the true

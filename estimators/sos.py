@@ -1,3 +1,7 @@
+# Over the ~600-line guide (1230 lines): one estimator whose programs (the V search, the
+# multiplier search, the level bisection, the verified-mode hooks) share the Gram-basis and
+# closed-loop-model bookkeeping. Issue 37 (SOS at its best) rewrites the V search; the split
+# into a package (model, programs, search) belongs with that change, not before it.
 """``sos``: polynomial Lyapunov function from sum-of-squares programs (Gram matrices, cvxpy).
 
 The SOS programs shape V on a polynomial model of the closed loop; the shared certifier

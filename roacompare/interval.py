@@ -1,3 +1,7 @@
+# Over the ~600-line guide on purpose: one concept, enclosures under one rounding argument.
+# Interval, Dual and the centre-radius form share the outward-rounding steps and the
+# elementary functions' range logic (periodic extrema, monotone pieces); split, those
+# would be public across modules or argued twice.
 """Rigorous interval arithmetic on numpy arrays, with forward-mode derivatives.
 
 Two array types run a system's own vectorized numpy code (``system.f(x, u)``, the

@@ -1,3 +1,6 @@
+# Over the ~600-line guide: one class, ControlSystem, with its constructors (from a
+# state-space model, from a factory with parameters) and the data it validates (limits,
+# weights, ranges, hints); the built-in models live in models.py.
 """Control systems: dynamics, limits, weights, search ranges, parameters and hints.
 
 A :class:`ControlSystem` is data plus a vectorized right-hand side. It knows nothing of

@@ -1,3 +1,6 @@
+# Over the ~600-line guide (about 950 lines): the network's parametrization, its evaluation
+# and its rigorous enclosures (centre-radius, built on roacompare.interval's primitives)
+# read the same layer layout; the thread helpers at the top serve both.
 """The Lyapunov network's parametrization and evaluation (torch).
 
 :class:`Parametrization` maps free parameters, stacked along a leading gain axis, to layer

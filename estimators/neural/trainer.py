@@ -1,3 +1,6 @@
+# Over the ~600-line guide: one concept, the batched training program of G networks
+# (pre-training, growth iterations, rankings by the certifier); its steps share the
+# batch's tensors and would only pass them around if split.
 """Batched training of the Lyapunov networks of several gains (torch).
 
 :class:`Trainer` pre-trains and grows the networks of G closed loops of one system on one

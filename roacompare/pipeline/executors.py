@@ -37,11 +37,8 @@ def _worker_threads(threads: int) -> None:
     The pools already loaded (numpy's BLAS) are limited by threadpoolctl; the libraries a
     cell loads later read :data:`THREAD_ENV`, set here where the user has not set them
     (torch sizes its intra-op pool by ``OMP_NUM_THREADS`` when it starts, and is limited
-    directly when the worker inherited it started). Measured on a 2-core machine: two
-    workers with OpenBLAS's default 2 threads each took 2.0x as long for the neural
-    verified proofs as with 1 each, and with torch's default 2 threads each a soundness
-    audit of a ``neural`` estimate (50 states, 600 steps) took 7.0 s instead of 0.75-1.0 s
-    (its V's tanh by torch, 2 ms a call instead of 0.05)."""
+    directly when the worker inherited it started). Oversubscribed pools slow the
+    neural proofs and audits severalfold (timings: benchmarks/README.md)."""
     torch = sys.modules.get("torch")
     if torch is not None and "OMP_NUM_THREADS" not in os.environ:
         torch.set_num_threads(threads)

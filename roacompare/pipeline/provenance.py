@@ -119,7 +119,7 @@ def code_provenance() -> dict[str, str]:
         out["version"] = metadata.version("roacompare")
     except metadata.PackageNotFoundError:
         out["version"] = __version__
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]  # the checkout: roacompare/pipeline/provenance.py
     project = root / "pyproject.toml"
     try:
         if project.is_file() and 'name = "roacompare"' in project.read_text():
