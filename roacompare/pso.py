@@ -37,7 +37,7 @@ CLASSIC_PARAMETERS = (0.7298, 1.49618, 1.49618)
 
 @dataclass(frozen=True, eq=False)
 class PsoResult:
-    """Result of :func:`pso`.
+    """Result of :func:`particle_swarm`.
 
     Attributes
     ----------

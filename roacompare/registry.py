@@ -114,7 +114,8 @@ class _Group:
         self.validate(obj, name, origin)
         if name in self.registered and self.registered[name] is not obj:
             raise ValueError(
-                f"{self.kind} name {name!r} from {origin} clashes with the one registered from {self.origin[name]}"
+                f"{self.kind} name {name!r} from {origin} clashes with the one already registered from "
+                f"{self.origin[name]}"
             )
         self.registered[name] = obj
         self.origin[name] = origin

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare import plugin
 
 
 @pytest.mark.parametrize("name", rc.__all__)
@@ -190,11 +191,11 @@ def test_estimate_refuses_what_is_not_an_estimate_naming_the_class():
 
 
 def test_check_count_is_the_one_count_check():
-    assert rc.check_count("runs", np.int64(3)) == 3 and type(rc.check_count("runs", np.int64(3))) is int
-    assert rc.check_count("seed", 0, 0) == 0
+    assert plugin.check_count("runs", np.int64(3)) == 3 and type(plugin.check_count("runs", np.int64(3))) is int
+    assert plugin.check_count("seed", 0, 0) == 0
     for bad in (True, 3.0, "3", None, 0, -2):
         with pytest.raises(ValueError, match=rf"runs must be an integer >= 1, got {bad!r}"):
-            rc.check_count("runs", bad)
+            plugin.check_count("runs", bad)
     # the estimators', the PSO's and the verified certifier's counts go through it
     for name, key in (
         ("quadratic", "verify_budget"),
@@ -234,3 +235,31 @@ def test_objectives_are_the_papers_weights_and_synthesize_uses_them():
         assert res.fitness == pytest.approx(w1 * res.J / res.J_lqr - w2 * res.count / res.count_lqr, rel=1e-12)
     # no objective, no weights: K_O's
     assert rc.synthesize(s, "quadratic", **{**kw, "max_iter": 1}).weights == (1.0, 1.0)
+
+
+def test_old_names_warn_and_still_work():
+    # one version of deprecated aliases: each warns, naming its replacement, and gives
+    # what the new name gives
+    import roacompare.certify
+    import roacompare.pso
+
+    s = rc.get_system("pendulum_a")
+    with pytest.warns(DeprecationWarning, match="get_system"):
+        assert rc.benchmark("pendulum_a").name == s.name
+    with pytest.warns(DeprecationWarning, match="available_systems"):
+        assert rc.benchmarks() == rc.available_systems()
+    for name in ("ModeHandoff", "check_count", "quadratic_form", "as_gain", "rk4_held", "rk4_step"):
+        with pytest.warns(DeprecationWarning, match=f"roacompare.plugin.{name}"):
+            assert getattr(rc, name) is getattr(plugin, name)
+    # the modules are modules again, and the old calls of them still run
+    assert isinstance(roacompare.certify, type(np)) and isinstance(roacompare.pso, type(np))
+    grid = rc.StateGrid(s, 11)
+    V = plugin.quadratic_form(rc.cost_matrix(s, rc.lqr_gain(s)))
+    Xn = plugin.rk4_step(s, grid.points, rc.lqr_gain(s))
+    with pytest.warns(DeprecationWarning, match="certify_values"):
+        old = rc.certify(V(grid.points), V(Xn), grid)
+    assert old.level == rc.certify_values(V(grid.points), V(Xn), grid).level
+    with pytest.warns(DeprecationWarning, match="particle_swarm"):
+        a = rc.pso(lambda X: (X**2).sum(axis=1), -np.ones(2), np.ones(2), particles=4, max_iter=3, seed=0)
+    b = rc.particle_swarm(lambda X: (X**2).sum(axis=1), -np.ones(2), np.ones(2), particles=4, max_iter=3, seed=0)
+    assert np.array_equal(a.x, b.x)

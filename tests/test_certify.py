@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare import plugin
 from roacompare.testing import assert_sound, cubic_system
 
 
@@ -15,7 +16,7 @@ def _cubic(n=61):
 def test_grid_mode_level_is_first_failing_value():
     s, g, x = _cubic()
     V = x**2
-    xn = rc.rk4_step(s, g.points, np.zeros((1, 1)))[:, 0]
+    xn = plugin.rk4_step(s, g.points, np.zeros((1, 1)))[:, 0]
     cert = rc.certify_values(V, xn**2, g)
     # decrease fails first at |x| = 1 (equilibrium: dV = 0)
     assert cert.level == pytest.approx(1.0)
@@ -102,7 +103,7 @@ def test_even_v_with_odd_successors_declared_or_tested():
     # evaluates V at every successor), and V is called on fewer states when mirroring.
     s, g, x = _cubic(61)
     K = np.array([[2.0]])
-    succ = rc.rk4_step(s, g.points, K)
+    succ = plugin.rk4_step(s, g.points, K)
     assert np.array_equal(succ[::-1], -succ)
     calls = []
 
@@ -130,7 +131,7 @@ def test_a_v_not_positive_away_from_the_origin_certifies_nothing():
     s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     loop = rc.ClosedLoop(s, K)
-    Vq = rc.quadratic_form(rc.cost_matrix(s, K))
+    Vq = plugin.quadratic_form(rc.cost_matrix(s, K))
     a = np.array([0.9, 0.9])
     dip = 2 * Vq(a[None])[0]
 
@@ -149,7 +150,7 @@ def test_front_end_names_malformed_closed_loop_input():
     s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     loop = rc.ClosedLoop(s, K)
-    V = rc.quadratic_form(rc.cost_matrix(s, K))
+    V = plugin.quadratic_form(rc.cost_matrix(s, K))
     g = rc.StateGrid(s, 21)
     Xn = loop.step(g.points)
     with pytest.raises(ValueError, match=r"successors must be .*441, 2.*\(438, 2\)"):
@@ -178,7 +179,7 @@ def test_lipschitz_mode_with_the_origin_between_grid_points(domain, points):
 
     s = rc.ControlSystem("offgrid", f, domain, [3.0])
     loop = rc.ClosedLoop(s, rc.lqr_gain(s))
-    V = rc.quadratic_form(rc.cost_matrix(s, loop.K))
+    V = plugin.quadratic_form(rc.cost_matrix(s, loop.K))
     grid = rc.StateGrid(s, points)
     assert grid.origin_index is None
     c = rc.certify_lyapunov(V, loop.step, grid, mode="lipschitz", gradient=V.gradient)
@@ -201,7 +202,7 @@ def test_lipschitz_mode_covers_the_cells_near_the_origin_too():
     # sampled state of the certified set now decreases and converges.
     s = rc.get_system("pendulum_b")
     loop = rc.ClosedLoop(s, [[14.711, -0.227]])
-    V = rc.quadratic_form(rc.cost_matrix(s, loop.K))
+    V = plugin.quadratic_form(rc.cost_matrix(s, loop.K))
     for points in (11, 101):
         c = rc.certify_lyapunov(V, loop.step, rc.StateGrid(s, points), mode="lipschitz", gradient=V.gradient)
         assert float(c.level) < 25813.0

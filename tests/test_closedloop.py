@@ -3,6 +3,7 @@ import pytest
 import scipy.integrate
 
 import roacompare as rc
+from roacompare import plugin
 
 
 def test_rk4_step_matches_accurate_integration():
@@ -25,7 +26,7 @@ def test_batched_gains_match_single():
     s = rc.get_system("vehicle_steering")
     X = np.random.default_rng(1).uniform(-1, 1, (50, 2))
     Ks = np.array([[[1.0, 2.0]], [[0.5, 0.1]], [[3.0, 3.0]]])
-    batched = rc.rk4_step(s, X[None], Ks[:, None])
+    batched = plugin.rk4_step(s, X[None], Ks[:, None])
     for g, K in enumerate(Ks):
         assert np.allclose(batched[g], rc.ClosedLoop(s, K).step(X), atol=0, rtol=0)
 
@@ -89,18 +90,18 @@ def test_vehicle_held_input_terms_give_the_same_steps_bit_for_bit():
     for K in ([[1.0, 2.0]], [[0.3, 9.0]], [[17.0, 0.5]]):  # unsaturated to saturated
         u = rc.ClosedLoop(s, K).control(X)
         for substeps in (1, 3):
-            held = rc.rk4_held(s.f, X, u, s.tau, substeps)
-            full = rc.rk4_held(_unheld(s.f), X, u, s.tau, substeps)
+            held = plugin.rk4_held(s.f, X, u, s.tau, substeps)
+            full = plugin.rk4_held(_unheld(s.f), X, u, s.tau, substeps)
             assert np.array_equal(held, full)
         lo, hi = X[:50], X[:50] + 0.05
         with np.errstate(invalid="ignore"):  # as in the certifier: unbounded enclosures are legitimate
             box = Interval(lo, hi)
             ub = box @ (-np.asarray(K).T)
-            a, b = rc.rk4_held(s.f, box, ub, s.tau), rc.rk4_held(_unheld(s.f), box, ub, s.tau)
+            a, b = plugin.rk4_held(s.f, box, ub, s.tau), plugin.rk4_held(_unheld(s.f), box, ub, s.tau)
             assert np.array_equal(a.lo, b.lo, equal_nan=True) and np.array_equal(a.hi, b.hi, equal_nan=True)
             d = Dual.variables(lo, hi)
             ud = d @ (-np.asarray(K).T)
-            a, b = rc.rk4_held(s.f, d, ud, s.tau), rc.rk4_held(_unheld(s.f), d, ud, s.tau)
+            a, b = plugin.rk4_held(s.f, d, ud, s.tau), plugin.rk4_held(_unheld(s.f), d, ud, s.tau)
             assert np.array_equal(a.v.lo, b.v.lo, equal_nan=True) and np.array_equal(a.d.hi, b.d.hi, equal_nan=True)
     assert np.array_equal(s.f(X, u), s.f.hold(u)(X))
 
@@ -146,7 +147,7 @@ def test_a_models_hold_is_what_the_integrator_calls():
     v = rc.get_system("vehicle_steering")
     f = pickle.loads(pickle.dumps(v.f))
     u = rc.ClosedLoop(v, [[1.0, 2.0]]).control(X)
-    assert callable(f.hold) and np.array_equal(rc.rk4_held(f, X, u, v.tau), rc.rk4_held(v.f, X, u, v.tau))
+    assert callable(f.hold) and np.array_equal(plugin.rk4_held(f, X, u, v.tau), plugin.rk4_held(v.f, X, u, v.tau))
 
 
 def test_a_models_hold_is_checked_when_the_system_is_built():

@@ -16,6 +16,7 @@ from _neural_helpers import FAST
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the neural estimator needs torch")
 
 import roacompare as rc  # noqa: E402
+from roacompare import plugin  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,7 @@ def test_contains_and_lyapunov(pendulum, reference_estimates):
     assert V[grid.origin_index] == 0.0 and np.all(V[np.arange(len(V)) != grid.origin_index] > 0)
     assert np.array_equal(est.inside, V < est.level)
     # The certificate is the shared certifier's, recomputed from the returned V.
-    Vn = est.lyapunov(rc.rk4_step(system, grid.points, K))
+    Vn = est.lyapunov(plugin.rk4_step(system, grid.points, K))
     assert rc.certify_values(V, Vn, grid).level == est.level
 
 
@@ -133,7 +134,7 @@ def test_lipschitz_certifier_uses_network_gradients():
     est = rc.get_estimator("neural", certifier="lipschitz", **FAST).estimate(system, K, grid)
     assert est.status == "ok", est.message
     X = grid.points
-    Xn = rc.rk4_step(system, X, K)
+    Xn = plugin.rk4_step(system, X, K)
     V, Vn = est.lyapunov(X), est.lyapunov(Xn)
     grads = _network_gradients(est.lyapunov.kernels, X, system.scale)
     # The autograd gradients are those of the returned V (central differences).

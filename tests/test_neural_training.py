@@ -12,6 +12,7 @@ from _neural_helpers import FAST
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("torch") is None, reason="the neural estimator needs torch")
 
 import roacompare as rc  # noqa: E402
+from roacompare import plugin  # noqa: E402
 
 
 def _pretrain_mae(system, grid, K, **kw):
@@ -398,7 +399,7 @@ def test_float32_training_is_certified_in_float64():
     assert all(k.dtype == np.float64 for k in est.lyapunov.kernels)
     V = est.lyapunov(grid.points)
     assert V.dtype == np.float64 and np.array_equal(est.inside, V < est.level)
-    Vn = est.lyapunov(rc.rk4_step(system, grid.points, K))
+    Vn = est.lyapunov(plugin.rk4_step(system, grid.points, K))
     assert rc.certify_values(V, Vn, grid).level == est.level
     # The float64 kernels come from the float32 free parameters (G1^T G1 + eps I in
     # float64, so the eps the float32 sum would lose is there).

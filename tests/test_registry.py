@@ -86,11 +86,8 @@ def test_broken_entry_points_are_refused_with_warning(monkeypatch):
         EntryPoint("quadratic", f"{__name__}:_Clash", registry.ENTRY_POINT_GROUP),
     ]
     monkeypatch.setattr(registry, "entry_points", lambda group: eps)
-    monkeypatch.setattr(registry, "_REGISTRY", {})
-    monkeypatch.setattr(registry, "_ORIGIN", {})
-    monkeypatch.setattr(registry, "_REJECTED", {})
-    monkeypatch.setattr(registry, "_LOADED", False)
-    monkeypatch.setattr(registry, "_PENDING", {})
+    fresh = registry._ESTIMATORS
+    monkeypatch.setattr(registry, "_ESTIMATORS", registry._Group(fresh.kind, fresh.group, fresh.validate))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         listed = rc.available_estimators()  # names only: nothing loaded yet

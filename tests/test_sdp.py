@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare import plugin
 from roacompare.testing import assert_sound, cubic_system, parametrize_with_checks
 
 cp = pytest.importorskip("cvxpy")
@@ -89,7 +90,7 @@ def test_certified_level_is_the_shared_certifiers(pendulum, sdp_pendulum):
     P = sdp_pendulum.lyapunov.P
     X = grid.points
     V = np.sum((X @ P) * X, axis=1)
-    Xn = rc.rk4_step(system, X, K)
+    Xn = plugin.rk4_step(system, X, K)
     cert = rc.certify_values(V, np.sum((Xn @ P) * Xn, axis=1), grid)
     assert float(cert.level) == pytest.approx(sdp_pendulum.level, rel=1e-12)
     assert np.array_equal(cert.inside, sdp_pendulum.inside)

@@ -316,8 +316,9 @@ def test_without_continuation_only_the_asked_degree():
         # degree 4's grid-best iterates prove 13 points: its degree-2 records and the start
         # must be proved too (degree 2 proves 227)
         ("vehicle_steering", [[0.32276134, 1.24800086]], 21, (2, 4), "sos"),
-        # every iterate is refuted at the origin (a decrease only semidefinite there), the
-        # start's quadratic_sdp proves its strict candidate (55 points)
+        # the iterates' decrease is only semidefinite at the origin, the start's quadratic_sdp
+        # proves its strict candidate (55 points); on some CPUs (numpy's SIMD sin/cos differ
+        # in the last bits) one iterate is proved too and ties with it: "sos" is kept then
         ("pendulum_b", [[13.37571839, 15.32136363]], 31, (2,), "strict"),
     ],
 )
@@ -336,8 +337,12 @@ def test_verified_mode_keeps_the_promises(name, K, points, degrees, candidate):
         assert np.array_equal(est.contains(grid.points), est.inside)
         counts.append(est.count)
     assert sdp.count > 0 and counts == sorted(counts), counts
-    assert est.diagnostics["proved_candidate"] == candidate
-    if candidate != "sos":  # the start's own proof: quadratic_sdp's V and set
+    chosen = est.diagnostics["proved_candidate"]
+    if chosen == "sos" and candidate != "sos":  # an iterate proved: the start must not beat it
+        assert est.count >= sdp.count and est.lyapunov.degree == degrees[-1]
+    else:
+        assert chosen == candidate
+    if chosen != "sos":  # the start's own proof: quadratic_sdp's V and set
         assert np.array_equal(est.inside, sdp.inside) and np.allclose(est.lyapunov.P, sdp.lyapunov.P)
 
 

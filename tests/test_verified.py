@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare import plugin
 from roacompare.compare import invariance
 from roacompare.interval import Dual, Interval
 from roacompare.testing import cubic_system
@@ -54,7 +55,7 @@ def test_quadratic_form_gradient_enclosure():
         t = RNG.uniform(0, 1, (50, 300, n))
         t[0], t[1] = 0.0, 1.0
         x = np.clip(lo + t * (hi - lo), lo, hi)
-        V = rc.quadratic_form(P)
+        V = plugin.quadratic_form(P)
         glo, ghi = V.gradient_enclose(lo, hi)
         gx = V.gradient(x)
         assert np.all((glo <= gx) & (gx <= ghi))
@@ -188,7 +189,7 @@ def test_user_system_and_budget():
     smaller proved level, never a claim."""
     s = cubic_system()  # x' = -x + x^3 + u, K = 0: ROA (-1, 1)
     loop = rc.ClosedLoop(s, np.zeros((1, 1)))
-    V = rc.quadratic_form(np.eye(1))
+    V = plugin.quadratic_form(np.eye(1))
     grid = rc.StateGrid(s)
     cert = rc.certify_lyapunov(V, loop.step, grid, mode="verified")
     assert cert.verified and 0.999 < float(cert.level) < 1.0
@@ -219,7 +220,7 @@ def test_missing_hooks_and_unsupported_dynamics_are_clear_errors():
         [1.0],
         gain_range=([[0.0]], [[1.0]]),
     )
-    V = rc.quadratic_form(np.eye(1))
+    V = plugin.quadratic_form(np.eye(1))
     with pytest.raises(VerificationUnavailable, match="sinh"):
         rc.certify_lyapunov(V, rc.ClosedLoop(odd, np.zeros((1, 1))).step, rc.StateGrid(odd, 21), mode="verified")
 
@@ -313,9 +314,9 @@ def test_convex_quadratic_is_reported_whole_and_others_restricted():
     assert est.lyapunov.convex is True
     cert = rc.certify_lyapunov(est.lyapunov, rc.ClosedLoop(s, K).step, grid, mode="verified")
     assert cert.membership is None and np.array_equal(cert.inside, cert.values < cert.level)
-    plain = rc.quadratic_form(est.lyapunov.P)
+    plain = plugin.quadratic_form(est.lyapunov.P)
     assert plain.convex is True  # quadratic_form declares it for a positive definite P
-    assert rc.quadratic_form(np.diag([1.0, 0.0])).convex is False
+    assert plugin.quadratic_form(np.diag([1.0, 0.0])).convex is False
     plain.convex = False  # the same V, undeclared
     cert2 = rc.certify_lyapunov(plain, rc.ClosedLoop(s, K).step, grid, mode="verified")
     assert float(cert2.level) == float(cert.level) and cert2.membership is not None
@@ -381,7 +382,7 @@ def test_an_undecided_enclosure_proves_nothing():
 def test_asymmetric_quadratic_forms():
     """A non-symmetric P: quadratic_form's hooks are those of its symmetric part."""
     P = np.array([[2.0, 1.0], [0.0, 2.0]])
-    V = rc.quadratic_form(P)
+    V = plugin.quadratic_form(P)
     x = np.array([[1.0, 1.0]])
     assert V(x)[0] == 5.0 and np.array_equal(V.P, [[2.0, 0.5], [0.5, 2.0]])
     lo, hi = V.enclose(x, x)

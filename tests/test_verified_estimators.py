@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import roacompare as rc
+from roacompare import plugin
 from roacompare.compare import invariance, sample_inside
 
 cp = pytest.importorskip("cvxpy")
@@ -235,7 +236,7 @@ def test_verify_budget_bounds_the_proof(estimator):
 
 def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
     """The verified mode searches as the grid mode does: a verified estimate after a
-    grid-mode one on the same gain reuses its search (rc.ModeHandoff), with the same
+    grid-mode one on the same gain reuses its search (plugin.ModeHandoff), with the same
     result as searching again; the same mode again searches again."""
     from roacompare.estimators import sos as module
 
@@ -244,7 +245,7 @@ def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
     monkeypatch.setattr(
         module.SosEstimator, "_search", lambda self, *a: calls.append(self.certifier) or search(self, *a)
     )
-    monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
+    monkeypatch.setattr(module, "_SEARCHES", plugin.ModeHandoff())
     s = rc.get_system("pendulum_a")
     K = rc.lqr_gain(s)
     grid = rc.StateGrid(s, 41)
@@ -256,13 +257,13 @@ def test_sos_search_is_handed_between_grid_and_verified_modes(monkeypatch):
     # another hyperparameter is another search; the budget is not part of the search
     rc.get_estimator("sos", iterations=0, degree=2, certifier="verified").estimate(s, K, grid)
     assert calls == ["grid", "grid", "verified"]
-    monkeypatch.setattr(module, "_SEARCHES", rc.ModeHandoff())
+    monkeypatch.setattr(module, "_SEARCHES", plugin.ModeHandoff())
     searched = rc.get_estimator("sos", iterations=0, certifier="verified", verify_budget=5000).estimate(s, K, grid)
     assert calls[-1] == "verified" and searched.diagnostics["grid_level"] == a.level
 
 
 def test_mode_handoff():
-    h = rc.ModeHandoff(limit=2)
+    h = plugin.ModeHandoff(limit=2)
     s = rc.get_system("pendulum_a")
     grid = rc.StateGrid(s, 11)
     est = rc.get_estimator("quadratic")
