@@ -11,11 +11,34 @@ from ..estimator import Status
 from ..registry import get_system
 from .kinds import KINDS
 from .outputs import per_estimator_tables
+from .pivots import MIN_SEARCH_ITERATIONS
 
 __all__ = ["claims_table"]
 
 
 HOLDS, FAILS, CANNOT = "holds", "does not hold", "cannot hold for this model"
+#: The verdict of a claim about synthesized gains whose PSO did not search.
+NO_SEARCH = "no verdict: no search"
+
+
+def _unsearched(d: pd.DataFrame, suffixes=("",)) -> str:
+    """Why rows ``d`` of a synthesis table support no verdict ('' where every run searched):
+    the iterations of the runs that stopped before MIN_SEARCH_ITERATIONS. Tables written
+    before the budget columns existed count as searched (nothing says otherwise)."""
+    short = []
+    for suf in suffixes:
+        if f"searched{suf}" not in d:
+            continue
+        for _, r in d.iterrows():
+            if r[f"searched{suf}"] not in (True, "True"):
+                label = " ".join(str(r[k]) for k in ("policy", "benchmark", "particles", "value") if k in r)
+                short.append(f"{label}{suf.replace('_', ' ')}: {r.get(f'iterations_min{suf}', '?')} it")
+    if not short:
+        return ""
+    return (
+        f"the PSO stopped before {MIN_SEARCH_ITERATIONS} iterations ({'; '.join(short[:4])}"
+        f"{'; ...' if len(short) > 4 else ''}), so its gains are K_LQR's neighbours, not a search's"
+    )
 
 
 def _pendulum_facts():
@@ -76,11 +99,17 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
         ro, rm = r.loc["K_O", "pct_roa"], r.loc["K_max", "pct_roa"]
         close = abs(ro - rm) <= 0.25 * max(abs(rm), 1.0)
         ok = co < cm and close
+        numbers = f"dJ K_O {co:.1f} % vs K_max {cm:.1f} %; dR K_O {ro:.1f} % vs K_max {rm:.1f} %"
+        claim = "(a) K_O's ROA close to K_max's at a lower LQR cost"
+        unsearched = _unsearched(d[d["policy"].isin(["K_O", "K_max"])])
+        if unsearched:
+            add(claim, est, NO_SEARCH, numbers, unsearched)
+            continue
         add(
-            "(a) K_O's ROA close to K_max's at a lower LQR cost",
+            claim,
             est,
             HOLDS if ok else FAILS,
-            f"dJ K_O {co:.1f} % vs K_max {cm:.1f} %; dR K_O {ro:.1f} % vs K_max {rm:.1f} %",
+            numbers,
             "close: within 25 % of K_max's increase"
             + (
                 ""
@@ -98,11 +127,16 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             lo, hi = dd.iloc[0], dd.iloc[-1]
             grows.append(hi["pct_roa_K_max"] >= lo["pct_roa_K_max"])
             parts.append(f"{b} {lo['pct_roa_K_max']:.1f}->{hi['pct_roa_K_max']:.1f} %")
+        numbers = "dR K_max, smallest -> largest swarm: " + "; ".join(parts)
+        unsearched = _unsearched(d, ("_K_max",))
+        if unsearched:
+            add("(b) ROA grows with swarm size", est, NO_SEARCH, numbers, unsearched)
+            continue
         add(
             "(b) ROA grows with swarm size",
             est,
             HOLDS if all(grows) else FAILS,
-            "dR K_max, smallest -> largest swarm: " + "; ".join(parts),
+            numbers,
             f"on {sum(grows)} of {len(grows)} benchmarks; the PSO starts from K_LQR and keeps its best, so a larger "
             f"swarm can only help through more evaluations",
         )
@@ -121,12 +155,14 @@ def claims_table(tables: dict[str, pd.DataFrame], specs: dict[str, dict]) -> pd.
             f"(K1 <= {facts['k1_max']:g}) stabilizes a mass above {facts['m_limit']:.3f} kg: its ROA is 0, "
             f"not the paper's ~16000 points"
         )
+        numbers = "count: " + ", ".join(f"{v:g} kg {c:.0f}" for v, c in zip(d["value"], counts))
+        unsearched = _unsearched(d[d["value"] < facts["m_limit"]])  # beyond m_limit no gain stabilizes
         add(
             "(c) ROA falls as the pendulum's mass grows",
             est,
-            HOLDS if falls else FAILS,
-            "count: " + ", ".join(f"{v:g} kg {c:.0f}" for v, c in zip(d["value"], counts)),
-            reason,
+            NO_SEARCH if unsearched else (HOLDS if falls else FAILS),
+            numbers,
+            unsearched or reason,
         )
         if len(heavy):
             add(

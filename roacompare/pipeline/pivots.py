@@ -19,7 +19,15 @@ from ..estimator import Status
 from ..registry import get_system
 from .paper import paper_row
 
-__all__ = ["policies_table", "benchmarks_table", "sweep_table", "with_gain_columns", "USABLE"]
+__all__ = [
+    "policies_table",
+    "benchmarks_table",
+    "sweep_table",
+    "with_gain_columns",
+    "USABLE",
+    "MIN_SEARCH_ITERATIONS",
+    "search_budget",
+]
 
 
 #: Statuses of a run whose estimate is usable.
@@ -28,6 +36,53 @@ USABLE = (Status.OK, Status.INACCURATE)
 
 def usable(df: pd.DataFrame) -> pd.DataFrame:
     return df[df["status"].isin(USABLE)]
+
+
+#: A synthesis whose PSO stopped before this many iterations is no search: its gain is
+#: K_LQR or a neighbour of it, so its table row says nothing about the estimator and no
+#: claim is drawn from it (``searched`` is False).
+MIN_SEARCH_ITERATIONS = 10
+
+#: The budget columns of a synthesis table (per policy in Table 2, with its suffix).
+BUDGET_COLUMNS = [
+    "particles",
+    "search_points_per_dim",
+    "iterations_min",
+    "iterations_median",
+    "iterations_max",
+    "evaluations_median",
+    "stop_reasons",
+    "searched",
+]
+
+
+def search_budget(d: pd.DataFrame) -> dict:
+    """The PSO budget that synthesis rows ``d`` ran under: swarm size, search grid,
+    iterations run (min/median/max), evaluations (median), the stop reasons with their
+    counts (``"patience x2; max_iter x1"``) and ``searched``: every run iterated at least
+    :data:`MIN_SEARCH_ITERATIONS` times. Rows without iterations (K_LQR, a failed run)
+    count as not searched."""
+    it = pd.to_numeric(d["iterations"], errors="coerce") if "iterations" in d else pd.Series(dtype=float)
+    ev = pd.to_numeric(d["evaluations"], errors="coerce") if "evaluations" in d else pd.Series(dtype=float)
+    reasons = d["stop_reason"].dropna().astype(str) if "stop_reason" in d else pd.Series(dtype=str)
+    reasons = reasons[reasons != ""]
+    counts = reasons.value_counts(sort=False)
+    grid = pd.to_numeric(d.get("search_points_per_dim", d.get("points_per_dim")), errors="coerce")
+    particles = pd.to_numeric(d["particles"], errors="coerce") if "particles" in d else pd.Series(dtype=float)
+    return dict(
+        particles=_int_or_nan(particles.max()),
+        search_points_per_dim=_int_or_nan(grid.max() if grid is not None else np.nan),
+        iterations_min=_int_or_nan(it.min()),
+        iterations_median=float(it.median()) if it.notna().any() else np.nan,
+        iterations_max=_int_or_nan(it.max()),
+        evaluations_median=float(ev.median()) if ev.notna().any() else np.nan,
+        stop_reasons="; ".join(f"{r} x{n}" for r, n in counts.items()),
+        searched=bool(len(it) and it.notna().all() and it.min() >= MIN_SEARCH_ITERATIONS),
+    )
+
+
+def _int_or_nan(v):
+    return int(v) if v is not None and np.isfinite(v) else np.nan
 
 
 def mean_std(d, col):
@@ -60,6 +115,7 @@ _POLICIES_COLUMNS = [
     "pct_roa_search",
     "paper_pct_cost",
     "paper_pct_roa",
+    *BUDGET_COLUMNS,
 ]
 
 
@@ -93,6 +149,7 @@ def policies_table(df: pd.DataFrame) -> pd.DataFrame:
         row["pct_roa_search"], _ = mean_std(d, "pct_roa_search")
         paper = paper_row("table1", benchmark=b, particles=p, policy=obj) if b is not None and p is not None else {}
         row.update(paper_pct_cost=paper.get("pct_cost", np.nan), paper_pct_roa=paper.get("pct_roa", np.nan))
+        row.update(search_budget(every))
         rows.append(row)
     return pd.DataFrame(rows, columns=_POLICIES_COLUMNS)
 
@@ -131,6 +188,7 @@ _BENCHMARKS_COLUMNS = [
     "paper_pct_roa_K_max",
     "paper_time_min_s",
     "paper_time_max_s",
+    *[f"{c}_{obj}" for obj in ("K_O", "K_max") for c in BUDGET_COLUMNS if c != "particles"],
 ]
 
 
@@ -145,6 +203,8 @@ def benchmarks_table(df: pd.DataFrame) -> pd.DataFrame:
             for col in ("pct_cost", "pct_roa", "pct_true_roa"):
                 row[f"{col}_{obj}"], row[f"{col}_{obj}_std"] = mean_std(o, col)
             row[f"n_runs_{obj}"] = len(o)
+            budget = search_budget(o)
+            row.update({f"{c}_{obj}": budget[c] for c in BUDGET_COLUMNS if c != "particles"})
         row.update(
             time_min_s=d["wall_time_s"].min(),
             time_median_s=d["wall_time_s"].median(),
@@ -174,6 +234,7 @@ _SWEEP_COLUMNS = [
     "pct_true_roa",
     "paper_count",
     "paper_fraction",
+    *BUDGET_COLUMNS,
 ]
 
 
@@ -213,6 +274,7 @@ def sweep_table(df: pd.DataFrame) -> pd.DataFrame:
                 pct_true_roa=mean_std(ok, "pct_true_roa")[0],
                 paper_count=paper.get("count", np.nan),
                 paper_fraction=paper.get("count", np.nan) / 251**2,
+                **search_budget(d),
             )
         )
     return pd.DataFrame(rows, columns=_SWEEP_COLUMNS)

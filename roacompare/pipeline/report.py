@@ -31,7 +31,21 @@ def _num(v, digits=1):
 
 
 def _triple(row, obj):
-    return "/".join(_num(row.get(f"{q}_{obj}")) for q in ("pct_cost", "pct_roa", "pct_true_roa"))
+    return "/".join(_num(row.get(f"{q}_{obj}")) for q in ("pct_cost", "pct_roa", "pct_true_roa")) + _iterations(
+        row, f"_{obj}"
+    )
+
+
+def _iterations(row, suffix=""):
+    """`` [n it]`` after a synthesis cell: the PSO iterations its runs made (a range where
+    they differ), ``: no search`` where one stopped before MIN_SEARCH_ITERATIONS."""
+    lo, hi = row.get(f"iterations_min{suffix}"), row.get(f"iterations_max{suffix}")
+    try:
+        lo, hi = int(lo), int(hi)
+    except (TypeError, ValueError):
+        return ""
+    searched = row.get(f"searched{suffix}")
+    return f" [{lo if lo == hi else f'{lo}-{hi}'} it{'' if searched in (True, 'True') else ': no search'}]"
 
 
 def _side_by_side(per, keys, names, what, cell, paper_key, paper_name, paper_cell) -> list[dict]:
@@ -101,7 +115,9 @@ def summary_tables(
     (Table 1, Table 2, Fig. 2 and Fig. 3 series, the comparison's ranking).
 
     Cells of synthesis tables read ``dJ/dR/dR_true``: % change of the LQR cost, of the
-    estimator's own ROA (report grid) and of the simulated reference ROA w.r.t. K_LQR.
+    estimator's own ROA (report grid) and of the simulated reference ROA w.r.t. K_LQR,
+    followed by ``[n it]``, the PSO iterations the runs made (``: no search`` where one
+    stopped before :data:`~roacompare.pipeline.pivots.MIN_SEARCH_ITERATIONS`).
     Estimators whose table has no successful row (every run failed) are left out of it
     and listed in an entry "<title>: no successful rows", with their first failure
     message where ``runs`` (the rows of runs.csv) is given.
@@ -125,7 +141,7 @@ def summary_tables(
                     for _, r in d.iterrows():
                         row[f"{r['policy']} dJ/dR/dR_true %"] = "/".join(
                             _num(r.get(q)) for q in ("pct_cost", "pct_roa", "pct_true_roa")
-                        )
+                        ) + _iterations(r)
                     rows.append(row)
                     paper = d.set_index("policy")
                 if len(rows) and "paper_pct_cost" in paper and paper["paper_pct_cost"].notna().any():
@@ -160,7 +176,10 @@ def summary_tables(
                     for est, d in per.items():
                         hit = d[d["value"] == v]
                         row[f"{est} count/true"] = (
-                            f"{_num(hit['count'].iloc[0], 0)}/{_num(hit['count_true'].iloc[0], 0)}" if len(hit) else "-"
+                            f"{_num(hit['count'].iloc[0], 0)}/{_num(hit['count_true'].iloc[0], 0)}"
+                            + _iterations(hit.iloc[0])
+                            if len(hit)
+                            else "-"
                         )
                         paper = hit["paper_count"].iloc[0] if len(hit) else paper
                     row["paper count (251^2)"] = _num(paper, 0)
