@@ -70,6 +70,14 @@ def test_user_spec_gets_its_kinds_table_whatever_its_name(tmp_path):
             "pct_roa_search",
             "paper_pct_cost",
             "paper_pct_roa",
+            "particles",
+            "search_points_per_dim",
+            "iterations_min",
+            "iterations_median",
+            "iterations_max",
+            "evaluations_median",
+            "stop_reasons",
+            "searched",
         ]
         == list(shipped.columns)
     )
