@@ -105,6 +105,13 @@ class Certificate:
         connected component of ``{V < level}`` holding the origin (see
         :mod:`roacompare.verify`); ``inside`` is the same set on the grid. None where
         ``V(x) < level`` (inside the domain) is the proved set.
+    equilibrium : str
+        Verified mode: ``"exact"`` (``Phi(0) = 0`` in interval arithmetic) or
+        ``"declared"`` (the system's declaration, checked: the proof is of ``Phi -
+        Phi(0)``, see :class:`~roacompare.systems.ControlSystem`).
+    equilibrium_shift : float
+        Verified mode: the largest magnitude in the enclosure of ``Phi(0)`` that a
+        declared equilibrium subtracted (0 for an exact one).
     """
 
     level: np.ndarray
@@ -122,11 +129,14 @@ class Certificate:
     verify_time: float = float("nan")
     origin_box: np.ndarray | None = None
     membership: object = None
+    equilibrium: str = "exact"
+    equilibrium_shift: float = 0.0
 
     def diagnostics(self) -> dict:
         """The certificate's facts for an estimate's ``diagnostics``: ``limited_by`` and
         ``margin``, and in verified mode ``verified``, ``grid_level``,
-        ``cells_evaluated``, ``cells_split`` and ``verify_time`` (scalar certificates)."""
+        ``cells_evaluated``, ``cells_split`` and ``verify_time`` (scalar certificates),
+        with ``equilibrium`` and ``equilibrium_shift`` where the equilibrium was declared."""
         out = {"limited_by": str(self.limited_by), "margin": float(self.margin)}
         if self.verified is not None:
             out.update(
@@ -136,6 +146,8 @@ class Certificate:
                 cells_split=self.cells_split,
                 verify_time=self.verify_time,
             )
+            if self.equilibrium != "exact":
+                out.update(equilibrium=self.equilibrium, equilibrium_shift=self.equilibrium_shift)
         return out
 
 
@@ -389,6 +401,7 @@ def certify_lyapunov(
     rtol: float = 1e-9,
     budget: int = 400_000,
     max_depth: int = 12,
+    equilibrium: str | None = None,
 ) -> Certificate:
     """The certifier front end: the certified level of one Lyapunov function V for one
     closed loop on ``grid``.
@@ -426,6 +439,10 @@ def certify_lyapunov(
     budget, max_depth : int
         Verified mode: the most boxes whose decrease bound is evaluated, and the most
         halvings of a grid cell, before an unproved box lowers the level.
+    equilibrium : {"exact", "declared"}, optional
+        Verified mode: how the origin is known to be an equilibrium (see
+        :class:`~roacompare.systems.ControlSystem`); by default the ``equilibrium`` of the
+        :class:`ClosedLoop` that ``step`` is bound to, else ``"exact"``.
 
     Returns
     -------
@@ -462,10 +479,12 @@ def certify_lyapunov(
         check_count("budget", budget)
         check_count("max_depth", max_depth, 0)
         check_hooks(V)
+        if equilibrium is None:
+            equilibrium = getattr(getattr(step, "__self__", None), "equilibrium", "exact")
         base = certify_lyapunov(
             V, step, grid, mode="grid", values=values, successors=successors, even=even, odd=odd, rtol=rtol
         )
-        return _certify_verified(V, step, grid, base, budget=budget, max_depth=max_depth)
+        return _certify_verified(V, step, grid, base, budget=budget, max_depth=max_depth, equilibrium=str(equilibrium))
     X = grid.points
     N = len(X)
     half = (N + 1) // 2 if even and grid.symmetric else None
@@ -547,10 +566,14 @@ def _with_values(cert: Certificate, V, Vn) -> Certificate:
     return dataclasses.replace(cert, values=V, next_values=Vn)
 
 
-def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: int, max_depth: int) -> Certificate:
+def _certify_verified(
+    V, step, grid: StateGrid, base: Certificate, *, budget: int, max_depth: int, equilibrium: str = "exact"
+) -> Certificate:
     """The verified certificate of V: :func:`roacompare.verify.prove` below the grid
     mode's level ``base``."""
-    proof = prove(V, step, grid, float(base.level), base.values, budget=budget, max_depth=max_depth)
+    proof = prove(
+        V, step, grid, float(base.level), base.values, budget=budget, max_depth=max_depth, equilibrium=equilibrium
+    )
     nan = np.asarray(np.nan)
     return Certificate(
         level=np.asarray(proof.level),
@@ -568,6 +591,8 @@ def _certify_verified(V, step, grid: StateGrid, base: Certificate, *, budget: in
         verify_time=proof.verify_time,
         origin_box=proof.origin_box,
         membership=proof.membership,
+        equilibrium=proof.equilibrium,
+        equilibrium_shift=proof.equilibrium_shift,
     )
 
 

@@ -157,6 +157,13 @@ class ClosedLoop:
 
     __call__ = step
 
+    @property
+    def equilibrium(self) -> str:
+        """How the verified mode knows the origin is an equilibrium: the system's
+        ``equilibrium`` (``"exact"`` or ``"declared"``), read by
+        :func:`roacompare.certify_lyapunov` from a ``step`` bound to this loop."""
+        return self.system.equilibrium
+
     def control(self, x: np.ndarray) -> np.ndarray:
         """Saturated input ``clip(-K x)`` of shape ``(..., m)``."""
         return _control(self.system, self.K, x)

@@ -60,6 +60,10 @@ HINTS: Mapping[str, tuple[Any, str]] = MappingProxyType(
 )
 
 
+#: How the origin's equilibrium is known to the verified mode (:class:`ControlSystem`).
+EQUILIBRIA = ("exact", "declared")
+
+
 def _steps(v):
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
         raise ValueError("a positive integer (steps of tau)")
@@ -200,6 +204,17 @@ class ControlSystem:
     polynomial : bool
         Declared once: True when ``f`` is polynomial in ``x`` for inputs inside the
         limits (SOS programs then use the dynamics exactly instead of a Taylor model).
+    equilibrium : {"exact", "declared"}
+        How the verified mode knows that the origin is an equilibrium. ``"exact"`` (the
+        default): ``f(0, 0)`` evaluates to exactly 0 in interval arithmetic, as it does
+        when every term vanishes at 0 (``x1 * x2``, ``sin(x1)``). ``"declared"``: ``f(0,
+        0) = 0`` holds by cancellation, as in a model written in deviation coordinates
+        about an operating point (``sin(x1 + a) - sin(a)``), which interval arithmetic
+        cannot see (the two ``sin(a)`` are enclosed apart, a few ulps wide). The verified
+        mode then checks that the enclosure of the closed loop's ``Phi(0)`` contains 0 and
+        is within :data:`roacompare.verify.EQUILIBRIUM_TOLERANCE` of it, and proves the
+        model with its equilibrium exact, ``Phi - Phi(0)`` (every enclosure of the proof
+        widened by that of ``Phi(0)``).
     description : str
         Model, coordinates, source, calibration of the domain.
     tau : float
@@ -220,6 +235,7 @@ class ControlSystem:
     points_per_dim: int | None = None
     hints: Mapping[str, Any] = field(default_factory=dict)
     polynomial: bool = False
+    equilibrium: str = "exact"
     description: str = ""
     tau: float = TAU
     _factory: Callable[..., ControlSystem] | None = field(default=None, repr=False)
@@ -278,6 +294,8 @@ class ControlSystem:
             problems.append(f"tau must be positive, got {self.tau!r}")
         hints, hint_problems = _check_hints(self.hints)
         problems += hint_problems
+        if self.equilibrium not in EQUILIBRIA:
+            problems.append(f"equilibrium must be one of {', '.join(map(repr, EQUILIBRIA))}, got {self.equilibrium!r}")
         if problems:
             raise ValueError(f"system {self.name!r}: " + "; ".join(problems))
         specs = {}
@@ -405,6 +423,7 @@ class ControlSystem:
             np.asarray(self.Q, float).tobytes(),
             np.asarray(self.R, float).tobytes(),
             float(self.tau),
+            self.equilibrium,
         )
 
     def hint(self, key: str, default=None):

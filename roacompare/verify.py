@@ -64,6 +64,13 @@ class Proof:
     origin_box : array (2, n) or None
         The box around the origin proved by the second-order form; None when that
         proof failed.
+    equilibrium : str
+        ``"exact"`` (``Phi(0)`` enclosed as exactly 0), ``"declared"`` (the system's
+        declaration, checked; the proof is of ``Phi - Phi(0)``) or ``"inexact"``
+        (``Phi(0)``'s enclosure holds 0 but is not 0 and nothing was declared: the origin
+        proof cannot start, ``limited_by`` is ``"origin"``).
+    equilibrium_shift : float
+        The largest magnitude in the enclosure of ``Phi(0)`` (0 for an exact equilibrium).
     """
 
     level: float
@@ -74,6 +81,8 @@ class Proof:
     cells_split: int
     verify_time: float
     origin_box: np.ndarray | None
+    equilibrium: str = "exact"
+    equilibrium_shift: float = 0.0
 
 
 class VerificationUnavailable(EstimationError, ValueError):
@@ -81,6 +90,11 @@ class VerificationUnavailable(EstimationError, ValueError):
     loop does not run on interval arrays. An estimator turns it into a failed estimate
     (it is an :class:`EstimationError`); direct callers may catch it as a ValueError."""
 
+
+#: The largest magnitude of the enclosure of ``Phi(0)`` that a declared equilibrium may
+#: have, relative to the domain's largest half-width: a declaration checks that the
+#: origin is an equilibrium up to rounding, not a trim point that is off.
+EQUILIBRIUM_TOLERANCE = 1e-9
 
 #: The enclosure hooks a Lyapunov function must carry for the verified mode.
 HOOKS = ("enclose", "gradient_enclose", "hessian_enclose")
@@ -104,8 +118,47 @@ class _Prover:
         self.V, self.step, self.n = V, step, n
         self.eye = np.eye(n)
         self.evaluated = 0
+        self.shift = None  # Phi(0)'s enclosure, subtracted from every step (declared equilibrium)
+        self.equilibrium, self.equilibrium_shift = "exact", 0.0
+
+    def establish_equilibrium(self, how: str, scale: float) -> bool:
+        """Whether the origin is an equilibrium of the map being proved. ``how``:
+        ``"exact"``: ``Phi(0)`` must be enclosed as exactly 0; ``"declared"``: its
+        enclosure must hold 0 and lie within ``EQUILIBRIUM_TOLERANCE * scale``, and the
+        map proved from here on is ``Phi - Phi(0)`` (every step's enclosure minus
+        ``Phi(0)``'s: it holds that map's values, whose ``Phi(0)`` is exactly 0). A
+        declaration that fails the check raises :class:`VerificationUnavailable`."""
+        z = self.run_step(Interval(np.zeros((1, self.n))))
+        zlo, zhi = np.asarray(z.lo, float), np.asarray(z.hi, float)
+        size = float(np.max(np.maximum(np.abs(zlo), np.abs(zhi))))
+        self.equilibrium_shift = size
+        if np.all(zlo == 0) and np.all(zhi == 0):
+            self.equilibrium = "exact"
+            return True
+        holds = bool(np.all(zlo <= 0) and np.all(zhi >= 0))
+        if how == "declared":
+            if not (holds and size <= EQUILIBRIUM_TOLERANCE * scale):
+                raise VerificationUnavailable(
+                    "certifier mode 'verified': the system declares its equilibrium at the origin "
+                    f"(equilibrium='declared'), but the closed loop's Phi(0) is enclosed in "
+                    f"[{zlo.min():.3g}, {zhi.max():.3g}] per coordinate, "
+                    + ("not within the tolerance" if holds else "which does not contain 0")
+                    + f" ({EQUILIBRIUM_TOLERANCE:g} x {scale:g}): the origin is not its equilibrium"
+                )
+            self.shift, self.equilibrium = z, "declared"
+            return True
+        self.equilibrium = "inexact" if holds else "none"
+        return False
 
     def run_step(self, x):
+        out = self._run_step(x)
+        if self.shift is None:
+            return out
+        if isinstance(out, Dual):  # Phi - Phi(0): the values shift, the Jacobian stays
+            return Dual(out.v - self.shift, out.d)
+        return out - self.shift
+
+    def _run_step(self, x):
 
         try:
             out = self.step(x)
@@ -168,12 +221,13 @@ class _Prover:
         dV < 0 for x != 0. Returns ``(lo, hi)`` or None."""
 
         n = self.n
-        z = self.run_step(Interval(np.zeros((1, n))))
         g0lo, g0hi = self.V.gradient_enclose(np.zeros((1, n)), np.zeros((1, n)))
         if not (
-            np.all(z.lo == 0) and np.all(z.hi == 0) and np.all(np.asarray(g0lo) == 0) and np.all(np.asarray(g0hi) == 0)
+            self.equilibrium in ("exact", "declared")
+            and np.all(np.asarray(g0lo) == 0)
+            and np.all(np.asarray(g0hi) == 0)
         ):
-            return None  # the origin is not exactly an equilibrium / minimum of V
+            return None  # the origin is not (known to be) an equilibrium / minimum of V
         lo = np.maximum(-radii, dom_lo)
         hi = np.minimum(radii, dom_hi)
         dual = self.run_step(Dual.variables(lo, hi))
@@ -268,7 +322,9 @@ def _grid_cells(grid: StateGrid):
     return (np.stack([m.ravel() for m in lows], axis=-1), np.stack([m.ravel() for m in highs], axis=-1))
 
 
-def prove(V, step, grid: StateGrid, grid_level: float, values, *, budget: int, max_depth: int) -> Proof:
+def prove(
+    V, step, grid: StateGrid, grid_level: float, values, *, budget: int, max_depth: int, equilibrium: str = "exact"
+) -> Proof:
     """The verified level of V for the closed loop ``step`` on ``grid`` (the verified mode
     of :func:`roacompare.certify.certify_lyapunov`, which calls it).
 
@@ -287,6 +343,12 @@ def prove(V, step, grid: StateGrid, grid_level: float, values, *, budget: int, m
         V on the grid points.
     budget, max_depth : int
         The most boxes evaluated, and the most halvings of a grid cell.
+    equilibrium : {"exact", "declared"}
+        How the origin is known to be an equilibrium: ``"exact"``, ``Phi(0)`` enclosed
+        as exactly 0 (else nothing is proved: ``limited_by = "origin"``); ``"declared"``,
+        the system's declaration of an equilibrium by cancellation, checked (the
+        enclosure of ``Phi(0)`` holds 0 and lies within :data:`EQUILIBRIUM_TOLERANCE`
+        times the domain's largest half-width), and the proof is of ``Phi - Phi(0)``.
 
     Returns
     -------
@@ -295,8 +357,11 @@ def prove(V, step, grid: StateGrid, grid_level: float, values, *, budget: int, m
 
     t0 = time.perf_counter()
     n = grid.ndim
+    if equilibrium not in ("exact", "declared"):
+        raise ValueError(f"equilibrium must be 'exact' or 'declared', got {equilibrium!r}")
     prover = _Prover(V, step, n)
     dom_lo, dom_hi = np.asarray(grid.lo, float), np.asarray(grid.hi, float)
+    at_rest = prover.establish_equilibrium(equilibrium, float(np.max(np.maximum(np.abs(dom_lo), np.abs(dom_hi)))))
     c_grid = float(grid_level)
     # containment: a rigorous lower bound of V on every face of the domain box
     flo = np.repeat(dom_lo[None], 2 * n, axis=0)
@@ -311,7 +376,7 @@ def prove(V, step, grid: StateGrid, grid_level: float, values, *, budget: int, m
     h = np.asarray(grid.spacing, float)
     kmax = int(np.ceil(np.log2(np.max((dom_hi - dom_lo) / h)))) + 1
     radii = h[None] * 2.0 ** np.arange(-40, kmax + 1)[:, None]
-    B0 = prover.origin_boxes(radii, dom_lo, dom_hi)
+    B0 = prover.origin_boxes(radii, dom_lo, dom_hi) if at_rest else None
     if B0 is None:
         # no box around the origin is proved, and a box containing the origin (dV(0) = 0)
         # never passes the mean-value bound: nothing can be proved
@@ -374,6 +439,8 @@ def prove(V, step, grid: StateGrid, grid_level: float, values, *, budget: int, m
         cells_split=int(split),
         verify_time=time.perf_counter() - t0,
         origin_box=None if B0 is None else np.stack(B0),
+        equilibrium=prover.equilibrium,
+        equilibrium_shift=prover.equilibrium_shift,
     )
 
 
