@@ -459,6 +459,27 @@ def _enclosed_max(V, lo, hi) -> np.ndarray:
     return np.where(np.isnan(vhi), np.inf, vhi)  # an undecided bound is no bound
 
 
+#: The pieces a membership query cuts the segment from a state to a corner of its grid
+#: cell into, in turn, for the states the coarser cuts left undecided.
+MEMBERSHIP_PIECES = (1, 4, 16, 64)
+
+
+def _segment_max(V, a, b, pieces: int) -> np.ndarray:
+    """Rigorous upper bounds (M,) of V along the polylines from ``a`` to ``b`` (M, n)
+    through ``pieces - 1`` intermediate points: the largest enclosed maximum over the
+    pieces' boxes. The polyline starts at ``a`` and ends at ``b`` exactly, and each box
+    holds its piece (the rounded intermediate points are shared by neighbouring boxes),
+    so a bound below the level proves the whole polyline inside the set."""
+    if pieces == 1:
+        return _enclosed_max(V, np.minimum(a, b), np.maximum(a, b))
+    t = np.linspace(0.0, 1.0, pieces + 1)
+    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    pts[:, 0], pts[:, -1] = a, b
+    lo = np.minimum(pts[:, :-1], pts[:, 1:]).reshape(-1, a.shape[1])
+    hi = np.maximum(pts[:, :-1], pts[:, 1:]).reshape(-1, a.shape[1])
+    return _enclosed_max(V, lo, hi).reshape(len(a), pieces).max(axis=1)
+
+
 def origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
     """The connected component of ``{V < level}`` holding the origin, on the grid and
     for arbitrary states, rigorously from the inside (see the module docstring).
@@ -521,13 +542,18 @@ def origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
         xs = x[rows]
         cell = np.clip(np.floor((xs - lo) / h).astype(int), 0, top)
         found = np.zeros(len(xs), bool)
-        for c in corners:
-            j = np.ravel_multi_index(tuple((cell + c).T), shape)
-            cand = np.flatnonzero(~found & keep[j])
-            if len(cand):
-                p = X[j[cand]]
-                vhi = _enclosed_max(V, np.minimum(xs[cand], p), np.maximum(xs[cand], p))
-                found[cand[vhi < level]] = True
+        # a path from x to a kept corner of its cell inside {V < level}: the segment, its
+        # box enclosed whole and then, where that box's bound is too coarse (x near the
+        # level, V curved across the cell), in pieces
+        for pieces in MEMBERSHIP_PIECES:
+            for c in corners:
+                j = np.ravel_multi_index(tuple((cell + c).T), shape)
+                cand = np.flatnonzero(~found & keep[j])
+                if len(cand):
+                    vhi = _segment_max(V, xs[cand], X[j[cand]], pieces)
+                    found[cand[vhi < level]] = True
+            if found.all():
+                break
         ok[rows[~found]] = False
         return ok
 

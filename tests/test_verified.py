@@ -390,3 +390,31 @@ def test_asymmetric_quadratic_forms():
     glo, ghi = V.gradient_enclose(x, x)
     assert np.all(glo <= [5.0, 5.0]) and np.all([5.0, 5.0] <= ghi)
     assert np.array_equal(V.hessian_enclose(x, x)[0][0], [[4.0, 1.0], [1.0, 4.0]])
+
+
+@pytest.mark.parametrize("name", ["sos", "neural"])
+def test_membership_does_not_flip_back_along_trajectories(name):
+    # a verified estimate's membership of arbitrary states is its proof's: a state it
+    # contains, whose V falls along its trajectory below the level, stays contained (the
+    # proved component is invariant), near the level as well as deep inside
+    if name == "neural":
+        pytest.importorskip("torch")
+    s = rc.get_system("pendulum_a")
+    K = rc.lqr_gain(s)
+    est = rc.get_estimator(name, certifier="verified").estimate(s, K, rc.StateGrid(s, 101))
+    assert est.ok and est.count > 0 and est.diagnostics["verified"]
+    lo, hi = s.domain
+    x = np.random.default_rng(3).uniform(lo, hi, (40_000, 2))
+    x = x[est.contains(x)][:5000]
+    near = est.lyapunov(x) > 0.97 * est.level
+    assert len(x) == 5000 and near.sum() > 50  # states near the level are in the sample
+    loop = rc.ClosedLoop(s, K)
+    before = np.ones(len(x), bool)
+    for _ in range(40):
+        v0 = est.lyapunov(x)
+        x = loop.step(x)
+        v1 = est.lyapunov(x)
+        now = est.contains(x)
+        flips = before & ~now & (v1 < v0) & (v1 < est.level)
+        assert not flips.any(), x[flips][:3]
+        before = now
