@@ -505,8 +505,14 @@ def origin_component(V, grid: StateGrid, level: float, below: np.ndarray):
             both = below[a] & below[b]
             a, b = a[both], b[both]
             if len(a):
-                vhi = _enclosed_max(V, np.minimum(X[a], X[b]), np.maximum(X[a], X[b]))
-                ok = vhi < level
+                # the edge's segment below the level: enclosed whole, else in pieces (the
+                # rule membership() applies, so the grid mask is its answer on the grid)
+                ok = np.zeros(len(a), bool)
+                for pieces in MEMBERSHIP_PIECES:
+                    todo = np.flatnonzero(~ok)
+                    if not len(todo):
+                        break
+                    ok[todo] = _segment_max(V, X[a[todo]], X[b[todo]], pieces) < level
                 rows.append(a[ok])
                 cols.append(b[ok])
         rows = np.concatenate(rows) if rows else np.zeros(0, int)
