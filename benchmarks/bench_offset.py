@@ -25,6 +25,7 @@ import numpy as np
 
 import roacompare as rc
 from roacompare.bench import write_csv
+from roacompare.compare import invariance
 
 FIELDS = [
     "system",
@@ -66,19 +67,16 @@ def systems():
 
 def audit(system, est, n, rng, steps=600, substeps=8):
     """States the verified estimate contains that leave its sublevel set or the domain
-    in a fine simulation: (states audited, states that left)."""
+    in a fine simulation (:func:`roacompare.compare.invariance`): (states audited, states
+    that left)."""
     lo, hi = system.domain
     x = rng.uniform(lo, hi, (n, system.n_states))
     x = x[est.contains(x)]
     if not len(x):
         return 0, 0
-    fine = rc.ClosedLoop(system, np.zeros((system.n_inputs, system.n_states)), substeps=substeps)
-    left = np.zeros(len(x), bool)
-    for _ in range(steps):
-        x = fine.step(x)
-        with np.errstate(invalid="ignore"):
-            left |= ~(np.all((x >= lo) & (x <= hi), axis=1) & (est.lyapunov(x) < est.level))
-    return len(x), int(left.sum())
+    K = np.zeros((system.n_inputs, system.n_states))
+    left_set, left_domain, _ = invariance(system, K, est.lyapunov, est.level, x, steps=steps, substeps=substeps)
+    return len(x), int((left_set | left_domain).sum())
 
 
 def main(argv=None):

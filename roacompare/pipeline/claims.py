@@ -11,7 +11,7 @@ from ..estimator import Status
 from ..registry import get_system
 from .kinds import KINDS
 from .outputs import per_estimator_tables
-from .pivots import MIN_SEARCH_ITERATIONS
+from .pivots import MIN_SEARCH_ITERATIONS, searched
 
 __all__ = ["claims_table"]
 
@@ -30,7 +30,7 @@ def _unsearched(d: pd.DataFrame, suffixes=("",)) -> str:
         if f"searched{suf}" not in d:
             continue
         for _, r in d.iterrows():
-            if r[f"searched{suf}"] not in (True, "True"):
+            if not searched(r[f"searched{suf}"]):
                 label = " ".join(str(r[k]) for k in ("policy", "benchmark", "particles", "value") if k in r)
                 short.append(f"{label}{suf.replace('_', ' ')}: {r.get(f'iterations_min{suf}', '?')} it")
     if not short:

@@ -27,6 +27,7 @@ __all__ = [
     "USABLE",
     "MIN_SEARCH_ITERATIONS",
     "search_budget",
+    "searched",
 ]
 
 
@@ -67,11 +68,12 @@ def search_budget(d: pd.DataFrame) -> dict:
     reasons = d["stop_reason"].dropna().astype(str) if "stop_reason" in d else pd.Series(dtype=str)
     reasons = reasons[reasons != ""]
     counts = reasons.value_counts(sort=False)
-    grid = pd.to_numeric(d.get("search_points_per_dim", d.get("points_per_dim")), errors="coerce")
+    column = "search_points_per_dim" if "search_points_per_dim" in d else "points_per_dim"
+    grid = pd.to_numeric(d[column], errors="coerce") if column in d else pd.Series(dtype=float)
     particles = pd.to_numeric(d["particles"], errors="coerce") if "particles" in d else pd.Series(dtype=float)
     return dict(
         particles=_int_or_nan(particles.max()),
-        search_points_per_dim=_int_or_nan(grid.max() if grid is not None else np.nan),
+        search_points_per_dim=_int_or_nan(grid.max()),
         iterations_min=_int_or_nan(it.min()),
         iterations_median=float(it.median()) if it.notna().any() else np.nan,
         iterations_max=_int_or_nan(it.max()),
@@ -79,6 +81,11 @@ def search_budget(d: pd.DataFrame) -> dict:
         stop_reasons="; ".join(f"{r} x{n}" for r, n in counts.items()),
         searched=bool(len(it) and it.notna().all() and it.min() >= MIN_SEARCH_ITERATIONS),
     )
+
+
+def searched(value) -> bool:
+    """Whether a table's ``searched`` cell (a bool, or its CSV text) says the runs searched."""
+    return value in (True, "True")
 
 
 def _int_or_nan(v):

@@ -17,6 +17,7 @@ from ..estimator import Status
 from .claims import claims_table
 from .kinds import KINDS
 from .outputs import per_estimator_tables
+from .pivots import searched
 from .provenance import code_provenance, code_version
 
 __all__ = ["summary_tables", "failed_tables", "format_summary", "trust_table", "write_markdown"]
@@ -44,8 +45,8 @@ def _iterations(row, suffix=""):
         lo, hi = int(lo), int(hi)
     except (TypeError, ValueError):
         return ""
-    searched = row.get(f"searched{suffix}")
-    return f" [{lo if lo == hi else f'{lo}-{hi}'} it{'' if searched in (True, 'True') else ': no search'}]"
+    note = "" if searched(row.get(f"searched{suffix}")) else ": no search"
+    return f" [{lo if lo == hi else f'{lo}-{hi}'} it{note}]"
 
 
 def _side_by_side(per, keys, names, what, cell, paper_key, paper_name, paper_cell) -> list[dict]:
